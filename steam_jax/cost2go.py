@@ -1,0 +1,196 @@
+"""Cost-to-go fields on dense grids, as pure jittable JAX.
+
+* ``distance_fields``: unit-cost 4-connected BFS from each goal, as a wavefront in ``lax.while_loop``
+  (one dilation of a boolean frontier per layer; iterations = BFS depth + 1).
+* ``weighted_distance_fields``: Bellman relaxation for per-agent vertex weights ``w(u)`` = cost of
+  *entering* cell ``u``: ``J(g) = 0``, ``J(v) = min_u w(u) + J(u)`` over the 4 neighbours ``u`` of ``v``.
+  With ``w == 1`` it equals ``distance_fields``. Iterations = largest hop count of a shortest path.
+* ``shortest_path_rollout``: the deterministic path an agent follows downhill on its field.
+
+Sentinel: obstacle cells and cells that cannot reach the goal hold ``UNREACHABLE = +inf`` (float32).
+A goal that lies on an obstacle gives an all-``inf`` field.
+
+All functions take one grid; vmap them for batches of episodes. Shapes: obstacles (H, W) bool,
+goals (N, 2) int32 (row, col), fields (N, H, W) float32.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from steam_jax.types import MOVES, Array
+
+UNREACHABLE = jnp.inf
+# Action order used for tie-breaking: up, down, left, right (POGEMA action ids 1..4).
+_NEIGHBOUR_ACTIONS = (1, 2, 3, 4)
+
+
+def _shift(x: Array, d_row: int, d_col: int, fill) -> Array:
+    """out[..., r, c] = x[..., r + d_row, c + d_col] (``fill`` outside the grid)."""
+    h, w = x.shape[-2:]
+    pad = [(0, 0)] * (x.ndim - 2) + [(1, 1), (1, 1)]
+    xp = jnp.pad(x, pad, constant_values=fill)
+    return xp[..., 1 + d_row : 1 + d_row + h, 1 + d_col : 1 + d_col + w]
+
+
+def _dilate4(front: Array) -> Array:
+    return (
+        _shift(front, -1, 0, False)
+        | _shift(front, 1, 0, False)
+        | _shift(front, 0, -1, False)
+        | _shift(front, 0, 1, False)
+    )
+
+
+def _min4(x: Array) -> Array:
+    inf = jnp.array(jnp.inf, x.dtype)
+    return jnp.minimum(
+        jnp.minimum(_shift(x, -1, 0, inf), _shift(x, 1, 0, inf)),
+        jnp.minimum(_shift(x, 0, -1, inf), _shift(x, 0, 1, inf)),
+    )
+
+
+def _goal_onehot(shape, goals: Array, free: Array) -> Array:
+    h, w = shape
+    n = goals.shape[0]
+    oh = jnp.zeros((n, h, w), bool).at[jnp.arange(n), goals[:, 0], goals[:, 1]].set(True)
+    return oh & free[None]
+
+
+def distance_fields(obstacles: Array, goals: Array) -> Array:
+    """Unit-cost BFS distance from every cell to each goal.
+
+    Args:
+      obstacles: (H, W) bool.
+      goals: (N, 2) int32 (row, col).
+    Returns:
+      (N, H, W) float32: number of moves from the cell to the goal; ``UNREACHABLE`` (+inf) for
+      obstacles and cells in another connected component.
+    """
+    free = ~obstacles
+    front0 = _goal_onehot(obstacles.shape, goals, free)
+    dist0 = jnp.where(front0, 0.0, UNREACHABLE).astype(jnp.float32)
+
+    def cond(carry):
+        _, front, _, _ = carry
+        return jnp.any(front)
+
+    def body(carry):
+        dist, front, visited, k = carry
+        nf = _dilate4(front) & free[None] & ~visited
+        dist = jnp.where(nf, (k + 1).astype(jnp.float32), dist)
+        return dist, nf, visited | nf, k + 1
+
+    dist, _, _, _ = lax.while_loop(cond, body, (dist0, front0, front0, jnp.int32(0)))
+    return dist
+
+
+def weighted_distance_fields(obstacles: Array, goals: Array, weights: Array) -> Array:
+    """Weighted cost-to-go under per-agent vertex weights (Bellman relaxation to a fixed point).
+
+    Args:
+      obstacles: (H, W) bool.
+      goals: (N, 2) int32 (row, col).
+      weights: (N, H, W) float32 > 0, cost of entering each cell (1 everywhere = unit BFS). Values on
+        obstacles are ignored (obstacles are never entered).
+    Returns:
+      (N, H, W) float32 ``J(v) = min over paths v -> g of the sum of weights of the cells entered``
+      (the start cell is not paid, the goal is); ``UNREACHABLE`` (+inf) for obstacles / other
+      components.
+    """
+    free = ~obstacles
+    goal = _goal_onehot(obstacles.shape, goals, free)
+    w = jnp.where(free[None], weights.astype(jnp.float32), UNREACHABLE)
+    dist0 = jnp.where(goal, 0.0, UNREACHABLE).astype(jnp.float32)
+
+    def cond(carry):
+        return carry[1]
+
+    def body(carry):
+        dist, _ = carry
+        new = jnp.minimum(dist, _min4(w + dist))
+        new = jnp.where(free[None], new, UNREACHABLE)
+        return new, jnp.any(new < dist)
+
+    dist, _ = lax.while_loop(cond, body, (dist0, jnp.bool_(True)))
+    return dist
+
+
+def next_cells(obstacles: Array, positions: Array) -> Array:
+    """Successor cell of every action, POGEMA-style (a move into an obstacle or off the map stays).
+
+    Args:
+      obstacles: (H, W) bool.
+      positions: (N, 2) int32.
+    Returns:
+      (N, 5, 2) int32: ``out[i, a]`` = cell agent i reaches with action a if nobody is in the way.
+    """
+    h, w = obstacles.shape
+    cand = positions[:, None, :] + MOVES[None, :, :]
+    inside = (cand[..., 0] >= 0) & (cand[..., 0] < h) & (cand[..., 1] >= 0) & (cand[..., 1] < w)
+    rr = jnp.clip(cand[..., 0], 0, h - 1)
+    cc = jnp.clip(cand[..., 1], 0, w - 1)
+    ok = inside & ~obstacles[rr, cc]
+    return jnp.where(ok[..., None], cand, positions[:, None, :])
+
+
+def field_at(fields: Array, cells: Array) -> Array:
+    """Gather field values. fields (N, H, W), cells (N, ..., 2) -> (N, ...)."""
+    n = fields.shape[0]
+    idx = jnp.arange(n).reshape((n,) + (1,) * (cells.ndim - 2))
+    return fields[idx, cells[..., 0], cells[..., 1]]
+
+
+def greedy_actions(fields: Array, obstacles: Array, positions: Array, weights: Array | None = None) -> Array:
+    """The action that follows the shortest path, with the documented tie-break.
+
+    The successor ``u`` minimises ``w(u) + J(u)`` (``w = 1`` when ``weights`` is None); ties go to the
+    lowest action id in the order up(1), down(2), left(3), right(4). An agent already on its goal
+    (``J == 0``), or with no finite successor, waits (0).
+
+    Returns (N,) int32.
+    """
+    nxt = next_cells(obstacles, positions)[:, 1:]  # (N, 4, 2)
+    cost = field_at(fields, nxt)
+    if weights is not None:
+        cost = cost + field_at(weights, nxt)
+    else:
+        cost = cost + 1.0
+    here = field_at(fields, positions[:, None, :])[:, 0]
+    moved = jnp.any(nxt != positions[:, None, :], axis=-1)
+    cost = jnp.where(moved, cost, jnp.inf)
+    best = jnp.argmin(cost, axis=1).astype(jnp.int32) + 1
+    ok = (here > 0) & jnp.isfinite(here) & jnp.isfinite(jnp.min(cost, axis=1))
+    return jnp.where(ok, best, 0)
+
+
+def shortest_path_rollout(
+    fields: Array, obstacles: Array, positions: Array, horizon: int, weights: Array | None = None
+) -> Array:
+    """Roll every agent ``horizon`` steps down its own field, ignoring other agents.
+
+    Uses ``greedy_actions`` at each step (same tie-break), so an agent at its goal stays there.
+
+    Args:
+      fields: (N, H, W) float32 cost-to-go (unit or weighted).
+      obstacles: (H, W) bool.
+      positions: (N, 2) int32 start cells.
+      horizon: static int, number of steps.
+      weights: optional (N, H, W) entering costs that ``fields`` was computed with.
+    Returns:
+      (N, horizon + 1, 2) int32, ``out[:, 0] = positions``.
+    """
+
+    def body(pos, _):
+        a = greedy_actions(fields, obstacles, pos, weights)
+        nxt = pos + MOVES[a]
+        return nxt, nxt
+
+    _, path = lax.scan(body, positions, None, length=horizon)
+    return jnp.concatenate([positions[:, None], jnp.swapaxes(path, 0, 1)], axis=1)
+
+
+distance_fields_jit = jax.jit(distance_fields)
+weighted_distance_fields_jit = jax.jit(weighted_distance_fields)

@@ -1,0 +1,65 @@
+"""The policy protocol that MAPF-GPT, the greedy baseline and the STEAM wrapper all follow.
+
+A policy is a pair of pure functions over ONE episode (vmap for batches), plus default params::
+
+    state  = policy.init(params, obs, key)                      # PolicyState pytree
+    logits, state = policy.apply(params, state, obs, key)       # logits (N, 5) float32
+
+* ``obs`` is a ``steam_jax.types.Observation``: global obstacles, positions, goals, per-agent
+  cost-to-go ``fields`` (N, H, W), ``active``, ``last_actions`` (actions *chosen* at the previous step,
+  -1 before the first) and ``step``. Policies crop their own local windows from it; a policy must use
+  ``obs.fields`` for cost-to-go (never recompute it), which is how STEAM's corrected maps reach it.
+* ``logits`` are over POGEMA's actions 0 wait, 1 up, 2 down, 3 left, 4 right and must be finite.
+  Action selection (argmax or sampling) is done by the caller with ``select_actions``.
+* ``params`` are traced (so they can be vmapped, e.g. STEAM's alpha/gamma); anything that changes
+  shapes lives in the Python closure that built the policy (static config).
+* ``key`` is a ``jax.random`` key; deterministic policies ignore it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+from steam_jax.types import Array, Observation, Params, PolicyState, PRNGKey
+
+InitFn = Callable[[Params, Observation, PRNGKey], PolicyState]
+ApplyFn = Callable[[Params, PolicyState, Observation, PRNGKey], tuple[Array, PolicyState]]
+
+
+@dataclass(frozen=True)
+class Policy:
+    """A decentralised policy: ``init``/``apply`` pure functions and default ``params``.
+
+    ``name`` is for reports. ``needs_fields`` says whether the runner must supply cost-to-go fields
+    (all built-in policies do).
+    """
+
+    init: InitFn
+    apply: ApplyFn
+    params: Any = None
+    name: str = "policy"
+    needs_fields: bool = True
+    extras: dict = field(default_factory=dict)
+
+
+def stateless_init(params, obs, key):
+    """``init`` for policies without state."""
+    del params, obs, key
+    return ()
+
+
+def select_actions(logits: Array, key: PRNGKey, mode: str = "argmax", temperature: float = 1.0) -> Array:
+    """Pick actions from logits (N, 5) -> (N,) int32.
+
+    ``mode='argmax'``: ties go to the lowest action id (jnp.argmax semantics).
+    ``mode='sample'``: sample from softmax(logits / temperature) with ``key``.
+    """
+    if mode == "argmax":
+        return jnp.argmax(logits, axis=-1).astype(jnp.int32)
+    if mode == "sample":
+        return jax.random.categorical(key, logits / temperature, axis=-1).astype(jnp.int32)
+    raise ValueError(f"unknown action selection mode {mode!r}; expected 'argmax' or 'sample'")
