@@ -1,0 +1,218 @@
+"""``steam-jax`` command line: host edge only (argument parsing, loading, printing, writing files)."""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from pathlib import Path
+
+
+def _parse_seeds(text: str) -> list[int]:
+    """'A:B' -> range(A, B) (B exclusive); 'A' -> [A]; 'A,B,C' -> list."""
+    try:
+        if ":" in text:
+            a, b = text.split(":", 1)
+            a, b = int(a), int(b)
+            if b <= a:
+                raise ValueError
+            return list(range(a, b))
+        return [int(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seeds expects A:B with B > A (B exclusive), A, or A,B,C; got {text!r}")
+
+
+def _select_maps(args) -> dict[str, str]:
+    from steam_jax import maps
+
+    sources = [x for x in (args.maps, args.benchmark, args.generator) if x]
+    if len(sources) != 1:
+        raise ValueError("give exactly one map source: --maps FILE, --benchmark NAME or --generator NAME")
+    if args.maps:
+        path = Path(args.maps)
+        if not path.exists():
+            raise ValueError(f"map file not found: {path}")
+        if path.suffix == ".map":
+            found = {path.stem: maps.load_movingai_map(str(path))}
+        else:
+            found = maps.load_maps_yaml(str(path))
+    elif args.benchmark:
+        found = maps.benchmark_maps(args.benchmark)
+    else:
+        h = args.height or args.size
+        w = args.width or args.size
+        found = {}
+        for s in range(args.num_maps):
+            if args.generator == "random":
+                m = maps.random_map(s, h, w, args.density)
+            elif args.generator == "maze":
+                m = maps.maze_map(s, h, w, density=args.density)
+            elif args.generator == "warehouse":
+                m = maps.warehouse_map()
+            else:
+                raise ValueError(f"unknown generator {args.generator!r}; expected random, maze or warehouse")
+            found[f"{args.generator}-{h}x{w}-seed-{s:03d}"] = m
+            if args.generator == "warehouse":
+                break
+    if args.map_names:
+        pat = re.compile(args.map_names)
+        found = {k: v for k, v in found.items() if pat.fullmatch(k)}
+        if not found:
+            raise ValueError(f"--map-names {args.map_names!r} matches no map")
+    return found
+
+
+def _steam_config(args):
+    from steam_jax.steam import SteamConfig
+
+    return SteamConfig(
+        alpha=args.steam_alpha,
+        gamma_time=args.steam_gamma_time,
+        gamma_dist=args.steam_gamma_dist,
+        update_interval=args.steam_interval,
+        spatial=not args.no_spatial,
+        temporal=not args.no_temporal,
+        emergent=not args.no_emergent,
+    )
+
+
+def _filters(args):
+    filters = []
+    if args.shield == "cs-pibt":
+        from steam_jax.shields import make_cs_pibt
+
+        filters.append(make_cs_pibt())
+    elif args.shield not in (None, "none"):
+        raise ValueError(f"unknown --shield {args.shield!r}; expected cs-pibt or none")
+    if args.stall_escape:
+        from steam_jax.shields import make_stall_escape
+
+        filters.append(make_stall_escape(args.stall_escape))
+    return tuple(filters)
+
+
+def cmd_eval(args) -> int:
+    from steam_jax import evaluation
+    from steam_jax.env import EnvConfig
+    from steam_jax.policies.registry import make_policy
+
+    env_config = EnvConfig(
+        collision_system=args.collision,
+        on_target=args.on_target,
+        max_episode_steps=args.max_steps,
+        obs_radius=args.obs_radius,
+    )
+    maps_ = _select_maps(args)
+    specs = evaluation.make_specs(maps_, args.agents or [16], args.seeds)
+    base = make_policy(args.policy, checkpoint=args.checkpoint)
+    filters = _filters(args)
+    suffix = ("+" + args.shield if args.shield not in (None, "none") else "") + (
+        f"+stall{args.stall_escape}" if args.stall_escape else ""
+    )
+    arms = []
+    if args.steam or args.compare_steam:
+        from steam_jax import steam
+
+        steam_policy = steam.wrap(base, _steam_config(args))
+    if not args.steam or args.compare_steam:
+        arms.append((args.policy + suffix, base))
+    if args.steam or args.compare_steam:
+        arms.append((args.policy + "-STEAM" + suffix, steam_policy))
+
+    results = []
+    for alias, pol in arms:
+        results += evaluation.evaluate(
+            env_config,
+            pol,
+            pol.params,
+            specs,
+            algorithm=alias,
+            seed=args.seed,
+            chunk_size=args.chunk_size,
+            filters=filters,
+            action_mode=args.action_mode,
+            temperature=args.temperature,
+            progress=not args.quiet,
+        )
+    rows = evaluation.summarize(results)
+    print(
+        f"{len(specs)} episodes per algorithm; {env_config.collision_system} collisions, on_target="
+        f"{env_config.on_target}, {env_config.max_episode_steps} steps; mean ± 95% CI"
+    )
+    print(evaluation.format_table(rows))
+    if args.out:
+        evaluation.write_json_atomic(args.out, results)
+        print(f"wrote {len(results)} episode records to {args.out}")
+    return 0
+
+
+def cmd_convert(args) -> int:
+    from steam_jax.policies.mapf_gpt import convert_torch_checkpoint
+
+    convert_torch_checkpoint(args.input, args.output)
+    print(f"converted {args.input} -> {args.output}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="steam-jax", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    e = sub.add_parser("eval", help="evaluate a policy (optionally with STEAM) on a batch of episodes")
+    src = e.add_argument_group("maps (exactly one source)")
+    src.add_argument("--maps", help="a pogema-toolbox maps.yaml file or a MovingAI .map file")
+    src.add_argument("--benchmark", choices=["random", "mazes", "warehouse"], help="regenerated POGEMA benchmark set")
+    src.add_argument("--generator", choices=["random", "maze", "warehouse"], help="generate maps with seeds 0..K-1")
+    src.add_argument("--size", type=int, default=20, help="generator side length")
+    src.add_argument("--height", type=int, default=None)
+    src.add_argument("--width", type=int, default=None)
+    src.add_argument("--density", type=float, default=0.3, help="generator obstacle density")
+    src.add_argument("--num-maps", type=int, default=8, help="generator: number of maps (K)")
+    src.add_argument("--map-names", help="regular expression the whole map name must match")
+    e.add_argument("--agents", type=int, action="append", help="number of agents (repeatable); default 16")
+    e.add_argument("--seeds", type=_parse_seeds, default=[0], help="task seeds: A:B (B exclusive), A or A,B,C")
+    e.add_argument("--policy", default="greedy", choices=["greedy", "mapf-gpt"])
+    e.add_argument("--checkpoint", help="MAPF-GPT checkpoint (project format)")
+    e.add_argument("--max-steps", type=int, default=128)
+    e.add_argument("--collision", default="soft", choices=["soft", "priority", "block_both"])
+    e.add_argument("--on-target", default="nothing", choices=["nothing", "finish", "restart"])
+    e.add_argument("--obs-radius", type=int, default=5)
+    e.add_argument("--action-mode", default="argmax", choices=["argmax", "sample"])
+    e.add_argument("--temperature", type=float, default=1.0)
+    e.add_argument("--seed", type=int, default=0, help="PRNG seed for sampling policies / filters")
+    e.add_argument("--chunk-size", type=int, default=64, help="episodes per jitted call")
+    e.add_argument("--out", help="write per-episode results (pogema-toolbox JSON layout)")
+    e.add_argument("--quiet", action="store_true", help="no progress bar")
+    st = e.add_argument_group("STEAM")
+    st.add_argument("--steam", action="store_true", help="wrap the policy with STEAM")
+    st.add_argument("--compare-steam", action="store_true", help="run with and without STEAM side by side")
+    st.add_argument("--steam-alpha", type=float, default=0.3)
+    st.add_argument("--steam-gamma-time", type=float, default=4.0)
+    st.add_argument("--steam-gamma-dist", type=float, default=4.0)
+    st.add_argument("--steam-interval", type=int, default=5)
+    st.add_argument("--no-spatial", action="store_true")
+    st.add_argument("--no-temporal", action="store_true")
+    st.add_argument("--no-emergent", action="store_true")
+    sh = e.add_argument_group("action filters")
+    sh.add_argument("--shield", default=None, help="cs-pibt or none")
+    sh.add_argument("--stall-escape", type=int, default=0, metavar="K", help="random valid move after K stalled steps")
+    e.set_defaults(func=cmd_eval)
+
+    c = sub.add_parser("convert", help="convert an official MAPF-GPT .pt checkpoint to the project format")
+    c.add_argument("input")
+    c.add_argument("output")
+    c.set_defaults(func=cmd_convert)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ValueError as e:
+        print(f"steam-jax: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

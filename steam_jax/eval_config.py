@@ -1,0 +1,211 @@
+"""Evaluation configs in the pogema-toolbox YAML style, validated before any compute.
+
+A config has an ``environment`` block (scalars or ``{grid_search: [...]}`` for ``num_agents``,
+``map_name`` and ``seed``), an ``algorithms`` block (alias -> settings) and an optional ``maps`` source.
+The MAPF-GPT eval configs in pogema-toolbox format load unchanged (their toolbox-only keys such as
+``parallel_backend`` are accepted and ignored); ``map_name`` entries are regular expressions over the
+map names, as in the toolbox's MultiMapWrapper.
+
+Example::
+
+    maps: benchmark:mazes            # or a maps.yaml path, or {generator: random, size: 20, density: 0.2, count: 8}
+    environment:
+      on_target: nothing
+      collision_system: soft
+      max_episode_steps: 128
+      seed: 0
+      num_agents: {grid_search: [32, 64]}
+      map_name: {grid_search: [validation-mazes-seed-00[0-7]]}
+    algorithms:
+      greedy: {name: greedy}
+      greedy-STEAM: {name: greedy, steam: {alpha: 0.3, gamma_time: 4, gamma_dist: 4, update_interval: 5}}
+      gpt-shield: {name: mapf-gpt, checkpoint: checkpoints/x.msgpack, shield: cs-pibt, stall_escape: 3}
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+ENV_KEYS = {"on_target", "collision_system", "max_episode_steps", "obs_radius", "seed", "num_agents", "map_name"}
+ENV_IGNORED = {"name", "with_animation", "observation_type"}  # toolbox-only; observation is always MAPF
+ALGO_KEYS = {"name", "checkpoint", "path_to_weights", "steam", "shield", "stall_escape", "action_mode", "temperature", "seed", "chunk_size"}
+ALGO_IGNORED = {"parallel_backend", "num_process", "device"}
+STEAM_KEYS = {"alpha", "gamma_time", "gamma_dist", "update_interval", "spatial", "temporal", "emergent"}
+ALGO_NAMES = {"greedy": "greedy", "mapf-gpt": "mapf-gpt", "MAPF-GPT": "mapf-gpt", "lacam": "lacam"}
+TOP_KEYS = {"environment", "algorithms", "maps", "results_views"}
+
+
+@dataclass(frozen=True)
+class AlgorithmSpec:
+    alias: str
+    policy: str
+    checkpoint: str | None = None
+    steam: dict | None = None
+    shield: str | None = None
+    stall_escape: int = 0
+    action_mode: str = "argmax"
+    temperature: float = 1.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    env: dict
+    maps_source: Any
+    num_agents: tuple[int, ...]
+    seeds: tuple[int, ...]
+    map_patterns: tuple[str, ...]
+    algorithms: tuple[AlgorithmSpec, ...] = field(default_factory=tuple)
+
+
+def _grid(block: dict, key: str, kind: type, default):
+    v = block.get(key, default)
+    if isinstance(v, dict):
+        if set(v) != {"grid_search"}:
+            raise ValueError(f"environment.{key}: a dict value must be {{grid_search: [...]}}, got keys {sorted(v)}")
+        v = v["grid_search"]
+        if not isinstance(v, list) or not v:
+            raise ValueError(f"environment.{key}.grid_search must be a non-empty list")
+    vals = v if isinstance(v, list) else [v]
+    for x in vals:
+        if kind is int and (isinstance(x, bool) or not isinstance(x, int)):
+            raise ValueError(f"environment.{key}: expected integers, got {x!r} ({type(x).__name__})")
+        if kind is str and not isinstance(x, str):
+            raise ValueError(f"environment.{key}: expected strings (map names / regexes), got {x!r}")
+    return tuple(vals)
+
+
+def parse_config(data: dict, base_dir: str | Path = ".") -> EvalConfig:
+    """Validate a loaded YAML dict; raises ValueError naming the offending key."""
+    if not isinstance(data, dict):
+        raise ValueError("an eval config must be a mapping with 'environment' and 'algorithms'")
+    unknown = set(data) - TOP_KEYS
+    if unknown:
+        raise ValueError(f"unknown top-level config key(s): {sorted(unknown)}; allowed: {sorted(TOP_KEYS)}")
+    envb = data.get("environment") or {}
+    unknown = set(envb) - ENV_KEYS - ENV_IGNORED
+    if unknown:
+        raise ValueError(f"unknown environment key(s): {sorted(unknown)}; allowed: {sorted(ENV_KEYS | ENV_IGNORED)}")
+    if envb.get("observation_type", "MAPF") not in ("MAPF", "POMAPF", "default"):
+        raise ValueError(f"environment.observation_type {envb['observation_type']!r} is not a pogema observation type")
+    env = {
+        "on_target": envb.get("on_target", "nothing"),
+        "collision_system": envb.get("collision_system", "soft"),
+        "max_episode_steps": envb.get("max_episode_steps", 128),
+        "obs_radius": envb.get("obs_radius", 5),
+    }
+    for k in ("max_episode_steps", "obs_radius"):
+        if isinstance(env[k], bool) or not isinstance(env[k], int):
+            raise ValueError(f"environment.{k} must be an integer, got {env[k]!r}")
+    num_agents = _grid(envb, "num_agents", int, 16)
+    seeds = _grid(envb, "seed", int, 0)
+    patterns = _grid(envb, "map_name", str, ".*")
+    for p in patterns:
+        try:
+            re.compile(p)
+        except re.error as e:
+            raise ValueError(f"environment.map_name {p!r} is not a valid regular expression: {e}") from e
+
+    maps_source = data.get("maps", "benchmark:mazes")
+    if isinstance(maps_source, str) and not maps_source.startswith("benchmark:"):
+        maps_source = str((Path(base_dir) / maps_source).resolve())
+
+    algos = []
+    for alias, a in (data.get("algorithms") or {}).items():
+        if not isinstance(a, dict):
+            raise ValueError(f"algorithms.{alias} must be a mapping")
+        unknown = set(a) - ALGO_KEYS - ALGO_IGNORED
+        if unknown:
+            raise ValueError(f"unknown key(s) in algorithms.{alias}: {sorted(unknown)}; allowed: {sorted(ALGO_KEYS)}")
+        name = a.get("name", alias)
+        if name not in ALGO_NAMES:
+            raise ValueError(f"algorithms.{alias}.name {name!r} is unknown; expected one of {sorted(ALGO_NAMES)}")
+        st = a.get("steam")
+        if st is True:
+            st = {}
+        if st not in (None, False):
+            if not isinstance(st, dict):
+                raise ValueError(f"algorithms.{alias}.steam must be true/false or a mapping")
+            bad = set(st) - STEAM_KEYS
+            if bad:
+                raise ValueError(f"unknown STEAM key(s) in algorithms.{alias}.steam: {sorted(bad)}; allowed: {sorted(STEAM_KEYS)}")
+        else:
+            st = None
+        ckpt = a.get("checkpoint", a.get("path_to_weights"))
+        if ckpt is not None:
+            ckpt = str((Path(base_dir) / ckpt).resolve())
+        algos.append(
+            AlgorithmSpec(
+                alias=alias,
+                policy=ALGO_NAMES[name],
+                checkpoint=ckpt,
+                steam=st,
+                shield=a.get("shield"),
+                stall_escape=int(a.get("stall_escape", 0)),
+                action_mode=a.get("action_mode", "argmax"),
+                temperature=float(a.get("temperature", 1.0)),
+                seed=int(a.get("seed", 0)),
+            )
+        )
+    if not algos:
+        raise ValueError("the config lists no algorithms")
+    return EvalConfig(env, maps_source, num_agents, seeds, patterns, tuple(algos))
+
+
+def load_config(path: str | Path) -> EvalConfig:
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"config file not found: {path}")
+    with open(path) as f:
+        data = yaml.safe_load(f)
+    return parse_config(data, base_dir=path.parent)
+
+
+def resolve_maps(source) -> dict[str, str]:
+    """Map source -> {name: map string}: 'benchmark:NAME', a maps.yaml / .map path, or a generator dict."""
+    from steam_jax import maps
+
+    if isinstance(source, str) and source.startswith("benchmark:"):
+        return maps.benchmark_maps(source.split(":", 1)[1])
+    if isinstance(source, str):
+        p = Path(source)
+        if not p.exists():
+            raise ValueError(f"maps file not found: {p}")
+        return {p.stem: maps.load_movingai_map(str(p))} if p.suffix == ".map" else maps.load_maps_yaml(str(p))
+    if isinstance(source, dict):
+        src = dict(source)
+        gen = src.pop("generator", None)
+        count = int(src.pop("count", 8))
+        size = src.pop("size", 20)
+        h, w = int(src.pop("height", size)), int(src.pop("width", size))
+        density = float(src.pop("density", 0.3))
+        if src:
+            raise ValueError(f"unknown generator key(s) in maps: {sorted(src)}")
+        out = {}
+        for s in range(count):
+            if gen == "random":
+                out[f"random-{h}x{w}-d{density}-seed-{s:03d}"] = maps.random_map(s, h, w, density)
+            elif gen == "maze":
+                out[f"maze-{h}x{w}-d{density}-seed-{s:03d}"] = maps.maze_map(s, h, w, density=density)
+            else:
+                raise ValueError(f"maps.generator must be 'random' or 'maze', got {gen!r}")
+        return out
+    raise ValueError(f"cannot interpret maps source {source!r}")
+
+
+def select_maps(all_maps: dict[str, str], patterns) -> dict[str, str]:
+    """Maps whose name fully matches any pattern, in config order; an unmatched pattern is an error."""
+    out: dict[str, str] = {}
+    for p in patterns:
+        rx = re.compile(p)
+        hit = [k for k in all_maps if rx.fullmatch(k)]
+        if not hit:
+            raise ValueError(f"map_name {p!r} matches no map in the selected map set")
+        for k in hit:
+            out.setdefault(k, all_maps[k])
+    return out

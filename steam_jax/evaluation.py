@@ -1,0 +1,257 @@
+"""Batched evaluation: episode specs -> exact POGEMA tasks -> one jitted vmapped rollout per chunk.
+
+Host code only at the edges: building tasks (through ``pogema_bridge``, so every task is exactly the one
+pogema 1.4.0 / pogema-toolbox would create), chunking, timing, and writing results. The rollout itself
+is ``runner.batch_rollout`` under one ``jax.jit`` per (num_agents, padded map shape, chunk size).
+
+Results use pogema-toolbox's layout: a list of
+``{"metrics": {...}, "env_grid_search": {"map_name", "num_agents", "seed"}, "algorithm": alias}``.
+
+Runtime: the compiled chunk is timed on the host after compilation (compile time excluded).
+``runtime`` per episode = chunk wall time / episodes in the chunk (amortised), and
+``runtime_per_step`` = chunk wall time / (episodes x steps of the chunk's longest episode), i.e. the
+amortised wall time of one episode-step on this device. Both are in seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from steam_jax import env as env_lib
+from steam_jax import runner
+from steam_jax.types import Task
+
+METRIC_KEYS = ("CSR", "ISR", "SoC", "makespan", "runtime_per_step", "agent_density")
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One evaluation episode: a named map string, an agent count and a task seed."""
+
+    map_name: str
+    map_str: str
+    num_agents: int
+    seed: int
+
+
+def make_specs(maps: dict[str, str], agents: Iterable[int], seeds: Iterable[int]) -> list[EpisodeSpec]:
+    """Cartesian grid (pogema-toolbox ``grid_search`` order: maps x agents x seeds)."""
+    agents, seeds = list(agents), list(seeds)
+    if not maps:
+        raise ValueError("no maps selected (check --maps / --map-names)")
+    if not agents or any(int(a) < 1 for a in agents):
+        raise ValueError(f"agent counts must be positive integers, got {agents}")
+    return [EpisodeSpec(name, m, int(a), int(s)) for name, m in maps.items() for a in agents for s in seeds]
+
+
+def task_for_spec(spec: EpisodeSpec, env_config: env_lib.EnvConfig) -> Task:
+    """The exact pogema task of ``GridConfig(map=..., num_agents=..., seed=...)`` (raises ValueError)."""
+    from pogema import GridConfig  # host edge
+
+    from steam_jax import pogema_bridge
+
+    try:
+        gc = GridConfig(
+            map=spec.map_str,
+            num_agents=spec.num_agents,
+            seed=spec.seed,
+            obs_radius=env_config.obs_radius,
+            max_episode_steps=env_config.max_episode_steps,
+            on_target=env_config.on_target,
+            collision_system=env_config.collision_system,
+            observation_type="MAPF",
+        )
+        return pogema_bridge.task_from_grid_config(gc)
+    except (OverflowError, ValueError) as e:  # pogema raises OverflowError when agents do not fit
+        raise ValueError(
+            f"cannot place {spec.num_agents} agents on map {spec.map_name!r} (seed {spec.seed}): {e}"
+        ) from e
+
+
+def stack_tasks(tasks: Sequence[Task], shape: tuple[int, int] | None = None) -> Task:
+    """Stack tasks with the same N into a batch (leading axis), padding every map with obstacles on the
+    bottom/right to ``shape`` (default: the largest map among ``tasks``). Coordinates do not change."""
+    if len({int(t.starts.shape[0]) for t in tasks}) != 1:
+        raise ValueError("all tasks of a batch must have the same number of agents")
+    if shape is None:
+        shape = tuple(int(max(t.obstacles.shape[i] for t in tasks)) for i in (0, 1))
+    obst = []
+    for t in tasks:
+        o = np.asarray(t.obstacles, bool)
+        ph, pw = shape[0] - o.shape[0], shape[1] - o.shape[1]
+        if ph < 0 or pw < 0:
+            raise ValueError(f"map {o.shape} is larger than the batch shape {shape}")
+        obst.append(np.pad(o, ((0, ph), (0, pw)), constant_values=True))
+    return Task(
+        obstacles=jnp.asarray(np.stack(obst)),
+        starts=jnp.asarray(np.stack([np.asarray(t.starts) for t in tasks]), jnp.int32),
+        goals=jnp.asarray(np.stack([np.asarray(t.goals) for t in tasks]), jnp.int32),
+        map_shape=jnp.asarray(np.stack([np.asarray(t.map_shape) for t in tasks]), jnp.int32),
+    )
+
+
+def _chunks(seq, size):
+    for i in range(0, len(seq), size):
+        yield seq[i : i + size]
+
+
+def evaluate(
+    env_config: env_lib.EnvConfig,
+    policy,
+    params,
+    specs: Sequence[EpisodeSpec],
+    *,
+    algorithm: str,
+    seed: int = 0,
+    chunk_size: int = 64,
+    filters: Sequence[Any] = (),
+    action_mode: str = "argmax",
+    temperature: float = 1.0,
+    progress: bool = True,
+    on_chunk: Callable[[list[dict]], None] | None = None,
+) -> list[dict]:
+    """Evaluate ``policy`` on every spec; returns pogema-toolbox result records (one per episode).
+
+    Episodes are grouped by agent count (one compiled function per group and padded shape), split into
+    chunks of ``chunk_size`` (a progress bar advances per chunk). The PRNG key of episode k is
+    ``fold_in(PRNGKey(seed), k)`` with k its index in ``specs``, so results do not depend on chunking.
+    """
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    tasks = [task_for_spec(s, env_config) for s in specs]  # validates everything before any jit
+    base_key = jax.random.PRNGKey(seed)
+    order: dict[int, list[int]] = {}
+    for k, s in enumerate(specs):
+        order.setdefault(s.num_agents, []).append(k)
+
+    results: list[dict | None] = [None] * len(specs)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(specs), desc=f"eval {algorithm}", unit="ep", leave=False)
+    fn = runner.make_batch_rollout_fn(
+        env_config, policy, filters=tuple(filters), action_mode=action_mode, temperature=temperature
+    )
+    compiled_cache: dict[str, Any] = {}
+    for n_agents, idx in order.items():
+        group_shape = tuple(int(max(tasks[k].obstacles.shape[i] for k in idx)) for i in (0, 1))
+        for chunk in _chunks(idx, chunk_size):
+            # Pad the chunk to chunk_size (repeat the last episode) so one compiled shape serves all.
+            pad = chunk + [chunk[-1]] * (min(chunk_size, len(idx)) - len(chunk))
+            batch = stack_tasks([tasks[k] for k in pad], group_shape)
+            keys = jnp.stack([jax.random.fold_in(base_key, k) for k in pad])
+            sig = jax.tree_util.tree_map(lambda x: (x.shape, x.dtype), (batch, keys))
+            sig = str(sig)
+            if sig not in compiled_cache:  # compile once per shape, outside the timed region
+                compiled_cache[sig] = fn.lower(params, batch, keys).compile()
+            compiled = compiled_cache[sig]
+            t0 = time.perf_counter()
+            out = compiled(params, batch, keys)
+            jax.block_until_ready(out.metrics)
+            wall = time.perf_counter() - t0
+            m = jax.tree_util.tree_map(np.asarray, out.metrics)
+            steps_max = max(float(np.max(m["steps"])), 1.0)
+            chunk_records = []
+            for row, k in enumerate(chunk):
+                spec = specs[k]
+                rec_m = {name: _py(v[row]) for name, v in m.items()}
+                rec_m["runtime"] = wall / len(pad)
+                rec_m["runtime_per_step"] = wall / (len(pad) * steps_max)
+                rec = {
+                    "metrics": rec_m,
+                    "env_grid_search": {"map_name": spec.map_name, "num_agents": spec.num_agents, "seed": spec.seed},
+                    "algorithm": algorithm,
+                }
+                results[k] = rec
+                chunk_records.append(rec)
+            if on_chunk is not None:
+                on_chunk(chunk_records)
+            if bar is not None:
+                bar.update(len(chunk))
+    if bar is not None:
+        bar.close()
+    return [r for r in results if r is not None]
+
+
+def _py(x):
+    x = np.asarray(x)
+    if x.dtype == bool:
+        return bool(x)
+    if np.issubdtype(x.dtype, np.integer):
+        return int(x)
+    return float(x)
+
+
+def mean_ci(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and 95% CI half-width (normal approximation, 1.96 * sample std / sqrt(n); 0 for n < 2)."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.size == 0:
+        return float("nan"), float("nan")
+    if v.size < 2:
+        return float(v.mean()), 0.0
+    return float(v.mean()), float(1.96 * v.std(ddof=1) / math.sqrt(v.size))
+
+
+def summarize(results: Sequence[dict], keys: Sequence[str] = METRIC_KEYS, by: Sequence[str] = ("num_agents",)):
+    """Group records by algorithm and ``by`` fields -> list of rows {algorithm, <by>..., episodes, key: (mean, ci)}."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in results:
+        g = (r["algorithm"],) + tuple(r["env_grid_search"][b] for b in by)
+        groups.setdefault(g, []).append(r)
+    rows = []
+    for g in sorted(groups, key=lambda t: tuple((str(type(x)), x) for x in t[1:]) + (t[0],)):
+        recs = groups[g]
+        row = {"algorithm": g[0], **{b: v for b, v in zip(by, g[1:])}, "episodes": len(recs)}
+        for k in keys:
+            vals = [r["metrics"][k] for r in recs if k in r["metrics"]]
+            row[k] = mean_ci(vals) if vals else (float("nan"), float("nan"))
+        rows.append(row)
+    return rows
+
+
+def _fmt(k, mc):
+    m, c = mc
+    if k in ("CSR", "ISR"):
+        return f"{m:.3f}±{c:.3f}"
+    if k == "runtime_per_step":
+        return f"{m * 1e3:.3f}±{c * 1e3:.3f}"
+    if k == "agent_density":
+        return f"{m:.3f}±{c:.3f}"
+    return f"{m:.1f}±{c:.1f}"
+
+
+def format_table(rows, keys: Sequence[str] = METRIC_KEYS, by: Sequence[str] = ("num_agents",)) -> str:
+    """Markdown table of ``summarize`` rows (runtime_per_step in ms)."""
+    head = ["algorithm", *by, "episodes"] + [k + (" (ms)" if k == "runtime_per_step" else "") for k in keys]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [str(r["algorithm"]), *[str(r[b]) for b in by], str(r["episodes"])]
+        cells += [_fmt(k, r[k]) for k in keys]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_json_atomic(path: str, obj) -> None:
+    """Write JSON to a temporary file in the same directory, then rename (no partial files)."""
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=d)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=1)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

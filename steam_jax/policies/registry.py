@@ -1,0 +1,23 @@
+"""Build a policy by name (used by the CLI and the evaluation configs)."""
+
+from __future__ import annotations
+
+from steam_jax.policies.base import Policy
+
+POLICY_NAMES = ("greedy", "mapf-gpt")
+
+
+def make_policy(name: str, *, checkpoint: str | None = None, beta: float = 2.0, chunk_size: int = 256) -> Policy:
+    """``greedy`` (cost-to-go descent) or ``mapf-gpt`` (Flax MAPF-GPT from a project checkpoint)."""
+    if name == "greedy":
+        from steam_jax.policies.greedy import make_greedy_policy
+
+        return make_greedy_policy(beta)
+    if name == "mapf-gpt":
+        from steam_jax.policies import mapf_gpt
+
+        if checkpoint is None:
+            checkpoint = mapf_gpt.default_checkpoint()
+        config, params = mapf_gpt.load_checkpoint(checkpoint)
+        return mapf_gpt.make_mapf_gpt_policy(config, params, chunk_size=chunk_size)
+    raise ValueError(f"unknown policy {name!r}; expected one of {POLICY_NAMES}")

@@ -1,0 +1,206 @@
+"""Pictures of episodes (host side only; the core never imports this module).
+
+* ``render_svg``: an animated SVG (SMIL, plays in any browser) of one episode: obstacles, goals, agents
+  with fading trails, and optional per-step overlays (STEAM's predicted congestion points, penalised
+  cells, re-routed / delayed agents).
+* ``render_gif``: the same frames as a GIF (matplotlib + Pillow).
+* ``plot_vs_agents``: success rate / makespan / SoC vs number of agents, one line per algorithm (the
+  style of the STEAM paper's Fig. 3).
+"""
+
+from __future__ import annotations
+
+import colorsys
+from typing import Sequence
+
+import numpy as np
+
+
+def _colors(n: int) -> list[str]:
+    out = []
+    for i in range(n):
+        r, g, b = colorsys.hls_to_rgb((i * 0.618033988749895) % 1.0, 0.5, 0.75)
+        out.append(f"#{int(r * 255):02x}{int(g * 255):02x}{int(b * 255):02x}")
+    return out
+
+
+def render_svg(
+    obstacles,
+    positions,
+    goals,
+    *,
+    cell: int = 16,
+    seconds_per_step: float = 0.25,
+    congestion: Sequence[Sequence[tuple[int, int]]] | None = None,
+    penalised: Sequence[Sequence[tuple[int, int]]] | None = None,
+    rerouted: np.ndarray | None = None,
+    delayed: np.ndarray | None = None,
+    title: str = "",
+) -> str:
+    """Animated SVG of one episode.
+
+    Args:
+      obstacles: (H, W) bool.
+      positions: (T + 1, N, 2) int (row, col) per step.
+      goals: (N, 2) int, or (T + 1, N, 2) for lifelong runs.
+      cell: pixel size of a cell.
+      congestion: per step, the predicted congestion cells (drawn as red crosses).
+      penalised: per step, cells with a STEAM spatial penalty (orange squares).
+      rerouted / delayed: (T + 1, N) bool; re-routed agents get a blue ring, delayed agents an orange ring.
+    Returns:
+      SVG text.
+    """
+    obstacles = np.asarray(obstacles, bool)
+    positions = np.asarray(positions)
+    t1, n, _ = positions.shape
+    goals = np.asarray(goals)
+    if goals.ndim == 2:
+        goals = np.broadcast_to(goals, (t1, n, 2))
+    h, w = obstacles.shape
+    dur = max(t1, 1) * seconds_per_step
+    cols = _colors(n)
+    top = 18 if title else 0
+    out = [
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{w * cell}" height="{h * cell + top}" '
+        f'viewBox="0 0 {w * cell} {h * cell + top}">',
+        f'<rect width="100%" height="100%" fill="#ffffff"/>',
+    ]
+    if title:
+        out.append(f'<text x="4" y="13" font-family="sans-serif" font-size="12">{title}</text>')
+    out.append(f'<g transform="translate(0,{top})">')
+    for r, c in np.argwhere(obstacles):
+        out.append(f'<rect x="{c * cell}" y="{r * cell}" width="{cell}" height="{cell}" fill="#3a3a3a"/>')
+    key_times = ";".join(f"{k / max(t1 - 1, 1):.5f}" for k in range(t1))
+
+    def discrete(attr, values):
+        vals = ";".join(str(v) for v in values)
+        return (
+            f'<animate attributeName="{attr}" dur="{dur:.2f}s" repeatCount="indefinite" calcMode="discrete" '
+            f'keyTimes="{key_times}" values="{vals}"/>'
+        )
+
+    def overlay(cells_per_step, draw):
+        # One element per distinct cell, visible on the steps where it is listed.
+        if cells_per_step is None:
+            return
+        where: dict[tuple[int, int], np.ndarray] = {}
+        for t, cells in enumerate(cells_per_step[:t1]):
+            for rc in cells:
+                where.setdefault((int(rc[0]), int(rc[1])), np.zeros(t1, bool))[t] = True
+        for (r, c), vis in where.items():
+            out.append(draw(r, c, discrete("opacity", [1 if v else 0 for v in vis])))
+
+    overlay(
+        penalised,
+        lambda r, c, anim: f'<rect x="{c * cell}" y="{r * cell}" width="{cell}" height="{cell}" '
+        f'fill="#ff9900" opacity="0" fill-opacity="0.35">{anim}</rect>',
+    )
+    # goals: small squares in the agent colour
+    for i in range(n):
+        gx = [int(goals[t, i, 1]) * cell + cell // 4 for t in range(t1)]
+        gy = [int(goals[t, i, 0]) * cell + cell // 4 for t in range(t1)]
+        anim = discrete("x", gx) + discrete("y", gy) if len(set(gx)) + len(set(gy)) > 2 else ""
+        out.append(
+            f'<rect x="{gx[0]}" y="{gy[0]}" width="{cell // 2}" height="{cell // 2}" fill="none" '
+            f'stroke="{cols[i]}" stroke-width="2">{anim}</rect>'
+        )
+    overlay(
+        congestion,
+        lambda r, c, anim: f'<g opacity="0">{anim}<line x1="{c * cell + 2}" y1="{r * cell + 2}" '
+        f'x2="{(c + 1) * cell - 2}" y2="{(r + 1) * cell - 2}" stroke="#e00000" stroke-width="2"/>'
+        f'<line x1="{(c + 1) * cell - 2}" y1="{r * cell + 2}" x2="{c * cell + 2}" y2="{(r + 1) * cell - 2}" '
+        f'stroke="#e00000" stroke-width="2"/></g>',
+    )
+    rad = cell * 0.38
+    for i in range(n):
+        xs = [int(positions[t, i, 1]) * cell + cell / 2 for t in range(t1)]
+        ys = [int(positions[t, i, 0]) * cell + cell / 2 for t in range(t1)]
+        # trail: the last 4 cells visited, drawn as fading dots
+        for lag, op in ((3, 0.12), (2, 0.2), (1, 0.3)):
+            lx = [xs[max(t - lag, 0)] for t in range(t1)]
+            ly = [ys[max(t - lag, 0)] for t in range(t1)]
+            out.append(
+                f'<circle cx="{lx[0]}" cy="{ly[0]}" r="{rad * 0.45:.1f}" fill="{cols[i]}" opacity="{op}">'
+                f'{discrete("cx", lx)}{discrete("cy", ly)}</circle>'
+            )
+        ring = ""
+        if rerouted is not None or delayed is not None:
+            rr = np.zeros(t1, bool) if rerouted is None else np.asarray(rerouted)[:t1, i]
+            dd = np.zeros(t1, bool) if delayed is None else np.asarray(delayed)[:t1, i]
+            strokes = ["#ff8800" if d else ("#0055ff" if r else "none") for r, d in zip(rr, dd)]
+            ring = discrete("stroke", strokes)
+        out.append(
+            f'<circle cx="{xs[0]}" cy="{ys[0]}" r="{rad:.1f}" fill="{cols[i]}" stroke="none" stroke-width="2.5">'
+            f'{discrete("cx", xs)}{discrete("cy", ys)}{ring}</circle>'
+        )
+    out.append("</g></svg>")
+    return "\n".join(out)
+
+
+def render_gif(obstacles, positions, goals, path: str, *, cell: int = 12, fps: int = 6, congestion=None) -> None:
+    """Write the episode as a GIF (one frame per step)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib import animation
+
+    obstacles = np.asarray(obstacles, bool)
+    positions = np.asarray(positions)
+    goals = np.asarray(goals)
+    t1, n, _ = positions.shape
+    h, w = obstacles.shape
+    cols = _colors(n)
+    fig, ax = plt.subplots(figsize=(w * cell / 72, h * cell / 72), dpi=72)
+    ax.imshow(obstacles, cmap="Greys", vmin=0, vmax=1.4, interpolation="nearest")
+    g = goals if goals.ndim == 2 else goals[0]
+    ax.scatter(g[:, 1], g[:, 0], marker="s", facecolors="none", edgecolors=cols, s=cell * 2)
+    dots = ax.scatter(positions[0, :, 1], positions[0, :, 0], c=cols, s=cell * 4)
+    cross = ax.scatter([], [], marker="x", c="red", s=cell * 3)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+    fig.tight_layout(pad=0)
+
+    def update(t):
+        dots.set_offsets(positions[t][:, ::-1])
+        if congestion is not None and len(congestion[t]):
+            cross.set_offsets(np.asarray(congestion[t])[:, ::-1])
+        else:
+            cross.set_offsets(np.empty((0, 2)))
+        return dots, cross
+
+    anim = animation.FuncAnimation(fig, update, frames=t1, blit=True)
+    anim.save(path, writer=animation.PillowWriter(fps=fps))
+    plt.close(fig)
+
+
+def plot_vs_agents(rows, path: str, metrics: Sequence[str] = ("CSR", "makespan", "SoC"), title: str = "") -> None:
+    """Plot metric means (± 95% CI bands) vs num_agents per algorithm from ``evaluation.summarize`` rows."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    algos = sorted({r["algorithm"] for r in rows})
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4 * len(metrics), 3.2))
+    axes = np.atleast_1d(axes)
+    for ax, m in zip(axes, metrics):
+        for a in algos:
+            rs = sorted((r for r in rows if r["algorithm"] == a), key=lambda r: r["num_agents"])
+            x = [r["num_agents"] for r in rs]
+            mu = np.array([r[m][0] for r in rs])
+            ci = np.array([r[m][1] for r in rs])
+            style = "--" if "STEAM" not in a else "-"
+            (line,) = ax.plot(x, mu, style, marker="o", label=a)
+            ax.fill_between(x, mu - ci, mu + ci, color=line.get_color(), alpha=0.15)
+        ax.set_xlabel("number of agents")
+        ax.set_title(m)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

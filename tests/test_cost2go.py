@@ -1,0 +1,191 @@
+"""cost2go against plain-Python BFS / Dijkstra on random maps, mazes and maps with unreachable regions."""
+
+from __future__ import annotations
+
+import heapq
+from collections import deque
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from steam_jax import cost2go
+from steam_jax.types import MOVES_NP
+
+
+def py_bfs(obst, goal):
+    h, w = obst.shape
+    d = np.full((h, w), np.inf)
+    if obst[goal]:
+        return d
+    d[goal] = 0
+    q = deque([goal])
+    while q:
+        r, c = q.popleft()
+        for dr, dc in MOVES_NP[1:]:
+            rr, cc = r + dr, c + dc
+            if 0 <= rr < h and 0 <= cc < w and not obst[rr, cc] and d[rr, cc] == np.inf:
+                d[rr, cc] = d[r, c] + 1
+                q.append((rr, cc))
+    return d
+
+
+def py_dijkstra(obst, goal, wts):
+    """J(v) = min sum of weights of cells entered on a path v -> goal (goal paid, v not)."""
+    h, w = obst.shape
+    d = np.full((h, w), np.inf)
+    if obst[goal]:
+        return d
+    d[goal] = 0.0
+    pq = [(0.0, goal)]
+    while pq:
+        dv, (r, c) = heapq.heappop(pq)
+        if dv > d[r, c]:
+            continue
+        for dr, dc in MOVES_NP[1:]:
+            rr, cc = r + dr, c + dc
+            # reverse edge: from (rr,cc) we enter (r,c) paying wts[r,c]
+            if 0 <= rr < h and 0 <= cc < w and not obst[rr, cc]:
+                nd = dv + wts[r, c]
+                if nd < d[rr, cc]:
+                    d[rr, cc] = nd
+                    heapq.heappush(pq, (nd, (rr, cc)))
+    return d
+
+
+def _maze(rng, h, w):
+    """Backtracker maze on odd cells plus a few knocked-out walls (long BFS depth, loops)."""
+    obst = np.ones((h, w), bool)
+    stack = [(0, 0)]
+    obst[0, 0] = False
+    seen = {(0, 0)}
+    while stack:
+        r, c = stack[-1]
+        nb = [(r + dr, c + dc) for dr, dc in ((-2, 0), (2, 0), (0, -2), (0, 2))
+              if 0 <= r + dr < h and 0 <= c + dc < w and (r + dr, c + dc) not in seen]
+        if not nb:
+            stack.pop()
+            continue
+        nr, nc = nb[rng.integers(len(nb))]
+        obst[(r + nr) // 2, (c + nc) // 2] = False
+        obst[nr, nc] = False
+        seen.add((nr, nc))
+        stack.append((nr, nc))
+    walls = np.argwhere(obst)
+    for r, c in walls[rng.choice(len(walls), size=len(walls) // 10, replace=False)]:
+        obst[r, c] = False
+    return obst
+
+
+def _scenes():
+    rng = np.random.default_rng(0)
+    out = []
+    for k in range(6):
+        h, w = rng.integers(5, 24, size=2)
+        out.append(("random", rng.random((h, w)) < rng.uniform(0.0, 0.45)))
+    for k in range(3):
+        out.append(("maze", _maze(rng, 15 + 2 * k, 17)))
+    # two rooms separated by a wall: unreachable region
+    o = np.zeros((9, 13), bool)
+    o[:, 6] = True
+    out.append(("split", o))
+    return out
+
+
+SCENES = _scenes()
+
+
+@pytest.mark.parametrize("kind,obst", SCENES, ids=[f"{k}{i}" for i, (k, _) in enumerate(SCENES)])
+def test_distance_fields_match_python_bfs(kind, obst):
+    rng = np.random.default_rng(obst.size)
+    cells = np.argwhere(np.ones_like(obst))  # include obstacle goals: all-inf field
+    goals = cells[rng.choice(len(cells), size=min(6, len(cells)), replace=False)]
+    got = np.asarray(cost2go.distance_fields_jit(jnp.asarray(obst), jnp.asarray(goals, jnp.int32)))
+    assert got.dtype == np.float32 and got.shape == (len(goals),) + obst.shape
+    for i, g in enumerate(goals):
+        np.testing.assert_array_equal(got[i], py_bfs(obst, tuple(g)))
+
+
+@pytest.mark.parametrize("kind,obst", SCENES[:4] + SCENES[6:], ids=lambda x: x if isinstance(x, str) else "")
+def test_weighted_fields_match_dijkstra(kind, obst):
+    rng = np.random.default_rng(obst.size + 1)
+    free = np.argwhere(~obst)
+    goals = free[rng.choice(len(free), size=min(4, len(free)), replace=False)]
+    wts = rng.integers(1, 6, size=(len(goals),) + obst.shape).astype(np.float32)
+    wts += rng.random(wts.shape).astype(np.float32) * (rng.random(wts.shape) < 0.1) * 30
+    got = np.asarray(cost2go.weighted_distance_fields_jit(jnp.asarray(obst), jnp.asarray(goals), jnp.asarray(wts)))
+    for i, g in enumerate(goals):
+        np.testing.assert_allclose(got[i], py_dijkstra(obst, tuple(g), wts[i]), rtol=1e-6)
+
+
+def test_unit_weights_reproduce_bfs_exactly():
+    obst = SCENES[7][1]
+    free = np.argwhere(~obst)
+    goals = jnp.asarray(free[:5])
+    a = cost2go.distance_fields_jit(jnp.asarray(obst), goals)
+    b = cost2go.weighted_distance_fields_jit(jnp.asarray(obst), goals, jnp.ones((5,) + obst.shape))
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_unreachable_sentinel_is_inf():
+    o = np.zeros((5, 7), bool)
+    o[:, 3] = True
+    d = np.asarray(cost2go.distance_fields(jnp.asarray(o), jnp.asarray([[2, 1]])))[0]
+    assert cost2go.UNREACHABLE == np.inf
+    assert np.all(np.isinf(d[:, 3:]))  # wall and the far room
+    assert d[2, 1] == 0 and d[0, 0] == 3
+
+
+def test_rollout_follows_shortest_path_with_documented_tiebreak():
+    # open 4x4 grid, agent at (0,0), goal (2,2): up/down/left/right order prefers "down" first.
+    o = np.zeros((4, 4), bool)
+    f = cost2go.distance_fields(jnp.asarray(o), jnp.asarray([[2, 2]]))
+    path = np.asarray(cost2go.shortest_path_rollout(f, jnp.asarray(o), jnp.asarray([[0, 0]]), 6))[0]
+    expected = [(0, 0), (1, 0), (2, 0), (2, 1), (2, 2), (2, 2), (2, 2)]
+    assert [tuple(p) for p in path] == expected
+
+
+def test_rollout_paths_are_shortest_on_random_maps():
+    obst = SCENES[2][1]
+    rng = np.random.default_rng(3)
+    free = np.argwhere(~obst)
+    idx = rng.choice(len(free), size=12, replace=False)
+    starts, goals = free[idx[:6]], free[idx[6:]]
+    f = cost2go.distance_fields(jnp.asarray(obst), jnp.asarray(goals))
+    horizon = 40
+    paths = np.asarray(cost2go.shortest_path_rollout(f, jnp.asarray(obst), jnp.asarray(starts), horizon))
+    fn = np.asarray(f)
+    for i in range(6):
+        d0 = fn[i][tuple(starts[i])]
+        for t in range(horizon):
+            a, b = paths[i, t], paths[i, t + 1]
+            assert not obst[tuple(b)]
+            assert np.abs(a - b).sum() <= 1
+            if np.isfinite(d0) and t < d0:
+                assert fn[i][tuple(b)] == fn[i][tuple(a)] - 1  # strictly downhill until the goal
+            elif np.isfinite(d0):
+                assert tuple(b) == tuple(goals[i])  # then stays on the goal
+
+
+def test_weighted_rollout_avoids_penalised_cell():
+    # corridor around a pillar: two equal routes; penalising the first route's cell makes it take the other
+    o = np.zeros((3, 3), bool)
+    o[1, 1] = True
+    goal = jnp.asarray([[2, 2]])
+    w = jnp.ones((1, 3, 3))
+    f = cost2go.weighted_distance_fields(jnp.asarray(o), goal, w)
+    p = np.asarray(cost2go.shortest_path_rollout(f, jnp.asarray(o), jnp.asarray([[0, 0]]), 4, weights=w))[0]
+    assert tuple(p[1]) == (1, 0)  # "down" wins the tie
+    w2 = w.at[0, 1, 0].add(10.0)
+    f2 = cost2go.weighted_distance_fields(jnp.asarray(o), goal, w2)
+    p2 = np.asarray(cost2go.shortest_path_rollout(f2, jnp.asarray(o), jnp.asarray([[0, 0]]), 4, weights=w2))[0]
+    assert [tuple(x) for x in p2] == [(0, 0), (0, 1), (0, 2), (1, 2), (2, 2)]
+
+
+def test_fields_vmap_over_episodes_equals_loop():
+    obs = np.stack([SCENES[0][1][:5, :5], SCENES[1][1][:5, :5]])
+    goals = np.array([[[0, 0], [4, 4]], [[1, 1], [3, 2]]])
+    batched = jax.vmap(cost2go.distance_fields)(jnp.asarray(obs), jnp.asarray(goals))
+    for b in range(2):
+        np.testing.assert_array_equal(np.asarray(batched[b]), np.asarray(cost2go.distance_fields(jnp.asarray(obs[b]), jnp.asarray(goals[b]))))
