@@ -76,22 +76,104 @@ def _steam_config(args):
     )
 
 
-def _filters(args):
+def _make_filters(shield, stall):
+    """Action filters in application order: CS-PIBT shield, then stall escape."""
     filters = []
-    if args.shield == "cs-pibt":
+    if shield == "cs-pibt":
         from steam_jax.shields import make_cs_pibt
 
         filters.append(make_cs_pibt())
-    elif args.shield not in (None, "none"):
-        raise ValueError(f"unknown --shield {args.shield!r}; expected cs-pibt or none")
-    if args.stall_escape:
+    elif shield not in (None, "none"):
+        raise ValueError(f"unknown shield {shield!r}; expected cs-pibt or none")
+    if stall:
         from steam_jax.shields import make_stall_escape
 
-        filters.append(make_stall_escape(args.stall_escape))
+        filters.append(make_stall_escape(stall))
     return tuple(filters)
 
 
+def _filters(args):
+    return _make_filters(args.shield, args.stall_escape)
+
+
+def _build_arm(policy_name, checkpoint, steam_cfg, shield, stall):
+    """(policy, filters) for one algorithm; STEAM wraps the base policy when steam_cfg is given."""
+    from steam_jax.policies.registry import make_policy
+
+    pol = make_policy(policy_name, checkpoint=checkpoint)
+    if steam_cfg is not None:
+        from steam_jax import steam
+
+        pol = steam.wrap(pol, steam_cfg)
+    return pol, _make_filters(shield, stall)
+
+
+def cmd_eval_config(args) -> int:
+    """``steam-jax eval --config FILE.yaml``: every algorithm of a toolbox-style config."""
+    import hashlib
+    import json
+    import os
+
+    from steam_jax import eval_config, evaluation
+    from steam_jax.env import EnvConfig
+
+    cfg = eval_config.load_config(args.config)
+    env_config = EnvConfig(**cfg.env)
+    maps_ = eval_config.select_maps(eval_config.resolve_maps(cfg.maps_source), cfg.map_patterns)
+    specs = evaluation.make_specs(maps_, cfg.num_agents, cfg.seeds)
+    arms = []
+    for a in cfg.algorithms:  # build (and validate) everything before any compute
+        steam_cfg = None
+        if a.steam is not None:
+            from steam_jax.steam import SteamConfig
+
+            steam_cfg = SteamConfig(**a.steam)
+        arms.append((a, *_build_arm(a.policy, a.checkpoint, steam_cfg, a.shield, a.stall_escape)))
+    out_dir = args.out_dir
+    if out_dir:
+        fp = hashlib.sha256(repr((cfg.env, cfg.maps_source, cfg.num_agents, cfg.seeds, cfg.map_patterns, cfg.algorithms)).encode()).hexdigest()
+        marker = os.path.join(out_dir, "config_fingerprint.json")
+        if os.path.exists(marker):
+            with open(marker) as f:
+                old = json.load(f).get("fingerprint")
+            if old != fp:
+                raise ValueError(f"output directory {out_dir} holds results of another config (fingerprint {old[:12]}...); choose a new --out-dir")
+        os.makedirs(out_dir, exist_ok=True)
+        evaluation.write_json_atomic(marker, {"fingerprint": fp, "config": os.path.abspath(args.config)})
+    results = []
+    for a, pol, filters in arms:
+        res = evaluation.evaluate(
+            env_config, pol, pol.params, specs, algorithm=a.alias, seed=a.seed, chunk_size=args.chunk_size,
+            filters=filters, action_mode=a.action_mode, temperature=a.temperature, progress=not args.quiet,
+            devices=_devices(args),
+        )
+        if out_dir:  # toolbox layout: eval_dir/<alias>.json, each complete or absent
+            evaluation.write_json_atomic(os.path.join(out_dir, f"{a.alias}.json"), res)
+        results += res
+    print(f"{len(specs)} episodes per algorithm; mean ± 95% CI")
+    print(evaluation.format_table(evaluation.summarize(results)))
+    return 0
+
+
+def _devices(args):
+    if getattr(args, "devices", None) in (None, "default", "1"):
+        return None
+    import jax
+
+    if args.devices == "all":
+        return jax.devices()
+    try:
+        k = int(args.devices)
+    except ValueError:
+        raise ValueError(f"--devices expects 'all' or a number, got {args.devices!r}")
+    if k < 1 or k > len(jax.devices()):
+        raise ValueError(f"--devices {k}: only {len(jax.devices())} device(s) visible")
+    return jax.devices()[:k]
+
+
 def cmd_eval(args) -> int:
+    if args.config:
+        return cmd_eval_config(args)
     from steam_jax import evaluation
     from steam_jax.env import EnvConfig
     from steam_jax.policies.registry import make_policy
@@ -133,6 +215,7 @@ def cmd_eval(args) -> int:
             action_mode=args.action_mode,
             temperature=args.temperature,
             progress=not args.quiet,
+            devices=_devices(args),
         )
     rows = evaluation.summarize(results)
     print(
@@ -143,6 +226,52 @@ def cmd_eval(args) -> int:
     if args.out:
         evaluation.write_json_atomic(args.out, results)
         print(f"wrote {len(results)} episode records to {args.out}")
+    return 0
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
+
+
+def cmd_sweep(args) -> int:
+    import json
+    import os
+
+    from steam_jax import evaluation, steam, sweep
+    from steam_jax.env import EnvConfig
+    from steam_jax.policies.registry import make_policy
+
+    env_config = EnvConfig(args.collision, args.on_target, args.max_steps, args.obs_radius)
+    specs = evaluation.make_specs(_select_maps(args), args.agents or [16], args.seeds)
+    wrapped = steam.wrap(make_policy(args.policy, checkpoint=args.checkpoint), _steam_config(args))
+    grid = {"alpha": args.alpha, "gamma_time": args.gamma_time}
+    if args.gamma_dist is not None:
+        grid["gamma_dist"] = args.gamma_dist
+    params, labels, settings = sweep.make_param_grid(wrapped.params, grid)
+    alias = args.policy + "-STEAM"
+    results = evaluation.evaluate(
+        env_config, wrapped, params, specs, algorithm=alias, seed=args.seed, chunk_size=args.chunk_size,
+        filters=_filters(args), action_mode=args.action_mode, temperature=args.temperature,
+        progress=not args.quiet, sweep_labels=labels,
+    )
+    rows = sweep.summarize_settings(results, labels, settings, alias)
+    print(f"{len(settings)} settings x {len(specs)} episodes in one compiled function; mean ± 95% CI")
+    print("| setting | episodes | CSR | ISR | SoC | makespan |\n|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['label']} | {r['episodes']} | " + " | ".join(evaluation._fmt(k, r[k]) for k in ("CSR", "ISR", "SoC", "makespan")) + " |")
+    best = sweep.best_setting(rows)
+    print(f"best: {best['label']}  CSR {evaluation._fmt('CSR', best['CSR'])}  ISR {evaluation._fmt('ISR', best['ISR'])}  SoC {evaluation._fmt('SoC', best['SoC'])}")
+    if args.out_dir:
+        os.makedirs(args.out_dir, exist_ok=True)
+        evaluation.write_json_atomic(os.path.join(args.out_dir, "sweep_results.json"), results)
+        summary = [{k: v for k, v in r.items()} for r in rows]
+        evaluation.write_json_atomic(os.path.join(args.out_dir, "sweep_summary.json"), {"rows": summary, "best": best})
+        sweep.plot_heatmaps(rows, "alpha", "gamma_time", os.path.join(args.out_dir, "sweep_heatmap.png"),
+                            title=f"{alias}: {len(specs)} episodes per cell")
+        print(f"wrote {args.out_dir}/sweep_results.json, sweep_summary.json, sweep_heatmap.png")
     return 0
 
 
@@ -159,6 +288,30 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     e = sub.add_parser("eval", help="evaluate a policy (optionally with STEAM) on a batch of episodes")
+    e.add_argument("--config", help="a pogema-toolbox style YAML eval config (see steam_jax/eval_config.py)")
+    e.add_argument("--out-dir", help="with --config: write <alias>.json per algorithm here")
+    _add_common(e)
+    e.add_argument("--out", help="write per-episode results (pogema-toolbox JSON layout)")
+    e.add_argument("--compare-steam", action="store_true", help="run with and without STEAM side by side")
+    e.add_argument("--steam", action="store_true", help="wrap the policy with STEAM")
+    e.set_defaults(func=cmd_eval)
+
+    sw = sub.add_parser("sweep", help="STEAM hyper-parameter grid in one compiled function (vmap over params)")
+    _add_common(sw)
+    sw.add_argument("--alpha", type=_floats, default=[0.0, 0.3, 1.0], help="comma-separated values")
+    sw.add_argument("--gamma-time", type=_floats, default=[0.0, 4.0, 8.0], help="comma-separated values")
+    sw.add_argument("--gamma-dist", type=_floats, default=None, help="comma-separated values (default: fixed)")
+    sw.add_argument("--out-dir", help="write results JSON, summary and heatmap PNG here")
+    sw.set_defaults(func=cmd_sweep)
+
+    c = sub.add_parser("convert", help="convert an official MAPF-GPT .pt checkpoint to the project format")
+    c.add_argument("input")
+    c.add_argument("output")
+    c.set_defaults(func=cmd_convert)
+    return p
+
+
+def _add_common(e) -> None:
     src = e.add_argument_group("maps (exactly one source)")
     src.add_argument("--maps", help="a pogema-toolbox maps.yaml file or a MovingAI .map file")
     src.add_argument("--benchmark", choices=["random", "mazes", "warehouse"], help="regenerated POGEMA benchmark set")
@@ -181,11 +334,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--temperature", type=float, default=1.0)
     e.add_argument("--seed", type=int, default=0, help="PRNG seed for sampling policies / filters")
     e.add_argument("--chunk-size", type=int, default=64, help="episodes per jitted call")
-    e.add_argument("--out", help="write per-episode results (pogema-toolbox JSON layout)")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
+    e.add_argument("--devices", default=None, help="'all' (or a count): shard episodes over devices")
     st = e.add_argument_group("STEAM")
-    st.add_argument("--steam", action="store_true", help="wrap the policy with STEAM")
-    st.add_argument("--compare-steam", action="store_true", help="run with and without STEAM side by side")
     st.add_argument("--steam-alpha", type=float, default=0.3)
     st.add_argument("--steam-gamma-time", type=float, default=4.0)
     st.add_argument("--steam-gamma-dist", type=float, default=4.0)
@@ -196,13 +347,6 @@ def build_parser() -> argparse.ArgumentParser:
     sh = e.add_argument_group("action filters")
     sh.add_argument("--shield", default=None, help="cs-pibt or none")
     sh.add_argument("--stall-escape", type=int, default=0, metavar="K", help="random valid move after K stalled steps")
-    e.set_defaults(func=cmd_eval)
-
-    c = sub.add_parser("convert", help="convert an official MAPF-GPT .pt checkpoint to the project format")
-    c.add_argument("input")
-    c.add_argument("output")
-    c.set_defaults(func=cmd_convert)
-    return p
 
 
 def main(argv=None) -> int:

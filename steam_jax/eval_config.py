@@ -161,8 +161,11 @@ def load_config(path: str | Path) -> EvalConfig:
     path = Path(path)
     if not path.exists():
         raise ValueError(f"config file not found: {path}")
-    with open(path) as f:
-        data = yaml.safe_load(f)
+    try:
+        with open(path) as f:
+            data = yaml.safe_load(f)
+    except yaml.YAMLError as e:
+        raise ValueError(f"config {path} is not valid YAML: {e}") from e
     return parse_config(data, base_dir=path.parent)
 
 

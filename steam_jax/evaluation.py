@@ -118,13 +118,23 @@ def evaluate(
     action_mode: str = "argmax",
     temperature: float = 1.0,
     progress: bool = True,
+    devices: Sequence[Any] | None = None,
+    sweep_labels: Sequence[str] | None = None,
     on_chunk: Callable[[list[dict]], None] | None = None,
 ) -> list[dict]:
     """Evaluate ``policy`` on every spec; returns pogema-toolbox result records (one per episode).
 
-    Episodes are grouped by agent count (one compiled function per group and padded shape), split into
-    chunks of ``chunk_size`` (a progress bar advances per chunk). The PRNG key of episode k is
-    ``fold_in(PRNGKey(seed), k)`` with k its index in ``specs``, so results do not depend on chunking.
+    Episodes are grouped by agent count (one compiled function per group: maps padded to the group's
+    largest shape), split into chunks of ``chunk_size`` (a progress bar advances per chunk). The PRNG
+    key of episode k is ``fold_in(PRNGKey(seed), k)`` with k its index in ``specs``, so results do not
+    depend on chunking or on the number of devices.
+
+    ``devices``: shard each chunk's episode axis over these devices (``jax.sharding.NamedSharding``
+    on a 1-D mesh); the chunk is padded to a multiple of their number. ``None`` = default device.
+
+    ``sweep_labels``: ``params`` carries a leading axis of P hyper-parameter settings and the whole
+    grid runs in one compiled function (``runner.sweep_rollout``); record ``algorithm`` is
+    ``algorithm + sweep_labels[p]``.
     """
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
@@ -134,25 +144,39 @@ def evaluate(
     for k, s in enumerate(specs):
         order.setdefault(s.num_agents, []).append(k)
 
-    results: list[dict | None] = [None] * len(specs)
+    sharding = None
+    ndev = 1
+    if devices is not None and len(devices) > 1:
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        ndev = len(devices)
+        sharding = NamedSharding(Mesh(np.asarray(devices), ("episodes",)), PartitionSpec("episodes"))
+
+    labels = list(sweep_labels) if sweep_labels is not None else [""]
+    results: list[list[dict | None]] = [[None] * len(specs) for _ in labels]
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(specs), desc=f"eval {algorithm}", unit="ep", leave=False)
-    fn = runner.make_batch_rollout_fn(
-        env_config, policy, filters=tuple(filters), action_mode=action_mode, temperature=temperature
-    )
+    kw = dict(filters=tuple(filters), action_mode=action_mode, temperature=temperature)
+    if sweep_labels is None:
+        fn = runner.make_batch_rollout_fn(env_config, policy, **kw)
+    else:
+        fn = jax.jit(lambda p, t, k: runner.sweep_rollout(env_config, policy, p, t, k, **kw))
     compiled_cache: dict[str, Any] = {}
     for n_agents, idx in order.items():
         group_shape = tuple(int(max(tasks[k].obstacles.shape[i] for k in idx)) for i in (0, 1))
+        size = min(chunk_size, len(idx))
+        size = -(-size // ndev) * ndev
         for chunk in _chunks(idx, chunk_size):
-            # Pad the chunk to chunk_size (repeat the last episode) so one compiled shape serves all.
-            pad = chunk + [chunk[-1]] * (min(chunk_size, len(idx)) - len(chunk))
+            # Pad the chunk (repeat the last episode) so one compiled shape serves all chunks.
+            pad = chunk + [chunk[-1]] * (size - len(chunk))
             batch = stack_tasks([tasks[k] for k in pad], group_shape)
             keys = jnp.stack([jax.random.fold_in(base_key, k) for k in pad])
-            sig = jax.tree_util.tree_map(lambda x: (x.shape, x.dtype), (batch, keys))
-            sig = str(sig)
+            if sharding is not None:
+                batch, keys = jax.device_put((batch, keys), sharding)
+            sig = str(jax.tree_util.tree_map(lambda x: (x.shape, x.dtype), (batch, keys)))
             if sig not in compiled_cache:  # compile once per shape, outside the timed region
                 compiled_cache[sig] = fn.lower(params, batch, keys).compile()
             compiled = compiled_cache[sig]
@@ -161,27 +185,30 @@ def evaluate(
             jax.block_until_ready(out.metrics)
             wall = time.perf_counter() - t0
             m = jax.tree_util.tree_map(np.asarray, out.metrics)
+            if sweep_labels is None:
+                m = {name: v[None] for name, v in m.items()}
             steps_max = max(float(np.max(m["steps"])), 1.0)
             chunk_records = []
-            for row, k in enumerate(chunk):
-                spec = specs[k]
-                rec_m = {name: _py(v[row]) for name, v in m.items()}
-                rec_m["runtime"] = wall / len(pad)
-                rec_m["runtime_per_step"] = wall / (len(pad) * steps_max)
-                rec = {
-                    "metrics": rec_m,
-                    "env_grid_search": {"map_name": spec.map_name, "num_agents": spec.num_agents, "seed": spec.seed},
-                    "algorithm": algorithm,
-                }
-                results[k] = rec
-                chunk_records.append(rec)
+            for li, label in enumerate(labels):
+                for row, k in enumerate(chunk):
+                    spec = specs[k]
+                    rec_m = {name: _py(v[li, row]) for name, v in m.items()}
+                    rec_m["runtime"] = wall / (len(pad) * len(labels))
+                    rec_m["runtime_per_step"] = wall / (len(pad) * len(labels) * steps_max)
+                    rec = {
+                        "metrics": rec_m,
+                        "env_grid_search": {"map_name": spec.map_name, "num_agents": spec.num_agents, "seed": spec.seed},
+                        "algorithm": algorithm + label,
+                    }
+                    results[li][k] = rec
+                    chunk_records.append(rec)
             if on_chunk is not None:
                 on_chunk(chunk_records)
             if bar is not None:
                 bar.update(len(chunk))
     if bar is not None:
         bar.close()
-    return [r for r in results if r is not None]
+    return [r for per_label in results for r in per_label if r is not None]
 
 
 def _py(x):
