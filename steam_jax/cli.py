@@ -76,36 +76,16 @@ def _steam_config(args):
     )
 
 
-def _make_filters(shield, stall):
-    """Action filters in application order: CS-PIBT shield, then stall escape."""
-    filters = []
-    if shield == "cs-pibt":
-        from steam_jax.shields import make_cs_pibt
-
-        filters.append(make_cs_pibt())
-    elif shield not in (None, "none"):
-        raise ValueError(f"unknown shield {shield!r}; expected cs-pibt or none")
-    if stall:
-        from steam_jax.shields import make_stall_escape
-
-        filters.append(make_stall_escape(stall))
-    return tuple(filters)
-
-
 def _filters(args):
-    return _make_filters(args.shield, args.stall_escape)
+    from steam_jax.evaluation import make_filters
+
+    return make_filters(args.shield, args.stall_escape)
 
 
 def _build_arm(policy_name, checkpoint, steam_cfg, shield, stall):
-    """(policy, filters) for one algorithm; STEAM wraps the base policy when steam_cfg is given."""
-    from steam_jax.policies.registry import make_policy
+    from steam_jax.evaluation import build_arm
 
-    pol = make_policy(policy_name, checkpoint=checkpoint)
-    if steam_cfg is not None:
-        from steam_jax import steam
-
-        pol = steam.wrap(pol, steam_cfg)
-    return pol, _make_filters(shield, stall)
+    return build_arm(policy_name, checkpoint, steam_cfg, shield, stall)
 
 
 def cmd_eval_config(args) -> int:
@@ -275,6 +255,25 @@ def cmd_sweep(args) -> int:
     return 0
 
 
+def cmd_render(args) -> int:
+    import jax
+
+    from steam_jax import evaluation, viz
+    from steam_jax.env import EnvConfig
+
+    env_config = EnvConfig(args.collision, args.on_target, args.max_steps, args.obs_radius)
+    maps_ = _select_maps(args)
+    name = next(iter(maps_))
+    spec = evaluation.EpisodeSpec(name, maps_[name], (args.agents or [16])[0], args.seeds[0])
+    task = evaluation.task_for_spec(spec, env_config)
+    pol, _ = _build_arm(args.policy, args.checkpoint, _steam_config(args) if args.steam else None, None, 0)
+    title = f"{name}, {spec.num_agents} agents, seed {spec.seed}, {args.policy}{'-STEAM' if args.steam else ''}"
+    m = viz.render_episode(env_config, pol, task, jax.random.PRNGKey(args.seed), args.out, gif_path=args.gif, title=title)
+    print(f"{title}: CSR {m['CSR']:.0f} ISR {m['ISR']:.3f} SoC {m['SoC']:.0f} makespan {m['makespan']:.0f}")
+    print(f"wrote {args.out}" + (f" and {args.gif}" if args.gif else ""))
+    return 0
+
+
 def cmd_convert(args) -> int:
     from steam_jax.policies.mapf_gpt import convert_torch_checkpoint
 
@@ -303,6 +302,13 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--gamma-dist", type=_floats, default=None, help="comma-separated values (default: fixed)")
     sw.add_argument("--out-dir", help="write results JSON, summary and heatmap PNG here")
     sw.set_defaults(func=cmd_sweep)
+
+    r = sub.add_parser("render", help="animated SVG (and GIF) of one episode, with STEAM overlays")
+    _add_common(r)
+    r.add_argument("--steam", action="store_true", help="wrap the policy with STEAM (draws its diagnostics)")
+    r.add_argument("--out", default="episode.svg", help="SVG path")
+    r.add_argument("--gif", default=None, help="also write a GIF here")
+    r.set_defaults(func=cmd_render)
 
     c = sub.add_parser("convert", help="convert an official MAPF-GPT .pt checkpoint to the project format")
     c.add_argument("input")

@@ -100,6 +100,34 @@ def stack_tasks(tasks: Sequence[Task], shape: tuple[int, int] | None = None) -> 
     )
 
 
+def make_filters(shield, stall):
+    """Action filters in application order: CS-PIBT shield, then stall escape."""
+    filters = []
+    if shield == "cs-pibt":
+        from steam_jax.shields import make_cs_pibt
+
+        filters.append(make_cs_pibt())
+    elif shield not in (None, "none"):
+        raise ValueError(f"unknown shield {shield!r}; expected cs-pibt or none")
+    if stall:
+        from steam_jax.shields import make_stall_escape
+
+        filters.append(make_stall_escape(stall))
+    return tuple(filters)
+
+
+def build_arm(policy_name, checkpoint, steam_cfg, shield, stall):
+    """(policy, filters) for one algorithm; STEAM wraps the base policy when steam_cfg is given."""
+    from steam_jax.policies.registry import make_policy
+
+    pol = make_policy(policy_name, checkpoint=checkpoint)
+    if steam_cfg is not None:
+        from steam_jax import steam
+
+        pol = steam.wrap(pol, steam_cfg)
+    return pol, make_filters(shield, stall)
+
+
 def _chunks(seq, size):
     for i in range(0, len(seq), size):
         yield seq[i : i + size]

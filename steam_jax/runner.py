@@ -24,7 +24,7 @@ does not import them.
 from __future__ import annotations
 
 from functools import partial
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -49,6 +49,7 @@ class RolloutOutput:
         rows after the episode ended repeat the final positions.
       actions: (T, N) int32 actions sent to the env (``record=True``), -1 after the end.
       policy_state: final policy state (e.g. STEAM diagnostics).
+      trace: per-step ``trace(policy_state)`` stacked over T (``record`` and ``trace`` given), else None.
     """
 
     final_state: EnvState
@@ -56,6 +57,7 @@ class RolloutOutput:
     positions: Array
     actions: Array
     policy_state: Any
+    trace: Any = None
 
 
 def observation(state: EnvState, fields: Array, last_actions: Array) -> Observation:
@@ -93,6 +95,7 @@ def rollout(
     action_mode: str = "argmax",
     temperature: float = 1.0,
     record: bool = False,
+    trace: Callable[[Any], Any] | None = None,
 ) -> RolloutOutput:
     """Run one episode until done (terminated or ``max_episode_steps``). Pure; jit with statics.
 
@@ -106,6 +109,9 @@ def rollout(
       filter_params: their params (defaults to each filter's ``params``).
       action_mode: 'argmax' or 'sample'. temperature: for sampling.
       record: keep the (T + 1, N, 2) trajectory and (T, N) actions.
+      trace: with ``record``, a static function of the policy state whose (pytree) result after each
+        step is stacked into ``RolloutOutput.trace`` with a leading axis T (e.g. STEAM diagnostics
+        for pictures).
     """
     if filter_params is None:
         filter_params = tuple(f.params for f in filters)
@@ -129,6 +135,9 @@ def rollout(
     if record:
         positions_buf = positions_buf.at[0].set(state.positions)
 
+    trace_buf = None
+    if record and trace is not None:
+        trace_buf = jax.tree_util.tree_map(lambda x: jnp.zeros((t_max,) + jnp.shape(x), jnp.asarray(x).dtype), trace(pstate))
     zero = jnp.float32(0.0)
     acc0 = {"agent_density": zero, "moves": zero, "blocked": zero, "invalid_actions": zero}
 
@@ -136,7 +145,7 @@ def rollout(
         return ~carry[0].done
 
     def body(carry):
-        state, fields, pstate, fstates, last_actions, key, acc, pos_buf, act_buf = carry
+        state, fields, pstate, fstates, last_actions, key, acc, pos_buf, act_buf, tr_buf = carry
         key, k_pol, k_sel, k_fil = jax.random.split(key, 4)
         obs = observation(state, fields, last_actions)
         logits, pstate = policy.apply(params, pstate, obs, k_pol)
@@ -158,10 +167,12 @@ def rollout(
         if record:
             pos_buf = pos_buf.at[state.step + 1].set(new_state.positions)
             act_buf = act_buf.at[state.step].set(actions)
-        return (new_state, fields, pstate, tuple(new_fstates), actions, key, acc, pos_buf, act_buf)
+            if tr_buf is not None:
+                tr_buf = jax.tree_util.tree_map(lambda b, x: b.at[state.step].set(x), tr_buf, trace(pstate))
+        return (new_state, fields, pstate, tuple(new_fstates), actions, key, acc, pos_buf, act_buf, tr_buf)
 
-    carry = (state, fields, pstate, fstates, last_actions, key, acc0, positions_buf, actions_buf)
-    state, fields, pstate, fstates, last_actions, key, acc, positions_buf, actions_buf = lax.while_loop(
+    carry = (state, fields, pstate, fstates, last_actions, key, acc0, positions_buf, actions_buf, trace_buf)
+    state, fields, pstate, fstates, last_actions, key, acc, positions_buf, actions_buf, trace_buf = lax.while_loop(
         cond, body, carry
     )
     if record:  # rows after the end repeat the final positions
@@ -174,7 +185,8 @@ def rollout(
     m["blocked"] = acc["blocked"]
     m["invalid_actions"] = acc["invalid_actions"]
     return RolloutOutput(
-        final_state=state, metrics=m, positions=positions_buf, actions=actions_buf, policy_state=pstate
+        final_state=state, metrics=m, positions=positions_buf, actions=actions_buf, policy_state=pstate,
+        trace=trace_buf,
     )
 
 

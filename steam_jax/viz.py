@@ -204,3 +204,73 @@ def plot_vs_agents(rows, path: str, metrics: Sequence[str] = ("CSR", "makespan",
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def steam_trace(pstate):
+    """A ``runner.rollout(trace=...)`` function for STEAM-wrapped policies (jittable).
+
+    Returns per step: congestion cells (K, 2) + valid (K,), penalised cells (K, 2) + valid (K,),
+    re-routed (N,) and delayed (N,) agents of the last congestion-aware update.
+    """
+    import jax.numpy as jnp
+
+    d = pstate.diag
+    pts = d.points
+    k = jnp.arange(pts.agents.shape[0])
+    r = jnp.where(pts.agents[:, 0] == d.point_agent, 0, 1)
+    return {
+        "congestion": pts.cells[:, 0],
+        "congestion_valid": pts.valid,
+        "penalised": pts.cells[k, r],
+        "penalised_valid": pts.valid & d.point_spatial & (d.point_agent >= 0),
+        "rerouted": d.rerouted,
+        "delayed": d.delayed,
+    }
+
+
+def render_episode(env_config, policy, task, key, svg_path: str, *, gif_path: str | None = None, title: str = ""):
+    """Run one episode with ``record=True`` and write an animated SVG (and optionally a GIF).
+
+    With a STEAM-wrapped policy (state with ``diag``) the predicted congestion points, penalised cells
+    and re-routed / delayed agents are drawn. Returns the episode metrics.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from steam_jax import cost2go, env, runner
+
+    state0 = env.reset(env_config, task)
+    obs0 = runner.observation(
+        state0, cost2go.distance_fields(state0.obstacles, state0.goals), jnp.full((task.starts.shape[0],), -1, jnp.int32)
+    )
+    # Only the structure matters: does this policy carry STEAM diagnostics?
+    probe = jax.eval_shape(lambda p, o, k: policy.init(p, o, k), policy.params, obs0, key)
+    has_diag = getattr(probe, "diag", None) is not None
+    trace = steam_trace if has_diag else None
+    out = jax.jit(lambda p, t, k: runner.rollout(env_config, policy, p, t, k, record=True, trace=trace))(
+        policy.params, task, key
+    )
+    steps = int(out.metrics["steps"])
+    pos = np.asarray(out.positions)[: steps + 1]
+    h, w = (int(x) for x in np.asarray(task.map_shape))
+    obst = np.asarray(task.obstacles)[:h, :w]
+    goals = np.asarray(task.goals)[:, 0]
+    kw = {}
+    if has_diag:
+        tr = jax.tree_util.tree_map(np.asarray, out.trace)
+        # trace[t] is the state after choosing the actions of step t: show it on frame t
+        def cells(name):
+            per = [tr[name][t][tr[name + "_valid"][t]].tolist() for t in range(steps)]
+            return per + [[]]
+        kw = dict(
+            congestion=cells("congestion"),
+            penalised=cells("penalised"),
+            rerouted=np.concatenate([tr["rerouted"][:steps], np.zeros((1, pos.shape[1]), bool)]),
+            delayed=np.concatenate([tr["delayed"][:steps], np.zeros((1, pos.shape[1]), bool)]),
+        )
+    svg = render_svg(obst, pos, goals, title=title, **kw)
+    with open(svg_path, "w") as f:
+        f.write(svg)
+    if gif_path:
+        render_gif(obst, pos, goals, gif_path, congestion=kw.get("congestion"))
+    return {k: float(v) for k, v in out.metrics.items()}
