@@ -1,0 +1,66 @@
+"""pogema-toolbox interop: the same deterministic policy run inside toolbox evaluation() on real pogema
+environments and through steam_jax's batched evaluation gives identical metrics."""
+
+from __future__ import annotations
+
+import pytest
+
+pytest.importorskip("pogema_toolbox")
+
+from steam_jax import evaluation, maps  # noqa: E402
+from steam_jax.env import EnvConfig  # noqa: E402
+
+MAP_NAMES = ["validation-mazes-seed-000", "validation-mazes-seed-001", "validation-random-seed-002"]
+
+
+@pytest.fixture(scope="module")
+def toolbox_results():
+    from pogema_toolbox.evaluator import evaluation as tb_evaluation
+
+    from steam_jax import toolbox
+
+    toolbox.register()
+    cfg = {
+        "environment": {
+            "name": "Environment",
+            "on_target": "nothing",
+            "max_episode_steps": 32,
+            "observation_type": "MAPF",
+            "collision_system": "soft",
+            "seed": 0,
+            "num_agents": {"grid_search": [8, 16]},
+            "map_name": {"grid_search": MAP_NAMES},
+        },
+        "algorithms": {
+            "greedy": {"name": "steam-jax", "policy": "greedy", "parallel_backend": "sequential"},
+            "greedy-STEAM": {"name": "steam-jax", "policy": "greedy", "steam": True, "parallel_backend": "sequential"},
+        },
+        "results_views": {},
+    }
+    return tb_evaluation(cfg)
+
+
+@pytest.mark.parametrize("alias,steam_on", [("greedy", False), ("greedy-STEAM", True)])
+def test_toolbox_and_steam_jax_give_identical_metrics(toolbox_results, alias, steam_on):
+    env_config = EnvConfig("soft", "nothing", 32, 5)
+    all_maps = {**maps.benchmark_maps("mazes"), **maps.benchmark_maps("random")}
+    specs = evaluation.make_specs({k: all_maps[k] for k in MAP_NAMES}, [8, 16], [0])
+    steam_cfg = None
+    if steam_on:
+        from steam_jax.steam import SteamConfig
+
+        steam_cfg = SteamConfig()
+    pol, filters = evaluation.build_arm("greedy", None, steam_cfg, None, 0)
+    ours = evaluation.evaluate(env_config, pol, pol.params, specs, algorithm=alias, progress=False, chunk_size=8)
+    theirs = [r for r in toolbox_results if r["algorithm"] == alias]
+    key = lambda r: (r["env_grid_search"]["map_name"], r["env_grid_search"]["num_agents"])  # noqa: E731
+    ours_by = {key(r): r["metrics"] for r in ours}
+    assert len(theirs) == len(ours) == 6
+    compared = 0
+    for r in theirs:
+        mine = ours_by[key(r)]
+        for m in ("CSR", "ISR", "SoC", "makespan"):
+            if m in r["metrics"]:
+                assert mine[m] == pytest.approx(r["metrics"][m]), (key(r), m)
+                compared += 1
+    assert compared >= 6 * 3
