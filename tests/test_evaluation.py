@@ -1,0 +1,162 @@
+"""Evaluation harness, configs and CLI: results layout, chunking invariance, multi-device identity,
+bad input rejected before any compute, atomic result files."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from steam_jax import cli, eval_config, evaluation, maps
+from steam_jax.env import EnvConfig
+from steam_jax.policies.greedy import make_greedy_policy
+
+CFG = EnvConfig("soft", "nothing", 24, 5)
+
+
+@pytest.fixture(scope="module")
+def specs():
+    m = maps.benchmark_maps("mazes")
+    names = ["validation-mazes-seed-000", "validation-mazes-seed-001", "validation-mazes-seed-002"]
+    return evaluation.make_specs({k: m[k] for k in names}, [6, 10], [0, 1])
+
+
+@pytest.fixture(scope="module")
+def greedy_results(specs):
+    pol = make_greedy_policy()
+    return evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="greedy", chunk_size=4, progress=False)
+
+
+def test_results_layout_matches_pogema_toolbox(greedy_results, specs):
+    assert len(greedy_results) == len(specs) == 12
+    for r, s in zip(sorted(greedy_results, key=lambda r: str(r["env_grid_search"])), sorted(specs, key=lambda s: str({"map_name": s.map_name, "num_agents": s.num_agents, "seed": s.seed}))):
+        assert set(r) == {"metrics", "env_grid_search", "algorithm"}
+        assert set(r["env_grid_search"]) == {"map_name", "num_agents", "seed"}
+        for k in ("CSR", "ISR", "SoC", "makespan", "runtime", "runtime_per_step", "agent_density"):
+            assert k in r["metrics"]
+        assert 0.0 <= r["metrics"]["ISR"] <= 1.0
+    json.dumps(greedy_results)  # serialisable
+
+
+def test_chunking_does_not_change_results(greedy_results, specs):
+    pol = make_greedy_policy()
+    other = evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="greedy", chunk_size=5, progress=False)
+    key = lambda r: tuple(r["env_grid_search"].values())  # noqa: E731
+    a = {key(r): r["metrics"] for r in greedy_results}
+    for r in other:
+        for m in ("CSR", "ISR", "SoC", "makespan", "steps", "agent_density"):
+            assert r["metrics"][m] == a[key(r)][m]
+
+
+def test_mean_ci_hand_computed():
+    m, c = evaluation.mean_ci([1.0, 2.0, 3.0, 4.0])
+    assert m == 2.5 and c == pytest.approx(1.96 * np.std([1, 2, 3, 4], ddof=1) / 2)
+    assert evaluation.mean_ci([5.0]) == (5.0, 0.0)
+
+
+def test_multi_device_results_identical_to_one_device(tmp_path):
+    """Run in a subprocess: the host-device-count flag must be set before jax starts."""
+    script = textwrap.dedent(
+        """
+        import json, sys, jax
+        from steam_jax import evaluation, maps
+        from steam_jax.env import EnvConfig
+        from steam_jax.policies.greedy import make_greedy_policy
+        assert len(jax.devices()) == 4, jax.devices()
+        m = maps.benchmark_maps("random")
+        specs = evaluation.make_specs({k: m[k] for k in list(m)[:3]}, [8], [0, 1])
+        pol = make_greedy_policy()
+        cfg = EnvConfig("soft", "nothing", 16, 5)
+        one = evaluation.evaluate(cfg, pol, pol.params, specs, algorithm="g", chunk_size=4, progress=False)
+        four = evaluation.evaluate(cfg, pol, pol.params, specs, algorithm="g", chunk_size=4, progress=False, devices=jax.devices())
+        strip = lambda rs: [{k: v for k, v in r["metrics"].items() if not k.startswith("runtime")} for r in rs]
+        print(json.dumps([strip(one) == strip(four), len(one)]))
+        """
+    )
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    same, n = json.loads(out.stdout.strip().splitlines()[-1])
+    assert same and n == 6
+
+
+def test_atomic_write_leaves_no_partial_file(tmp_path):
+    path = tmp_path / "r.json"
+
+    class Boom:
+        pass
+
+    with pytest.raises(TypeError):
+        evaluation.write_json_atomic(str(path), [{"x": Boom()}])
+    assert not path.exists() and os.listdir(tmp_path) == []
+    evaluation.write_json_atomic(str(path), [1, 2])
+    assert json.loads(path.read_text()) == [1, 2]
+
+
+# ---------------------------------------------------------------- bad input, before any compute
+
+
+def test_unknown_map_name_is_rejected():
+    with pytest.raises(ValueError, match="matches no map"):
+        eval_config.select_maps({"a": "..\n.."}, ["nope-.*"])
+
+
+def test_config_unknown_key_and_wrong_type():
+    base = {"environment": {"num_agents": 8}, "algorithms": {"g": {"name": "greedy"}}}
+    with pytest.raises(ValueError, match="unknown environment key"):
+        eval_config.parse_config({**base, "environment": {"num_agentz": 8}})
+    with pytest.raises(ValueError, match="unknown key.*algorithms.g"):
+        eval_config.parse_config({**base, "algorithms": {"g": {"name": "greedy", "alpah": 1}}})
+    with pytest.raises(ValueError, match="expected integers"):
+        eval_config.parse_config({**base, "environment": {"num_agents": {"grid_search": ["8"]}}})
+    with pytest.raises(ValueError, match="unknown STEAM key"):
+        eval_config.parse_config({**base, "algorithms": {"g": {"name": "greedy", "steam": {"alfa": 1}}}})
+    with pytest.raises(ValueError, match="unknown top-level"):
+        eval_config.parse_config({**base, "enviroment": {}})
+    with pytest.raises(ValueError, match="name 'ppo' is unknown"):
+        eval_config.parse_config({**base, "algorithms": {"g": {"name": "ppo"}}})
+    cfg = eval_config.parse_config({**base, "algorithms": {"g": {"name": "greedy", "parallel_backend": "dask"}}})
+    assert cfg.num_agents == (8,) and cfg.algorithms[0].policy == "greedy"
+
+
+def test_out_dir_of_another_config_is_rejected(tmp_path, capsys):
+    cfg_a = tmp_path / "a.yaml"
+    cfg_b = tmp_path / "b.yaml"
+    body = (
+        "maps: benchmark:mazes\nenvironment:\n  max_episode_steps: 4\n  num_agents: 2\n"
+        "  map_name: {grid_search: ['validation-mazes-seed-000']}\nalgorithms:\n  g: {name: greedy}\n"
+    )
+    cfg_a.write_text(body)
+    cfg_b.write_text(body.replace("num_agents: 2", "num_agents: 3"))
+    out = tmp_path / "out"
+    assert cli.main(["eval", "--config", str(cfg_a), "--out-dir", str(out), "--quiet"]) == 0
+    assert json.loads((out / "g.json").read_text())[0]["env_grid_search"]["num_agents"] == 2
+    before = sorted(os.listdir(out))
+    assert cli.main(["eval", "--config", str(cfg_b), "--out-dir", str(out), "--quiet"]) == 2
+    assert "holds results of another config" in capsys.readouterr().err
+    assert sorted(os.listdir(out)) == before
+
+
+def test_cli_errors_are_clear(capsys):
+    assert cli.main(["eval", "--benchmark", "mazes", "--map-names", "zzz", "--quiet"]) == 2
+    assert "matches no map" in capsys.readouterr().err
+    assert cli.main(["eval", "--benchmark", "mazes", "--map-names", "validation-mazes-seed-000", "--agents", "100000", "--quiet"]) == 2
+    assert "cannot place 100000 agents" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["eval", "--benchmark", "mazes", "--seeds", "5:2"])
+
+
+def test_cli_eval_writes_results(tmp_path, capsys):
+    out = tmp_path / "res.json"
+    rc = cli.main(["eval", "--benchmark", "random", "--map-names", "validation-random-seed-00[01]", "--agents", "4",
+                   "--max-steps", "16", "--out", str(out), "--quiet"])
+    assert rc == 0
+    table = capsys.readouterr().out
+    assert "| greedy | 4 | 2 |" in table
+    recs = json.loads(out.read_text())
+    assert [r["env_grid_search"]["map_name"] for r in recs] == ["validation-random-seed-000", "validation-random-seed-001"]
