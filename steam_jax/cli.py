@@ -274,6 +274,36 @@ def cmd_render(args) -> int:
     return 0
 
 
+def cmd_demo(args) -> int:
+    """The README's main job: a small real comparison with and without STEAM, plus one picture."""
+    import os
+
+    policy = "greedy"
+    checkpoint = None
+    try:
+        from steam_jax.policies import mapf_gpt
+
+        checkpoint = mapf_gpt.default_checkpoint()
+        policy = "mapf-gpt"
+    except (ImportError, AttributeError, FileNotFoundError, ValueError):
+        pass  # no shipped checkpoint yet: the greedy baseline
+    os.makedirs(args.out_dir, exist_ok=True)
+    argv = ["eval", "--benchmark", "mazes", "--map-names", "validation-mazes-seed-00[0-7]", "--agents", "16",
+            "--agents", "32", "--policy", policy, "--compare-steam", "--out", os.path.join(args.out_dir, "results.json")]
+    if checkpoint:
+        argv += ["--checkpoint", checkpoint]
+    if args.quiet:
+        argv.append("--quiet")
+    rc = main(argv)
+    if rc:
+        return rc
+    rargs = ["render", "--benchmark", "mazes", "--map-names", "validation-mazes-seed-000", "--agents", "32",
+             "--policy", policy, "--steam", "--out", os.path.join(args.out_dir, "episode.svg")]
+    if checkpoint:
+        rargs += ["--checkpoint", checkpoint]
+    return main(rargs)
+
+
 def cmd_convert(args) -> int:
     from steam_jax.policies.mapf_gpt import convert_torch_checkpoint
 
@@ -309,6 +339,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="episode.svg", help="SVG path")
     r.add_argument("--gif", default=None, help="also write a GIF here")
     r.set_defaults(func=cmd_render)
+
+    d = sub.add_parser("demo", help="the main job: with vs without STEAM on 16 benchmark episodes + one rendered episode")
+    d.add_argument("--out-dir", default="steam_jax_demo")
+    d.add_argument("--quiet", action="store_true")
+    d.set_defaults(func=cmd_demo)
 
     c = sub.add_parser("convert", help="convert an official MAPF-GPT .pt checkpoint to the project format")
     c.add_argument("input")

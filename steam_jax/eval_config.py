@@ -9,6 +9,8 @@ map names, as in the toolbox's MultiMapWrapper.
 Example::
 
     maps: benchmark:mazes            # or a maps.yaml path, or {generator: random, size: 20, density: 0.2, count: 8}
+                                     # generator keys: generator (random|maze), size | height+width, density
+                                     # or density_range [lo, hi] (per map, from its seed), count, first_seed
     environment:
       on_target: nothing
       collision_system: soft
@@ -29,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 ENV_KEYS = {"on_target", "collision_system", "max_episode_steps", "obs_radius", "seed", "num_agents", "map_name"}
@@ -187,10 +190,15 @@ def resolve_maps(source) -> dict[str, str]:
         size = src.pop("size", 20)
         h, w = int(src.pop("height", size)), int(src.pop("width", size))
         density = float(src.pop("density", 0.3))
+        drange = src.pop("density_range", None)
+        first = int(src.pop("first_seed", 0))
         if src:
             raise ValueError(f"unknown generator key(s) in maps: {sorted(src)}")
         out = {}
-        for s in range(count):
+        for s in range(first, first + count):
+            if drange is not None:  # per-map density, deterministic in the map seed
+                lo, hi = (float(x) for x in drange)
+                density = round(lo + (hi - lo) * float(np.random.default_rng(s).random()), 3)
             if gen == "random":
                 out[f"random-{h}x{w}-d{density}-seed-{s:03d}"] = maps.random_map(s, h, w, density)
             elif gen == "maze":

@@ -1,0 +1,122 @@
+"""Reproduce the STEAM paper's protocol (Section IV) as far as the available policies allow.
+
+For every map set (configs/*.yaml: random 64/96, mazes 64/80, warehouse 32..192, dense 40x40 mazes
+32..160) run the policy with and without STEAM (alpha=0.3, gamma_time=gamma_dist=4, update every 5
+steps) on the same episodes, then write
+
+* results/<set>.json           per-episode records (pogema-toolbox layout), both arms;
+* results/<set>.png            success rate / makespan / SoC vs agents (paper Fig. 3 style);
+* results/paper_tables.md      Table-I-style comparison (mean ± 95% CI) and the agent-density table.
+
+A set whose results file exists for the same (policy, episodes) is skipped, so an interrupted run
+resumes. Every number comes from this run; the paper's own numbers are quoted in RESULTS.md.
+
+    python experiments/paper/run_paper.py --policy greedy --episodes 32
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+from steam_jax import eval_config, evaluation, viz
+from steam_jax.env import EnvConfig
+from steam_jax.steam import SteamConfig
+
+HERE = Path(__file__).resolve().parent
+SETS = ("random", "mazes", "warehouse", "dense_mazes")
+
+
+def load(set_name: str, policy: str, checkpoint: str | None):
+    text = (HERE / "configs" / f"{set_name}.yaml").read_text().replace("POLICY", policy)
+    data = yaml.safe_load(text)
+    if checkpoint:
+        for a in data["algorithms"].values():
+            a["checkpoint"] = checkpoint
+    return eval_config.parse_config(data, HERE)
+
+
+def first_per_cell(specs, n):
+    """The first n episodes (config order) of every agent count."""
+    out, seen = [], {}
+    for s in specs:
+        if seen.get(s.num_agents, 0) < n:
+            out.append(s)
+            seen[s.num_agents] = seen.get(s.num_agents, 0) + 1
+    return out
+
+
+def table(rows_by_alias, base, steam):
+    keys = [("CSR", "Success rate"), ("ISR", "ISR"), ("makespan", "Makespan"), ("SoC", "SoC"), ("runtime_per_step", "Runtime/step (ms)")]
+    head = "| agents | episodes | " + " | ".join(f"{t} w/o | {t} w/STEAM" for _, t in keys) + " |"
+    lines = [head, "|" + "---|" * (2 + 2 * len(keys))]
+    b = {r["num_agents"]: r for r in rows_by_alias[base]}
+    s = {r["num_agents"]: r for r in rows_by_alias[steam]}
+    for n in sorted(b):
+        cells = [str(n), str(b[n]["episodes"])]
+        for k, _ in keys:
+            cells += [evaluation._fmt(k, b[n][k]), evaluation._fmt(k, s[n][k])]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", default="greedy", choices=["greedy", "mapf-gpt"])
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--sets", default=",".join(SETS))
+    ap.add_argument("--episodes", type=int, default=32, help="episodes per (set, agent count) cell")
+    ap.add_argument("--chunk-size", type=int, default=32)
+    ap.add_argument("--out-dir", default=str(HERE / "results"))
+    args = ap.parse_args(argv)
+    os.makedirs(args.out_dir, exist_ok=True)
+    md = [f"# STEAM paper protocol: {args.policy}, {args.episodes} episodes per cell\n"]
+    density = ["| set | agents | agent density (w/o) | agent density (w/STEAM) |", "|---|---|---|---|"]
+    for set_name in args.sets.split(","):
+        if set_name not in SETS:
+            raise SystemExit(f"unknown set {set_name!r}; expected {SETS}")
+        cfg = load(set_name, args.policy, args.checkpoint)
+        env_config = EnvConfig(**cfg.env)
+        maps_ = eval_config.select_maps(eval_config.resolve_maps(cfg.maps_source), cfg.map_patterns)
+        specs = first_per_cell(evaluation.make_specs(maps_, cfg.num_agents, cfg.seeds), args.episodes)
+        path = Path(args.out_dir) / f"{set_name}.json"
+        tag = {"policy": args.policy, "episodes": args.episodes, "checkpoint": args.checkpoint}
+        results = None
+        if path.exists():
+            old = json.loads(path.read_text())
+            if old.get("tag") == tag:
+                results = old["results"]
+                print(f"[{set_name}] reusing {path}", file=sys.stderr)
+        if results is None:
+            t0 = time.time()
+            results = []
+            for a in cfg.algorithms:
+                pol, filters = evaluation.build_arm(a.policy, a.checkpoint, SteamConfig(**a.steam) if a.steam is not None else None, a.shield, a.stall_escape)
+                results += evaluation.evaluate(env_config, pol, pol.params, specs, algorithm=a.alias, chunk_size=args.chunk_size, filters=filters, progress=True)
+            evaluation.write_json_atomic(str(path), {"tag": tag, "wall_seconds": time.time() - t0, "results": results})
+        rows = evaluation.summarize(results, keys=("CSR", "ISR", "makespan", "SoC", "runtime_per_step", "agent_density"))
+        by_alias = {}
+        for r in rows:
+            by_alias.setdefault(r["algorithm"], []).append(r)
+        base, steam_alias = args.policy, args.policy + "-STEAM"
+        md.append(f"## {set_name} ({env_config.max_episode_steps} steps)\n")
+        md.append(table(by_alias, base, steam_alias) + "\n")
+        viz.plot_vs_agents(rows, str(Path(args.out_dir) / f"{set_name}.png"), title=f"{set_name}: {args.policy} vs {args.policy}-STEAM")
+        for rb, rs in zip(by_alias[base], by_alias[steam_alias]):
+            density.append(f"| {set_name} | {rb['num_agents']} | {evaluation._fmt('agent_density', rb['agent_density'])} | {evaluation._fmt('agent_density', rs['agent_density'])} |")
+    md.append("## Local agent density (other agents within the 11x11 observation window, mean over agents and steps)\n")
+    md.append("\n".join(density) + "\n")
+    text = "\n".join(md)
+    evaluation_path = Path(args.out_dir) / "paper_tables.md"
+    evaluation_path.write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
