@@ -82,10 +82,10 @@ def _filters(args):
     return make_filters(args.shield, args.stall_escape)
 
 
-def _build_arm(policy_name, checkpoint, steam_cfg, shield, stall):
+def _build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps=128):
     from steam_jax.evaluation import build_arm
 
-    return build_arm(policy_name, checkpoint, steam_cfg, shield, stall)
+    return build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps)
 
 
 def cmd_eval_config(args) -> int:
@@ -108,7 +108,7 @@ def cmd_eval_config(args) -> int:
             from steam_jax.steam import SteamConfig
 
             steam_cfg = SteamConfig(**a.steam)
-        arms.append((a, *_build_arm(a.policy, a.checkpoint, steam_cfg, a.shield, a.stall_escape)))
+        arms.append((a, *_build_arm(a.policy, a.checkpoint, steam_cfg, a.shield, a.stall_escape, env_config.max_episode_steps)))
     out_dir = args.out_dir
     if out_dir:
         fp = hashlib.sha256(repr((cfg.env, cfg.maps_source, cfg.num_agents, cfg.seeds, cfg.map_patterns, cfg.algorithms)).encode()).hexdigest()
@@ -166,7 +166,7 @@ def cmd_eval(args) -> int:
     )
     maps_ = _select_maps(args)
     specs = evaluation.make_specs(maps_, args.agents or [16], args.seeds)
-    base = make_policy(args.policy, checkpoint=args.checkpoint)
+    base = make_policy(args.policy, checkpoint=args.checkpoint, max_episode_steps=args.max_steps)
     filters = _filters(args)
     suffix = ("+" + args.shield if args.shield not in (None, "none") else "") + (
         f"+stall{args.stall_escape}" if args.stall_escape else ""
@@ -226,7 +226,7 @@ def cmd_sweep(args) -> int:
 
     env_config = EnvConfig(args.collision, args.on_target, args.max_steps, args.obs_radius)
     specs = evaluation.make_specs(_select_maps(args), args.agents or [16], args.seeds)
-    wrapped = steam.wrap(make_policy(args.policy, checkpoint=args.checkpoint), _steam_config(args))
+    wrapped = steam.wrap(make_policy(args.policy, checkpoint=args.checkpoint, max_episode_steps=args.max_steps), _steam_config(args))
     grid = {"alpha": args.alpha, "gamma_time": args.gamma_time}
     if args.gamma_dist is not None:
         grid["gamma_dist"] = args.gamma_dist
@@ -266,7 +266,7 @@ def cmd_render(args) -> int:
     name = next(iter(maps_))
     spec = evaluation.EpisodeSpec(name, maps_[name], (args.agents or [16])[0], args.seeds[0])
     task = evaluation.task_for_spec(spec, env_config)
-    pol, _ = _build_arm(args.policy, args.checkpoint, _steam_config(args) if args.steam else None, None, 0)
+    pol, _ = _build_arm(args.policy, args.checkpoint, _steam_config(args) if args.steam else None, None, 0, args.max_steps)
     title = f"{name}, {spec.num_agents} agents, seed {spec.seed}, {args.policy}{'-STEAM' if args.steam else ''}"
     m = viz.render_episode(env_config, pol, task, jax.random.PRNGKey(args.seed), args.out, gif_path=args.gif, title=title)
     print(f"{title}: CSR {m['CSR']:.0f} ISR {m['ISR']:.3f} SoC {m['SoC']:.0f} makespan {m['makespan']:.0f}")
@@ -365,7 +365,7 @@ def _add_common(e) -> None:
     src.add_argument("--map-names", help="regular expression the whole map name must match")
     e.add_argument("--agents", type=int, action="append", help="number of agents (repeatable); default 16")
     e.add_argument("--seeds", type=_parse_seeds, default=[0], help="task seeds: A:B (B exclusive), A or A,B,C")
-    e.add_argument("--policy", default="greedy", choices=["greedy", "mapf-gpt"])
+    e.add_argument("--policy", default="greedy", choices=["greedy", "mapf-gpt", "lacam"])
     e.add_argument("--checkpoint", help="MAPF-GPT checkpoint (project format)")
     e.add_argument("--max-steps", type=int, default=128)
     e.add_argument("--collision", default="soft", choices=["soft", "priority", "block_both"])

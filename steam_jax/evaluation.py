@@ -116,11 +116,11 @@ def make_filters(shield, stall):
     return tuple(filters)
 
 
-def build_arm(policy_name, checkpoint, steam_cfg, shield, stall):
+def build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps: int = 128):
     """(policy, filters) for one algorithm; STEAM wraps the base policy when steam_cfg is given."""
     from steam_jax.policies.registry import make_policy
 
-    pol = make_policy(policy_name, checkpoint=checkpoint)
+    pol = make_policy(policy_name, checkpoint=checkpoint, max_episode_steps=max_episode_steps)
     if steam_cfg is not None:
         from steam_jax import steam
 
@@ -188,7 +188,12 @@ def evaluate(
 
         bar = tqdm(total=len(specs), desc=f"eval {algorithm}", unit="ep", leave=False)
     kw = dict(filters=tuple(filters), action_mode=action_mode, temperature=temperature)
-    if sweep_labels is None:
+    episode_params = (policy.extras or {}).get("episode_params")
+    if episode_params is not None and sweep_labels is not None:
+        raise ValueError(f"policy {policy.name!r} has per-episode params and cannot be swept")
+    if episode_params is not None:  # host-side per-episode params (e.g. a planner's solution)
+        fn = runner.make_batch_rollout_fn(env_config, policy, params_axis=0, **kw)
+    elif sweep_labels is None:
         fn = runner.make_batch_rollout_fn(env_config, policy, **kw)
     else:
         fn = jax.jit(lambda p, t, k: runner.sweep_rollout(env_config, policy, p, t, k, **kw))
@@ -202,6 +207,8 @@ def evaluate(
             pad = chunk + [chunk[-1]] * (size - len(chunk))
             batch = stack_tasks([tasks[k] for k in pad], group_shape)
             keys = jnp.stack([jax.random.fold_in(base_key, k) for k in pad])
+            if episode_params is not None:
+                params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[episode_params(tasks[k]) for k in pad])
             if sharding is not None:
                 batch, keys = jax.device_put((batch, keys), sharding)
             sig = str(jax.tree_util.tree_map(lambda x: (x.shape, x.dtype), (batch, keys)))

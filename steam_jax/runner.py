@@ -202,11 +202,16 @@ def batch_rollout(
     params: Any,
     tasks: Task,
     keys: PRNGKey,
+    *,
+    params_axis: int | None = None,
     **kwargs,
 ) -> RolloutOutput:
-    """``rollout`` vmapped over a batch of tasks (leading axis B) and keys (B, ...); params shared."""
+    """``rollout`` vmapped over a batch of tasks (leading axis B) and keys (B, ...).
+
+    ``params`` are shared by all episodes (``params_axis=None``) or per episode (``params_axis=0``,
+    e.g. plans of a centralised planner)."""
     fn = partial(rollout, env_config, policy, **kwargs)
-    return jax.vmap(fn, in_axes=(None, 0, 0))(params, tasks, keys)
+    return jax.vmap(fn, in_axes=(params_axis, 0, 0))(params, tasks, keys)
 
 
 def sweep_rollout(

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 from steam_jax.policies.base import Policy
 
-POLICY_NAMES = ("greedy", "mapf-gpt")
+POLICY_NAMES = ("greedy", "mapf-gpt", "lacam")
 
 
-def make_policy(name: str, *, checkpoint: str | None = None, beta: float = 2.0, chunk_size: int = 256) -> Policy:
-    """``greedy`` (cost-to-go descent) or ``mapf-gpt`` (Flax MAPF-GPT from a project checkpoint)."""
+def make_policy(
+    name: str, *, checkpoint: str | None = None, beta: float = 2.0, chunk_size: int = 256, max_episode_steps: int = 128
+) -> Policy:
+    """``greedy`` (cost-to-go descent), ``mapf-gpt`` (Flax MAPF-GPT from a project checkpoint) or
+    ``lacam`` (the centralised expert's plan, replayed; a reference, not a decentralised policy)."""
     if name == "greedy":
         from steam_jax.policies.greedy import make_greedy_policy
 
@@ -20,4 +23,8 @@ def make_policy(name: str, *, checkpoint: str | None = None, beta: float = 2.0, 
             checkpoint = mapf_gpt.default_checkpoint()
         config, params = mapf_gpt.load_checkpoint(checkpoint)
         return mapf_gpt.make_mapf_gpt_policy(config, params, chunk_size=chunk_size)
+    if name == "lacam":
+        from steam_jax.policies.plan import make_lacam_policy
+
+        return make_lacam_policy(max_episode_steps)
     raise ValueError(f"unknown policy {name!r}; expected one of {POLICY_NAMES}")
