@@ -67,7 +67,8 @@ class EnvState:
       active: (N,) bool, False once an agent finished under ``on_target='finish'``.
       step: () int32, number of steps taken so far.
       done: () bool, terminated or truncated (further steps are no-ops).
-      streak_start: (N,) int32, step index from which the agent has stayed on its goal (metrics).
+      streak_start: (N,) int32, step index from which the agent has stayed on its goal, -1 if not on
+        it (pogema's SumOfCostsAndMakespanMetric state, set for everyone on the final step; metrics).
       arrived_step: (N,) int32, step index of first arrival (finish mode), -1 if never.
       num_arrivals: (N,) int32, number of goal arrivals (restart throughput).
       map_shape: (2,) int32, unpadded map size.
@@ -94,7 +95,8 @@ class StepInfo:
     Attributes:
       moved: (N,) bool, agent changed cell this step.
       blocked: (N,) bool, agent asked to move to a free cell (not an obstacle) but stayed.
-      on_goal: (N,) bool, agent on its (pre-reassignment) goal after the move.
+      on_goal: (N,) bool, agent on its (pre-reassignment) goal after the move and active before the
+        step (pogema's ``was_on_goal``, i.e. its reward).
       terminated: (N,) bool, POGEMA's terminated flags.
       truncated: () bool, time limit reached.
       done: () bool, episode over (all terminated or truncated).
