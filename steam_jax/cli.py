@@ -130,8 +130,9 @@ def cmd_eval_config(args) -> int:
         if out_dir:  # toolbox layout: eval_dir/<alias>.json, each complete or absent
             evaluation.write_json_atomic(os.path.join(out_dir, f"{a.alias}.json"), res)
         results += res
+    keys = evaluation.TABLE_KEYS[env_config.on_target]
     print(f"{len(specs)} episodes per algorithm; mean ± 95% CI")
-    print(evaluation.format_table(evaluation.summarize(results)))
+    print(evaluation.format_table(evaluation.summarize(results, keys=keys), keys=keys))
     return 0
 
 
@@ -197,12 +198,13 @@ def cmd_eval(args) -> int:
             progress=not args.quiet,
             devices=_devices(args),
         )
-    rows = evaluation.summarize(results)
+    keys = evaluation.TABLE_KEYS[env_config.on_target]
+    rows = evaluation.summarize(results, keys=keys)
     print(
         f"{len(specs)} episodes per algorithm; {env_config.collision_system} collisions, on_target="
         f"{env_config.on_target}, {env_config.max_episode_steps} steps; mean ± 95% CI"
     )
-    print(evaluation.format_table(rows))
+    print(evaluation.format_table(rows, keys=keys))
     if args.out:
         evaluation.write_json_atomic(args.out, results)
         print(f"wrote {len(results)} episode records to {args.out}")

@@ -32,6 +32,12 @@ from steam_jax import runner
 from steam_jax.types import Task
 
 METRIC_KEYS = ("CSR", "ISR", "SoC", "makespan", "runtime_per_step", "agent_density")
+#: the table columns per on_target mode (pogema defines SoC / makespan only for 'nothing')
+TABLE_KEYS = {
+    "nothing": METRIC_KEYS,
+    "finish": ("CSR", "ISR", "ep_length", "runtime_per_step", "agent_density"),
+    "restart": ("avg_throughput", "runtime_per_step", "agent_density"),
+}
 
 
 @dataclass(frozen=True)
@@ -284,7 +290,7 @@ def summarize(results: Sequence[dict], keys: Sequence[str] = METRIC_KEYS, by: Se
 
 def _fmt(k, mc):
     m, c = mc
-    if k in ("CSR", "ISR"):
+    if k in ("CSR", "ISR", "avg_throughput"):
         return f"{m:.3f}±{c:.3f}"
     if k == "runtime_per_step":
         return f"{m * 1e3:.3f}±{c * 1e3:.3f}"
