@@ -79,13 +79,13 @@ def _steam_config(args):
 def _filters(args):
     from steam_jax.evaluation import make_filters
 
-    return make_filters(args.shield, args.stall_escape)
+    return make_filters(args.shield, args.stall_escape, args.collision)
 
 
-def _build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps=128):
+def _build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps=128, collision_system="soft"):
     from steam_jax.evaluation import build_arm
 
-    return build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps)
+    return build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps, collision_system)
 
 
 def cmd_eval_config(args) -> int:
@@ -108,7 +108,7 @@ def cmd_eval_config(args) -> int:
             from steam_jax.steam import SteamConfig
 
             steam_cfg = SteamConfig(**a.steam)
-        arms.append((a, *_build_arm(a.policy, a.checkpoint, steam_cfg, a.shield, a.stall_escape, env_config.max_episode_steps)))
+        arms.append((a, *_build_arm(a.policy, a.checkpoint, steam_cfg, a.shield, a.stall_escape, env_config.max_episode_steps, env_config.collision_system)))
     out_dir = args.out_dir
     if out_dir:
         fp = hashlib.sha256(repr((cfg.env, cfg.maps_source, cfg.num_agents, cfg.seeds, cfg.map_patterns, cfg.algorithms)).encode()).hexdigest()
@@ -388,7 +388,7 @@ def _add_common(e) -> None:
     st.add_argument("--no-temporal", action="store_true")
     st.add_argument("--no-emergent", action="store_true")
     sh = e.add_argument_group("action filters")
-    sh.add_argument("--shield", default=None, help="cs-pibt or none")
+    sh.add_argument("--shield", default=None, choices=["none", "cs-pibt"], help="CS-PIBT collision shield")
     sh.add_argument("--stall-escape", type=int, default=0, metavar="K", help="random valid move after K stalled steps")
 
 

@@ -106,23 +106,17 @@ def stack_tasks(tasks: Sequence[Task], shape: tuple[int, int] | None = None) -> 
     )
 
 
-def make_filters(shield, stall):
-    """Action filters in application order: CS-PIBT shield, then stall escape."""
-    filters = []
-    if shield == "cs-pibt":
-        from steam_jax.shields import make_cs_pibt
+def make_filters(shield, stall, collision_system: str = "soft"):
+    """Action filters in application order: stall escape, then the CS-PIBT shield (so a random stall
+    move is made collision-free). The shield must know the env's collision system."""
+    if shield in (None, "none") and not stall:
+        return ()  # no import of the shields package when no filter is used
+    from steam_jax import shields
 
-        filters.append(make_cs_pibt())
-    elif shield not in (None, "none"):
-        raise ValueError(f"unknown shield {shield!r}; expected cs-pibt or none")
-    if stall:
-        from steam_jax.shields import make_stall_escape
-
-        filters.append(make_stall_escape(stall))
-    return tuple(filters)
+    return tuple(shields.make_filters(shield, stall or None, collision_system=collision_system))
 
 
-def build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps: int = 128):
+def build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps: int = 128, collision_system: str = "soft"):
     """(policy, filters) for one algorithm; STEAM wraps the base policy when steam_cfg is given."""
     from steam_jax.policies.registry import make_policy
 
@@ -131,7 +125,7 @@ def build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_ste
         from steam_jax import steam
 
         pol = steam.wrap(pol, steam_cfg)
-    return pol, make_filters(shield, stall)
+    return pol, make_filters(shield, stall, collision_system)
 
 
 def _chunks(seq, size):

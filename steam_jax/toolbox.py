@@ -49,7 +49,9 @@ class SteamJaxAlgorithm:
                 update_interval=cfg.steam_interval,
             )
         self.cfg = cfg
-        self.policy, self.filters = _build_arm(cfg.policy, cfg.checkpoint, steam_cfg, cfg.shield, cfg.stall_escape)
+        self.policy, self.filters = _build_arm(
+            cfg.policy, cfg.checkpoint, steam_cfg, cfg.shield, cfg.stall_escape, 128, cfg.collision_system
+        )
         self._init = jax.jit(self.policy.init)
         self._step = jax.jit(self._step_fn)
         self.reset_states()
@@ -124,6 +126,7 @@ def _config_class():
         temperature: float = 1.0
         obs_radius: int = 5
         on_target: str = "nothing"
+        collision_system: str = "soft"
         parallel_backend: str = "sequential"
         device: str = "cpu"
 

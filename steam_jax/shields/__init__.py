@@ -1,0 +1,47 @@
+"""Action filters: the CS-PIBT collision shield and the stall escape (see docs/shields.md).
+
+Both are :class:`ActionFilter` post-processors that run after action selection; compose them with
+any policy (greedy, MAPF-GPT, STEAM-wrapped) via the runner's filter tuple, :func:`apply_filters`,
+or :func:`filtered_policy`.
+"""
+
+from steam_jax.shields.cs_pibt import (
+    COLLISION_SYSTEMS,
+    ORDERINGS,
+    PRIORITY_MODES,
+    CSPIBTState,
+    ShieldInfo,
+    agent_priorities,
+    check_probabilities,
+    cs_pibt_step,
+    make_cs_pibt,
+)
+from steam_jax.shields.stall import StallState, make_stall_escape
+from steam_jax.shields.wrappers import (
+    ActionFilter,
+    apply_filters,
+    filter_params,
+    filtered_policy,
+    init_filters,
+    make_filters,
+)
+
+__all__ = [
+    "COLLISION_SYSTEMS",
+    "ORDERINGS",
+    "PRIORITY_MODES",
+    "ActionFilter",
+    "CSPIBTState",
+    "ShieldInfo",
+    "StallState",
+    "agent_priorities",
+    "apply_filters",
+    "check_probabilities",
+    "cs_pibt_step",
+    "filter_params",
+    "filtered_policy",
+    "init_filters",
+    "make_cs_pibt",
+    "make_filters",
+    "make_stall_escape",
+]
