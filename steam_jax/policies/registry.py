@@ -8,7 +8,7 @@ POLICY_NAMES = ("greedy", "mapf-gpt", "lacam")
 
 
 def make_policy(
-    name: str, *, checkpoint: str | None = None, beta: float = 2.0, chunk_size: int = 256, max_episode_steps: int = 128
+    name: str, *, checkpoint: str | None = None, beta: float = 2.0, chunk_size: int | None = None, max_episode_steps: int = 128
 ) -> Policy:
     """``greedy`` (cost-to-go descent), ``mapf-gpt`` (Flax MAPF-GPT from a project checkpoint) or
     ``lacam`` (the centralised expert's plan, replayed; a reference, not a decentralised policy)."""

@@ -1,0 +1,156 @@
+"""Project checkpoint format for MAPF-GPT: one msgpack file (flax.serialization), no torch needed.
+
+File content (a msgpack map)::
+
+    {"format": "steam_jax.mapf_gpt", "version": 1,
+     "config": {"n_layer", "n_head", "n_embd", "vocab_size", "block_size"},
+     "metadata": {...},            # free-form, msgpack-serialisable (str/int/float/bool/list/dict)
+     "params": <flax param tree, float32 numpy arrays>}
+
+Why msgpack and not orbax: a single self-describing file that is trivially copied, hashed and
+written atomically (temp name + ``os.replace``); no async/directory layout, no extra dependency
+beyond flax, and loading is a plain read on any host (no device placement or sharding metadata).
+Checkpoints are at most ~340 MB (85M, float32), far inside what msgpack handles well.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from flax import serialization
+
+from steam_jax.policies.mapf_gpt.model import GPTConfig, check_params, get_config
+
+FORMAT = "steam_jax.mapf_gpt"
+VERSION = 1
+
+
+def _to_numpy(tree):
+    if isinstance(tree, dict) or hasattr(tree, "items"):
+        return {str(k): _to_numpy(v) for k, v in tree.items()}
+    return np.asarray(tree, dtype=np.float32)
+
+
+def _check_metadata(x, path="metadata"):
+    if isinstance(x, dict):
+        for k, v in x.items():
+            if not isinstance(k, str):
+                raise ValueError(f"{path}: keys must be str, got {k!r}")
+            _check_metadata(v, f"{path}.{k}")
+    elif isinstance(x, (list, tuple)):
+        for i, v in enumerate(x):
+            _check_metadata(v, f"{path}[{i}]")
+    elif not (x is None or isinstance(x, (str, int, float, bool))):
+        raise ValueError(f"{path}: {type(x).__name__} is not msgpack-serialisable (use str/int/float/bool/list/dict)")
+
+
+def save_checkpoint(path, config, params, metadata: dict | None = None) -> Path:
+    """Write ``config`` + ``params`` (+ ``metadata``) to ``path`` atomically; returns the path.
+
+    The params are checked against the config first (ValueError on a mismatch).
+    """
+    cfg = get_config(config)
+    check_params(cfg, params)
+    metadata = {} if metadata is None else dict(metadata)
+    _check_metadata(metadata)
+    payload = {
+        "format": FORMAT,
+        "version": VERSION,
+        "config": cfg.to_dict(),
+        "metadata": metadata,
+        "params": _to_numpy(params),
+    }
+    data = serialization.msgpack_serialize(payload)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)  # atomic on POSIX: readers see the old file or the new one
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def read_checkpoint(path) -> dict:
+    """The raw payload dict (format, version, config, metadata, params), validated."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"checkpoint {path} does not exist")
+    raw = path.read_bytes()
+    if raw[:2] == b"PK" or raw[:1] == b"\x80":
+        raise ValueError(f"{path} looks like a PyTorch checkpoint; convert it first with "
+                         "convert_torch_checkpoint (steam-jax convert IN.pt OUT)")
+    try:
+        payload = serialization.msgpack_restore(raw)
+    except Exception as e:
+        raise ValueError(f"{path} is not a steam_jax MAPF-GPT checkpoint (msgpack decode failed: {e})") from e
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a steam_jax MAPF-GPT checkpoint (format field "
+                         f"{payload.get('format') if isinstance(payload, dict) else None!r})")
+    if payload.get("version") != VERSION:
+        raise ValueError(f"{path}: unsupported checkpoint version {payload.get('version')!r} (expected {VERSION})")
+    for k in ("config", "params"):
+        if k not in payload:
+            raise ValueError(f"{path}: checkpoint has no {k!r} entry")
+    return payload
+
+
+def load_checkpoint(path, expected_config=None) -> tuple[GPTConfig, dict]:
+    """Read a project checkpoint -> ``(config, params)`` (params as numpy float32 arrays).
+
+    ``expected_config`` (name or GPTConfig) makes loading a checkpoint of another architecture an
+    error. Params are always checked against the stored config.
+    """
+    payload = read_checkpoint(path)
+    cfg = GPTConfig.from_dict(dict(payload["config"]))
+    if expected_config is not None:
+        want = get_config(expected_config)
+        if want != cfg:
+            raise ValueError(f"{path}: checkpoint holds {cfg}, expected {want}")
+    params = payload["params"]
+    try:
+        check_params(cfg, params)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from e
+    return cfg, params
+
+
+def load_metadata(path) -> dict:
+    return dict(read_checkpoint(path).get("metadata", {}))
+
+
+#: Environment variable naming the default project checkpoint (used by the CLI / registry).
+CHECKPOINT_ENV = "STEAM_JAX_MAPF_GPT_CHECKPOINT"
+_REPO_CHECKPOINTS = Path(__file__).resolve().parents[3] / "checkpoints"
+DEFAULT_NAMES = ("mapf-gpt-2M.msgpack", "MAPF-GPT-2M.msgpack")
+
+
+def default_checkpoint() -> str:
+    """Path of the default MAPF-GPT checkpoint: ``$STEAM_JAX_MAPF_GPT_CHECKPOINT`` if set, else
+    ``checkpoints/mapf-gpt-2M.msgpack`` (or ``MAPF-GPT-2M.msgpack``) in the repository.
+
+    Raises FileNotFoundError with instructions when there is none (no trained weights ship with the
+    repository: convert the official ``MAPF-GPT-2M.pt`` with ``steam-jax convert``).
+    """
+    env = os.environ.get(CHECKPOINT_ENV)
+    if env:
+        if not Path(env).is_file():
+            raise FileNotFoundError(f"${CHECKPOINT_ENV}={env} does not exist")
+        return env
+    for name in DEFAULT_NAMES:
+        p = _REPO_CHECKPOINTS / name
+        if p.is_file():
+            return str(p)
+    raise FileNotFoundError(
+        f"no MAPF-GPT checkpoint: set ${CHECKPOINT_ENV} or put one at {_REPO_CHECKPOINTS / DEFAULT_NAMES[0]} "
+        "(download MAPF-GPT-2M.pt from huggingface.co/aandreychuk/MAPF-GPT and run "
+        "`steam-jax convert MAPF-GPT-2M.pt checkpoints/mapf-gpt-2M.msgpack`)")

@@ -1,0 +1,382 @@
+"""MAPF-GPT transformer in Flax linen: exactly the official nanoGPT-style network.
+
+Architecture (see /work/shared/specs/mapf_gpt.md section 1 and docs/mapf_gpt.md):
+
+* ``x = wte[tokens] + wpe[0..255]`` (learned absolute positions over 256 slots);
+* ``n_layer`` pre-LN blocks ``x += attn(ln_1(x)); x += mlp(ln_2(x))``;
+* attention: one fused bias-free projection d -> 3d split into q, k, v (in that order), head ``h``
+  uses channels ``[h*hd, (h+1)*hd)``, scale ``1/sqrt(hd)``, softmax, **non-causal and no padding
+  mask** (pad tokens are attended to), bias-free ``c_proj``;
+* MLP: d -> 4d, exact (erf) GELU, 4d -> d, no biases;
+* LayerNorm eps 1e-5, scale only;
+* ``ln_f`` then the output head **tied** to the token embedding; logits are read at the last
+  position only and the first 5 of the 67 logits are the actions 0..4.
+
+Only position 255 feeds the output, so the last block computes its query, attention output and MLP
+for that position alone (keys/values still come from all 256 positions). This is the same function,
+up to float rounding, and saves ~1/n_layer of the work.
+
+Public entry point: :func:`apply` ``(config, params, tokens (B, 256) int32) -> (B, 67) float32``, which
+splits large batches into chunks inside the jitted function (``lax.map`` over chunks, the batch padded
+to a multiple of the chunk) so 10k+ sequences never build one giant attention tensor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+VOCAB_SIZE = 67
+BLOCK_SIZE = 256
+NUM_ACTIONS = 5
+#: ``chunk_size=None`` picks this per backend: small chunks keep one chunk's attention tensor
+#: (chunk x heads x 256 x 256 floats) cache-friendly on CPU; accelerators want large batches.
+DEFAULT_CHUNK_SIZE = None
+_AUTO_CHUNK = {"cpu": 16}
+_AUTO_CHUNK_ACCEL = 512
+
+
+def resolve_chunk_size(chunk_size=None) -> int:
+    """``None`` -> 16 on CPU, 512 on GPU/TPU; otherwise validate a positive int."""
+    if chunk_size is None:
+        return _AUTO_CHUNK.get(jax.default_backend(), _AUTO_CHUNK_ACCEL)
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) or chunk_size <= 0:
+        raise ValueError(f"chunk_size must be a positive int or None (auto), got {chunk_size!r}")
+    return int(chunk_size)
+
+
+@dataclasses.dataclass(frozen=True)
+class GPTConfig:
+    """Static (hashable) model configuration. ``vocab_size``/``block_size`` are fixed by the tokenizer."""
+
+    n_layer: int
+    n_head: int
+    n_embd: int
+    vocab_size: int = VOCAB_SIZE
+    block_size: int = BLOCK_SIZE
+
+    def __post_init__(self):
+        for name in ("n_layer", "n_head", "n_embd", "vocab_size", "block_size"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v <= 0:
+                raise ValueError(f"GPTConfig.{name} must be a positive int, got {v!r}")
+        if self.n_embd % self.n_head:
+            raise ValueError(f"GPTConfig: n_embd={self.n_embd} is not divisible by n_head={self.n_head}")
+        if self.vocab_size < NUM_ACTIONS:
+            raise ValueError(f"GPTConfig: vocab_size={self.vocab_size} < {NUM_ACTIONS} actions")
+
+    @property
+    def head_dim(self) -> int:
+        return self.n_embd // self.n_head
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "GPTConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"GPTConfig: unknown keys {sorted(unknown)}")
+        return cls(**{k: int(v) for k, v in d.items()})
+
+    def num_params(self) -> int:
+        """Unique parameters (the tied head counted once)."""
+        d = self.n_embd
+        per_block = 2 * d + 3 * d * d + d * d + 4 * d * d + 4 * d * d
+        return self.vocab_size * d + self.block_size * d + self.n_layer * per_block + d
+
+
+#: The official model sizes (MAPF-GPT-2M / 6M / 85M).
+CONFIGS = {
+    "2M": GPTConfig(n_layer=5, n_head=5, n_embd=160),
+    "6M": GPTConfig(n_layer=8, n_head=8, n_embd=256),
+    "85M": GPTConfig(n_layer=12, n_head=12, n_embd=768),
+}
+
+
+def get_config(name_or_config: Any) -> GPTConfig:
+    """``'2M' | '6M' | '85M'``, a ``GPTConfig`` or a dict with n_layer/n_head/n_embd -> ``GPTConfig``."""
+    if isinstance(name_or_config, GPTConfig):
+        return name_or_config
+    if isinstance(name_or_config, str):
+        if name_or_config not in CONFIGS:
+            raise ValueError(f"unknown MAPF-GPT config {name_or_config!r}; known: {sorted(CONFIGS)}")
+        return CONFIGS[name_or_config]
+    if isinstance(name_or_config, dict):
+        return GPTConfig.from_dict(name_or_config)
+    raise ValueError(f"cannot make a GPTConfig from {type(name_or_config).__name__}")
+
+
+def _ln(name):
+    # torch LayerNorm(bias=False): eps 1e-5, scale only; statistics in float32.
+    return nn.LayerNorm(epsilon=1e-5, use_bias=False, name=name, dtype=jnp.float32)
+
+
+def _dense(features, name, dtype, std):
+    return nn.Dense(features, use_bias=False, name=name, dtype=dtype,
+                    kernel_init=nn.initializers.normal(stddev=std))
+
+
+class _Attention(nn.Module):
+    """Fused-qkv, bias-free, non-causal, unmasked multi-head self-attention (torch ``attn``)."""
+
+    config: GPTConfig
+    dtype: Any
+    last_only: bool
+
+    @nn.compact
+    def __call__(self, h):  # h (B, T, d) in compute dtype
+        cfg = self.config
+        d, nh, hd = cfg.n_embd, cfg.n_head, cfg.head_dim
+        b, t, _ = h.shape
+        qkv = _dense(3 * d, "c_attn", self.dtype, 0.02)(h)  # Flax kernel (d, 3d) = torch weight.T
+        q, k, v = jnp.split(qkv, 3, axis=-1)  # q, k, v in that order
+        if self.last_only:
+            q = q[:, -1:]
+        tq = q.shape[1]
+        q = q.reshape(b, tq, nh, hd)
+        k = k.reshape(b, t, nh, hd)
+        v = v.reshape(b, t, nh, hd)
+        # (XLA:CPU has no bf16 x bf16 -> f32 dot, so products come out in the compute dtype.)
+        s = jnp.einsum("bqhc,bkhc->bhqk", q, k).astype(jnp.float32) / math.sqrt(hd)
+        p = jax.nn.softmax(s, axis=-1).astype(self.dtype)  # softmax in float32
+        y = jnp.einsum("bhqk,bkhc->bqhc", p, v).reshape(b, tq, d)
+        return _dense(d, "c_proj", self.dtype, 0.02 / math.sqrt(2 * cfg.n_layer))(y)
+
+
+class Block(nn.Module):
+    """Pre-LN block ``x += attn(ln_1(x)); x += mlp(ln_2(x))``; residual stream kept in float32."""
+
+    config: GPTConfig
+    dtype: Any = jnp.float32
+    last_only: bool = False  # the final block: only the last position is needed downstream
+
+    @nn.compact
+    def __call__(self, x):  # x (B, T, d) float32
+        cfg = self.config
+        a = _Attention(cfg, self.dtype, self.last_only, name="attn")(_ln("ln_1")(x).astype(self.dtype))
+        if self.last_only:
+            x = x[:, -1:]
+        x = x + a.astype(jnp.float32)
+        m = _Mlp(cfg.n_embd, self.dtype, 0.02 / math.sqrt(2 * cfg.n_layer), name="mlp")
+        return x + m(_ln("ln_2")(x).astype(self.dtype)).astype(jnp.float32)
+
+
+class _Mlp(nn.Module):
+    d: int
+    dtype: Any
+    std_proj: float
+
+    @nn.compact
+    def __call__(self, h):
+        h = _dense(4 * self.d, "c_fc", self.dtype, 0.02)(h)
+        h = nn.gelu(h, approximate=False)  # exact erf GELU like torch nn.GELU()
+        return _dense(self.d, "c_proj", self.dtype, self.std_proj)(h)
+
+
+class MapfGPT(nn.Module):
+    """tokens (B, 256) int32 -> logits (B, vocab) float32 at the last position."""
+
+    config: GPTConfig
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, tokens):
+        cfg = self.config
+        init = nn.initializers.normal(stddev=0.02)
+        wte = nn.Embed(cfg.vocab_size, cfg.n_embd, name="wte", embedding_init=init)
+        wpe = self.param("wpe", init, (cfg.block_size, cfg.n_embd), jnp.float32)
+        t = tokens.shape[-1]
+        x = wte(tokens).astype(jnp.float32) + wpe[None, :t]
+        for i in range(cfg.n_layer):
+            x = Block(cfg, self.dtype, last_only=(i == cfg.n_layer - 1), name=f"h_{i}")(x)
+        x = _ln("ln_f")(x[:, -1])  # (B, d)
+        # Tied head: logits = x @ wte^T.
+        emb = wte.embedding.astype(self.dtype)
+        return jnp.einsum("bd,vd->bv", x.astype(self.dtype), emb).astype(jnp.float32)
+
+
+_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+def _dtype(dtype) -> Any:
+    if dtype is None:
+        return jnp.float32
+    name = jnp.dtype(dtype).name if not isinstance(dtype, str) else dtype
+    if name not in _DTYPES:
+        raise ValueError(f"compute dtype must be 'float32' or 'bfloat16', got {dtype!r}")
+    return _DTYPES[name]
+
+
+def make_module(config: GPTConfig, dtype="float32") -> MapfGPT:
+    """The linen module; ``dtype='bfloat16'`` runs matmuls in bf16 (params, LayerNorm, softmax and the
+    residual stream stay float32)."""
+    return MapfGPT(get_config(config), dtype=_dtype(dtype))
+
+
+def init_params(config, key) -> dict:
+    """Random params with the official init: N(0, 0.02) for embeddings/Linear weights,
+    N(0, 0.02/sqrt(2*n_layer)) for the two ``c_proj`` per block, LayerNorm scales 1.
+
+    Returns the ``{'params': ...}``-free param tree (what :func:`apply` takes).
+    """
+    cfg = get_config(config)
+    tokens = jnp.zeros((1, cfg.block_size), jnp.int32)
+    return jax.jit(make_module(cfg).init)(key, tokens)["params"]
+
+
+def param_shapes(config) -> dict:
+    """Expected param tree of ``config`` as nested dicts of shape tuples (no computation)."""
+    cfg = get_config(config)
+    tokens = jax.ShapeDtypeStruct((1, cfg.block_size), jnp.int32)
+    tree = jax.eval_shape(make_module(cfg).init, jax.random.PRNGKey(0), tokens)["params"]
+    return jax.tree_util.tree_map(lambda s: tuple(s.shape), tree)
+
+
+def _flat(tree, prefix=""):
+    out = {}
+    if isinstance(tree, dict) or hasattr(tree, "items"):
+        for k, v in tree.items():
+            out.update(_flat(v, f"{prefix}{k}/"))
+    else:
+        out[prefix[:-1]] = tree
+    return out
+
+
+def check_params(config, params) -> None:
+    """Raise ValueError if ``params`` does not match ``config`` (missing / unexpected entries, shapes).
+
+    Host-side; call before jitting. Leaves may be numpy or jax arrays.
+    """
+    cfg = get_config(config)
+    want = _flat(param_shapes(cfg))
+    try:
+        got = {k: tuple(np.shape(v)) for k, v in _flat(params).items()}
+    except Exception as e:  # pragma: no cover - exotic containers
+        raise ValueError(f"params is not a nested dict of arrays: {e}") from e
+    missing = sorted(set(want) - set(got))
+    unexpected = sorted(set(got) - set(want))
+    bad = sorted(f"{k}: expected {want[k]}, got {got[k]}" for k in set(want) & set(got) if want[k] != got[k])
+    if missing or unexpected or bad:
+        parts = [f"params do not match config {cfg}"]
+        if missing:
+            parts.append(f"missing: {missing}")
+        if unexpected:
+            parts.append(f"unexpected: {unexpected}")
+        if bad:
+            parts.append(f"shape mismatches: {bad}")
+        raise ValueError("; ".join(parts))
+    for k, v in _flat(params).items():
+        if not jnp.issubdtype(jnp.result_type(v), jnp.floating):
+            raise ValueError(f"param {k} has non-float dtype {jnp.result_type(v)}")
+
+
+def check_tokens(tokens, block_size: int = BLOCK_SIZE, vocab_size: int = VOCAB_SIZE) -> None:
+    """Host-side check of a token batch: (B, block_size) integers in [0, vocab_size).
+
+    Shape and dtype are checked for any array (also tracers); values only for concrete arrays.
+    """
+    shape = np.shape(tokens)
+    if len(shape) != 2:
+        raise ValueError(f"tokens must have shape (B, {block_size}), got {shape}")
+    if shape[1] != block_size:
+        raise ValueError(f"tokens must have sequence length {block_size}, got {shape[1]} (shape {shape})")
+    dt = tokens.dtype if hasattr(tokens, "dtype") else np.asarray(tokens).dtype
+    if not jnp.issubdtype(dt, jnp.integer):
+        raise ValueError(f"tokens must be integers, got dtype {dt}")
+    if isinstance(tokens, jax.core.Tracer):
+        return
+    arr = np.asarray(tokens)
+    if arr.size and (arr.min() < 0 or arr.max() >= vocab_size):
+        bad = np.argwhere((arr < 0) | (arr >= vocab_size))
+        r, c = bad[0]
+        raise ValueError(
+            f"token ids must lie in 0..{vocab_size - 1}; found {int(arr[r, c])} at [{r}, {c}] "
+            f"({len(bad)} out-of-range ids, range seen {int(arr.min())}..{int(arr.max())})")
+
+
+def _forward_chunked(module, params, tokens, chunk_size: int):
+    """(B, T) -> (B, V) float32, running at most ``chunk_size`` sequences at a time."""
+    b = tokens.shape[0]
+    if b <= chunk_size:
+        return module.apply({"params": params}, tokens)
+    n_chunks = -(-b // chunk_size)
+    pad = n_chunks * chunk_size - b
+    # Pad with the pad token; padded rows are dropped after the map.
+    tok = jnp.pad(tokens, ((0, pad), (0, 0)), constant_values=VOCAB_SIZE - 1)
+    tok = tok.reshape(n_chunks, chunk_size, tokens.shape[1])
+    out = lax.map(lambda t: module.apply({"params": params}, t), tok)
+    return out.reshape(n_chunks * chunk_size, -1)[:b]
+
+
+@functools.partial(jax.jit, static_argnames=("config", "chunk_size", "dtype"))
+def _apply_jit(config, params, tokens, chunk_size, dtype):
+    module = MapfGPT(config, dtype=_DTYPES[dtype])
+    return _forward_chunked(module, params, tokens.astype(jnp.int32), chunk_size)
+
+
+def apply(config, params, tokens, *, chunk_size: int | None = DEFAULT_CHUNK_SIZE, dtype: str = "float32"):
+    """Logits at the last position.
+
+    Args:
+      config: ``GPTConfig`` or a name ('2M', '6M', '85M').
+      params: param tree (from :func:`init_params`, :func:`load_checkpoint` or the converter).
+      tokens: (B, 256) int32 ids in 0..66 (checked host-side when concrete).
+      chunk_size: static; batches larger than this run as ``ceil(B/chunk)`` chunks in ``lax.map``
+        (None: 16 on CPU, 512 on accelerators).
+      dtype: 'float32' (default) or 'bfloat16' matmul compute.
+    Returns:
+      (B, 67) float32 logits; the actions are ``logits[:, :5]``.
+    """
+    cfg = get_config(config)
+    check_tokens(tokens, cfg.block_size, cfg.vocab_size)
+    chunk = resolve_chunk_size(chunk_size)
+    return _apply_jit(cfg, params, jnp.asarray(tokens), chunk, jnp.dtype(_dtype(dtype)).name)
+
+
+def action_logits(config, params, tokens, *, chunk_size: int | None = DEFAULT_CHUNK_SIZE, dtype: str = "float32"):
+    """(B, 256) -> (B, 5): the action part of :func:`apply` (what the official ``act`` samples from)."""
+    return apply(config, params, tokens, chunk_size=chunk_size, dtype=dtype)[:, :NUM_ACTIONS]
+
+
+def make_batched_forward(config, *, chunk_size: int | None = DEFAULT_CHUNK_SIZE, dtype: str = "float32"):
+    """A jittable ``f(params, tokens (B, 256)) -> (B, 67)`` whose vmap rule merges the vmapped axes into
+    the sequence batch before chunking.
+
+    Plain ``vmap`` of a ``lax.map`` would run every chunk for all vmapped episodes at once (E x chunk
+    sequences per step), which defeats the memory bound; this rule flattens (E, B, 256) to
+    (E*B, 256) and chunks that. Params must not be vmapped (else it falls back to a plain vmap).
+    Inference only (custom_vmap functions are not differentiable); training uses :func:`apply`.
+    """
+    cfg = get_config(config)
+    module = MapfGPT(cfg, dtype=_dtype(dtype))
+    chunk = resolve_chunk_size(chunk_size)
+
+    def plain(params, tokens):
+        return _forward_chunked(module, params, tokens.astype(jnp.int32), chunk)
+
+    @jax.custom_batching.custom_vmap
+    def fwd(params, tokens):
+        return plain(params, tokens)
+
+    @fwd.def_vmap
+    def _rule(axis_size, in_batched, params, tokens):
+        p_batched = any(jax.tree_util.tree_leaves(in_batched[0]))
+        if p_batched or not in_batched[1]:
+            axes = (jax.tree_util.tree_map(lambda b: 0 if b else None, in_batched[0]),
+                    0 if in_batched[1] else None)
+            return jax.vmap(plain, in_axes=axes)(params, tokens), True
+        e, b, t = tokens.shape
+        out = fwd(params, tokens.reshape(e * b, t))
+        return out.reshape(e, b, -1), True
+
+    return fwd
