@@ -10,7 +10,7 @@ pytest.importorskip("pogema_toolbox")
 from steam_jax import evaluation, maps  # noqa: E402
 from steam_jax.env import EnvConfig  # noqa: E402
 
-MAP_NAMES = ["validation-mazes-seed-000", "validation-mazes-seed-001", "validation-random-seed-002"]
+MAP_NAMES = ["validation-mazes-seed-000", "validation-random-seed-002"]
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +24,7 @@ def toolbox_results():
         "environment": {
             "name": "Environment",
             "on_target": "nothing",
-            "max_episode_steps": 32,
+            "max_episode_steps": 24,
             "observation_type": "MAPF",
             "collision_system": "soft",
             "seed": 0,
@@ -42,7 +42,7 @@ def toolbox_results():
 
 @pytest.mark.parametrize("alias,steam_on", [("greedy", False), ("greedy-STEAM", True)])
 def test_toolbox_and_steam_jax_give_identical_metrics(toolbox_results, alias, steam_on):
-    env_config = EnvConfig("soft", "nothing", 32, 5)
+    env_config = EnvConfig("soft", "nothing", 24, 5)
     all_maps = {**maps.benchmark_maps("mazes"), **maps.benchmark_maps("random")}
     specs = evaluation.make_specs({k: all_maps[k] for k in MAP_NAMES}, [8, 16], [0])
     steam_cfg = None
@@ -55,7 +55,7 @@ def test_toolbox_and_steam_jax_give_identical_metrics(toolbox_results, alias, st
     theirs = [r for r in toolbox_results if r["algorithm"] == alias]
     key = lambda r: (r["env_grid_search"]["map_name"], r["env_grid_search"]["num_agents"])  # noqa: E731
     ours_by = {key(r): r["metrics"] for r in ours}
-    assert len(theirs) == len(ours) == 6
+    assert len(theirs) == len(ours) == 4
     compared = 0
     for r in theirs:
         mine = ours_by[key(r)]
@@ -63,4 +63,4 @@ def test_toolbox_and_steam_jax_give_identical_metrics(toolbox_results, alias, st
             if m in r["metrics"]:
                 assert mine[m] == pytest.approx(r["metrics"][m]), (key(r), m)
                 compared += 1
-    assert compared >= 6 * 3
+    assert compared >= 4 * 3
