@@ -128,7 +128,8 @@ class Observation:
       active: (N,) bool.
       last_actions: (N,) int32, actions chosen at the previous step, -1 before the first step.
       step: () int32.
-      obs_radius: () int32 is NOT here: the radius is static (``EnvConfig.obs_radius``).
+
+    The observation radius is static (``EnvConfig.obs_radius``), so it is not a field.
     """
 
     obstacles: Array
