@@ -1,0 +1,164 @@
+"""STEAM configuration: static sizes/switches (``SteamConfig``) and traced hyper-parameters (``SteamParams``).
+
+``SteamConfig`` is frozen and hashable: it is closed over by the wrapped policy and decides shapes and
+which code is traced. ``SteamParams`` is a pytree of float32 scalars living in the wrapped policy's
+``params['steam']``, so a sweep can ``jax.vmap`` over alpha / gamma / Lambda / phi scale.
+Validation happens on the host (``ValueError`` naming the problem) before anything is jitted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+from flax import struct
+
+_TEMPORAL_POINTS = ("residual", "all")
+_PHI = ("square", "linear")
+
+
+@dataclass(frozen=True)
+class SteamConfig:
+    """Static STEAM configuration (see docs/steam.md for every decision).
+
+    Traced defaults (copied into ``SteamParams`` by ``wrap``; override per call via params):
+      alpha: emergent strength (paper: 0.3).
+      gamma_time, gamma_dist: temporal coefficients (paper: 4, 4).
+      penalty: Lambda, the probe penalty added to the congested vertex (large: any detour counts).
+      phi_scale: phi(D) = phi_scale * D**2 (or * D with ``phi='linear'``).
+      tie_margin: constant added to every spatial penalty (0 = paper). A positive value makes an
+        equal-cost alternative (D = 0, phi = 0) actually win the tie-break.
+      eps: the paper's epsilon in lambda = gamma_time/(h+eps) + gamma_dist/(J(p,v)+eps).
+
+    Static:
+      update_interval: congestion-aware update every this many env steps (paper: 5).
+      spatial, temporal, emergent: module switches (all False == the bare policy, bit for bit).
+      horizon: H, prediction horizon in steps (>= 1).
+      max_points: K, congestion points kept per update, earliest first (by offset h, then vertex
+        before swap conflicts, then agent ids); the rest are counted in ``diagnostics.overflow``.
+      window: emergent neighbourhood radius R: neighbours j with Chebyshev distance
+        max(|dr|, |dc|) <= R (R = 5 is MAPF-GPT's / POGEMA's 11x11 observation window).
+      detect_swaps: also predict edge-swap conflicts (P_i(h-1) = P_j(h) and P_i(h) = P_j(h-1)); each
+        agent of such a point probes / waits for the vertex *it* would enter.
+      temporal_points: 'residual' (paper: points no probe could re-route) or 'all' (every point).
+      temporal_aging: between updates a delayed agent's offset h counts down (h - steps since the
+        update) and the delay is dropped once it falls below 1; False keeps h fixed until the next update.
+      max_delayed: static slot count for delayed agents (their distance-to-v field is stored); the most
+        urgent cover members (smallest h, then lowest id) get one, the rest are counted in ``diagnostics.delayed_overflow``.
+      max_rerouted: static number of agents whose weighted field is recomputed per update (earliest
+        intervention first); the rest keep the static field and are counted in ``diagnostics.rerouted_dropped``.
+      cover_exact_limit: after kernelisation, a residual conflict graph with at most this many
+        vertices is solved exactly by enumeration (2**limit subsets); larger ones fall back to greedy
+        max-degree (recorded in ``diagnostics.cover_exact``).
+      phi: 'square' (paper) or 'linear'.
+    """
+
+    alpha: float = 0.3
+    gamma_time: float = 4.0
+    gamma_dist: float = 4.0
+    penalty: float = 1e4
+    phi_scale: float = 1.0
+    tie_margin: float = 0.0
+    eps: float = 1e-3
+    update_interval: int = 5
+    spatial: bool = True
+    temporal: bool = True
+    emergent: bool = True
+    horizon: int = 16
+    max_points: int = 128
+    window: int = 5
+    detect_swaps: bool = False
+    temporal_points: str = "residual"
+    temporal_aging: bool = True
+    max_delayed: int = 16
+    max_rerouted: int = 64
+    cover_exact_limit: int = 10
+    phi: str = "square"
+
+    def __post_init__(self):
+        validate_config(self)
+
+    @property
+    def any_module(self) -> bool:
+        return self.spatial or self.temporal or self.emergent
+
+    @property
+    def needs_update(self) -> bool:
+        """Prediction / probing only matters for the spatial and temporal modules."""
+        return self.spatial or self.temporal
+
+
+@struct.dataclass
+class SteamParams:
+    """Traced STEAM hyper-parameters (float32 scalars; vmap over any of them)."""
+
+    alpha: jnp.ndarray
+    gamma_time: jnp.ndarray
+    gamma_dist: jnp.ndarray
+    penalty: jnp.ndarray
+    phi_scale: jnp.ndarray
+    tie_margin: jnp.ndarray
+    eps: jnp.ndarray
+
+
+def _check_nonneg(name, value):
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        raise ValueError(f"SteamConfig.{name} must be a finite number, got {value!r}")
+    if value < 0:
+        raise ValueError(f"SteamConfig.{name} must be >= 0, got {value!r}")
+
+
+def _check_int(name, value, low):
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise ValueError(f"SteamConfig.{name} must be an int, got {value!r}")
+    if value < low:
+        raise ValueError(f"SteamConfig.{name} must be >= {low}, got {value!r}")
+
+
+def validate_config(cfg: SteamConfig) -> None:
+    """Raise ``ValueError`` naming the first invalid field."""
+    for name in ("alpha", "gamma_time", "gamma_dist", "phi_scale", "tie_margin"):
+        _check_nonneg(name, getattr(cfg, name))
+    for name in ("penalty", "eps"):
+        _check_nonneg(name, getattr(cfg, name))
+        if getattr(cfg, name) <= 0:
+            raise ValueError(f"SteamConfig.{name} must be > 0, got {getattr(cfg, name)!r}")
+    _check_int("update_interval", cfg.update_interval, 1)
+    _check_int("horizon", cfg.horizon, 1)
+    _check_int("max_points", cfg.max_points, 1)
+    _check_int("window", cfg.window, 0)
+    _check_int("cover_exact_limit", cfg.cover_exact_limit, 0)
+    if cfg.cover_exact_limit > 16:
+        raise ValueError(f"SteamConfig.cover_exact_limit must be <= 16 (2**limit subsets), got {cfg.cover_exact_limit}")
+    _check_int("max_delayed", cfg.max_delayed, 1)
+    _check_int("max_rerouted", cfg.max_rerouted, 1)
+    for name in ("spatial", "temporal", "emergent", "detect_swaps", "temporal_aging"):
+        if not isinstance(getattr(cfg, name), bool):
+            raise ValueError(f"SteamConfig.{name} must be a bool, got {getattr(cfg, name)!r}")
+    if cfg.temporal_points not in _TEMPORAL_POINTS:
+        raise ValueError(f"SteamConfig.temporal_points must be one of {_TEMPORAL_POINTS}, got {cfg.temporal_points!r}")
+    if cfg.phi not in _PHI:
+        raise ValueError(f"SteamConfig.phi must be one of {_PHI}, got {cfg.phi!r}")
+
+
+def make_params(cfg: SteamConfig, **overrides) -> SteamParams:
+    """``SteamParams`` from the config's defaults, with optional overrides (validated on the host)."""
+    values = {
+        "alpha": cfg.alpha,
+        "gamma_time": cfg.gamma_time,
+        "gamma_dist": cfg.gamma_dist,
+        "penalty": cfg.penalty,
+        "phi_scale": cfg.phi_scale,
+        "tie_margin": cfg.tie_margin,
+        "eps": cfg.eps,
+    }
+    unknown = set(overrides) - set(values)
+    if unknown:
+        raise ValueError(f"unknown STEAM params {sorted(unknown)}; expected a subset of {sorted(values)}")
+    values.update(overrides)
+    # Re-use the config validator for the numeric checks (it names the offending field).
+    from dataclasses import replace
+
+    replace(cfg, **{k: float(v) for k, v in values.items()})
+    return SteamParams(**{k: jnp.float32(v) for k, v in values.items()})

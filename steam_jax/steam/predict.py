@@ -1,0 +1,170 @@
+"""Prediction: shortest-path rollouts and spatio-temporal congestion points (fixed-size buffers).
+
+Paths come from ``cost2go.shortest_path_rollout`` on the *static* fields (tie-break: lowest action id
+among minimisers of ``w(u) + J(u)``, order up, down, left, right; an agent at its goal stays there).
+
+A congestion point is ``(i, j, v_i, v_j, h)`` with ``i < j`` and ``1 <= h <= H``:
+
+* vertex conflict: ``P_i(h) = P_j(h) = v`` (``v_i = v_j = v``), the paper's definition;
+* swap conflict (``detect_swaps``): ``P_i(h-1) = P_j(h)`` and ``P_i(h) = P_j(h-1)``, ``P_i(h) != P_i(h-1)``;
+  ``v_r = P_r(h)`` is the vertex agent ``r`` would enter.
+
+At most ``K`` points are kept, earliest first: ordered by ``h``, then vertex before swap conflicts,
+then by cell (see ``congestion_points``). ``num_found`` counts all points, so ``overflow = num_found - K`` when positive.
+Inactive agents (finished under ``on_target='finish'``) occupy nothing and take part in no point.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from flax import struct
+from jax import lax
+
+from steam_jax import cost2go
+from steam_jax.types import Array
+
+
+@struct.dataclass
+class CongestionPoints:
+    """Fixed-size buffer of K congestion points (rows with ``valid == False`` are padding).
+
+    Attributes:
+      agents: (K, 2) int32 ``(i, j)``, ``i < j`` (0 in padding rows).
+      cells: (K, 2, 2) int32, ``cells[k, r]`` = (row, col) of the vertex agent ``agents[k, r]`` is in
+        at offset h (equal for vertex conflicts).
+      h: (K,) int32 offset (>= 1).
+      swap: (K,) bool, edge-swap conflict (False = vertex conflict).
+      valid: (K,) bool.
+      num_found: () int32, number of points found before truncation to K.
+    """
+
+    agents: Array
+    cells: Array
+    h: Array
+    swap: Array
+    valid: Array
+    num_found: Array
+
+    @property
+    def overflow(self) -> Array:
+        return jnp.maximum(self.num_found - self.valid.shape[0], 0)
+
+
+def predict_paths(fields: Array, obstacles: Array, positions: Array, horizon: int) -> Array:
+    """(N, H + 1, 2) int32 predicted cells; ``out[:, 0] = positions`` (static unit weights)."""
+    return cost2go.shortest_path_rollout(fields, obstacles, positions, horizon)
+
+
+GROUP = 4  # agents sharing a (vertex, h) that are paired by the sorted-window scan
+
+
+def _window_pairs(keys: Array, ids: Array, group: int):
+    """Pairs of equal keys within ``group - 1`` positions of each other in sorted order.
+
+    keys, ids: (H, N). Returns (mask, a, b) each (H, N, group - 1): positions t and t + d (d >= 1).
+    """
+    order = jnp.argsort(keys, axis=1, stable=True)
+    sk = jnp.take_along_axis(keys, order, axis=1)
+    sid = jnp.take_along_axis(ids, order, axis=1)
+    n = keys.shape[1]
+    masks, a, b = [], [], []
+    for d in range(1, group):
+        if d < n:
+            eq = sk[:, :-d] == sk[:, d:]
+            pad = lambda x, fill: jnp.pad(x, ((0, 0), (0, d)), constant_values=fill)  # noqa: E731
+            masks.append(pad(eq, False))
+            a.append(pad(sid[:, :-d], 0))
+            b.append(pad(sid[:, d:], 0))
+        else:
+            masks.append(jnp.zeros_like(sk, bool))
+            a.append(jnp.zeros_like(sid))
+            b.append(jnp.zeros_like(sid))
+    return jnp.stack(masks, -1), jnp.stack(a, -1), jnp.stack(b, -1), sk
+
+
+def _num_equal_pairs(sk: Array) -> Array:
+    """Number of pairs with equal keys in each sorted row (all of them, not only the window)."""
+    n = sk.shape[1]
+    t = jnp.arange(n)
+    start = jnp.where(jnp.concatenate([jnp.ones_like(sk[:, :1], bool), sk[:, 1:] != sk[:, :-1]], 1), t, 0)
+    first = lax.cummax(start, axis=1)
+    return jnp.sum(t - first, dtype=jnp.int32)
+
+
+def congestion_points(
+    paths: Array, active: Array, width: int, max_points: int, detect_swaps: bool = False
+) -> CongestionPoints:
+    """All pairwise congestion points of the predicted paths, earliest ``max_points`` kept.
+
+    Agents are sorted by cell at every offset (``argsort``, O(H N log N), no N x N table); agents that
+    share a cell are paired with the next ``GROUP - 1`` agents in that order, so every pair is listed
+    unless more than ``GROUP`` agents are predicted on one vertex at one offset (``num_found`` still
+    counts all vertex pairs, so such extra pairs show up as overflow). Order within one offset:
+    vertex conflicts (by cell id, then agent id), then swap conflicts (by edge).
+
+    Args:
+      paths: (N, H + 1, 2) int32 from ``predict_paths``.
+      active: (N,) bool; inactive agents are ignored.
+      width: static map width (cell id = row * width + col).
+      max_points: static K.
+      detect_swaps: static; also report edge swaps.
+    """
+    n, hp1, _ = paths.shape
+    cid = paths[..., 0] * width + paths[..., 1]  # (N, H+1)
+    big = jnp.iinfo(jnp.int32).max
+    ids = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), (hp1 - 1, n))
+    sentinel = big - ids  # unique per agent: inactive agents never match
+    cur = jnp.where(active[None, :], cid[:, 1:].T, sentinel)  # (H, N) cell at offset h = 1..H
+    m_v, a_v, b_v, sk = _window_pairs(cur, ids, GROUP)
+    num_found = _num_equal_pairs(sk)
+    kinds = [(m_v, a_v, b_v)]
+    if detect_swaps:
+        prev = cid[:, :-1].T
+        nxt = cid[:, 1:].T
+        moving = (prev != nxt) & active[None, :]
+        lo, hi = jnp.minimum(prev, nxt), jnp.maximum(prev, nxt)
+        # undirected edge id; sorting lo first then hi via a combined stable argsort on each
+        o1 = jnp.argsort(hi, axis=1, stable=True)
+        lo1 = jnp.take_along_axis(lo, o1, 1)
+        o2 = jnp.take_along_axis(o1, jnp.argsort(lo1, axis=1, stable=True), 1)  # sorted by (lo, hi)
+        slo, shi = jnp.take_along_axis(lo, o2, 1), jnp.take_along_axis(hi, o2, 1)
+        smov = jnp.take_along_axis(moving, o2, 1)
+        sprev = jnp.take_along_axis(prev, o2, 1)
+        snxt = jnp.take_along_axis(nxt, o2, 1)
+        masks, a, b = [], [], []
+        for d in range(1, GROUP):
+            if d < n:
+                eq = (slo[:, :-d] == slo[:, d:]) & (shi[:, :-d] == shi[:, d:]) & smov[:, :-d] & smov[:, d:]
+                eq = eq & (sprev[:, :-d] == snxt[:, d:])  # opposite directions (same direction = vertex)
+                pad = lambda x, fill: jnp.pad(x, ((0, 0), (0, d)), constant_values=fill)  # noqa: E731
+                masks.append(pad(eq, False))
+                a.append(pad(o2[:, :-d], 0))
+                b.append(pad(o2[:, d:], 0))
+            else:
+                masks.append(jnp.zeros_like(slo, bool))
+                a.append(jnp.zeros_like(o2))
+                b.append(jnp.zeros_like(o2))
+        m_s = jnp.stack(masks, -1)
+        kinds.append((m_s, jnp.stack(a, -1).astype(jnp.int32), jnp.stack(b, -1).astype(jnp.int32)))
+        num_found = num_found + jnp.sum(m_s, dtype=jnp.int32)
+    mask = jnp.stack([k[0] for k in kinds], axis=1)  # (H, kinds, N, G-1): flat order = earliest first
+    a_all = jnp.stack([k[1] for k in kinds], axis=1).reshape(-1)
+    b_all = jnp.stack([k[2] for k in kinds], axis=1).reshape(-1)
+    flat = mask.reshape(-1)
+    per_h = len(kinds) * n * (GROUP - 1)
+    (idx,) = jnp.nonzero(flat, size=max_points, fill_value=0)
+    valid = jnp.arange(max_points) < jnp.sum(flat)
+    h = (idx // per_h + 1).astype(jnp.int32)
+    kind = (idx % per_h) // (n * (GROUP - 1))
+    ai, bi = a_all[idx], b_all[idx]
+    agents = jnp.stack([jnp.minimum(ai, bi), jnp.maximum(ai, bi)], axis=-1).astype(jnp.int32)
+    cells = paths[agents, h[:, None]]  # (K, 2, 2): each agent's own cell at offset h
+    zero = jnp.zeros_like
+    return CongestionPoints(
+        agents=jnp.where(valid[:, None], agents, zero(agents)),
+        cells=jnp.where(valid[:, None, None], cells, zero(cells)),
+        h=jnp.where(valid, h, 1),
+        swap=valid & (kind == 1),
+        valid=valid,
+        num_found=num_found,
+    )

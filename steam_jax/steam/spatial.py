@@ -1,0 +1,206 @@
+"""Spatial module: exact single-vertex probes and the per-agent corrected cost-to-go.
+
+Probe of agent r at vertex v (v on r's predicted shortest path): with a single-vertex penalty
+``w^ = w + Lambda * 1[u = v]`` (static unit weights ``w``),
+
+    J^(w^)(p, g) = min(d_{G - v}(p, g), d(p, v) + Lambda + d(v, g)) = min(d_{G - v}(p, g), J(p) + Lambda)
+
+because v lies on a shortest path of r. The penalised shortest path *changes* (avoids v) iff
+``d_{G-v}(p, g) < J(p) + Lambda``; an exact tie keeps the old path (documented tie-break). The detour
+cost is ``D = J^(w^)(p, g) - J(p)``; an equal-length alternative gives D = 0 (and phi(0) = 0).
+Special cases: ``v == g`` (the goal itself is penalised) and ``v == p`` (a parked agent) never change.
+
+All probes of an update run as ONE batched BFS from the goals on the grid with the probed vertex
+removed (``lax.while_loop`` over layers; a probe stops once it reached p, exhausted its component or
+passed ``J(p) + Lambda``).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax import lax
+
+from steam_jax import cost2go
+from steam_jax.types import Array
+
+
+def _onehot(shape, cells: Array) -> Array:
+    b = cells.shape[0]
+    return jnp.zeros((b,) + tuple(shape), bool).at[jnp.arange(b), cells[:, 0], cells[:, 1]].set(True)
+
+
+def _pack(mask: Array) -> Array:
+    """(..., H, W) bool -> (..., H, ceil(W / 32)) uint32, column c in bit c % 32 of word c // 32."""
+    w = mask.shape[-1]
+    nw = -(-w // 32)
+    pad = [(0, 0)] * (mask.ndim - 1) + [(0, nw * 32 - w)]
+    m = jnp.pad(mask, pad).reshape(mask.shape[:-1] + (nw, 32)).astype(jnp.uint32)
+    return jnp.sum(m << jnp.arange(32, dtype=jnp.uint32), axis=-1, dtype=jnp.uint32)
+
+
+def _packed_onehot(b: int, h: int, nw: int, cells: Array) -> Array:
+    words = jnp.zeros((b, h, nw), jnp.uint32)
+    bit = jnp.left_shift(jnp.uint32(1), (cells[:, 1] % 32).astype(jnp.uint32))
+    return words.at[jnp.arange(b), cells[:, 0], cells[:, 1] // 32].set(bit)
+
+
+def _packed_bit(words: Array, cells: Array) -> Array:
+    b = cells.shape[0]
+    w = words[jnp.arange(b), cells[:, 0], cells[:, 1] // 32]
+    return (jnp.right_shift(w, (cells[:, 1] % 32).astype(jnp.uint32)) & 1).astype(bool)
+
+
+def _packed_dilate4(f: Array) -> Array:
+    """4-neighbour dilation of bit-packed rows (B, H, NW) (bits past the map width are masked later)."""
+    z_row = jnp.zeros_like(f[:, :1])
+    up = jnp.concatenate([f[:, 1:], z_row], axis=1)  # out[r] = f[r + 1]
+    down = jnp.concatenate([z_row, f[:, :-1]], axis=1)  # out[r] = f[r - 1]
+    z_w = jnp.zeros_like(f[:, :, :1])
+    prev_w = jnp.concatenate([z_w, f[:, :, :-1]], axis=2)  # word k - 1
+    next_w = jnp.concatenate([f[:, :, 1:], z_w], axis=2)  # word k + 1
+    from_left = jnp.left_shift(f, 1) | jnp.right_shift(prev_w, 31)  # out[c] = f[c - 1]
+    from_right = jnp.right_shift(f, 1) | jnp.left_shift(next_w, 31)  # out[c] = f[c + 1]
+    return up | down | from_left | from_right
+
+
+def avoid_distance(obstacles: Array, sources: Array, targets: Array, removed: Array, bound: Array) -> Array:
+    """Batched unit BFS distance from ``sources`` to ``targets`` on the grid minus one cell per probe.
+
+    The wavefront runs on bit-packed rows (32 cells per uint32 word), about 30x fewer elements than
+    a bool grid, which is what makes probing every congestion point cheap.
+
+    Args:
+      obstacles: (H, W) bool.
+      sources, targets, removed: (B, 2) int32 cells.
+      bound: (B,) float32; a probe stops once its BFS depth reaches ``bound`` (then reports +inf).
+    Returns:
+      (B,) float32 hop count, ``+inf`` if the target is unreachable without ``removed`` (or farther
+      than ``bound``, or ``removed`` is the source or the target).
+    """
+    h, w = obstacles.shape
+    nw = -(-w // 32)
+    b = sources.shape[0]
+    free = _pack(~obstacles)[None]  # (1, H, NW)
+    blocked = _packed_onehot(b, h, nw, removed)
+    src = _packed_onehot(b, h, nw, sources) & free & ~blocked
+    tgt_blocked = jnp.all(targets == removed, axis=-1)
+
+    found0 = _packed_bit(src, targets)
+    dist0 = jnp.where(found0, 0.0, jnp.inf).astype(jnp.float32)
+
+    def alive(front, found, k):
+        nonempty = jnp.any(front != 0, axis=(1, 2))
+        return ~found & nonempty & (k.astype(jnp.float32) < bound) & ~tgt_blocked
+
+    def cond(carry):
+        front, _, found, _, k = carry
+        return jnp.any(alive(front, found, k))
+
+    def body(carry):
+        front, visited, found, dist, k = carry
+        run = alive(front, found, k)
+        nf = _packed_dilate4(front) & free & ~visited
+        nf = jnp.where(run[:, None, None], nf, jnp.uint32(0))
+        hit = _packed_bit(nf, targets)
+        dist = jnp.where(hit & ~found, (k + 1).astype(jnp.float32), dist)
+        return nf, visited | nf, found | hit, dist, k + 1
+
+    carry = (src, src | blocked, found0, dist0, jnp.int32(0))
+    _, _, found, dist, _ = lax.while_loop(cond, body, carry)
+    return jnp.where(found & ~tgt_blocked, dist, jnp.inf)
+
+
+def probe(
+    obstacles: Array,
+    fields: Array,
+    positions: Array,
+    goals: Array,
+    agents: Array,
+    cells: Array,
+    valid: Array,
+    penalty: Array,
+) -> tuple[Array, Array]:
+    """Probe every (agent, vertex) pair of the buffer.
+
+    Args:
+      obstacles: (H, W) bool. fields: (N, H, W) static unit cost-to-go. positions, goals: (N, 2).
+      agents: (P,) int32 probed agents. cells: (P, 2) probed vertices (each on that agent's path).
+      valid: (P,) bool. penalty: () Lambda.
+    Returns:
+      changed: (P,) bool, the penalised shortest path avoids the vertex.
+      detour: (P,) float32 ``D = J^(w^)(p, g) - J(p)`` (``Lambda`` where unchanged).
+    """
+    p = positions[agents]
+    g = goals[agents]
+    j_here = fields[agents, p[:, 0], p[:, 1]]
+    at_v = jnp.all(p == cells, axis=-1)
+    ok = valid & jnp.isfinite(j_here) & ~at_v
+    # BFS from p towards g: the hop count equals the cost of the cells entered (unit weights).
+    bound = jnp.where(ok, j_here + penalty, 0.0)
+    d_avoid = avoid_distance(obstacles, p, g, cells, bound)
+    changed = ok & (d_avoid < j_here + penalty)
+    j_hat = jnp.minimum(d_avoid, j_here + penalty)
+    detour = jnp.where(changed, j_hat - j_here, penalty)
+    return changed, detour
+
+
+def phi(detour: Array, scale: Array, kind: str) -> Array:
+    """Spatial penalty phi(D): scale * D**2 ('square', paper) or scale * D ('linear')."""
+    return scale * (detour * detour if kind == "square" else detour)
+
+
+def choose_interventions(changed: Array, detour: Array) -> tuple[Array, Array]:
+    """Per point: which involved agent gets the intervention.
+
+    Args:
+      changed, detour: (K, 2) probe results for the two agents of each point.
+    Returns:
+      spatial: (K,) bool, at least one agent can re-route (else the point is temporal).
+      choice: (K,) int32 in {0, 1}: index into the pair of the agent with the smaller D among those
+        whose path changes (ties -> the first agent, i < j).
+    """
+    d = jnp.where(changed, detour, jnp.inf)
+    choice = jnp.where(d[:, 1] < d[:, 0], 1, 0).astype(jnp.int32)
+    return jnp.any(changed, axis=1), choice
+
+
+def penalty_weights(num_agents: int, shape, agents: Array, cells: Array, values: Array, mask: Array) -> Array:
+    """(N, H, W) float32 penalties: ``pen[k, v] = max`` of the values of k's interventions at v.
+
+    S_i^t is a *set* of (v, D) pairs and D depends only on (agent, vertex), so a vertex chosen by
+    several points is penalised once (scatter-max).
+    """
+    h, w = shape
+    flat = cells[:, 0] * w + cells[:, 1]
+    rows = jnp.where(mask, agents, num_agents)  # out-of-range rows are dropped
+    pen = jnp.zeros((num_agents, h * w), jnp.float32).at[rows, flat].max(values, mode="drop")
+    return pen.reshape(num_agents, h, w)
+
+
+def corrected_fields(
+    obstacles: Array, goals: Array, fields: Array, pen: Array, priority: Array, max_rerouted: int
+) -> tuple[Array, Array, Array]:
+    """Weighted cost-to-go ``J^(w^t)`` with ``w^t = 1 + pen`` for the re-routed agents.
+
+    Args:
+      priority: (N,) int32, smaller = more urgent (index of the agent's earliest intervention);
+        ``>= big`` (any value >= the number of points) means not re-routed.
+      max_rerouted: static buffer size: at most this many agents (most urgent first) are recomputed;
+        the others keep ``fields`` bit for bit.
+    Returns:
+      fields (N, H, W), applied (N,) bool (re-routed agents whose field was recomputed),
+      dropped () int32 (re-routed agents beyond the buffer).
+    """
+    n = fields.shape[0]
+    m = min(max_rerouted, n)
+    big = jnp.iinfo(jnp.int32).max
+    order = jnp.argsort(priority, stable=True)[:m]
+    wanted = priority < big
+    slot_ok = wanted[order]
+    w = 1.0 + pen[order]
+    new = cost2go.weighted_distance_fields(obstacles, goals[order], w)
+    rows = jnp.where(slot_ok, order, n)
+    out = fields.at[rows].set(new, mode="drop")
+    applied = jnp.zeros((n,), bool).at[rows].set(True, mode="drop")
+    dropped = jnp.sum(wanted, dtype=jnp.int32) - jnp.sum(applied, dtype=jnp.int32)
+    return out, applied, dropped

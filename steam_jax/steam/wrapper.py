@@ -1,0 +1,348 @@
+"""``wrap(policy, SteamConfig) -> Policy``: STEAM as a policy-agnostic, jittable wrapper.
+
+Per step (one episode; the runner vmaps)::
+
+    if step >= next_update:                 # every `update_interval` steps (first call included)
+        paths  = shortest-path rollouts on the static fields, H steps
+        points = congestion points (<= K, earliest first)
+        probes = one batched BFS: can each involved agent avoid the vertex?  (spatial / temporal split)
+        spatial : w_i^t = 1 + max phi(D) at the chosen vertices -> corrected fields J^(w^t)
+        temporal: min vertex cover of the residual pairs -> (v_i, h_i) + distance field to v_i
+    logits = inner(obs with fields = corrected fields)
+           + dl_time (delayed agents, h aged between updates)
+           + dl_emergent (every step, from the corrected fields of window neighbours)
+
+Between updates the corrected fields and the delays are kept (rebuilt from scratch at each update).
+The update sits in a ``lax.while_loop`` that runs at most once, so under ``vmap`` it costs nothing on
+the steps where no episode updates (a ``lax.cond`` would become a select and run every step).
+With every module off, ``apply`` is the inner policy's ``apply`` (bit-identical logits).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from jax import lax
+
+from steam_jax.policies.base import Policy
+from steam_jax.steam import spatial as sp_mod
+from steam_jax.steam.config import SteamConfig, SteamParams, make_params
+from steam_jax.steam.emergent import density_counts, emergent_correction
+from steam_jax.steam.predict import CongestionPoints, congestion_points, predict_paths
+from steam_jax.steam.temporal import select_delayed, temporal_correction
+from steam_jax.types import Array, Observation
+
+
+@struct.dataclass
+class SteamDiagnostics:
+    """What the last congestion-aware update did (plus running totals), for pictures and analysis.
+
+    Attributes (N agents, K = max_points):
+      num_updates: () int32 updates so far. update_step: () int32 env step of the last update.
+      points: ``CongestionPoints`` of the last update (K buffer; ``points.num_found`` all points).
+      overflow: () int32 points beyond K at the last update; total_overflow / total_points: running sums.
+      point_spatial: (K,) bool, point re-routed spatially (else residual / temporal).
+      point_agent: (K,) int32 agent that got the intervention (-1 for none).
+      point_detour: (K,) float32 its detour cost D (0 for none).
+      rerouted: (N,) bool agents whose weights changed; rerouted_dropped: () int32 beyond the buffer.
+      delayed: (N,) bool agents with a temporal delay; delay_cell (N, 2); delay_h (N,) int32 (at update).
+      cover_size: () int32; cover_exact: () bool (False if the greedy fallback was used).
+      delayed_overflow: () int32 cover members without a slot.
+      total_rerouted, total_delayed: () int32 running sums of agents re-routed / delayed per update.
+    """
+
+    num_updates: Array
+    update_step: Array
+    points: CongestionPoints
+    overflow: Array
+    total_overflow: Array
+    total_points: Array
+    point_spatial: Array
+    point_agent: Array
+    point_detour: Array
+    rerouted: Array
+    rerouted_dropped: Array
+    delayed: Array
+    delay_cell: Array
+    delay_h: Array
+    cover_size: Array
+    cover_exact: Array
+    delayed_overflow: Array
+    total_rerouted: Array
+    total_delayed: Array
+
+
+@struct.dataclass
+class SteamState:
+    """Wrapped policy state: the inner policy's state plus STEAM's held corrections.
+
+    Attributes:
+      inner: the inner policy's state.
+      next_update: () int32 env step of the next congestion-aware update.
+      goals: (N, 2) goals at the last update (a changed goal drops that agent's corrections).
+      fields: (N, H, W) corrected cost-to-go (``None`` when the spatial module is off).
+      slot: (N,) int32 delay slot (-1 = not delayed); vfields: (S, H, W) distance to each slot's
+        vertex; delay_h: (N,) offset at the update (``None`` when temporal is off).
+      diag: ``SteamDiagnostics`` (``None`` when neither spatial nor temporal is on).
+    """
+
+    inner: Any
+    next_update: Array
+    goals: Array
+    fields: Any
+    slot: Any
+    vfields: Any
+    delay_h: Any
+    diag: Any
+
+
+def _num_slots(cfg: SteamConfig, n: int) -> int:
+    return max(1, min(cfg.max_delayed, cfg.max_points, n))
+
+
+def _empty_diag(cfg: SteamConfig, n: int) -> SteamDiagnostics:
+    k = cfg.max_points
+    zi = jnp.int32(0)
+    pts = CongestionPoints(
+        agents=jnp.zeros((k, 2), jnp.int32),
+        cells=jnp.zeros((k, 2, 2), jnp.int32),
+        h=jnp.ones((k,), jnp.int32),
+        swap=jnp.zeros((k,), bool),
+        valid=jnp.zeros((k,), bool),
+        num_found=zi,
+    )
+    return SteamDiagnostics(
+        num_updates=zi,
+        update_step=jnp.int32(-1),
+        points=pts,
+        overflow=zi,
+        total_overflow=zi,
+        total_points=zi,
+        point_spatial=jnp.zeros((k,), bool),
+        point_agent=jnp.full((k,), -1, jnp.int32),
+        point_detour=jnp.zeros((k,), jnp.float32),
+        rerouted=jnp.zeros((n,), bool),
+        rerouted_dropped=zi,
+        delayed=jnp.zeros((n,), bool),
+        delay_cell=jnp.zeros((n, 2), jnp.int32),
+        delay_h=jnp.zeros((n,), jnp.int32),
+        cover_size=zi,
+        cover_exact=jnp.bool_(True),
+        delayed_overflow=zi,
+        total_rerouted=zi,
+        total_delayed=zi,
+    )
+
+
+def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) -> dict:
+    """One congestion-aware update from the current observation (pure; the wrapper's core).
+
+    Returns a dict with ``points``, ``paths``, ``changed``/``detour`` (K, 2) probe results,
+    ``point_spatial``, ``point_agent``, ``point_detour`` and, per enabled module, ``fields``,
+    ``rerouted``, ``rerouted_dropped`` (spatial) and the ``select_delayed`` outputs (temporal),
+    plus ``residual`` (K,) bool.
+    """
+    n = obs.positions.shape[0]
+    hm, wm = obs.obstacles.shape
+    k = cfg.max_points
+    paths = predict_paths(obs.fields, obs.obstacles, obs.positions, cfg.horizon)
+    pts = congestion_points(paths, obs.active, wm, k, cfg.detect_swaps)
+    out = {"points": pts, "paths": paths}
+
+    need_probe = cfg.spatial or cfg.temporal_points == "residual"
+    if need_probe:
+        changed, detour = sp_mod.probe(
+            obs.obstacles,
+            obs.fields,
+            obs.positions,
+            obs.goals,
+            pts.agents.reshape(-1),
+            pts.cells.reshape(-1, 2),
+            jnp.repeat(pts.valid, 2),
+            sparams.penalty,
+        )
+        changed, detour = changed.reshape(k, 2), detour.reshape(k, 2)
+        spatial_pt, choice = sp_mod.choose_interventions(changed, detour)
+        spatial_pt = spatial_pt & pts.valid
+    else:
+        changed = jnp.zeros((k, 2), bool)
+        detour = jnp.zeros((k, 2), jnp.float32)
+        spatial_pt = jnp.zeros((k,), bool)
+        choice = jnp.zeros((k,), jnp.int32)
+    rows = jnp.arange(k)
+    chosen_agent = pts.agents[rows, choice]
+    chosen_cell = pts.cells[rows, choice]
+    chosen_d = detour[rows, choice]
+    out.update(
+        changed=changed,
+        detour=detour,
+        point_spatial=spatial_pt,
+        point_agent=jnp.where(spatial_pt, chosen_agent, -1),
+        point_detour=jnp.where(spatial_pt, chosen_d, 0.0),
+    )
+
+    if cfg.spatial:
+        vals = sp_mod.phi(chosen_d, sparams.phi_scale, cfg.phi) + sparams.tie_margin
+        pen = sp_mod.penalty_weights(n, (hm, wm), chosen_agent, chosen_cell, vals, spatial_pt)
+        big = jnp.iinfo(jnp.int32).max
+        priority = jnp.full((n,), big, jnp.int32).at[jnp.where(spatial_pt, chosen_agent, n)].min(
+            jnp.arange(k, dtype=jnp.int32), mode="drop"
+        )  # earliest point first (points are sorted by h)
+        fields, rerouted, dropped = sp_mod.corrected_fields(
+            obs.obstacles, obs.goals, obs.fields, pen, priority, min(n, k, cfg.max_rerouted)
+        )
+        out.update(fields=fields, penalties=pen, rerouted=rerouted, rerouted_dropped=dropped)
+
+    if cfg.temporal:
+        residual = pts.valid & ~spatial_pt if cfg.temporal_points == "residual" else pts.valid
+        sel = select_delayed(
+            obs.obstacles, pts.agents, pts.h, residual, paths, n, _num_slots(cfg, n), cfg.cover_exact_limit,
+            cfg.horizon + cfg.update_interval + 1,
+        )
+        out.update(residual=residual, **sel)
+    return out
+
+
+def _apply_update(cfg: SteamConfig, sparams: SteamParams, state: SteamState, obs: Observation) -> SteamState:
+    u = congestion_update(cfg, sparams, obs)
+    d = state.diag
+    n = obs.positions.shape[0]
+    pts = u["points"]
+    rerouted = u.get("rerouted", jnp.zeros((n,), bool))
+    delayed = (u["slot"] >= 0) if cfg.temporal else jnp.zeros((n,), bool)
+    diag = d.replace(
+        num_updates=d.num_updates + 1,
+        update_step=obs.step.astype(jnp.int32),
+        points=pts,
+        overflow=pts.overflow,
+        total_overflow=d.total_overflow + pts.overflow,
+        total_points=d.total_points + pts.num_found,
+        point_spatial=u["point_spatial"],
+        point_agent=u["point_agent"].astype(jnp.int32),
+        point_detour=u["point_detour"].astype(jnp.float32),
+        rerouted=rerouted,
+        rerouted_dropped=u.get("rerouted_dropped", jnp.int32(0)),
+        delayed=delayed,
+        delay_cell=u["cell"] if cfg.temporal else d.delay_cell,
+        delay_h=jnp.where(delayed, u["h"], 0) if cfg.temporal else d.delay_h,
+        cover_size=jnp.sum(u["cover"], dtype=jnp.int32) if cfg.temporal else d.cover_size,
+        cover_exact=u["cover_exact"] if cfg.temporal else d.cover_exact,
+        delayed_overflow=u["overflow"] if cfg.temporal else d.delayed_overflow,
+        total_rerouted=d.total_rerouted + jnp.sum(rerouted, dtype=jnp.int32),
+        total_delayed=d.total_delayed + jnp.sum(delayed, dtype=jnp.int32),
+    )
+    return state.replace(
+        next_update=(obs.step + cfg.update_interval).astype(jnp.int32),
+        goals=obs.goals,
+        fields=u["fields"] if cfg.spatial else state.fields,
+        slot=u["slot"] if cfg.temporal else state.slot,
+        vfields=u["vfields"] if cfg.temporal else state.vfields,
+        delay_h=u["h"] if cfg.temporal else state.delay_h,
+        diag=diag,
+    )
+
+
+def wrap(policy: Policy, steam_config: SteamConfig | None = None) -> Policy:
+    """Wrap any ``Policy`` with STEAM; the result follows the same protocol.
+
+    ``params = {'inner': policy.params, 'steam': SteamParams}`` (all traced; vmap over e.g.
+    ``params['steam'].alpha``). The static ``steam_config`` is closed over.
+    """
+    cfg = SteamConfig() if steam_config is None else steam_config
+    if not isinstance(cfg, SteamConfig):
+        raise ValueError(f"steam_config must be a SteamConfig, got {type(cfg).__name__}")
+    inner = policy
+
+    def init(params, obs, key):
+        n = obs.positions.shape[0]
+        hm, wm = obs.obstacles.shape
+        s = _num_slots(cfg, n)
+        inner_state = inner.init(params["inner"], obs, key)
+        return SteamState(
+            inner=inner_state,
+            next_update=jnp.asarray(obs.step, jnp.int32),
+            goals=obs.goals,
+            fields=obs.fields if cfg.spatial else None,
+            slot=jnp.full((n,), -1, jnp.int32) if cfg.temporal else None,
+            vfields=jnp.zeros((s, hm, wm), jnp.float32) if cfg.temporal else None,
+            delay_h=jnp.zeros((n,), jnp.int32) if cfg.temporal else None,
+            diag=_empty_diag(cfg, n) if cfg.needs_update else None,
+        )
+
+    def apply(params, state, obs, key):
+        sparams = params["steam"]
+        if not cfg.any_module:
+            logits, inner_state = inner.apply(params["inner"], state.inner, obs, key)
+            return logits, state.replace(inner=inner_state)
+
+        if cfg.needs_update:
+            due = obs.step >= state.next_update
+
+            # A while_loop that runs at most once: under vmap it is skipped when no episode is due.
+            def body(c):
+                _, st = c
+                return jnp.zeros_like(due), _apply_update(cfg, sparams, st, obs)
+
+            _, state = lax.while_loop(lambda c: c[0], body, (due, state))
+
+        same_goal = jnp.all(state.goals == obs.goals, axis=-1)  # (N,)
+        fields = obs.fields
+        if cfg.spatial:
+            fields = jnp.where(same_goal[:, None, None], state.fields, obs.fields)
+        inner_obs = obs.replace(fields=fields) if cfg.spatial else obs
+        logits, inner_state = inner.apply(params["inner"], state.inner, inner_obs, key)
+
+        if cfg.temporal:
+            elapsed = obs.step - state.diag.update_step
+            h_eff = state.delay_h - elapsed if cfg.temporal_aging else state.delay_h
+            slot = jnp.where(same_goal & obs.active, state.slot, -1)
+            logits = logits + temporal_correction(
+                obs.obstacles, obs.positions, slot, h_eff, state.vfields,
+                sparams.gamma_time, sparams.gamma_dist, sparams.eps,
+            )
+        if cfg.emergent:
+            counts = density_counts(obs.obstacles, obs.positions, obs.active, fields, cfg.window)
+            logits = logits + emergent_correction(logits, counts, sparams.alpha)
+        return logits, state.replace(inner=inner_state)
+
+    return Policy(
+        init=init,
+        apply=apply,
+        params={"inner": policy.params, "steam": make_params(cfg)},
+        name=f"{policy.name}+steam",
+        needs_fields=True,
+        extras={**dict(policy.extras), "steam_config": cfg},
+    )
+
+
+def validate_params(sparams: SteamParams) -> None:
+    """Host-side check of concrete (possibly batched) STEAM params; ``ValueError`` names the field."""
+    for name in ("alpha", "gamma_time", "gamma_dist", "phi_scale", "tie_margin"):
+        v = np.asarray(getattr(sparams, name))
+        if not np.all(np.isfinite(v)) or np.any(v < 0):
+            raise ValueError(f"STEAM param {name} must be finite and >= 0, got {v}")
+    for name in ("penalty", "eps"):
+        v = np.asarray(getattr(sparams, name))
+        if not np.all(np.isfinite(v)) or np.any(v <= 0):
+            raise ValueError(f"STEAM param {name} must be finite and > 0, got {v}")
+
+
+def diagnostics(state: SteamState) -> SteamDiagnostics | None:
+    """The diagnostics of a wrapped policy state (``rollout(...).policy_state``)."""
+    return state.diag
+
+
+def penalty_map(diag: SteamDiagnostics, num_agents: int, shape) -> np.ndarray:
+    """Host helper: (N, H, W) bool cells penalised for each agent at the last update."""
+    out = np.zeros((num_agents,) + tuple(shape), bool)
+    pts = jax.device_get(diag.points)
+    agent = np.asarray(diag.point_agent)
+    valid = np.asarray(diag.point_spatial)
+    for k in np.nonzero(valid)[0]:
+        r = 0 if pts.agents[k, 0] == agent[k] else 1
+        out[agent[k], pts.cells[k, r, 0], pts.cells[k, r, 1]] = True
+    return out

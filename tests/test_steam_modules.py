@@ -1,0 +1,348 @@
+"""Hand-built scenes for each STEAM module (hand-computed expectations) and the vertex cover."""
+
+from __future__ import annotations
+
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from steam_jax import cost2go
+from steam_jax.policies.greedy import make_greedy_policy
+from steam_jax.steam import SteamConfig, congestion_update, make_params, wrap
+from steam_jax.steam import emergent, predict, spatial
+from steam_jax.steam.vertex_cover import brute_force_cover_size, milp_cover_size, min_vertex_cover_jit
+from steam_jax.types import Observation
+
+EPS = 1e-3
+update_jit = jax.jit(congestion_update, static_argnums=0)
+paths_jit = jax.jit(predict.predict_paths, static_argnums=3)
+points_jit = jax.jit(predict.congestion_points, static_argnums=(2, 3, 4))
+probe_jit = jax.jit(spatial.probe)
+
+
+def grid(rows):
+    return jnp.asarray(np.array([[c == "#" for c in r] for r in rows]))
+
+
+def make_obs(obstacles, positions, goals, step=0, fields=None):
+    positions = jnp.asarray(positions, jnp.int32)
+    goals = jnp.asarray(goals, jnp.int32)
+    n = positions.shape[0]
+    if fields is None:
+        fields = cost2go.distance_fields(obstacles, goals)
+    return Observation(
+        obstacles=obstacles,
+        positions=positions,
+        goals=goals,
+        fields=fields,
+        active=jnp.ones((n,), bool),
+        last_actions=jnp.full((n,), -1, jnp.int32),
+        step=jnp.int32(step),
+    )
+
+
+# ---------------------------------------------------------------- spatial: a crossing with a detour
+CROSSING = grid(
+    [
+        ".....",
+        ".#.#.",
+        ".....",
+        "##.##",
+        "##.##",
+    ]
+)
+# agent 0 runs along row 2 (2,0) -> (2,4); agent 1 down column 2 (0,2) -> (4,2); both at (2,2) at h=2.
+CROSS_POS = [[2, 0], [0, 2]]
+CROSS_GOALS = [[2, 4], [4, 2]]
+
+
+def test_prediction_crossing_single_point():
+    obs = make_obs(CROSSING, CROSS_POS, CROSS_GOALS)
+    paths = paths_jit(obs.fields, obs.obstacles, obs.positions, 6)
+    np.testing.assert_array_equal(paths[0, :5], [[2, 0], [2, 1], [2, 2], [2, 3], [2, 4]])
+    np.testing.assert_array_equal(paths[0, 5:], [[2, 4], [2, 4]])  # stays at its goal
+    np.testing.assert_array_equal(paths[1, :5], [[0, 2], [1, 2], [2, 2], [3, 2], [4, 2]])
+    pts = points_jit(paths, obs.active, 5, 4, False)
+    assert int(pts.num_found) == 1 and int(pts.overflow) == 0
+    np.testing.assert_array_equal(pts.valid, [True, False, False, False])
+    np.testing.assert_array_equal(pts.agents[0], [0, 1])
+    np.testing.assert_array_equal(pts.cells[0], [[2, 2], [2, 2]])
+    assert int(pts.h[0]) == 2 and not bool(pts.swap[0])
+
+
+def test_spatial_crossing_intervention_on_smaller_detour():
+    cfg = SteamConfig(temporal=False, emergent=False, max_points=4)
+    obs = make_obs(CROSSING, CROSS_POS, CROSS_GOALS)
+    u = update_jit(cfg, make_params(cfg), obs)
+    # agent 1 cannot avoid (2,2) (the column is a corridor): unchanged; agent 0 detours over row 0:
+    # 8 moves instead of 4 -> D = 4, phi = 16.
+    np.testing.assert_array_equal(u["changed"][0], [True, False])
+    assert float(u["detour"][0, 0]) == 4.0
+    assert bool(u["point_spatial"][0]) and int(u["point_agent"][0]) == 0
+    assert float(u["point_detour"][0]) == 4.0
+    pen = np.asarray(u["penalties"])
+    assert pen[0, 2, 2] == 16.0 and pen.sum() == 16.0
+    np.testing.assert_array_equal(u["rerouted"], [True, False])
+    f = np.asarray(u["fields"])
+    assert f[0, 2, 0] == 8.0 and f[0, 1, 0] == 7.0 and f[0, 2, 1] == 9.0  # detour beats 3 + 16
+    np.testing.assert_array_equal(f[1], np.asarray(obs.fields[1]))  # untouched agent: bit-identical
+    # The wrapped greedy policy sees the corrected field: agent 0 now goes up, not right.
+    pol = wrap(make_greedy_policy(beta=2.0), cfg)
+    st = jax.jit(pol.init)(pol.params, obs, jax.random.PRNGKey(0))
+    logits, st = jax.jit(pol.apply)(pol.params, st, obs, jax.random.PRNGKey(0))
+    np.testing.assert_allclose(logits[0], [0.0, 2.0, 0.0, 0.0, -2.0])
+    assert int(st.diag.num_updates) == 1 and bool(st.diag.rerouted[0])
+
+
+def test_spatial_equal_length_alternative_gives_zero_detour():
+    # Open 2x3 grid: (0,0) -> (1,2) has two shortest routes, one of them avoids (0,1).
+    obst = grid(["...", "..."])
+    changed, detour = probe_jit(
+        obst,
+        cost2go.distance_fields(obst, jnp.array([[1, 2]], jnp.int32)),
+        jnp.array([[0, 0]], jnp.int32),
+        jnp.array([[1, 2]], jnp.int32),
+        jnp.array([0], jnp.int32),
+        jnp.array([[0, 1]], jnp.int32),
+        jnp.array([True]),
+        jnp.float32(1e4),
+    )
+    # (0,0) -> (1,2) is 3 moves with or without (0,1): the path "changes" with D = 0 and phi(0) = 0.
+    assert bool(changed[0]) and float(detour[0]) == 0.0
+    assert float(spatial.phi(detour, 1.0, "square")[0]) == 0.0
+
+
+def test_probe_lambda_bounds_path_change_and_goal_probe():
+    obst = grid(["....."])  # a 1x5 corridor: no alternative at all
+    f = cost2go.distance_fields(obst, jnp.array([[0, 4]], jnp.int32))
+    args = (jnp.array([[0, 0]], jnp.int32), jnp.array([[0, 4]], jnp.int32), jnp.array([0], jnp.int32))
+    for cell in ([0, 2], [0, 4]):  # a corridor cell, the goal itself
+        changed, detour = probe_jit(obst, f, *args, jnp.array([cell], jnp.int32), jnp.array([True]), jnp.float32(50.0))
+        assert not bool(changed[0]) and float(detour[0]) == 50.0
+    # With Lambda smaller than the detour the path does not change (detour 4 on the crossing).
+    obs = make_obs(CROSSING, CROSS_POS, CROSS_GOALS)
+    for lam, expect in ((3.0, False), (4.0, False), (4.5, True)):
+        ch, _ = probe_jit(
+            CROSSING, obs.fields, obs.positions, obs.goals, jnp.array([0]), jnp.array([[2, 2]]), jnp.array([True]), jnp.float32(lam)
+        )
+        assert bool(ch[0]) is expect, lam
+
+
+def test_choose_interventions_smaller_detour_and_ties():
+    changed = jnp.array([[True, True], [True, True], [False, True], [False, False]])
+    detour = jnp.array([[5.0, 2.0], [3.0, 3.0], [1.0, 9.0], [1.0, 1.0]])
+    sp, choice = spatial.choose_interventions(changed, detour)
+    np.testing.assert_array_equal(sp, [True, True, True, False])
+    np.testing.assert_array_equal(choice[:3], [1, 0, 1])
+
+
+# --------------------------------------------------------------- temporal: a one-cell corridor
+CORRIDOR = grid(["#########", ".........", "#########"])
+
+
+def test_temporal_corridor_head_on():
+    # agent 0 (1,1) -> (1,8), agent 1 (1,7) -> (1,0): both predicted at (1,4) at h = 3.
+    cfg = SteamConfig(spatial=False, emergent=False, max_points=8)
+    obs = make_obs(CORRIDOR, [[1, 1], [1, 7]], [[1, 8], [1, 0]])
+    u = update_jit(cfg, make_params(cfg), obs)
+    pts = u["points"]
+    assert int(pts.num_found) == 1
+    np.testing.assert_array_equal(pts.cells[0, 0], [1, 4])
+    assert int(pts.h[0]) == 3
+    assert not bool(u["point_spatial"][0]) and bool(u["residual"][0])  # nobody can avoid it
+    np.testing.assert_array_equal(u["cover"], [True, False])  # one agent covers the pair (lowest id)
+    assert int(u["slot"][0]) == 0 and int(u["slot"][1]) == -1
+    pol = wrap(make_greedy_policy(beta=2.0), cfg)
+    key = jax.random.PRNGKey(0)
+    st = jax.jit(pol.init)(pol.params, obs, key)
+    base, _ = make_greedy_policy(beta=2.0).apply({"beta": 2.0}, (), obs, key)
+    logits, st = jax.jit(pol.apply)(pol.params, st, obs, key)
+    lam = 4.0 / (3 + EPS) + 4.0 / (3 + EPS)  # h = 3, J(p, v) = 3
+    expect = np.asarray(base).copy()
+    expect[0, 4] -= lam  # only "right" makes progress towards (1,4); wait, left, up, down untouched
+    np.testing.assert_allclose(logits, expect, rtol=1e-6)
+    # One step later, without an update: h is aged to 2, J(p, v) still 3 (the agent waited).
+    obs1 = obs.replace(step=jnp.int32(1))
+    logits1, st = jax.jit(pol.apply)(pol.params, st, obs1, key)
+    lam1 = 4.0 / (2 + EPS) + 4.0 / (3 + EPS)
+    np.testing.assert_allclose(logits1[0, 4], base[0, 4] - lam1, rtol=1e-6)
+    np.testing.assert_allclose(logits1[0, :4], base[0, :4])
+    assert int(st.diag.num_updates) == 1
+    # gamma values are traced params: doubling gamma_dist changes lambda accordingly.
+    params = {**pol.params, "steam": pol.params["steam"].replace(gamma_dist=jnp.float32(8.0))}
+    st2 = jax.jit(pol.init)(params, obs, key)
+    logits2, _ = jax.jit(pol.apply)(params, st2, obs, key)
+    np.testing.assert_allclose(logits2[0, 4], base[0, 4] - (4.0 / (3 + EPS) + 8.0 / (3 + EPS)), rtol=1e-6)
+
+
+def test_swap_detection_odd_distance():
+    # distance 5 between the agents: no shared vertex, but a predicted edge swap at h = 3.
+    obs = make_obs(CORRIDOR, [[1, 1], [1, 6]], [[1, 8], [1, 0]])
+    paths = paths_jit(obs.fields, obs.obstacles, obs.positions, 8)
+    assert int(points_jit(paths, obs.active, 9, 8, False).num_found) == 0
+    pts = points_jit(paths, obs.active, 9, 8, True)
+    assert int(pts.num_found) == 1 and bool(pts.swap[0]) and int(pts.h[0]) == 3
+    np.testing.assert_array_equal(pts.cells[0], [[1, 4], [1, 3]])  # the vertex each agent would enter
+
+
+def test_points_buffer_earliest_first_and_overflow():
+    # Agent 0 parked on its goal in a row that four others cross: many points; K = 2 keeps the earliest.
+    obst = grid(["........"])
+    obs = make_obs(obst, [[0, 3], [0, 0], [0, 1], [0, 6], [0, 7]], [[0, 3], [0, 7], [0, 6], [0, 0], [0, 1]])
+    paths = paths_jit(obs.fields, obs.obstacles, obs.positions, 8)
+    full = points_jit(paths, obs.active, 8, 64, False)
+    pts = points_jit(paths, obs.active, 8, 2, False)
+    n_all = int(full.num_found)
+    assert n_all > 2 and int(pts.overflow) == n_all - 2
+    hs = np.asarray(full.h)[: n_all]
+    assert np.all(np.diff(hs) >= 0)
+    np.testing.assert_array_equal(pts.h, hs[:2])
+    np.testing.assert_array_equal(pts.agents, np.asarray(full.agents)[:2])
+    # an inactive agent takes part in no point
+    inactive = obs.active.at[0].set(False)
+    p2 = points_jit(paths, inactive, 8, 64, False)
+    assert not np.any(np.asarray(p2.agents)[np.asarray(p2.valid)] == 0)
+
+
+# --------------------------------------------------------------- emergent: a crowd on a cell
+def test_emergent_crowd_exact_penalty():
+    obst = jnp.zeros((7, 7), bool)
+    pos = [[3, 3], [3, 1], [1, 3], [3, 5], [2, 2], [6, 6]]
+    goals = [[3, 6], [3, 5], [6, 3], [3, 4], [0, 0], [4, 2]]
+    obs = make_obs(obst, pos, goals)
+    counts = jax.jit(emergent.density_counts, static_argnums=4)(obst, obs.positions, obs.active, obs.fields, 2)
+    # agent 0's successors: wait (3,3), up (2,3), down (4,3), left (3,2), right (3,4).
+    # agents 1, 2 are attracted by every one, agent 3 only by (3,4), agent 4 by none, agent 5 is out of
+    # the window (Chebyshev distance 3 > 2).
+    np.testing.assert_array_equal(counts[0], [2, 2, 2, 2, 3])
+    cfg = SteamConfig(spatial=False, temporal=False, window=2)
+    pol = wrap(make_greedy_policy(beta=2.0), cfg)
+    key = jax.random.PRNGKey(0)
+    logits, _ = jax.jit(pol.apply)(pol.params, jax.jit(pol.init)(pol.params, obs, key), obs, key)
+    # greedy logits of agent 0: [0, -2, -2, -2, 2]; sigma = 1.6; penalty 0.3 * 1.6 * count.
+    np.testing.assert_allclose(logits[0], [-0.96, -2.96, -2.96, -2.96, 2.0 - 1.44], rtol=1e-6)
+
+
+def test_finite_std_ignores_minus_inf():
+    x = jnp.array([[0.0, -2.0, -jnp.inf, 2.0, 0.0]])
+    np.testing.assert_allclose(emergent.finite_std(x), [np.std([0.0, -2.0, 2.0, 0.0])], rtol=1e-6)
+
+
+# --------------------------------------------------------------- vertex cover
+def _random_graphs(seed, count, n_max, k):
+    rng = np.random.default_rng(seed)
+    for _ in range(count):
+        n = int(rng.integers(2, n_max + 1))
+        m = int(rng.integers(1, k + 1))
+        e = rng.integers(0, n, size=(m, 2))
+        e = e[e[:, 0] != e[:, 1]]
+        if len(e) == 0:
+            continue
+        yield n, np.sort(e, axis=1)
+
+
+def _run_cover(edges, n, k, limit):
+    buf = np.zeros((k, 2), np.int32)
+    buf[: len(edges)] = edges
+    valid = np.arange(k) < len(edges)
+    cover, exact = min_vertex_cover_jit(jnp.asarray(buf), jnp.asarray(valid), num_nodes=n, exact_limit=limit)
+    return np.asarray(cover), bool(exact)
+
+
+@pytest.mark.parametrize("limit", [0, 4, 10])
+def test_vertex_cover_optimal_on_small_random_graphs(limit):
+    n_nodes = 8  # fixed N (static) so the jit compiles once per limit; graphs use a subset
+    for n, e in _random_graphs(limit, 60, n_nodes, 12):
+        cover, exact = _run_cover(e, n_nodes, 16, limit)
+        assert np.all(cover[e[:, 0]] | cover[e[:, 1]]), "not a cover"
+        best = brute_force_cover_size(e, n_nodes)
+        if exact:
+            assert cover.sum() == best
+        if limit >= n_nodes:
+            assert exact and cover.sum() == best
+
+
+def test_vertex_cover_always_a_cover_and_leaf_rule_exact_on_trees():
+    rng = np.random.default_rng(3)
+    for _ in range(20):  # random trees: the leaf rule alone is optimal
+        n = 20
+        parent = [int(rng.integers(0, i)) for i in range(1, n)]
+        e = np.array([[p, i] for i, p in zip(range(1, n), parent)])
+        cover, exact = _run_cover(e, n, 32, 0)
+        assert exact and np.all(cover[e[:, 0]] | cover[e[:, 1]])
+        assert cover.sum() == milp_cover_size(e, n)
+    for n, e in _random_graphs(7, 20, 24, 40):  # dense-ish graphs: greedy fallback still covers
+        cover, _ = _run_cover(e, 24, 48, 4)
+        assert np.all(cover[e[:, 0]] | cover[e[:, 1]])
+    assert brute_force_cover_size([(0, 1), (1, 2), (2, 0)], 3) == 2 == milp_cover_size([(0, 1), (1, 2), (2, 0)], 3)
+    cover, exact = _run_cover(np.zeros((0, 2), int), 5, 4, 3)
+    assert exact and cover.sum() == 0
+
+
+def test_avoid_distance_matches_python_bfs():
+    from collections import deque
+
+    rng = np.random.default_rng(5)
+    obst = rng.random((9, 37)) < 0.25  # width > 32: exercises the word carry of the packed BFS
+    free = np.argwhere(~obst)
+    b = 24
+    src = free[rng.choice(len(free), b)]
+    tgt = free[rng.choice(len(free), b)]
+    rem = free[rng.choice(len(free), b)]
+    rem[:4] = src[:4]  # removed == source
+    rem[4:8] = tgt[4:8]  # removed == target
+    got = np.asarray(jax.jit(spatial.avoid_distance)(jnp.asarray(obst), jnp.asarray(src, jnp.int32), jnp.asarray(tgt, jnp.int32),
+                                            jnp.asarray(rem, jnp.int32), jnp.full((b,), 1e9, jnp.float32)))
+    for k in range(b):
+        blocked = obst.copy()
+        blocked[tuple(rem[k])] = True
+        dist = {tuple(src[k]): 0} if not blocked[tuple(src[k])] else {}
+        q = deque(dist)
+        while q:
+            r, c = q.popleft()
+            for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                u = (r + dr, c + dc)
+                if 0 <= u[0] < 9 and 0 <= u[1] < 37 and not blocked[u] and u not in dist:
+                    dist[u] = dist[(r, c)] + 1
+                    q.append(u)
+        expect = dist.get(tuple(tgt[k]), np.inf) if not blocked[tuple(tgt[k])] else np.inf
+        assert got[k] == expect, k
+
+
+def _brute_points(paths, active, swaps):
+    paths = np.asarray(paths)
+    n, hp1, _ = paths.shape
+    out = set()
+    for h in range(1, hp1):
+        for i in range(n):
+            for j in range(i + 1, n):
+                if not (active[i] and active[j]):
+                    continue
+                if (paths[i, h] == paths[j, h]).all():
+                    out.add((i, j, h, False))
+                elif swaps and (paths[i, h - 1] == paths[j, h]).all() and (paths[i, h] == paths[j, h - 1]).all():
+                    out.add((i, j, h, True))
+    return out
+
+
+def test_congestion_points_match_brute_force():
+    rng = np.random.default_rng(11)
+    obst = jnp.asarray(rng.random((8, 8)) < 0.15)
+    free = np.argwhere(~np.asarray(obst))
+    n = 14
+    cells = free[rng.choice(len(free), 2 * n, replace=False)]
+    obs = make_obs(obst, cells[:n], cells[n:])
+    paths = paths_jit(obs.fields, obs.obstacles, obs.positions, 10)
+    active = np.ones(n, bool)
+    active[3] = False
+    fn = jax.jit(predict.congestion_points, static_argnums=(2, 3, 4))
+    for swaps in (False, True):
+        expect = _brute_points(paths, active, swaps)
+        pts = fn(paths, jnp.asarray(active), 8, 256, swaps)
+        v = np.asarray(pts.valid)
+        got = {(int(a), int(b), int(h), bool(s)) for (a, b), h, s in zip(np.asarray(pts.agents)[v], np.asarray(pts.h)[v], np.asarray(pts.swap)[v])}
+        assert got == expect and int(pts.num_found) == len(expect)
+        assert np.all(np.diff(np.asarray(pts.h)[v]) >= 0)
+    assert len(expect) > 3
