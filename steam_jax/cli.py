@@ -73,6 +73,11 @@ def _steam_config(args):
         spatial=not args.no_spatial,
         temporal=not args.no_temporal,
         emergent=not args.no_emergent,
+        horizon=args.steam_horizon,
+        max_points=args.steam_max_points,
+        window=args.steam_window,
+        detect_swaps=args.steam_swaps,
+        tie_margin=args.steam_tie_margin,
     )
 
 
@@ -384,6 +389,11 @@ def _add_common(e) -> None:
     st.add_argument("--steam-gamma-time", type=float, default=4.0)
     st.add_argument("--steam-gamma-dist", type=float, default=4.0)
     st.add_argument("--steam-interval", type=int, default=5)
+    st.add_argument("--steam-horizon", type=int, default=16, help="prediction horizon H (static)")
+    st.add_argument("--steam-max-points", type=int, default=128, help="congestion-point buffer K (static)")
+    st.add_argument("--steam-window", type=int, default=5, help="emergent neighbourhood radius (Chebyshev)")
+    st.add_argument("--steam-swaps", action="store_true", help="also predict edge-swap conflicts")
+    st.add_argument("--steam-tie-margin", type=float, default=0.0, help="added to every spatial penalty (0 = paper)")
     st.add_argument("--no-spatial", action="store_true")
     st.add_argument("--no-temporal", action="store_true")
     st.add_argument("--no-emergent", action="store_true")
