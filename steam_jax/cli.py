@@ -352,6 +352,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(func=cmd_demo)
 
+    from steam_jax.train.cli import add_data_parser, add_train_parser
+
+    add_data_parser(sub)
+    add_train_parser(sub)
+
     c = sub.add_parser("convert", help="convert an official MAPF-GPT .pt checkpoint to the project format")
     c.add_argument("input")
     c.add_argument("output")

@@ -131,15 +131,18 @@ def load_metadata(path) -> dict:
 #: Environment variable naming the default project checkpoint (used by the CLI / registry).
 CHECKPOINT_ENV = "STEAM_JAX_MAPF_GPT_CHECKPOINT"
 _REPO_CHECKPOINTS = Path(__file__).resolve().parents[3] / "checkpoints"
-DEFAULT_NAMES = ("mapf-gpt-2M.msgpack", "MAPF-GPT-2M.msgpack")
+# A converted official 2M checkpoint wins when a user put one there; otherwise the project's own
+# CPU-trained checkpoint (see checkpoints/mapf-gpt-3l128-cpu.md) is the default.
+DEFAULT_NAMES = ("mapf-gpt-2M.msgpack", "MAPF-GPT-2M.msgpack", "mapf-gpt-3l128-cpu.msgpack")
 
 
 def default_checkpoint() -> str:
     """Path of the default MAPF-GPT checkpoint: ``$STEAM_JAX_MAPF_GPT_CHECKPOINT`` if set, else
-    ``checkpoints/mapf-gpt-2M.msgpack`` (or ``MAPF-GPT-2M.msgpack``) in the repository.
+    the first of ``DEFAULT_NAMES`` found in the repository's ``checkpoints/``: a converted official
+    ``mapf-gpt-2M.msgpack`` if present, else the shipped ``mapf-gpt-3l128-cpu.msgpack``.
 
-    Raises FileNotFoundError with instructions when there is none (no trained weights ship with the
-    repository: convert the official ``MAPF-GPT-2M.pt`` with ``steam-jax convert``).
+    Raises FileNotFoundError with instructions when there is none (e.g. a non-editable install, which
+    does not carry ``checkpoints/``).
     """
     env = os.environ.get(CHECKPOINT_ENV)
     if env:

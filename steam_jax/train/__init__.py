@@ -1,0 +1,37 @@
+"""Imitation learning for MAPF-GPT: expert data generation (``data``) and training (``trainer``).
+
+See docs/training.md. Host-side orchestration; the hot paths (tokenisation of a whole trajectory,
+the train step with gradient accumulation) are single jitted functions.
+"""
+
+from steam_jax.train.data import (
+    DataConfig,
+    build_history,
+    build_labels,
+    cap_goal_waits,
+    dedup_samples,
+    filter_map_samples,
+    generate_dataset,
+    instance_for,
+    load_dataset,
+    solve_instance,
+    trajectory_samples,
+)
+from steam_jax.train.trainer import (
+    CheckpointMismatchError,
+    TrainConfig,
+    evaluate_loss,
+    export_policy_checkpoint,
+    load_train_state,
+    make_optimizer,
+    make_train_step,
+    save_train_state,
+    train,
+)
+
+__all__ = [
+    "CheckpointMismatchError", "DataConfig", "TrainConfig", "build_history", "build_labels",
+    "cap_goal_waits", "dedup_samples", "evaluate_loss", "export_policy_checkpoint", "filter_map_samples",
+    "generate_dataset", "instance_for", "load_dataset", "load_train_state", "make_optimizer",
+    "make_train_step", "save_train_state", "solve_instance", "train", "trajectory_samples",
+]

@@ -1,0 +1,486 @@
+"""Imitation data for MAPF-GPT: instances -> expert (LaCAM) -> replay in the JAX env -> tokens.
+
+Pipeline (one *map* at a time, like the official generator's per-map files; spec mapf_gpt.md s.5):
+
+1. Instances: map ``j`` of the dataset is a maze (pogema-toolbox ``MazeRangeSettings`` 17..21 per side)
+   or a random map (``MapRangeSettings`` 17..21, density 0.1..0.3), 90 % mazes by default, generated
+   from map seed ``map_seed_offset + j`` (>= 128 by default, so never one of the benchmark's
+   validation maps, seeds 0..127). On each map one task per agent count (16/24/32) and task seed is
+   sampled with ``tasks.sample_task``.
+2. Expert: ``experts.solve`` (LaCAM, ``time_limit`` s). Unsolved instances are skipped and counted.
+3. Check: the plan is replayed in ``steam_jax.env`` (soft collisions, on_target nothing) with
+   ``experts.replay_in_env``: every move must happen and every agent must arrive; the labels are the
+   executed actions.
+4. Tokens: one observation per agent per timestep ``t = 0..T`` (T = makespan), with the
+   ``'training'`` neighbour ordering and the executed-move history; at the final timestep the newest
+   history entry is ``w`` instead of the last move (the official generator's quirk).
+   Labels: the executed action, 0 at ``t = T``; 5 ("wait at goal") after an agent's last move.
+5. Filtering per map: exact-duplicate token rows dropped (first kept), then label-5 samples dropped
+   from the end while ``#0 + #5 > len // 5``; the remaining label-5 samples become 0.
+6. Shards: ``shard_NNNNN.npz`` (``tokens (M, 256) int8``, ``labels (M,) int8``, ``stats`` JSON),
+   shuffled, written under a temp name and renamed, so a shard is either complete or absent; the
+   ``manifest.json`` lists them. Generation is resumable (existing shards are kept), runs shards in
+   parallel processes and stops once the sample budget is reached.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import multiprocessing as mp
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+SEQ_LEN = 256
+NUM_HISTORY = 5
+LABEL_GOAL_WAIT = 5
+FORMAT = "steam_jax.mapf_gpt_data"
+VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """What a dataset is made of (stored in the manifest; a resumed generation must match it).
+
+    Attributes:
+      maps_per_shard: maps per shard file (each map gets ``len(agents) * tasks_per_map`` instances).
+      maze_fraction: share of maze maps (the rest random), spread evenly over map indices.
+      agents: agent counts of the instances on each map.
+      tasks_per_map: task seeds per (map, agent count).
+      map_seed_offset: map ``j`` uses generator seed ``map_seed_offset + j``; keep >= 128 (seeds
+        0..127 are the benchmark's validation maps) and use disjoint ranges for train / validation.
+      time_limit: expert time limit per instance, seconds.
+      expert_seed: LaCAM seed.
+      pad_to: maps are padded bottom/right with obstacles to ``pad_to x pad_to`` (changes no token;
+        keeps jitted shapes fixed). Must be >= the largest side (21).
+      shuffle_seed: seed of the within-shard shuffle.
+    """
+
+    maps_per_shard: int = 4
+    maze_fraction: float = 0.9
+    agents: tuple = (16, 24, 32)
+    tasks_per_map: int = 1
+    map_seed_offset: int = 128
+    time_limit: float = 10.0
+    expert_seed: int = 0
+    pad_to: int = 21
+    shuffle_seed: int = 0
+
+    def __post_init__(self):
+        object.__setattr__(self, "agents", tuple(int(a) for a in self.agents))
+        if self.maps_per_shard < 1 or self.tasks_per_map < 1:
+            raise ValueError("DataConfig: maps_per_shard and tasks_per_map must be >= 1")
+        if not 0.0 <= self.maze_fraction <= 1.0:
+            raise ValueError(f"DataConfig: maze_fraction must be in [0, 1], got {self.maze_fraction}")
+        if not self.agents or min(self.agents) < 1:
+            raise ValueError(f"DataConfig: agents must be positive counts, got {self.agents}")
+        if self.map_seed_offset < 128:
+            raise ValueError(f"DataConfig: map_seed_offset={self.map_seed_offset} overlaps the benchmark "
+                             "validation seeds 0..127; use 128 or more")
+        if self.time_limit <= 0:
+            raise ValueError("DataConfig: time_limit must be > 0")
+        if self.pad_to < 21:
+            raise ValueError("DataConfig: pad_to must be >= 21 (largest generated side)")
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["agents"] = list(self.agents)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DataConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        if set(d) - known:
+            raise ValueError(f"DataConfig: unknown keys {sorted(set(d) - known)}")
+        return cls(**{k: tuple(v) if k == "agents" else v for k, v in d.items()})
+
+
+# ----------------------------------------------------------------------------- instances
+
+
+def map_kind(cfg: DataConfig, map_index: int) -> str:
+    """'maze' or 'random' for map ``map_index``: the random maps are spread evenly (every 10th at 0.9)."""
+    r = 1.0 - cfg.maze_fraction
+    return "random" if int((map_index + 1) * r + 1e-9) > int(map_index * r + 1e-9) else "maze"
+
+
+@functools.lru_cache(maxsize=64)
+def _map_grid(kind: str, seed: int) -> np.ndarray:
+    from steam_jax import _toolbox_generators as tb
+
+    if kind == "maze":
+        st = tb.maze_range_sample(seed, width_min=17, width_max=21, height_min=17, height_max=21)
+        return tb.maze_obstacles(**st)
+    st = tb.map_range_sample(seed)
+    return tb.random_obstacles(st["seed"], st["width"], st["height"], st["obstacle_density"])
+
+
+def instance_for(cfg: DataConfig, map_index: int, num_agents: int, task_seed: int = 0):
+    """The instance ``(name, kind, obstacles (H, W) bool, starts (N, 2), goals (N, 2))``."""
+    import jax
+
+    from steam_jax import tasks
+
+    kind = map_kind(cfg, map_index)
+    seed = cfg.map_seed_offset + int(map_index)
+    grid = _map_grid(kind, seed)
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), int(num_agents)), int(task_seed))
+    task = tasks.sample_task(key, grid, int(num_agents))
+    name = f"train-{kind}-seed-{seed}"
+    return name, kind, grid, np.asarray(task.starts, np.int32), np.asarray(task.goals[:, 0], np.int32)
+
+
+def _pad(obstacles: np.ndarray, size: int) -> np.ndarray:
+    h, w = obstacles.shape
+    if h > size or w > size:
+        raise ValueError(f"map {h}x{w} is larger than pad_to={size}")
+    out = np.ones((size, size), bool)
+    out[:h, :w] = obstacles
+    return out
+
+
+def solve_instance(obstacles, starts, goals, *, time_limit: float = 10.0, seed: int = 0, pad_to: int | None = None):
+    """Expert plan, replayed and checked in the JAX env.
+
+    Returns:
+      paths (T + 1, N, 2) int32 with T the makespan (the episode ends when all agents are on goals).
+    Raises:
+      experts.NoSolutionError: the expert found no plan; experts.InvalidPlanError: the plan is invalid or
+        the env disagrees with it.
+    """
+    from steam_jax import experts
+
+    sol = experts.solve(obstacles, starts, goals, time_limit=time_limit, seed=seed)
+    paths = np.asarray(sol.paths, np.int32)
+    experts.validate_solution(obstacles, starts, goals, paths)  # no vertex / swap conflicts, unit moves
+    grid = np.asarray(obstacles, bool) if pad_to is None else _pad(np.asarray(obstacles, bool), pad_to)
+    experts.replay_in_env(grid, starts, goals, paths)  # raises if a move is blocked or someone misses
+    return paths
+
+
+# ----------------------------------------------------------------------------- samples
+
+
+def build_history(actions: np.ndarray) -> np.ndarray:
+    """Executed-move history of every agent at every observation time.
+
+    Args:
+      actions: (T, N) int executed actions (step t moves ``paths[t] -> paths[t + 1]``).
+    Returns:
+      (T + 1, N, 5) int32, oldest first, -1 = none ('n'): at time t the actions of steps t-5..t-1.
+      At the final time T (T >= 1) the newest entry is 0 ('w') instead of step T-1's move, as in the
+      official training-data generator.
+    """
+    actions = np.asarray(actions, np.int32)
+    t_len, n = actions.shape
+    padded = np.concatenate([np.full((NUM_HISTORY, n), -1, np.int32), actions], axis=0)  # index j+5 = step j
+    idx = np.arange(t_len + 1)[:, None] + np.arange(NUM_HISTORY)[None, :]  # (T+1, 5): steps t-5..t-1
+    hist = padded[idx].transpose(0, 2, 1)  # (T+1, N, 5)
+    if t_len >= 1:
+        hist[t_len, :, -1] = 0
+    return np.ascontiguousarray(hist)
+
+
+def build_labels(actions: np.ndarray) -> np.ndarray:
+    """(T, N) executed actions -> (T + 1, N) int8 labels: the action, 0 at t = T, and 5 for every t after
+    the agent's last non-wait action (an agent that never moves keeps 0s)."""
+    actions = np.asarray(actions, np.int32)
+    t_len, n = actions.shape
+    labels = np.concatenate([actions, np.zeros((1, n), np.int32)], axis=0)
+    moved = labels != 0
+    last = np.where(moved.any(axis=0), t_len - np.argmax(moved[::-1], axis=0), t_len + 1)  # index of last move
+    t = np.arange(t_len + 1)[:, None]
+    return np.where(t > last[None, :], LABEL_GOAL_WAIT, labels).astype(np.int8)
+
+
+@functools.lru_cache(maxsize=None)
+def _traj_tokens_fn():
+    import jax
+
+    from steam_jax import cost2go
+    from steam_jax.policies.mapf_gpt.tokenizer import _tokenize
+
+    def f(obstacles, paths, goals, history):
+        fields = cost2go.distance_fields(obstacles, goals)  # computed once per trajectory
+        one = lambda pos, hist: _tokenize(obstacles, pos, goals, fields, hist, None, "training")
+        return jax.vmap(one)(paths, history)  # (T', N, 256)
+
+    return jax.jit(f)
+
+
+def trajectory_samples(obstacles, paths, goals, *, pad_to: int | None = None, time_block: int = 16):
+    """Tokens and labels of one solved instance, in the official order (agent-major, then time).
+
+    Args:
+      obstacles: (H, W) bool; paths: (T + 1, N, 2) int (a replayed plan, ``paths[T]`` = goals);
+      goals: (N, 2) int.
+      pad_to: pad the map to ``pad_to x pad_to`` with obstacles (no token changes; fixed jit shapes).
+      time_block: the time axis is padded to a multiple of this (fewer compilations).
+    Returns:
+      ``tokens (N * (T + 1), 256) int8``, ``labels (N * (T + 1),) int8`` in 0..5.
+    """
+    import jax.numpy as jnp
+
+    from steam_jax.experts import plan_to_actions
+
+    paths = np.asarray(paths, np.int32)
+    goals = np.asarray(goals, np.int32)
+    grid = np.asarray(obstacles, bool) if pad_to is None else _pad(np.asarray(obstacles, bool), pad_to)
+    t1, n, _ = paths.shape
+    if not np.array_equal(paths[-1], goals):
+        raise ValueError("trajectory_samples: paths[T] must equal the goals (a solved, replayed plan)")
+    actions = plan_to_actions(paths)
+    hist = build_history(actions)
+    labels = build_labels(actions)
+    tp = -(-t1 // time_block) * time_block
+    p_pad = np.concatenate([paths, np.repeat(paths[-1:], tp - t1, axis=0)], axis=0)
+    h_pad = np.concatenate([hist, np.repeat(hist[-1:], tp - t1, axis=0)], axis=0)
+    tok = np.asarray(_traj_tokens_fn()(jnp.asarray(grid), jnp.asarray(p_pad), jnp.asarray(goals), jnp.asarray(h_pad)))
+    tok = tok[:t1].transpose(1, 0, 2).reshape(n * t1, SEQ_LEN)  # agent-major
+    return tok.astype(np.int8), labels.T.reshape(n * t1).astype(np.int8)
+
+
+def dedup_samples(tokens: np.ndarray, labels: np.ndarray):
+    """Drop exact-duplicate token rows (the label is not part of the key), keeping the first one.
+
+    Returns ``(tokens, labels, num_duplicates)`` in the original order.
+    """
+    tokens = np.ascontiguousarray(tokens, dtype=np.int8)
+    if len(tokens) == 0:
+        return tokens, np.asarray(labels, np.int8), 0
+    rows = tokens.view(np.dtype((np.void, tokens.shape[1])))[:, 0]
+    _, first = np.unique(rows, return_index=True)
+    keep = np.sort(first)
+    return tokens[keep], np.asarray(labels, np.int8)[keep], len(tokens) - len(keep)
+
+
+def cap_goal_waits(labels: np.ndarray):
+    """The official wait-at-goal balancing, exactly.
+
+    Scanning from the end, a label-5 sample is dropped while ``#label0 + #label5 > len // 5`` (counts
+    and length of the samples still kept; converting a 5 to 0 does not change ``#0 + #5``); every
+    other label-5 sample becomes 0.
+
+    Returns ``(keep (M,) bool, new_labels (M,) int8)``; apply ``keep`` to both tokens and labels.
+    """
+    labels = np.asarray(labels, np.int8).copy()
+    keep = np.ones(len(labels), bool)
+    zeros_and_fives = int(np.sum((labels == 0) | (labels == LABEL_GOAL_WAIT)))
+    length = len(labels)
+    for i in np.flatnonzero(labels == LABEL_GOAL_WAIT)[::-1]:
+        if zeros_and_fives > length // 5:
+            keep[i] = False
+            zeros_and_fives -= 1
+            length -= 1
+        else:
+            labels[i] = 0
+    return keep, labels
+
+
+def filter_map_samples(tokens, labels):
+    """Dedup then wait capping of one map's samples -> ``(tokens, labels in 0..4, stats)``."""
+    tokens, labels, dups = dedup_samples(tokens, labels)
+    keep, labels = cap_goal_waits(labels)
+    return tokens[keep], labels[keep], {"duplicates": int(dups), "dropped_goal_waits": int((~keep).sum())}
+
+
+# ----------------------------------------------------------------------------- shards
+
+
+def shard_path(out_dir, index: int) -> Path:
+    return Path(out_dir) / f"shard_{index:05d}.npz"
+
+
+def _atomic_write_bytes(path: Path, write) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def generate_shard(cfg: DataConfig, index: int, out_dir) -> dict:
+    """Build shard ``index`` (maps ``index * maps_per_shard ...``) and write it atomically; returns its stats."""
+    from steam_jax.experts import InvalidPlanError, NoSolutionError
+
+    t0 = time.time()
+    toks, labs = [], []
+    stats = {"shard": index, "maps": [], "instances": 0, "solved": 0, "unsolved": 0, "invalid": 0,
+             "raw_samples": 0, "duplicates": 0, "dropped_goal_waits": 0}
+    for m in range(index * cfg.maps_per_shard, (index + 1) * cfg.maps_per_shard):
+        map_tok, map_lab = [], []
+        name = None
+        for n in cfg.agents:
+            for s in range(cfg.tasks_per_map):
+                name, kind, grid, starts, goals = instance_for(cfg, m, n, s)
+                stats["instances"] += 1
+                try:
+                    paths = solve_instance(grid, starts, goals, time_limit=cfg.time_limit,
+                                           seed=cfg.expert_seed, pad_to=cfg.pad_to)
+                except NoSolutionError:
+                    stats["unsolved"] += 1
+                    continue
+                except InvalidPlanError:
+                    stats["invalid"] += 1
+                    continue
+                stats["solved"] += 1
+                t, lb = trajectory_samples(grid, paths, goals, pad_to=cfg.pad_to)
+                map_tok.append(t)
+                map_lab.append(lb)
+        stats["maps"].append(name)
+        if map_tok:
+            t, lb = np.concatenate(map_tok), np.concatenate(map_lab)
+            stats["raw_samples"] += len(t)
+            t, lb, st = filter_map_samples(t, lb)
+            stats["duplicates"] += st["duplicates"]
+            stats["dropped_goal_waits"] += st["dropped_goal_waits"]
+            toks.append(t)
+            labs.append(lb)
+    tokens = np.concatenate(toks) if toks else np.zeros((0, SEQ_LEN), np.int8)
+    labels = np.concatenate(labs) if labs else np.zeros((0,), np.int8)
+    perm = np.random.default_rng([cfg.shuffle_seed, index]).permutation(len(tokens))
+    tokens, labels = tokens[perm], labels[perm]
+    stats["num_samples"] = int(len(tokens))
+    stats["label_counts"] = np.bincount(labels.astype(np.int64), minlength=5).tolist()
+    stats["seconds"] = round(time.time() - t0, 2)
+    path = shard_path(out_dir, index)
+    _atomic_write_bytes(path, lambda f: np.savez(f, tokens=tokens, labels=labels,
+                                                 stats=np.asarray(json.dumps(stats))))
+    return stats
+
+
+def read_shard_stats(path) -> dict:
+    with np.load(path) as z:
+        return json.loads(str(z["stats"]))
+
+
+def _worker(args):
+    cfg_dict, index, out_dir = args
+    return generate_shard(DataConfig.from_dict(cfg_dict), index, out_dir)
+
+
+def _write_manifest(out_dir: Path, cfg: DataConfig, shard_stats: dict) -> dict:
+    shards = [shard_stats[i] for i in sorted(shard_stats)]
+    manifest = {
+        "format": FORMAT, "version": VERSION, "config": cfg.to_dict(),
+        "num_samples": int(sum(s["num_samples"] for s in shards)),
+        "num_instances": int(sum(s["instances"] for s in shards)),
+        "num_solved": int(sum(s["solved"] for s in shards)),
+        "num_unsolved": int(sum(s["unsolved"] for s in shards)),
+        "num_invalid": int(sum(s["invalid"] for s in shards)),
+        "label_counts": np.sum([s["label_counts"] for s in shards], axis=0).astype(int).tolist() if shards else [0] * 5,
+        "shards": [{"file": shard_path(out_dir, s["shard"]).name, **{k: s[k] for k in
+                    ("shard", "num_samples", "instances", "solved", "unsolved", "maps")}} for s in shards],
+    }
+    path = out_dir / "manifest.json"
+    _atomic_write_bytes(path, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
+    return manifest
+
+
+def read_manifest(data_dir) -> dict:
+    path = Path(data_dir) / "manifest.json"
+    if not path.is_file():
+        raise ValueError(f"{data_dir}: no manifest.json (generate the data with `steam-jax data` first)")
+    m = json.loads(path.read_text())
+    if m.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a steam_jax MAPF-GPT dataset manifest")
+    return m
+
+
+def generate_dataset(out_dir, cfg: DataConfig = DataConfig(), *, budget: int, workers: int = 1,
+                     max_shards: int | None = None, progress: bool = True) -> dict:
+    """Generate shards until the dataset holds ``budget`` samples (resumable; parallel over shards).
+
+    Existing complete shards are kept and counted; a manifest with another ``DataConfig`` is an error.
+    Returns the manifest dict (also written to ``out_dir/manifest.json`` after every shard).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if budget < 1 or workers < 1:
+        raise ValueError("budget and workers must be >= 1")
+    mpath = out_dir / "manifest.json"
+    if mpath.is_file():
+        old = DataConfig.from_dict(read_manifest(out_dir)["config"])
+        if old != cfg:
+            diff = {k: (v, getattr(cfg, k)) for k, v in old.to_dict().items() if cfg.to_dict()[k] != v}
+            raise ValueError(f"{out_dir} holds a dataset with another config (field: (stored, requested)): {diff}")
+    stats = {}
+    for p in sorted(out_dir.glob("shard_*.npz")):
+        try:
+            s = read_shard_stats(p)
+        except Exception as e:  # a shard is written atomically, so this means outside damage
+            raise ValueError(f"{p} is unreadable ({e}); delete it and rerun") from e
+        stats[s["shard"]] = s
+    _write_manifest(out_dir, cfg, stats)
+    total = sum(s["num_samples"] for s in stats.values())
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=budget, initial=min(total, budget), unit="samples", desc=f"data {out_dir.name}")
+    next_index = 0
+    pool = mp.get_context("spawn").Pool(workers) if workers > 1 else None
+    try:
+        while total < budget and (max_shards is None or next_index < max_shards):
+            todo = []
+            while len(todo) < workers and (max_shards is None or next_index < max_shards):
+                if next_index not in stats:
+                    todo.append(next_index)
+                next_index += 1
+            if not todo:
+                break
+            jobs = [(cfg.to_dict(), i, str(out_dir)) for i in todo]
+            results = pool.imap_unordered(_worker, jobs) if pool else map(_worker, jobs)
+            for s in results:
+                stats[s["shard"]] = s
+                total += s["num_samples"]
+                _write_manifest(out_dir, cfg, stats)
+                if bar is not None:
+                    bar.update(min(s["num_samples"], max(0, budget - bar.n)))
+                    bar.set_postfix(unsolved=sum(x["unsolved"] for x in stats.values()), shards=len(stats))
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+        if bar is not None:
+            bar.close()
+    return _write_manifest(out_dir, cfg, stats)
+
+
+def load_dataset(data_dir, shard_files: Sequence[str] | None = None, max_samples: int | None = None):
+    """Load shards -> ``(tokens (M, 256) int8, labels (M,) int8 in 0..4, shard_files)``.
+
+    ``shard_files`` (names inside ``data_dir``) pins an exact shard list (e.g. from a checkpoint); by
+    default all shards of the manifest, in shard order. ``max_samples`` truncates (validation sets).
+    """
+    data_dir = Path(data_dir)
+    if shard_files is None:
+        shard_files = [s["file"] for s in read_manifest(data_dir)["shards"]]
+    toks, labs = [], []
+    for name in shard_files:
+        p = data_dir / name
+        if not p.is_file():
+            raise ValueError(f"shard {p} is missing")
+        with np.load(p) as z:
+            toks.append(z["tokens"])
+            labs.append(z["labels"])
+    tokens = np.concatenate(toks) if toks else np.zeros((0, SEQ_LEN), np.int8)
+    labels = np.concatenate(labs) if labs else np.zeros((0,), np.int8)
+    if max_samples is not None:
+        tokens, labels = tokens[:max_samples], labels[:max_samples]
+    if len(labels) and (labels.min() < 0 or labels.max() > 4):
+        raise ValueError(f"{data_dir}: labels outside 0..4")
+    return tokens, labels, list(shard_files)
