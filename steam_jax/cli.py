@@ -275,39 +275,46 @@ def cmd_render(args) -> int:
     task = evaluation.task_for_spec(spec, env_config)
     pol, _ = _build_arm(args.policy, args.checkpoint, _steam_config(args) if args.steam else None, None, 0, args.max_steps)
     title = f"{name}, {spec.num_agents} agents, seed {spec.seed}, {args.policy}{'-STEAM' if args.steam else ''}"
-    m = viz.render_episode(env_config, pol, task, jax.random.PRNGKey(args.seed), args.out, gif_path=args.gif, title=title)
+    m = viz.render_episode(env_config, pol, task, jax.random.PRNGKey(args.seed), args.out, gif_path=args.gif,
+                           title=title, action_mode=args.action_mode, temperature=args.temperature)
     print(f"{title}: CSR {m['CSR']:.0f} ISR {m['ISR']:.3f} SoC {m['SoC']:.0f} makespan {m['makespan']:.0f}")
     print(f"wrote {args.out}" + (f" and {args.gif}" if args.gif else ""))
     return 0
 
 
 def cmd_demo(args) -> int:
-    """The README's main job: a small real comparison with and without STEAM, plus one picture."""
+    """The README's main job: a small real comparison with and without STEAM, plus one picture.
+
+    With a MAPF-GPT checkpoint available (the shipped one, or $STEAM_JAX_MAPF_GPT_CHECKPOINT): MAPF-GPT
+    with sampled actions (as the official policy acts) on 8 benchmark mazes with 16 agents; otherwise
+    the greedy baseline on the same mazes with 16 and 32 agents.
+    """
     import os
 
-    policy = "greedy"
-    checkpoint = None
     try:
         from steam_jax.policies import mapf_gpt
 
         checkpoint = mapf_gpt.default_checkpoint()
-        policy = "mapf-gpt"
-    except (ImportError, AttributeError, FileNotFoundError, ValueError):
-        pass  # no shipped checkpoint yet: the greedy baseline
+    except FileNotFoundError:
+        checkpoint = None  # e.g. a non-editable install without checkpoints/: the greedy baseline
     os.makedirs(args.out_dir, exist_ok=True)
-    argv = ["eval", "--benchmark", "mazes", "--map-names", "validation-mazes-seed-00[0-7]", "--agents", "16",
-            "--agents", "32", "--policy", policy, "--compare-steam", "--out", os.path.join(args.out_dir, "results.json")]
+    common = ["--benchmark", "mazes", "--map-names", "validation-mazes-seed-00[0-7]"]
     if checkpoint:
-        argv += ["--checkpoint", checkpoint]
+        policy = ["--policy", "mapf-gpt", "--checkpoint", checkpoint, "--action-mode", "sample"]
+        agents = ["--agents", "16"]
+        print(f"demo: MAPF-GPT checkpoint {checkpoint} (sampled actions), with and without STEAM")
+    else:
+        policy = ["--policy", "greedy"]
+        agents = ["--agents", "16", "--agents", "32"]
+        print("demo: no MAPF-GPT checkpoint found; greedy baseline with and without STEAM")
+    argv = ["eval", *common, *agents, *policy, "--compare-steam", "--out", os.path.join(args.out_dir, "results.json")]
     if args.quiet:
         argv.append("--quiet")
     rc = main(argv)
     if rc:
         return rc
-    rargs = ["render", "--benchmark", "mazes", "--map-names", "validation-mazes-seed-000", "--agents", "32",
-             "--policy", policy, "--steam", "--out", os.path.join(args.out_dir, "episode.svg")]
-    if checkpoint:
-        rargs += ["--checkpoint", checkpoint]
+    rargs = ["render", "--benchmark", "mazes", "--map-names", "validation-mazes-seed-000", "--agents", "16",
+             *policy, "--steam", "--out", os.path.join(args.out_dir, "episode.svg")]
     return main(rargs)
 
 
@@ -347,7 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--gif", default=None, help="also write a GIF here")
     r.set_defaults(func=cmd_render)
 
-    d = sub.add_parser("demo", help="the main job: with vs without STEAM on 16 benchmark episodes + one rendered episode")
+    d = sub.add_parser("demo", help="the main job: with vs without STEAM on benchmark mazes + one rendered episode")
     d.add_argument("--out-dir", default="steam_jax_demo")
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(func=cmd_demo)

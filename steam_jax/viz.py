@@ -228,7 +228,10 @@ def steam_trace(pstate):
     }
 
 
-def render_episode(env_config, policy, task, key, svg_path: str, *, gif_path: str | None = None, title: str = ""):
+def render_episode(
+    env_config, policy, task, key, svg_path: str, *, gif_path: str | None = None, title: str = "",
+    action_mode: str = "argmax", temperature: float = 1.0,
+):
     """Run one episode with ``record=True`` and write an animated SVG (and optionally a GIF).
 
     With a STEAM-wrapped policy (state with ``diag``) the predicted congestion points, penalised cells
@@ -247,7 +250,9 @@ def render_episode(env_config, policy, task, key, svg_path: str, *, gif_path: st
     probe = jax.eval_shape(lambda p, o, k: policy.init(p, o, k), policy.params, obs0, key)
     has_diag = getattr(probe, "diag", None) is not None
     trace = steam_trace if has_diag else None
-    out = jax.jit(lambda p, t, k: runner.rollout(env_config, policy, p, t, k, record=True, trace=trace))(
+    out = jax.jit(lambda p, t, k: runner.rollout(
+        env_config, policy, p, t, k, record=True, trace=trace, action_mode=action_mode, temperature=temperature
+    ))(
         policy.params, task, key
     )
     steps = int(out.metrics["steps"])

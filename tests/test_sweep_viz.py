@@ -1,0 +1,76 @@
+"""Sweeps run the whole grid in one compiled function and equal separate runs; pictures are valid."""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+
+import jax
+import numpy as np
+import pytest
+
+from steam_jax import evaluation, maps, sweep, viz
+from steam_jax.env import EnvConfig
+from steam_jax.policies.greedy import make_greedy_policy
+from steam_jax.steam import SteamConfig, wrap
+
+CFG = EnvConfig("soft", "nothing", 20, 5)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    m = maps.benchmark_maps("mazes")
+    specs = evaluation.make_specs({k: m[k] for k in list(m)[:2]}, [12], [0])
+    pol = wrap(make_greedy_policy(), SteamConfig())
+    return specs, pol
+
+
+def test_sweep_equals_separate_runs(setup):
+    specs, pol = setup
+    params, labels, settings = sweep.make_param_grid(pol.params, {"alpha": [0.0, 0.3], "gamma_time": [4.0]})
+    assert labels == ["[alpha=0,gamma_time=4]", "[alpha=0.3,gamma_time=4]"]
+    res = evaluation.evaluate(CFG, pol, params, specs, algorithm="s", sweep_labels=labels, progress=False)
+    assert len(res) == 4
+    for label, s in zip(labels, settings):
+        single_params = {"inner": pol.params["inner"], "steam": pol.params["steam"].replace(alpha=np.float32(s["alpha"]))}
+        single = evaluation.evaluate(CFG, pol, single_params, specs, algorithm="s", progress=False)
+        got = [r for r in res if r["algorithm"] == "s" + label]
+        for a, b in zip(got, single):
+            for k in ("CSR", "ISR", "SoC", "makespan", "agent_density"):
+                assert a["metrics"][k] == pytest.approx(b["metrics"][k]), (label, k)
+    rows = sweep.summarize_settings(res, labels, settings, "s")
+    assert sweep.best_setting(rows)["label"] in labels
+
+
+def test_sweep_rejects_bad_grid(setup):
+    _, pol = setup
+    with pytest.raises(ValueError, match="unknown STEAM hyper-parameter"):
+        sweep.make_param_grid(pol.params, {"alfa": [1.0]})
+    with pytest.raises(ValueError, match=">= 0"):
+        sweep.make_param_grid(pol.params, {"alpha": [-1.0]})
+
+
+def test_render_svg_is_valid_and_animated(setup, tmp_path):
+    specs, pol = setup
+    task = evaluation.task_for_spec(specs[0], CFG)
+    path = tmp_path / "ep.svg"
+    m = viz.render_episode(CFG, pol, task, jax.random.PRNGKey(0), str(path), title="t")
+    root = ET.parse(path).getroot()
+    ns = "{http://www.w3.org/2000/svg}"
+    circles = root.findall(f".//{ns}circle")
+    # each agent: 3 trail dots + 1 body, all animated
+    assert len(circles) == 4 * 12
+    assert all(c.find(f"{ns}animate") is not None for c in circles)
+    h, w = (int(x) for x in np.asarray(task.map_shape))
+    obstacle_rects = [r for r in root.findall(f".//{ns}rect") if r.get("fill") == "#3a3a3a"]
+    assert len(obstacle_rects) == int(np.asarray(task.obstacles)[:h, :w].sum())
+    assert 0.0 <= m["ISR"] <= 1.0
+
+
+def test_plot_vs_agents_writes_png(tmp_path):
+    rows = [
+        {"algorithm": a, "num_agents": n, "CSR": (0.5, 0.1), "makespan": (100.0, 5.0), "SoC": (900.0, 20.0)}
+        for a in ("g", "g-STEAM") for n in (8, 16)
+    ]
+    p = tmp_path / "fig.png"
+    viz.plot_vs_agents(rows, str(p))
+    assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
