@@ -60,9 +60,10 @@ def render_svg(
     dur = max(t1, 1) * seconds_per_step
     cols = _colors(n)
     top = 18 if title else 0
+    width = max(w * cell, int(len(title) * 6.6) + 8)  # room for the title line
     out = [
-        f'<svg xmlns="http://www.w3.org/2000/svg" width="{w * cell}" height="{h * cell + top}" '
-        f'viewBox="0 0 {w * cell} {h * cell + top}">',
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{h * cell + top}" '
+        f'viewBox="0 0 {width} {h * cell + top}">',
         f'<rect width="100%" height="100%" fill="#ffffff"/>',
     ]
     if title:

@@ -107,7 +107,8 @@ def main(argv=None):
         base, steam_alias = args.policy, args.policy + "-STEAM"
         md.append(f"## {set_name} ({env_config.max_episode_steps} steps)\n")
         md.append(table(by_alias, base, steam_alias) + "\n")
-        viz.plot_vs_agents(rows, str(Path(args.out_dir) / f"{set_name}.png"), title=f"{set_name}: {args.policy} vs {args.policy}-STEAM")
+        viz.plot_vs_agents(rows, str(Path(args.out_dir) / f"{set_name}.png"), metrics=("CSR", "ISR", "makespan", "SoC"),
+                           title=f"{set_name}: {args.policy} vs {args.policy}-STEAM ({args.episodes} episodes per point)")
         for rb, rs in zip(by_alias[base], by_alias[steam_alias]):
             density.append(f"| {set_name} | {rb['num_agents']} | {evaluation._fmt('agent_density', rb['agent_density'])} | {evaluation._fmt('agent_density', rs['agent_density'])} |")
     md.append("## Local agent density (other agents within the 11x11 observation window, mean over agents and steps)\n")
