@@ -40,6 +40,9 @@ def main(argv=None):
     ap.add_argument("--sets", default="mazes,warehouse")
     ap.add_argument("--variants", default="all", help="comma-separated suffixes (e.g. ',+STEAM') or 'all'")
     ap.add_argument("--chunk-size", type=int, default=32)
+    ap.add_argument("--action-mode", default="argmax", choices=["argmax", "sample"])
+    ap.add_argument("--maze-agents", default="32,48,64")
+    ap.add_argument("--warehouse-agents", default="96,128,192")
     ap.add_argument("--out", default=str(HERE / "results" / "shield_comparison.json"))
     args = ap.parse_args(argv)
     cfg = EnvConfig("soft", "nothing", 128, 5)
@@ -47,10 +50,10 @@ def main(argv=None):
     cells = []
     if "mazes" in args.sets:
         m = maps.benchmark_maps("mazes")
-        cells.append(("mazes", evaluation.make_specs({k: m[k] for k in list(m)[: args.episodes]}, [32, 48, 64], [0])))
+        cells.append(("mazes", evaluation.make_specs({k: m[k] for k in list(m)[: args.episodes]}, [int(x) for x in args.maze_agents.split(",")], [0])))
     if "warehouse" in args.sets:
         w = maps.benchmark_maps("warehouse")
-        cells.append(("warehouse", evaluation.make_specs(w, [96, 128, 192], range(args.episodes))))
+        cells.append(("warehouse", evaluation.make_specs(w, [int(x) for x in args.warehouse_agents.split(",")], range(args.episodes))))
     records = []
     out_md = []
     for set_name, specs in cells:
@@ -59,14 +62,16 @@ def main(argv=None):
             alias = args.policy + suffix
             pol, filters = evaluation.build_arm(args.policy, args.checkpoint, SteamConfig() if steam_on else None, shield, stall, 128, "soft")
             t0 = time.time()
-            res = evaluation.evaluate(cfg, pol, pol.params, specs, algorithm=alias, chunk_size=args.chunk_size, filters=filters)
+            res = evaluation.evaluate(cfg, pol, pol.params, specs, algorithm=alias, chunk_size=args.chunk_size,
+                                      filters=filters, action_mode=args.action_mode)
             for r in res:
                 r["env_grid_search"]["set"] = set_name
             set_records += res
             print(f"[{set_name}] {alias}: {time.time() - t0:.0f} s", flush=True)
         records += set_records
         rows = evaluation.summarize(set_records, keys=("CSR", "ISR", "SoC", "makespan", "runtime_per_step"))
-        out_md.append(f"### {set_name} ({len(specs) // 3} episodes per cell)\n")
+        n_cells = len({s.num_agents for s in specs})
+        out_md.append(f"### {set_name} ({len(specs) // n_cells} episodes per cell, {args.action_mode} actions)\n")
         out_md.append(evaluation.format_table(rows, keys=("CSR", "ISR", "SoC", "makespan", "runtime_per_step")))
         print("\n".join(out_md[-2:]), flush=True)
         evaluation.write_json_atomic(args.out, records)

@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 import time
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Sequence
@@ -306,14 +304,6 @@ def format_table(rows, keys: Sequence[str] = METRIC_KEYS, by: Sequence[str] = ("
 
 def write_json_atomic(path: str, obj) -> None:
     """Write JSON to a temporary file in the same directory, then rename (no partial files)."""
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=d)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    from steam_jax._io import atomic_write_json
+
+    atomic_write_json(path, obj)

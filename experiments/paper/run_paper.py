@@ -72,11 +72,12 @@ def main(argv=None):
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--sets", default=",".join(SETS))
     ap.add_argument("--episodes", type=int, default=32, help="episodes per (set, agent count) cell")
+    ap.add_argument("--dense-episodes", type=int, default=None, help="episodes per cell for dense_mazes (default: --episodes)")
     ap.add_argument("--chunk-size", type=int, default=32)
     ap.add_argument("--out-dir", default=str(HERE / "results"))
     args = ap.parse_args(argv)
     os.makedirs(args.out_dir, exist_ok=True)
-    md = [f"# STEAM paper protocol: {args.policy}, {args.episodes} episodes per cell\n"]
+    md = [f"# STEAM paper protocol: {args.policy}\n"]
     density = ["| set | agents | agent density (w/o) | agent density (w/STEAM) |", "|---|---|---|---|"]
     for set_name in args.sets.split(","):
         if set_name not in SETS:
@@ -84,9 +85,10 @@ def main(argv=None):
         cfg = load(set_name, args.policy, args.checkpoint)
         env_config = EnvConfig(**cfg.env)
         maps_ = eval_config.select_maps(eval_config.resolve_maps(cfg.maps_source), cfg.map_patterns)
-        specs = first_per_cell(evaluation.make_specs(maps_, cfg.num_agents, cfg.seeds), args.episodes)
+        episodes = args.dense_episodes if (set_name == "dense_mazes" and args.dense_episodes) else args.episodes
+        specs = first_per_cell(evaluation.make_specs(maps_, cfg.num_agents, cfg.seeds), episodes)
         path = Path(args.out_dir) / f"{set_name}.json"
-        tag = {"policy": args.policy, "episodes": args.episodes, "checkpoint": args.checkpoint}
+        tag = {"policy": args.policy, "episodes": episodes, "checkpoint": args.checkpoint}
         results = None
         if path.exists():
             old = json.loads(path.read_text())
@@ -105,10 +107,10 @@ def main(argv=None):
         for r in rows:
             by_alias.setdefault(r["algorithm"], []).append(r)
         base, steam_alias = args.policy, args.policy + "-STEAM"
-        md.append(f"## {set_name} ({env_config.max_episode_steps} steps)\n")
+        md.append(f"## {set_name} ({env_config.max_episode_steps} steps, {episodes} episodes per row)\n")
         md.append(table(by_alias, base, steam_alias) + "\n")
         viz.plot_vs_agents(rows, str(Path(args.out_dir) / f"{set_name}.png"), metrics=("CSR", "ISR", "makespan", "SoC"),
-                           title=f"{set_name}: {args.policy} vs {args.policy}-STEAM ({args.episodes} episodes per point)")
+                           title=f"{set_name}: {args.policy} vs {args.policy}-STEAM ({episodes} episodes per point)")
         for rb, rs in zip(by_alias[base], by_alias[steam_alias]):
             density.append(f"| {set_name} | {rb['num_agents']} | {evaluation._fmt('agent_density', rb['agent_density'])} | {evaluation._fmt('agent_density', rs['agent_density'])} |")
     md.append("## Local agent density (other agents within the 11x11 observation window, mean over agents and steps)\n")

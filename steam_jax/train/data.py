@@ -29,13 +29,13 @@ import dataclasses
 import functools
 import json
 import multiprocessing as mp
-import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+
+from steam_jax._io import atomic_write
 
 SEQ_LEN = 256
 NUM_HISTORY = 5
@@ -297,21 +297,6 @@ def shard_path(out_dir, index: int) -> Path:
     return Path(out_dir) / f"shard_{index:05d}.npz"
 
 
-def _atomic_write_bytes(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def generate_shard(cfg: DataConfig, index: int, out_dir) -> dict:
     """Build shard ``index`` (maps ``index * maps_per_shard ...``) and write it atomically; returns its stats."""
     from steam_jax.experts import InvalidPlanError, NoSolutionError
@@ -357,7 +342,7 @@ def generate_shard(cfg: DataConfig, index: int, out_dir) -> dict:
     stats["label_counts"] = np.bincount(labels.astype(np.int64), minlength=5).tolist()
     stats["seconds"] = round(time.time() - t0, 2)
     path = shard_path(out_dir, index)
-    _atomic_write_bytes(path, lambda f: np.savez(f, tokens=tokens, labels=labels,
+    atomic_write(path, lambda f: np.savez(f, tokens=tokens, labels=labels,
                                                  stats=np.asarray(json.dumps(stats))))
     return stats
 
@@ -386,7 +371,7 @@ def _write_manifest(out_dir: Path, cfg: DataConfig, shard_stats: dict) -> dict:
                     ("shard", "num_samples", "instances", "solved", "unsolved", "maps")}} for s in shards],
     }
     path = out_dir / "manifest.json"
-    _atomic_write_bytes(path, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
+    atomic_write(path, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
     return manifest
 
 

@@ -23,8 +23,6 @@ import dataclasses
 import functools
 import json
 import math
-import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -35,6 +33,7 @@ import optax
 from flax import serialization
 from jax import lax
 
+from steam_jax._io import atomic_write_bytes
 from steam_jax.policies.mapf_gpt.model import GPTConfig, check_params, init_params, make_module
 from steam_jax.train import data as data_lib
 
@@ -227,22 +226,6 @@ def _np_tree(tree):
     return jax.tree_util.tree_map(lambda x: np.asarray(x), tree)
 
 
-def _atomic_write(path: Path, data: bytes):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save_train_state(path, cfg: TrainConfig, params, opt_state, *, step: int, cursor: dict, extra: dict | None = None):
     """Write the full training state atomically (msgpack): configs, step, params, optimiser state,
     data cursor ``{epoch, index, shards}`` and bookkeeping ``extra`` (samples seen, wall time, ...)."""
@@ -255,7 +238,7 @@ def save_train_state(path, cfg: TrainConfig, params, opt_state, *, step: int, cu
         "params": _np_tree(params),
         "opt_state": _np_tree(serialization.to_state_dict(opt_state)),
     }
-    _atomic_write(Path(path), serialization.msgpack_serialize(payload))
+    atomic_write_bytes(path, serialization.msgpack_serialize(payload))
     return Path(path)
 
 

@@ -16,12 +16,12 @@ Checkpoints are at most ~340 MB (85M, float32), far inside what msgpack handles 
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from flax import serialization
 
+from steam_jax._io import atomic_write_bytes
 from steam_jax.policies.mapf_gpt.model import GPTConfig, check_params, get_config
 
 FORMAT = "steam_jax.mapf_gpt"
@@ -64,19 +64,7 @@ def save_checkpoint(path, config, params, metadata: dict | None = None) -> Path:
         "params": _to_numpy(params),
     }
     data = serialization.msgpack_serialize(payload)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)  # atomic on POSIX: readers see the old file or the new one
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    path = atomic_write_bytes(path, data)
     return path
 
 

@@ -1,0 +1,42 @@
+"""Rebuild experiments/RESULTS.md from the per-topic result files (each written by its benchmark).
+
+    python experiments/assemble_results.py
+"""
+
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+PARTS = [
+    ("", "results/00_summary.md"),
+    ("Environment (issue 2)", "results/env.md"),
+    ("Maps and tasks (issue 2)", "results/maps.md"),
+    ("MAPF-GPT port (issue 3)", "results/mapf_gpt.md"),
+    ("STEAM (issue 4)", "results/steam.md"),
+    ("Expert (issue 5)", "results/expert.md"),
+    ("Training (issue 5)", "results/training.md"),
+    ("Evaluation (issue 6)", "results/evaluation.md"),
+    ("Paper protocol (issue 6)", "results/paper.md"),
+    ("STEAM vs CS-PIBT (issue 7)", "results/shield_comparison.md"),
+    ("Shield speed (issue 7)", "results/shields.md"),
+]
+
+
+def main():
+    out = []
+    for title, rel in PARTS:
+        p = HERE / rel
+        if not p.exists():
+            continue
+        text = p.read_text().strip()
+        if title:
+            # demote the part's own headings one level under the section title
+            text = "\n".join(("#" + line) if line.startswith("#") else line for line in text.splitlines())
+            out.append(f"# {title}\n\n_Source: `experiments/{rel}`._\n\n{text}")
+        else:
+            out.append(text)
+    (HERE / "RESULTS.md").write_text("\n\n".join(out) + "\n")
+    print(f"wrote {HERE / 'RESULTS.md'}")
+
+
+if __name__ == "__main__":
+    main()
