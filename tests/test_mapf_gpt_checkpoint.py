@@ -84,7 +84,7 @@ def test_load_errors_are_clear(tmp_path, tiny_params):
     payload["config"]["n_layer"] = 3
     bad = tmp_path / "bad.msgpack"
     bad.write_bytes(serialization.msgpack_serialize(payload))
-    with pytest.raises(ValueError, match="missing: .*h_2"):
+    with pytest.raises(ValueError, match="missing keys: .*h_2"):
         load_checkpoint(bad)
     payload["config"]["n_layer"] = 2
     payload["version"] = 99

@@ -190,13 +190,13 @@ def test_bad_tokens_and_params_are_named(tiny_params):
         apply(TINY, tiny_params, ok.astype(np.float32))
     with pytest.raises(ValueError, match="chunk_size must be a positive int"):
         apply(TINY, tiny_params, ok, chunk_size=0)
-    with pytest.raises(ValueError, match="missing: .*h_2"):
+    with pytest.raises(ValueError, match="missing keys: .*h_2"):
         check_params(GPTConfig(3, 2, 16), tiny_params)
     bad = {**tiny_params, "h_0": {**tiny_params["h_0"], "attn": {
         **tiny_params["h_0"]["attn"], "c_attn": {"kernel": jnp.zeros((16, 32))}}}}
     with pytest.raises(ValueError, match=r"shape mismatches: .*c_attn/kernel: expected \(16, 48\), got \(16, 32\)"):
         check_params(TINY, bad)
-    with pytest.raises(ValueError, match="unexpected: .*extra"):
+    with pytest.raises(ValueError, match="unexpected keys: .*extra"):
         check_params(TINY, {**tiny_params, "extra": jnp.zeros(3)})
 
 

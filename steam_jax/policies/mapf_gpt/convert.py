@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from steam_jax.policies.mapf_gpt.checkpoint import save_checkpoint
-from steam_jax.policies.mapf_gpt.model import BLOCK_SIZE, VOCAB_SIZE, GPTConfig, check_params
+from steam_jax.policies.mapf_gpt.model import BLOCK_SIZE, VOCAB_SIZE, GPTConfig, check_params, raise_on_shape_diff
 
 PREFIX = "_orig_mod."
 
@@ -75,18 +75,7 @@ def state_dict_to_params(state_dict: dict, cfg: GPTConfig) -> dict:
     got = {k: tuple(np.shape(v)) for k, v in state_dict.items()}
     # nanoGPT without flash attention registers a causal-mask buffer 'attn.bias'; it is not a weight.
     ignorable = {k for k in got if k.endswith(".attn.bias") and k.startswith("transformer.h.")}
-    missing = sorted(set(want) - set(got))
-    unexpected = sorted(set(got) - set(want) - ignorable)
-    bad = sorted(f"{k}: expected {want[k]}, got {got[k]}" for k in set(want) & set(got) if want[k] != got[k])
-    if missing or unexpected or bad:
-        parts = [f"state_dict does not match MAPF-GPT {cfg}"]
-        if missing:
-            parts.append(f"missing keys: {missing}")
-        if unexpected:
-            parts.append(f"unexpected keys: {unexpected}")
-        if bad:
-            parts.append(f"shape mismatches: {bad}")
-        raise ValueError("; ".join(parts))
+    raise_on_shape_diff(want, got, f"state_dict does not match MAPF-GPT {cfg}", ignorable)
     sd = {k: np.asarray(v, dtype=np.float32) for k, v in state_dict.items()}
     if not np.array_equal(sd["lm_head.weight"], sd["transformer.wte.weight"]):
         raise ValueError("lm_head.weight differs from transformer.wte.weight: MAPF-GPT ties them; "

@@ -252,6 +252,22 @@ def _flat(tree, prefix=""):
     return out
 
 
+def raise_on_shape_diff(want: dict, got: dict, title: str, ignorable=frozenset()) -> None:
+    """ValueError listing missing keys, unexpected keys and shape mismatches between name->shape maps."""
+    missing = sorted(set(want) - set(got))
+    unexpected = sorted(set(got) - set(want) - set(ignorable))
+    bad = sorted(f"{k}: expected {want[k]}, got {got[k]}" for k in set(want) & set(got) if want[k] != got[k])
+    if missing or unexpected or bad:
+        parts = [title]
+        if missing:
+            parts.append(f"missing keys: {missing}")
+        if unexpected:
+            parts.append(f"unexpected keys: {unexpected}")
+        if bad:
+            parts.append(f"shape mismatches: {bad}")
+        raise ValueError("; ".join(parts))
+
+
 def check_params(config, params) -> None:
     """Raise ValueError if ``params`` does not match ``config`` (missing / unexpected entries, shapes).
 
@@ -263,18 +279,7 @@ def check_params(config, params) -> None:
         got = {k: tuple(np.shape(v)) for k, v in _flat(params).items()}
     except Exception as e:  # pragma: no cover - exotic containers
         raise ValueError(f"params is not a nested dict of arrays: {e}") from e
-    missing = sorted(set(want) - set(got))
-    unexpected = sorted(set(got) - set(want))
-    bad = sorted(f"{k}: expected {want[k]}, got {got[k]}" for k in set(want) & set(got) if want[k] != got[k])
-    if missing or unexpected or bad:
-        parts = [f"params do not match config {cfg}"]
-        if missing:
-            parts.append(f"missing: {missing}")
-        if unexpected:
-            parts.append(f"unexpected: {unexpected}")
-        if bad:
-            parts.append(f"shape mismatches: {bad}")
-        raise ValueError("; ".join(parts))
+    raise_on_shape_diff(want, got, f"params do not match config {cfg}")
     for k, v in _flat(params).items():
         if not jnp.issubdtype(jnp.result_type(v), jnp.floating):
             raise ValueError(f"param {k} has non-float dtype {jnp.result_type(v)}")
