@@ -52,6 +52,12 @@ class Task:
     def num_agents(self) -> int:
         return self.starts.shape[-2]
 
+    @property
+    def first_goals(self) -> Array:
+        """(..., N, 2) int32: each agent's first goal. ``goals`` keeps a goal *sequence* axis G so one
+        Task type serves every on_target mode (G == 1 except for lifelong 'restart' tasks)."""
+        return self.goals[..., 0, :]
+
 
 @struct.dataclass
 class EnvState:
