@@ -11,7 +11,6 @@ Prints one markdown table per cell set (mean ± 95% CI) and writes the per-episo
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 

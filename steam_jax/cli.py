@@ -224,7 +224,6 @@ def _floats(text: str) -> list[float]:
 
 
 def cmd_sweep(args) -> int:
-    import json
     import os
 
     from steam_jax import evaluation, steam, sweep

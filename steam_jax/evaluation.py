@@ -15,7 +15,6 @@ amortised wall time of one episode-step on this device. Both are in seconds.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass
@@ -85,23 +84,9 @@ def task_for_spec(spec: EpisodeSpec, env_config: env_lib.EnvConfig) -> Task:
 def stack_tasks(tasks: Sequence[Task], shape: tuple[int, int] | None = None) -> Task:
     """Stack tasks with the same N into a batch (leading axis), padding every map with obstacles on the
     bottom/right to ``shape`` (default: the largest map among ``tasks``). Coordinates do not change."""
-    if len({int(t.starts.shape[0]) for t in tasks}) != 1:
-        raise ValueError("all tasks of a batch must have the same number of agents")
-    if shape is None:
-        shape = tuple(int(max(t.obstacles.shape[i] for t in tasks)) for i in (0, 1))
-    obst = []
-    for t in tasks:
-        o = np.asarray(t.obstacles, bool)
-        ph, pw = shape[0] - o.shape[0], shape[1] - o.shape[1]
-        if ph < 0 or pw < 0:
-            raise ValueError(f"map {o.shape} is larger than the batch shape {shape}")
-        obst.append(np.pad(o, ((0, ph), (0, pw)), constant_values=True))
-    return Task(
-        obstacles=jnp.asarray(np.stack(obst)),
-        starts=jnp.asarray(np.stack([np.asarray(t.starts) for t in tasks]), jnp.int32),
-        goals=jnp.asarray(np.stack([np.asarray(t.goals) for t in tasks]), jnp.int32),
-        map_shape=jnp.asarray(np.stack([np.asarray(t.map_shape) for t in tasks]), jnp.int32),
-    )
+    from steam_jax import tasks as tasks_lib
+
+    return tasks_lib.batch_tasks(tasks, shape)
 
 
 def make_filters(shield, stall, collision_system: str = "soft"):

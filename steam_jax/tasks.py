@@ -351,10 +351,11 @@ def sample_goal_sequence(key, obstacles, goals, length: int, *, goal_ok=None) ->
     return jnp.asarray(out, jnp.int32)
 
 
-def batch_tasks(tasks: Sequence[Task]) -> Task:
+def batch_tasks(tasks: Sequence[Task], shape: Sequence[int] | None = None) -> Task:
     """Stack single-episode tasks (possibly of different map sizes) along a new leading batch axis.
 
-    Obstacles are padded on the bottom/right with obstacles to the largest (H, W); ``map_shape``
+    Obstacles are padded on the bottom/right with obstacles to ``shape`` (default: the largest
+    (H, W) among ``tasks``; a smaller ``shape`` raises ValueError); ``map_shape``
     keeps each task's own size. All tasks need the same N and the same G.
 
     Returns:
@@ -374,8 +375,9 @@ def batch_tasks(tasks: Sequence[Task]) -> Task:
             raise ValueError(f"batch_tasks needs the same number of agents: task 0 has {n0}, task {i} has {n}")
         if g != g0:
             raise ValueError(f"batch_tasks needs the same goal-sequence length G: task 0 has {g0}, task {i} has {g}")
-    hmax = max(np.shape(t.obstacles)[0] for t in tasks)
-    wmax = max(np.shape(t.obstacles)[1] for t in tasks)
+    if shape is None:
+        shape = (max(np.shape(t.obstacles)[0] for t in tasks), max(np.shape(t.obstacles)[1] for t in tasks))
+    hmax, wmax = (int(x) for x in shape)
     return Task(
         obstacles=jnp.asarray(np.stack([pad_obstacles(np.asarray(t.obstacles), (hmax, wmax)) for t in tasks])),
         starts=jnp.asarray(np.stack([np.asarray(t.starts) for t in tasks]), jnp.int32),

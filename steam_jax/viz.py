@@ -64,7 +64,7 @@ def render_svg(
     out = [
         f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{h * cell + top}" '
         f'viewBox="0 0 {width} {h * cell + top}">',
-        f'<rect width="100%" height="100%" fill="#ffffff"/>',
+        '<rect width="100%" height="100%" fill="#ffffff"/>',
     ]
     if title:
         out.append(f'<text x="4" y="13" font-family="sans-serif" font-size="12">{title}</text>')
