@@ -14,6 +14,7 @@ PARTS = [
     ("STEAM (issue 4)", "results/steam.md"),
     ("Expert (issue 5)", "results/expert.md"),
     ("Training (issue 5)", "results/training.md"),
+    ("Model card benchmark: the shipped checkpoint, with STEAM and CS-PIBT (issues 5, 7)", "results/model_card.md"),
     ("Evaluation (issue 6)", "results/evaluation.md"),
     ("Paper protocol (issue 6)", "results/paper.md"),
     ("STEAM vs CS-PIBT (issue 7)", "results/shield_comparison.md"),

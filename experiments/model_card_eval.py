@@ -1,0 +1,154 @@
+"""Benchmark table for a MAPF-GPT checkpoint's model card (issue 5) and its CS-PIBT rows (issue 7).
+
+Cells: benchmark random and mazes maps with 8/16/24/32/48/64 agents (first E maps, task seed 0) and
+the warehouse with 32..192 agents (seeds 0..E-1); soft collisions, on_target nothing, 128 steps,
+*sampled* actions (the official MAPF-GPT protocol). Arms on every cell, same episodes and, per
+episode index, the same PRNG key: sampled greedy (reference), the checkpoint, the checkpoint + STEAM
+(paper defaults). On mazes 32/48/64 and warehouse 96/128/192 also + CS-PIBT and + CS-PIBT + STEAM.
+
+Each finished (set, agents, arm) cell is written to ``--out`` at once (atomically), so an interrupted
+run resumes where it stopped; a file made with another checkpoint, episode count or action mode is
+refused. ``--time-budget`` stops before starting a cell once that many seconds have passed; the
+tables then list only finished cells and the script names the missing ones.
+
+    python experiments/model_card_eval.py --episodes 4 --time-budget 5400
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import time
+from pathlib import Path
+
+from steam_jax import evaluation, maps
+from steam_jax.env import EnvConfig
+from steam_jax.policies.mapf_gpt.checkpoint import default_checkpoint
+from steam_jax.steam import SteamConfig
+
+HERE = Path(__file__).resolve().parent
+AGENTS = {"random": (8, 16, 24, 32, 48, 64), "mazes": (8, 16, 24, 32, 48, 64), "warehouse": (32, 64, 96, 128, 160, 192)}
+SHIELD_CELLS = {"mazes": (32, 48, 64), "warehouse": (96, 128, 192)}
+# Official MAPF-GPT-2M CSR, 128 episodes per cell (../shared/specs/mapf_gpt.md section 6).
+OFFICIAL_2M_CSR = {
+    "random": (1, 1, 1, 1, 0.969, 0.820),
+    "mazes": (0.922, 0.836, 0.727, 0.711, 0.539, 0.336),
+    "warehouse": (1, 1, 0.977, 0.914, 0.578, 0.133),
+}
+ARMS = [  # (alias suffix or name, policy, steam, shield)
+    ("greedy", "greedy", False, None),
+    ("model", "mapf-gpt", False, None),
+    ("model+STEAM", "mapf-gpt", True, None),
+    ("model+CS-PIBT", "mapf-gpt", False, "cs-pibt"),
+    ("model+CS-PIBT+STEAM", "mapf-gpt", True, "cs-pibt"),
+]
+KEYS = ("CSR", "ISR", "SoC", "makespan", "runtime_per_step")
+
+
+def cell_specs(set_name: str, agents: int, episodes: int):
+    m = maps.benchmark_maps(set_name)
+    if set_name == "warehouse":
+        return evaluation.make_specs(m, [agents], range(episodes))
+    return evaluation.make_specs({k: m[k] for k in list(m)[:episodes]}, [agents], [0])
+
+
+def plan(sets):
+    """Work in the order that makes a partial run most useful: the model-card arms on every cell
+    first, the shield arms after."""
+    jobs = []
+    for arms in (ARMS[:3], ARMS[3:]):
+        for s in sets:
+            for n in AGENTS[s]:
+                for arm in arms:
+                    if arm[3] is None or n in SHIELD_CELLS.get(s, ()):
+                        jobs.append((s, n, arm))
+    return jobs
+
+
+def sha256(path: str) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def model_card_table(records, set_name: str) -> str:
+    rows = {(r["algorithm"], r["num_agents"]): r for r in evaluation.summarize([x for x in records if x["env_grid_search"]["set"] == set_name], keys=KEYS)}
+    head = ("| agents | episodes | greedy CSR | greedy ISR | model CSR | model ISR | model SoC "
+            "| +STEAM CSR | +STEAM ISR | +STEAM SoC | official 2M CSR |")
+    lines = [head, "|" + "---|" * 11]
+    for i, n in enumerate(AGENTS[set_name]):
+        g, b, s = (rows.get((a, n)) for a in ("greedy", "model", "model+STEAM"))
+        if b is None:
+            continue
+        f = lambda r, k: evaluation._fmt(k, r[k]) if r is not None else "–"  # noqa: E731
+        lines.append(f"| {n} | {b['episodes']} | {f(g, 'CSR')} | {f(g, 'ISR')} | {f(b, 'CSR')} | {f(b, 'ISR')} | {f(b, 'SoC')} "
+                     f"| {f(s, 'CSR')} | {f(s, 'ISR')} | {f(s, 'SoC')} | {OFFICIAL_2M_CSR[set_name][i]:.3f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", default=None, help="MAPF-GPT msgpack (default: the package default)")
+    ap.add_argument("--episodes", type=int, default=4)
+    ap.add_argument("--sets", default="random,mazes,warehouse")
+    ap.add_argument("--action-mode", default="sample", choices=["argmax", "sample"])
+    ap.add_argument("--time-budget", type=float, default=float("inf"), help="seconds; no new cell starts after this")
+    ap.add_argument("--out", default=str(HERE / "results" / "model_card.json"))
+    ap.add_argument("--md", default=None, help="also write the tables to this markdown file")
+    args = ap.parse_args(argv)
+    sets = [s for s in args.sets.split(",") if s]
+    for s in sets:
+        if s not in AGENTS:
+            raise SystemExit(f"unknown set {s!r}; choose from {sorted(AGENTS)}")
+    ckpt = args.checkpoint or default_checkpoint()
+    setting = {"checkpoint": Path(ckpt).name, "sha256": sha256(ckpt), "episodes": args.episodes, "action_mode": args.action_mode}
+    out = Path(args.out)
+    records = []
+    if out.exists():
+        data = json.loads(out.read_text())
+        if data["setting"] != setting:
+            raise SystemExit(f"{out} was made with {data['setting']}, not {setting}; pass another --out")
+        records = data["records"]
+    done = {(r["env_grid_search"]["set"], r["env_grid_search"]["num_agents"], r["algorithm"]) for r in records}
+    cfg = EnvConfig("soft", "nothing", 128, 5)
+    t_start = time.time()
+    jobs = plan(sets)
+    missing = []
+    for set_name, n, (alias, policy, steam_on, shield) in jobs:
+        if (set_name, n, alias) in done:
+            continue
+        if time.time() - t_start > args.time_budget:
+            missing.append(f"{set_name}-{n} {alias}")
+            continue
+        pol, filters = evaluation.build_arm(policy, ckpt if policy == "mapf-gpt" else None, SteamConfig() if steam_on else None, shield, 0, 128, "soft")
+        t0 = time.time()
+        res = evaluation.evaluate(cfg, pol, pol.params, cell_specs(set_name, n, args.episodes), algorithm=alias,
+                                  chunk_size=args.episodes, filters=filters, action_mode=args.action_mode, progress=False)
+        for r in res:
+            r["env_grid_search"]["set"] = set_name
+        records += res
+        evaluation.write_json_atomic(str(out), {"setting": setting, "records": records})
+        rows = evaluation.summarize(res, keys=("CSR", "ISR"))
+        print(f"[{set_name}-{n}] {alias}: CSR {rows[0]['CSR'][0]:.3f} ISR {rows[0]['ISR'][0]:.3f} ({time.time() - t0:.0f} s)", flush=True)
+
+    md = [f"Checkpoint `{setting['checkpoint']}` (sha256 {setting['sha256'][:12]}…), {args.episodes} episodes per cell, "
+          f"{args.action_mode} actions; ± = 95% CI over episodes.\n"]
+    for s in sets:
+        md += [f"### {s}\n", model_card_table(records, s), ""]
+    shield_recs = [r for r in records if r["env_grid_search"]["num_agents"] in SHIELD_CELLS.get(r["env_grid_search"]["set"], ())
+                   and r["algorithm"] != "greedy"]
+    for s in sets:
+        sub = [r for r in shield_recs if r["env_grid_search"]["set"] == s]
+        if sub:
+            order = {a[0]: i for i, a in enumerate(ARMS)}
+            rows = sorted(evaluation.summarize(sub, keys=KEYS), key=lambda r: (r["num_agents"], order[r["algorithm"]]))
+            md += [f"### {s}: STEAM vs CS-PIBT\n", evaluation.format_table(rows, keys=KEYS), ""]
+    if missing:
+        md.append("Not run (time budget): " + ", ".join(missing))
+    text = "\n".join(md)
+    print("\n" + text)
+    if args.md:
+        Path(args.md).write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
