@@ -1,7 +1,7 @@
 """Host-side cost of map/task construction, against baselines measured in the same run.
 
 1. Regenerating the benchmark map sets: steam_jax.maps (numpy reimplementation, cache cleared) vs
-   pogema-toolbox 0.1.1's own generators (run in /work/venv_tb, timed inside that process).
+   pogema-toolbox 0.1.1's own generators (run in a subprocess, timed inside it).
 2. Building one task: steam_jax parse_map + tasks.sample_task vs pogema's ``Grid(GridConfig(map=...,
    num_agents, seed))`` (obstacles + start/goal generation, what every pogema reset pays).
 
@@ -12,9 +12,11 @@ Prints medians; ratio > 1 means steam_jax is faster.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import statistics
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -22,7 +24,9 @@ import jax
 
 from steam_jax import maps, tasks
 
-TOOLBOX_PY = Path("/work/venv_tb/bin/python")
+# pogema-toolbox's generators, timed in their own process: this interpreter when the `[toolbox]` extra
+# is installed, else an older side venv.
+TOOLBOX_PY = Path(sys.executable) if importlib.util.find_spec("pogema_toolbox") else Path("/work/venv_tb/bin/python")
 
 _TB_SCRIPT = """
 import json, time
