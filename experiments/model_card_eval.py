@@ -70,6 +70,16 @@ def sha256(path: str) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+def load_records(out: Path, setting: dict) -> list:
+    """Records of an earlier (partial) run to resume; a file made with another setting is refused."""
+    if not out.exists():
+        return []
+    data = json.loads(out.read_text())
+    if data["setting"] != setting:
+        raise SystemExit(f"{out} was made with {data['setting']}, not {setting}; pass another --out")
+    return data["records"]
+
+
 def model_card_table(records, set_name: str) -> str:
     rows = {(r["algorithm"], r["num_agents"]): r for r in evaluation.summarize([x for x in records if x["env_grid_search"]["set"] == set_name], keys=KEYS)}
     head = ("| agents | episodes | greedy CSR | greedy ISR | model CSR | model ISR | model SoC "
@@ -102,12 +112,7 @@ def main(argv=None):
     ckpt = args.checkpoint or default_checkpoint()
     setting = {"checkpoint": Path(ckpt).name, "sha256": sha256(ckpt), "episodes": args.episodes, "action_mode": args.action_mode}
     out = Path(args.out)
-    records = []
-    if out.exists():
-        data = json.loads(out.read_text())
-        if data["setting"] != setting:
-            raise SystemExit(f"{out} was made with {data['setting']}, not {setting}; pass another --out")
-        records = data["records"]
+    records = load_records(out, setting)
     done = {(r["env_grid_search"]["set"], r["env_grid_search"]["num_agents"], r["algorithm"]) for r in records}
     cfg = EnvConfig("soft", "nothing", 128, 5)
     t_start = time.time()

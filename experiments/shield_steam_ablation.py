@@ -1,0 +1,92 @@
+"""Why does STEAM subtract on top of CS-PIBT for the shipped checkpoint on mazes?  (issue 7 follow-up)
+
+The 4-episode model-card grid showed model+CS-PIBT+STEAM *below* model+CS-PIBT on mazes 48/64 agents
+(the opposite of the greedy policy). This script (a) re-measures both arms with more episodes and
+(b) switches STEAM's modules off one at a time on top of the shield, to see which one costs.
+
+Arms (same episodes and, per episode index, the same PRNG key): model+CS-PIBT, +STEAM (all modules),
+and +STEAM without its temporal, its emergent or its spatial module. Benchmark mazes (first E maps,
+seed 0), soft collisions, on_target nothing, 128 steps, sampled actions, STEAM at the paper defaults.
+Prints the table (mean ± 95% CI) and each arm's ISR minus model+CS-PIBT's, paired by episode.
+Each finished (agents, arm) cell is written to ``--out`` at once, so an interrupted run resumes.
+
+    python experiments/shield_steam_ablation.py --episodes 16 --agents 48,64
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+
+from steam_jax import evaluation
+from steam_jax.env import EnvConfig
+from steam_jax.policies.mapf_gpt.checkpoint import default_checkpoint
+from steam_jax.steam import SteamConfig
+
+from model_card_eval import KEYS, cell_specs, load_records, sha256
+
+HERE = Path(__file__).resolve().parent
+ARMS = [  # (alias, STEAM config or None); the shield is on in every arm
+    ("model+CS-PIBT", None),
+    ("model+CS-PIBT+STEAM", SteamConfig()),
+    ("model+CS-PIBT+STEAM-temporal", dataclasses.replace(SteamConfig(), temporal=False)),
+    ("model+CS-PIBT+STEAM-emergent", dataclasses.replace(SteamConfig(), emergent=False)),
+    # No re-routing; the temporal module still delays only at the points a probe could not re-route
+    # (the paper's split), so this arm is "temporal on residual points + emergent".
+    ("model+CS-PIBT+STEAM-spatial", dataclasses.replace(SteamConfig(), spatial=False)),
+]
+
+
+def paired_table(records) -> str:
+    """ISR of each arm minus model+CS-PIBT's on the same episode (same map, same key), mean ± 95% CI."""
+    isr = {(r["env_grid_search"]["num_agents"], r["algorithm"], r["env_grid_search"]["map_name"]): r["metrics"]["ISR"] for r in records}
+    lines = ["| num_agents | arm | episodes | ISR − model+CS-PIBT (paired) |", "|---|---|---|---|"]
+    for n in sorted({k[0] for k in isr}):
+        for alias, _ in ARMS[1:]:
+            d = [v - isr[(n, ARMS[0][0], m)] for (nn, a, m), v in isr.items() if nn == n and a == alias and (n, ARMS[0][0], m) in isr]
+            if d:
+                mean, ci = evaluation.mean_ci(d)
+                lines.append(f"| {n} | {alias} | {len(d)} | {mean:+.3f} ± {ci:.3f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", default=None, help="MAPF-GPT msgpack (default: the package default)")
+    ap.add_argument("--episodes", type=int, default=16)
+    ap.add_argument("--agents", default="48,64")
+    ap.add_argument("--out", default=str(HERE / "results" / "shield_steam_ablation.json"))
+    ap.add_argument("--md", default=None, help="also write the table to this markdown file")
+    args = ap.parse_args(argv)
+    ckpt = args.checkpoint or default_checkpoint()
+    setting = {"checkpoint": Path(ckpt).name, "sha256": sha256(ckpt), "episodes": args.episodes, "action_mode": "sample"}
+    out = Path(args.out)
+    records = load_records(out, setting)
+    done = {(r["env_grid_search"]["num_agents"], r["algorithm"]) for r in records}
+    cfg = EnvConfig("soft", "nothing", 128, 5)
+    for n in [int(x) for x in args.agents.split(",")]:
+        for alias, steam_cfg in ARMS:
+            if (n, alias) in done:
+                continue
+            pol, filters = evaluation.build_arm("mapf-gpt", ckpt, steam_cfg, "cs-pibt", 0, 128, "soft")
+            t0 = time.time()
+            res = evaluation.evaluate(cfg, pol, pol.params, cell_specs("mazes", n, args.episodes), algorithm=alias,
+                                      chunk_size=args.episodes, filters=filters, action_mode="sample", progress=False)
+            records += res
+            evaluation.write_json_atomic(str(out), {"setting": setting, "records": records})
+            row = evaluation.summarize(res, keys=("CSR", "ISR"))[0]
+            print(f"[mazes-{n}] {alias}: CSR {row['CSR'][0]:.3f} ISR {row['ISR'][0]:.3f} ({time.time() - t0:.0f} s)", flush=True)
+    order = {a[0]: i for i, a in enumerate(ARMS)}
+    rows = sorted(evaluation.summarize(records, keys=KEYS), key=lambda r: (r["num_agents"], order[r["algorithm"]]))
+    text = (f"Checkpoint `{setting['checkpoint']}` (sha256 {setting['sha256'][:12]}…), benchmark mazes, "
+            f"{args.episodes} episodes per cell, sampled actions; ± = 95% CI over episodes.\n\n" + evaluation.format_table(rows, keys=KEYS)
+            + "\n\n" + paired_table(records))
+    print("\n" + text)
+    if args.md:
+        Path(args.md).write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
