@@ -5,12 +5,15 @@ The 4-episode model-card grid showed model+CS-PIBT+STEAM *below* model+CS-PIBT o
 (b) switches STEAM's modules off one at a time on top of the shield, to see which one costs.
 
 Arms (same episodes and, per episode index, the same PRNG key): model+CS-PIBT, +STEAM (all modules),
-and +STEAM without its temporal, its emergent or its spatial module. Benchmark mazes (first E maps,
-seed 0), soft collisions, on_target nothing, 128 steps, sampled actions, STEAM at the paper defaults.
+and +STEAM without its temporal, its emergent or its spatial module (``--arms`` picks a subset).
+Benchmark mazes (first E maps, seed 0) or, with ``--set warehouse``, the warehouse (seeds 0..E-1);
+soft collisions, on_target nothing, 128 steps, sampled actions, STEAM at the paper defaults.
 Prints the table (mean ± 95% CI) and each arm's ISR minus model+CS-PIBT's, paired by episode.
 Each finished (agents, arm) cell is written to ``--out`` at once, so an interrupted run resumes.
 
     python experiments/shield_steam_ablation.py --episodes 16 --agents 48,64
+    python experiments/shield_steam_ablation.py --set warehouse --episodes 4 --agents 192 \
+        --arms model+CS-PIBT,model+CS-PIBT+STEAM,model+CS-PIBT+STEAM-spatial
 """
 
 from __future__ import annotations
@@ -41,7 +44,8 @@ ARMS = [  # (alias, STEAM config or None); the shield is on in every arm
 
 def paired_table(records) -> str:
     """ISR of each arm minus model+CS-PIBT's on the same episode (same map, same key), mean ± 95% CI."""
-    isr = {(r["env_grid_search"]["num_agents"], r["algorithm"], r["env_grid_search"]["map_name"]): r["metrics"]["ISR"] for r in records}
+    isr = {(r["env_grid_search"]["num_agents"], r["algorithm"], (r["env_grid_search"]["map_name"], r["env_grid_search"]["seed"])): r["metrics"]["ISR"]
+           for r in records}
     lines = ["| num_agents | arm | episodes | ISR − model+CS-PIBT (paired) |", "|---|---|---|---|"]
     for n in sorted({k[0] for k in isr}):
         for alias, _ in ARMS[1:]:
@@ -56,31 +60,38 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", default=None, help="MAPF-GPT msgpack (default: the package default)")
     ap.add_argument("--episodes", type=int, default=16)
+    ap.add_argument("--set", default="mazes", choices=["mazes", "warehouse"])
     ap.add_argument("--agents", default="48,64")
-    ap.add_argument("--out", default=str(HERE / "results" / "shield_steam_ablation.json"))
+    ap.add_argument("--arms", default="all", help="comma-separated aliases, or 'all'")
+    ap.add_argument("--out", default=None, help="default: results/shield_steam_ablation[_warehouse].json")
     ap.add_argument("--md", default=None, help="also write the table to this markdown file")
     args = ap.parse_args(argv)
     ckpt = args.checkpoint or default_checkpoint()
-    setting = {"checkpoint": Path(ckpt).name, "sha256": sha256(ckpt), "episodes": args.episodes, "action_mode": "sample"}
-    out = Path(args.out)
+    arms = ARMS if args.arms == "all" else [a for a in ARMS if a[0] in args.arms.split(",")]
+    unknown = set(args.arms.split(",")) - {a[0] for a in ARMS} if args.arms != "all" else set()
+    if unknown or not arms or arms[0][0] != ARMS[0][0]:
+        raise SystemExit(f"--arms: unknown {sorted(unknown)} or missing the reference arm {ARMS[0][0]!r}; choose from {[a[0] for a in ARMS]}")
+    setting = {"checkpoint": Path(ckpt).name, "sha256": sha256(ckpt), "episodes": args.episodes, "action_mode": "sample", "set": args.set}
+    suffix = "" if args.set == "mazes" else f"_{args.set}"
+    out = Path(args.out or HERE / "results" / f"shield_steam_ablation{suffix}.json")
     records = load_records(out, setting)
     done = {(r["env_grid_search"]["num_agents"], r["algorithm"]) for r in records}
     cfg = EnvConfig("soft", "nothing", 128, 5)
     for n in [int(x) for x in args.agents.split(",")]:
-        for alias, steam_cfg in ARMS:
+        for alias, steam_cfg in arms:
             if (n, alias) in done:
                 continue
             pol, filters = evaluation.build_arm("mapf-gpt", ckpt, steam_cfg, "cs-pibt", 0, 128, "soft")
             t0 = time.time()
-            res = evaluation.evaluate(cfg, pol, pol.params, cell_specs("mazes", n, args.episodes), algorithm=alias,
+            res = evaluation.evaluate(cfg, pol, pol.params, cell_specs(args.set, n, args.episodes), algorithm=alias,
                                       chunk_size=args.episodes, filters=filters, action_mode="sample", progress=False)
             records += res
             evaluation.write_json_atomic(str(out), {"setting": setting, "records": records})
             row = evaluation.summarize(res, keys=("CSR", "ISR"))[0]
-            print(f"[mazes-{n}] {alias}: CSR {row['CSR'][0]:.3f} ISR {row['ISR'][0]:.3f} ({time.time() - t0:.0f} s)", flush=True)
+            print(f"[{args.set}-{n}] {alias}: CSR {row['CSR'][0]:.3f} ISR {row['ISR'][0]:.3f} ({time.time() - t0:.0f} s)", flush=True)
     order = {a[0]: i for i, a in enumerate(ARMS)}
     rows = sorted(evaluation.summarize(records, keys=KEYS), key=lambda r: (r["num_agents"], order[r["algorithm"]]))
-    text = (f"Checkpoint `{setting['checkpoint']}` (sha256 {setting['sha256'][:12]}…), benchmark mazes, "
+    text = (f"Checkpoint `{setting['checkpoint']}` (sha256 {setting['sha256'][:12]}…), benchmark {args.set}, "
             f"{args.episodes} episodes per cell, sampled actions; ± = 95% CI over episodes.\n\n" + evaluation.format_table(rows, keys=KEYS)
             + "\n\n" + paired_table(records))
     print("\n" + text)
