@@ -18,15 +18,13 @@ import statistics
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import jax
 
 from steam_jax import maps, tasks
 
-# pogema-toolbox's generators, timed in their own process: this interpreter when the `[toolbox]` extra
-# is installed, else an older side venv.
-TOOLBOX_PY = Path(sys.executable) if importlib.util.find_spec("pogema_toolbox") else Path("/work/venv_tb/bin/python")
+# pogema-toolbox's generators are timed in a subprocess of this interpreter (the `[toolbox]` extra).
+HAS_TOOLBOX = importlib.util.find_spec("pogema_toolbox") is not None
 
 _TB_SCRIPT = """
 import json, time
@@ -60,8 +58,8 @@ def _median_time(fn, repeats):
 def bench_benchmark_maps(repeats):
     print("== benchmark map sets (128 maps each), median seconds per set")
     ref = None
-    if TOOLBOX_PY.exists():
-        res = subprocess.run([str(TOOLBOX_PY), "-c", _TB_SCRIPT % {"repeats": repeats}], capture_output=True,
+    if HAS_TOOLBOX:
+        res = subprocess.run([sys.executable, "-c", _TB_SCRIPT % {"repeats": repeats}], capture_output=True,
                              text=True, check=True)
         ref = json.loads(res.stdout)
     for name in ("random", "mazes"):

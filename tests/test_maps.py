@@ -17,10 +17,9 @@ from steam_jax.maps import MapSpec, parse_map, write_map
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 BENCH_DIR = SHARED / "benchmark-maps"
-# The toolbox reference runs in a subprocess (its generators seed numpy's global RNG). It is this
-# interpreter when pogema-toolbox is installed here (the `[toolbox]` extra, as in CI), else an older
-# side venv if one exists.
-TOOLBOX_PY = Path(sys.executable) if importlib.util.find_spec("pogema_toolbox") else Path("/work/venv_tb/bin/python")
+# The toolbox reference runs in a subprocess of this interpreter (its generators seed numpy's global
+# RNG); it needs the `[toolbox]` extra, which CI installs.
+HAS_TOOLBOX = importlib.util.find_spec("pogema_toolbox") is not None
 BENCH_FILES = {"random": "01-random", "mazes": "02-mazes", "warehouse": "03-warehouse"}
 
 
@@ -390,11 +389,11 @@ print(json.dumps(out))
 
 def test_generators_equal_installed_pogema_toolbox_on_other_seeds():
     """Training-set seeds, the toolbox's default 5..9 maze range and 40x40 dense mazes."""
-    if not TOOLBOX_PY.exists():
+    if not HAS_TOOLBOX:
         pytest.skip("pogema-toolbox is not installed (pip install -e '.[toolbox]')")
     from steam_jax import _toolbox_generators as tb
 
-    ref = json.loads(subprocess.run([str(TOOLBOX_PY), "-c", _TOOLBOX_SCRIPT], capture_output=True, text=True,
+    ref = json.loads(subprocess.run([sys.executable, "-c", _TOOLBOX_SCRIPT], capture_output=True, text=True,
                                     check=True, timeout=120).stdout)
     ours_random = []
     for s in (128, 300, 639):
