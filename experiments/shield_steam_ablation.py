@@ -31,14 +31,21 @@ from steam_jax.steam import SteamConfig
 from model_card_eval import KEYS, cell_specs, load_records, sha256
 
 HERE = Path(__file__).resolve().parent
+# The 2026-12-15 arms ran STEAM's defaults of then: H = 16 and the 'enter' corrected field (pinned
+# here; issue 12 also deduplicated the cover's pairs and stopped the cover from choosing parked agents).
+OLD = SteamConfig(horizon=16, corrected_field="enter")
 ARMS = [  # (alias, STEAM config or None); the shield is on in every arm
     ("model+CS-PIBT", None),
-    ("model+CS-PIBT+STEAM", SteamConfig()),
-    ("model+CS-PIBT+STEAM-temporal", dataclasses.replace(SteamConfig(), temporal=False)),
-    ("model+CS-PIBT+STEAM-emergent", dataclasses.replace(SteamConfig(), emergent=False)),
+    ("model+CS-PIBT+STEAM", OLD),
+    ("model+CS-PIBT+STEAM-temporal", dataclasses.replace(OLD, temporal=False)),
+    ("model+CS-PIBT+STEAM-emergent", dataclasses.replace(OLD, emergent=False)),
     # No re-routing; the temporal module still delays only at the points a probe could not re-route
     # (the paper's split), so this arm is "temporal on residual points + emergent".
-    ("model+CS-PIBT+STEAM-spatial", dataclasses.replace(SteamConfig(), spatial=False)),
+    ("model+CS-PIBT+STEAM-spatial", dataclasses.replace(OLD, spatial=False)),
+    # issue 12: the corrected field in its 'exit' form (a penalised cell is uphill), then with the
+    # paper's full-path horizon as well
+    ("model+CS-PIBT+STEAM-exit", dataclasses.replace(OLD, corrected_field="exit")),
+    ("model+CS-PIBT+STEAM-exit-full", dataclasses.replace(OLD, corrected_field="exit", horizon="full")),
 ]
 
 

@@ -35,3 +35,33 @@ def atomic_write_bytes(path, data: bytes) -> Path:
 def atomic_write_json(path, obj, indent: int = 1) -> Path:
     # Serialise first, so an unserialisable object never touches the file system.
     return atomic_write_bytes(path, json.dumps(obj, indent=indent).encode())
+
+
+def check_writable(path, *, directory: bool = False, what: str = "--out") -> Path:
+    """Fail fast, before any compute, when ``path`` cannot be written: ``ValueError`` naming it.
+
+    ``directory=False``: ``path`` is a file to be (re)written; ``directory=True``: a directory that
+    will hold files. Missing parent directories are fine when the nearest existing one is writable
+    (they are created by the writer). Writability is probed by creating and removing a temporary file
+    (``os.access`` says yes to root even on read-only mounts), so nothing is left behind.
+    """
+    path = Path(path)
+    if directory:
+        if path.exists() and not path.is_dir():
+            raise ValueError(f"{what} {path} exists and is not a directory")
+        probe = path
+    else:
+        if path.is_dir():
+            raise ValueError(f"{what} {path} is a directory; give a file path")
+        probe = path.parent
+    while not probe.exists():  # nearest existing ancestor
+        probe = probe.parent
+    if not probe.is_dir():
+        raise ValueError(f"{what} {path}: {probe} is not a directory")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".steam-jax-probe.", dir=probe)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        raise ValueError(f"{what} {path}: cannot write in {probe} ({e.strerror or e})") from None
+    return path

@@ -41,8 +41,14 @@ def _select_maps(args) -> dict[str, str]:
     else:
         h = args.height or args.size
         w = args.width or args.size
+        if args.generator == "primal2-maze" and (args.height or args.width):
+            raise ValueError("--generator primal2-maze makes square maps: give --size (PRIMAL2's world size), not --height/--width")
         found = {}
         for s in range(args.num_maps):
+            if args.generator == "primal2-maze":  # side 2*(size//2)+3 with PRIMAL2's obstacle border
+                found[f"primal2-maze-{args.size}-d{args.density}-seed-{s:03d}"] = maps.primal2_maze_map(
+                    s, env_size=args.size, obstacle_density=args.density)
+                continue
             if args.generator == "random":
                 m = maps.random_map(s, h, w, args.density)
             elif args.generator == "maze":
@@ -50,7 +56,7 @@ def _select_maps(args) -> dict[str, str]:
             elif args.generator == "warehouse":
                 m = maps.warehouse_map()
             else:
-                raise ValueError(f"unknown generator {args.generator!r}; expected random, maze or warehouse")
+                raise ValueError(f"unknown generator {args.generator!r}; expected random, maze, primal2-maze or warehouse")
             found[f"{args.generator}-{h}x{w}-seed-{s:03d}"] = m
             if args.generator == "warehouse":
                 break
@@ -73,12 +79,26 @@ def _steam_config(args):
         spatial=not args.no_spatial,
         temporal=not args.no_temporal,
         emergent=not args.no_emergent,
-        horizon=args.steam_horizon,
         max_points=args.steam_max_points,
         window=args.steam_window,
         detect_swaps=args.steam_swaps,
         tie_margin=args.steam_tie_margin,
+        # horizon 'full' is bounded by the episode; the other issue-12 options keep SteamConfig's defaults
+        episode_steps=getattr(args, "max_steps", 128),
+        **{k: v for k, v in (("horizon", args.steam_horizon), ("parked_agents", args.steam_parked),
+                             ("corrected_field", args.steam_field), ("pair_group", args.steam_pair_group))
+           if v is not None},
     )
+
+
+def _horizon_arg(text: str):
+    """``--steam-horizon``: an int >= 1 or 'full' (the paper's whole shortest path, see SteamConfig)."""
+    if text == "full":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an int or 'full', got {text!r}") from None
 
 
 def _filters(args):
@@ -99,9 +119,14 @@ def cmd_eval_config(args) -> int:
     import json
     import os
 
-    from steam_jax import eval_config, evaluation
+    from steam_jax import eval_config, evaluation, resumable
     from steam_jax.env import EnvConfig
 
+    if args.out:
+        raise ValueError("with --config, results go to --out-dir (one <alias>.json per algorithm), not --out")
+    if args.resume and not args.out_dir:
+        raise ValueError("--resume needs --out-dir (the interrupted run's directory)")
+    _check_out(args.out_dir, directory=True, what="--out-dir")
     cfg = eval_config.load_config(args.config)
     env_config = EnvConfig(**cfg.env)
     maps_ = eval_config.select_maps(eval_config.resolve_maps(cfg.maps_source), cfg.map_patterns)
@@ -125,15 +150,30 @@ def cmd_eval_config(args) -> int:
                 raise ValueError(f"output directory {out_dir} holds results of another config (fingerprint {old[:12]}...); choose a new --out-dir")
         os.makedirs(out_dir, exist_ok=True)
         evaluation.write_json_atomic(marker, {"fingerprint": fp, "config": os.path.abspath(args.config)})
-    results = []
+    plans = []  # (spec, policy, filters, partial run, records finished earlier), all checked before compute
     for a, pol, filters in arms:
+        run, finished = None, None
+        if out_dir:  # toolbox layout: eval_dir/<alias>.json, each complete or absent (chunks in .partial)
+            final = os.path.join(out_dir, f"{a.alias}.json")
+            if args.resume and os.path.exists(final) and not resumable.partial_path(final).exists():
+                with open(final) as f:  # finished earlier under the same fingerprint
+                    finished = json.load(f)
+            else:
+                run = resumable.PartialRun.open(final, {"fingerprint": fp, "alias": a.alias}, resume=args.resume)
+        plans.append((a, pol, filters, run, finished))
+    results = []
+    for a, pol, filters, run, finished in plans:
+        if finished is not None:
+            results += finished
+            continue
         res = evaluation.evaluate(
             env_config, pol, pol.params, specs, algorithm=a.alias, seed=a.seed, chunk_size=args.chunk_size,
             filters=filters, action_mode=a.action_mode, temperature=a.temperature, progress=not args.quiet,
-            devices=_devices(args),
+            devices=_devices(args), done=run.done(a.alias) if run else None,
+            on_chunk=(lambda new, al=a.alias, r=run: r.add(al, new)) if run else None,
         )
-        if out_dir:  # toolbox layout: eval_dir/<alias>.json, each complete or absent
-            evaluation.write_json_atomic(os.path.join(out_dir, f"{a.alias}.json"), res)
+        if run is not None:
+            run.finish(res)
         results += res
     keys = evaluation.TABLE_KEYS[env_config.on_target]
     print(f"{len(specs)} episodes per algorithm; mean ± 95% CI")
@@ -157,12 +197,46 @@ def _devices(args):
     return jax.devices()[:k]
 
 
+def _check_out(path, directory: bool = False, what: str = "--out") -> None:
+    """Refuse an unwritable output path in seconds, before maps are built or anything is compiled."""
+    if path:
+        from steam_jax._io import check_writable
+
+        check_writable(path, directory=directory, what=what)
+
+
+def _arm_config(alias, policy_name, checkpoint, pol, steam_cfg, shield, stall, action_mode, temperature, seed):
+    """What fixes an arm's results, as stored in a resumable run's partial file."""
+    from steam_jax import resumable
+    from steam_jax.policies.base import resolve_action_mode
+
+    if checkpoint is None and policy_name == "mapf-gpt":
+        from steam_jax.policies import mapf_gpt
+
+        checkpoint = mapf_gpt.default_checkpoint()
+    if checkpoint is None and policy_name == "primal2":
+        from steam_jax.policies.primal2.policy import default_checkpoint
+
+        checkpoint = default_checkpoint()
+    mode = resolve_action_mode(pol, action_mode)
+    return {
+        "alias": alias, "policy": policy_name,
+        "checkpoint": None if checkpoint is None else {"path": str(checkpoint), "sha256": resumable.file_digest(checkpoint)},
+        "steam": resumable.jsonable(steam_cfg), "shield": shield, "stall_escape": stall,
+        "action_mode": mode, "temperature": temperature if mode == "sample" else None, "seed": seed,
+    }
+
+
 def cmd_eval(args) -> int:
     if args.config:
         return cmd_eval_config(args)
-    from steam_jax import evaluation
+    from steam_jax import evaluation, resumable
     from steam_jax.env import EnvConfig
     from steam_jax.policies.registry import make_policy
+
+    if args.resume and not args.out:
+        raise ValueError("--resume needs --out (the interrupted run's results file)")
+    _check_out(args.out)
 
     env_config = EnvConfig(
         collision_system=args.collision,
@@ -183,12 +257,24 @@ def cmd_eval(args) -> int:
 
         steam_policy = steam.wrap(base, _steam_config(args))
     if not args.steam or args.compare_steam:
-        arms.append((args.policy + suffix, base))
+        arms.append((args.policy + suffix, base, None))
     if args.steam or args.compare_steam:
-        arms.append((args.policy + "-STEAM" + suffix, steam_policy))
+        arms.append((args.policy + "-STEAM" + suffix, steam_policy, _steam_config(args)))
 
+    run = None
+    if args.out:  # finished chunks go to OUT.partial; --resume continues from it
+        config = {
+            "command": "eval", "env": resumable.jsonable(env_config),
+            "maps": [[k, resumable.text_digest(v)] for k, v in maps_.items()],
+            "agents": args.agents or [16], "seeds": args.seeds,
+            "arms": [_arm_config(alias, args.policy, args.checkpoint, pol, sc, args.shield, args.stall_escape,
+                                 args.action_mode, args.temperature, args.seed) for alias, pol, sc in arms],
+        }
+        run = resumable.PartialRun.open(args.out, config, resume=args.resume)
+        if run.num_done:
+            print(f"resuming: {run.num_done} finished episode records in {run.path}")
     results = []
-    for alias, pol in arms:
+    for alias, pol, _ in arms:
         results += evaluation.evaluate(
             env_config,
             pol,
@@ -202,16 +288,19 @@ def cmd_eval(args) -> int:
             temperature=args.temperature,
             progress=not args.quiet,
             devices=_devices(args),
+            done=run.done(alias) if run else None,
+            on_chunk=(lambda new, a=alias: run.add(a, new)) if run else None,
         )
     keys = evaluation.TABLE_KEYS[env_config.on_target]
     rows = evaluation.summarize(results, keys=keys)
     print(
         f"{len(specs)} episodes per algorithm; {env_config.collision_system} collisions, on_target="
-        f"{env_config.on_target}, {env_config.max_episode_steps} steps; mean ± 95% CI"
+        f"{env_config.on_target}, {env_config.max_episode_steps} steps; {results[0]['action_mode']} actions; "
+        "mean ± 95% CI"
     )
     print(evaluation.format_table(rows, keys=keys))
-    if args.out:
-        evaluation.write_json_atomic(args.out, results)
+    if run is not None:
+        run.finish(results)
         print(f"wrote {len(results)} episode records to {args.out}")
     return 0
 
@@ -230,6 +319,7 @@ def cmd_sweep(args) -> int:
     from steam_jax.env import EnvConfig
     from steam_jax.policies.registry import make_policy
 
+    _check_out(args.out_dir, directory=True, what="--out-dir")
     env_config = EnvConfig(args.collision, args.on_target, args.max_steps, args.obs_radius)
     specs = evaluation.make_specs(_select_maps(args), args.agents or [16], args.seeds)
     wrapped = steam.wrap(make_policy(args.policy, checkpoint=args.checkpoint, max_episode_steps=args.max_steps), _steam_config(args))
@@ -254,7 +344,7 @@ def cmd_sweep(args) -> int:
         os.makedirs(args.out_dir, exist_ok=True)
         evaluation.write_json_atomic(os.path.join(args.out_dir, "sweep_results.json"), results)
         summary = [{k: v for k, v in r.items()} for r in rows]
-        evaluation.write_json_atomic(os.path.join(args.out_dir, "sweep_summary.json"), {"rows": summary, "best": best})
+        evaluation.write_json_atomic(os.path.join(args.out_dir, "sweep_summary.json"), {"rows": summary, "best": best, "action_mode": results[0]["action_mode"]})
         sweep.plot_heatmaps(rows, "alpha", "gamma_time", os.path.join(args.out_dir, "sweep_heatmap.png"),
                             title=f"{alias}: {len(specs)} episodes per cell")
         print(f"wrote {args.out_dir}/sweep_results.json, sweep_summary.json, sweep_heatmap.png")
@@ -267,15 +357,23 @@ def cmd_render(args) -> int:
     from steam_jax import evaluation, viz
     from steam_jax.env import EnvConfig
 
+    _check_out(args.out)
+    _check_out(args.gif, what="--gif")
     env_config = EnvConfig(args.collision, args.on_target, args.max_steps, args.obs_radius)
     maps_ = _select_maps(args)
     name = next(iter(maps_))
     spec = evaluation.EpisodeSpec(name, maps_[name], (args.agents or [16])[0], args.seeds[0])
     task = evaluation.task_for_spec(spec, env_config)
-    pol, _ = _build_arm(args.policy, args.checkpoint, _steam_config(args) if args.steam else None, None, 0, args.max_steps)
-    title = f"{name}, {spec.num_agents} agents, seed {spec.seed}, {args.policy}{'-STEAM' if args.steam else ''}"
+    pol, filters = _build_arm(args.policy, args.checkpoint, _steam_config(args) if args.steam else None, args.shield,
+                              args.stall_escape, args.max_steps, args.collision)
+    from steam_jax.policies.base import resolve_action_mode
+
+    mode = resolve_action_mode(pol, args.action_mode)
+    shield = "+" + args.shield if args.shield not in (None, "none") else ""
+    title = (f"{name}, {spec.num_agents} agents, seed {spec.seed}, {args.policy}{'-STEAM' if args.steam else ''}"
+             f"{shield}, {mode} actions")
     m = viz.render_episode(env_config, pol, task, jax.random.PRNGKey(args.seed), args.out, gif_path=args.gif,
-                           title=title, action_mode=args.action_mode, temperature=args.temperature)
+                           title=title, action_mode=mode, temperature=args.temperature, filters=filters)
     print(f"{title}: CSR {m['CSR']:.0f} ISR {m['ISR']:.3f} SoC {m['SoC']:.0f} makespan {m['makespan']:.0f}")
     print(f"wrote {args.out}" + (f" and {args.gif}" if args.gif else ""))
     return 0
@@ -296,32 +394,55 @@ def cmd_demo(args) -> int:
         checkpoint = mapf_gpt.default_checkpoint()
     except FileNotFoundError:
         checkpoint = None  # e.g. a non-editable install without checkpoints/: the greedy baseline
+    _check_out(args.out_dir, directory=True, what="--out-dir")
+    if not 1 <= args.num_maps <= 128:
+        raise ValueError(f"demo --num-maps must be in 1..128 (benchmark mazes), got {args.num_maps}")
     os.makedirs(args.out_dir, exist_ok=True)
-    common = ["--benchmark", "mazes", "--map-names", "validation-mazes-seed-00[0-7]"]
+    names = "|".join(f"validation-mazes-seed-{i:03d}" for i in range(args.num_maps))
+    common = ["--benchmark", "mazes", "--map-names", names, "--max-steps", str(args.max_steps)]
     if checkpoint:
-        policy = ["--policy", "mapf-gpt", "--checkpoint", checkpoint, "--action-mode", "sample"]
-        agents = ["--agents", "16"]
+        # no --action-mode: MAPF-GPT's default is to sample, as the official inference does
+        policy = ["--policy", "mapf-gpt", "--checkpoint", checkpoint]
+        agents = args.agents or [16]
         print(f"demo: MAPF-GPT checkpoint {checkpoint} (sampled actions), with and without STEAM")
     else:
         policy = ["--policy", "greedy"]
-        agents = ["--agents", "16", "--agents", "32"]
+        agents = args.agents or [16, 32]
         print("demo: no MAPF-GPT checkpoint found; greedy baseline with and without STEAM")
-    argv = ["eval", *common, *agents, *policy, "--compare-steam", "--out", os.path.join(args.out_dir, "results.json")]
+    agent_flags = [x for n in agents for x in ("--agents", str(n))]
+    # --resume: a rerun after an interruption continues from results.json.partial
+    argv = ["eval", *common, *agent_flags, *policy, "--compare-steam", "--resume",
+            "--out", os.path.join(args.out_dir, "results.json")]
     if args.quiet:
         argv.append("--quiet")
     rc = main(argv)
     if rc:
         return rc
-    rargs = ["render", "--benchmark", "mazes", "--map-names", "validation-mazes-seed-000", "--agents", "16",
+    rargs = ["render", *common[:2], "--map-names", "validation-mazes-seed-000", *common[4:], "--agents", str(agents[0]),
              *policy, "--steam", "--out", os.path.join(args.out_dir, "episode.svg")]
     return main(rargs)
 
 
 def cmd_convert(args) -> int:
-    from steam_jax.policies.mapf_gpt import convert_torch_checkpoint
+    _check_out(args.output, what="output")
+    if args.source == "primal2":
+        # input: an official PRIMAL2 TF1 checkpoint prefix (model-N.cptk), one of its files, or its dir
+        from steam_jax.policies.primal2.convert import convert_tf_checkpoint
 
-    convert_torch_checkpoint(args.input, args.output)
+        convert_tf_checkpoint(args.input, args.output)
+    else:
+        from steam_jax.policies.mapf_gpt import convert_torch_checkpoint
+
+        convert_torch_checkpoint(args.input, args.output)
     print(f"converted {args.input} -> {args.output}")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from steam_jax.policies.mapf_gpt.export import export_torch_checkpoint
+
+    cfg, out = export_torch_checkpoint(args.input, args.output, to=args.to)
+    print(f"exported {args.input} -> {out} ({args.to}: {cfg.n_layer} layers, {cfg.n_head} heads, {cfg.n_embd} wide)")
     return 0
 
 
@@ -333,7 +454,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--config", help="a pogema-toolbox style YAML eval config (see steam_jax/eval_config.py)")
     e.add_argument("--out-dir", help="with --config: write <alias>.json per algorithm here")
     _add_common(e)
-    e.add_argument("--out", help="write per-episode results (pogema-toolbox JSON layout)")
+    e.add_argument("--out", help="write per-episode results (pogema-toolbox JSON layout); finished chunks are "
+                   "kept in OUT.partial until the run completes")
+    e.add_argument("--resume", action="store_true", help="continue an interrupted run from OUT.partial (same settings)")
     e.add_argument("--compare-steam", action="store_true", help="run with and without STEAM side by side")
     e.add_argument("--steam", action="store_true", help="wrap the policy with STEAM")
     e.set_defaults(func=cmd_eval)
@@ -356,6 +479,10 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the main job: with vs without STEAM on benchmark mazes + one rendered episode")
     d.add_argument("--out-dir", default="steam_jax_demo")
     d.add_argument("--quiet", action="store_true")
+    # size knobs for smoke tests (tests/test_cli_e2e.py); the demo's documented size is the default
+    d.add_argument("--num-maps", type=int, default=8, help=argparse.SUPPRESS)
+    d.add_argument("--agents", type=int, action="append", default=None, help=argparse.SUPPRESS)
+    d.add_argument("--max-steps", type=int, default=128, help=argparse.SUPPRESS)
     d.set_defaults(func=cmd_demo)
 
     from steam_jax.train.cli import add_data_parser, add_train_parser
@@ -363,10 +490,30 @@ def build_parser() -> argparse.ArgumentParser:
     add_data_parser(sub)
     add_train_parser(sub)
 
-    c = sub.add_parser("convert", help="convert an official MAPF-GPT .pt checkpoint to the project format")
+    from steam_jax.train.ddg_cli import add_finetune_parser
+
+    add_finetune_parser(sub)
+
+    from steam_jax.train import primal2_cli
+
+    primal2_cli.add_data_parser(sub)
+    primal2_cli.add_train_parser(sub)
+
+    c = sub.add_parser("convert", help="convert an official MAPF-GPT .pt (or, with --from primal2, a PRIMAL2 "
+                       "TF1 checkpoint) to the project format")
+    c.add_argument("--from", dest="source", choices=["mapf-gpt", "primal2"], default="mapf-gpt",
+                   help="mapf-gpt: IN is a PyTorch .pt (needs [convert]); primal2: IN is a TF1 checkpoint "
+                   "prefix such as model-31300.cptk (needs [tf])")
     c.add_argument("input")
     c.add_argument("output")
     c.set_defaults(func=cmd_convert)
+
+    x = sub.add_parser("export", help="export a project MAPF-GPT checkpoint to the official PyTorch format")
+    x.add_argument("--to", required=True, choices=["mapf-gpt-torch"],
+                   help="mapf-gpt-torch: {'model': state_dict, 'model_args'} as the official inference loads it")
+    x.add_argument("input", help="project checkpoint (.msgpack)")
+    x.add_argument("output", help="output .pt (not MAPF-GPT-2M/6M/85M/DDG-2M.pt: the official code downloads those)")
+    x.set_defaults(func=cmd_export)
     return p
 
 
@@ -374,7 +521,7 @@ def _add_common(e) -> None:
     src = e.add_argument_group("maps (exactly one source)")
     src.add_argument("--maps", help="a pogema-toolbox maps.yaml file or a MovingAI .map file")
     src.add_argument("--benchmark", choices=["random", "mazes", "warehouse"], help="regenerated POGEMA benchmark set")
-    src.add_argument("--generator", choices=["random", "maze", "warehouse"], help="generate maps with seeds 0..K-1")
+    src.add_argument("--generator", choices=["random", "maze", "primal2-maze", "warehouse"], help="generate maps with seeds 0..K-1")
     src.add_argument("--size", type=int, default=20, help="generator side length")
     src.add_argument("--height", type=int, default=None)
     src.add_argument("--width", type=int, default=None)
@@ -383,13 +530,14 @@ def _add_common(e) -> None:
     src.add_argument("--map-names", help="regular expression the whole map name must match")
     e.add_argument("--agents", type=int, action="append", help="number of agents (repeatable); default 16")
     e.add_argument("--seeds", type=_parse_seeds, default=[0], help="task seeds: A:B (B exclusive), A or A,B,C")
-    e.add_argument("--policy", default="greedy", choices=["greedy", "mapf-gpt", "lacam"])
-    e.add_argument("--checkpoint", help="MAPF-GPT checkpoint (project format)")
+    e.add_argument("--policy", default="greedy", choices=["greedy", "mapf-gpt", "lacam", "primal2"])
+    e.add_argument("--checkpoint", help="MAPF-GPT or PRIMAL2 checkpoint (project format); default: the shipped one")
     e.add_argument("--max-steps", type=int, default=128)
     e.add_argument("--collision", default="soft", choices=["soft", "priority", "block_both"])
     e.add_argument("--on-target", default="nothing", choices=["nothing", "finish", "restart"])
     e.add_argument("--obs-radius", type=int, default=5)
-    e.add_argument("--action-mode", default="argmax", choices=["argmax", "sample"])
+    e.add_argument("--action-mode", default=None, choices=["argmax", "sample"],
+                   help="default: the policy's own (mapf-gpt samples, as the official inference; greedy/lacam argmax)")
     e.add_argument("--temperature", type=float, default=1.0)
     e.add_argument("--seed", type=int, default=0, help="PRNG seed for sampling policies / filters")
     e.add_argument("--chunk-size", type=int, default=64, help="episodes per jitted call")
@@ -400,7 +548,15 @@ def _add_common(e) -> None:
     st.add_argument("--steam-gamma-time", type=float, default=4.0)
     st.add_argument("--steam-gamma-dist", type=float, default=4.0)
     st.add_argument("--steam-interval", type=int, default=5)
-    st.add_argument("--steam-horizon", type=int, default=16, help="prediction horizon H (static)")
+    st.add_argument("--steam-horizon", type=_horizon_arg, default=None,
+                    help="prediction horizon H (static): an int or 'full' (whole path, bounded by --max-steps); "
+                         "default: SteamConfig's")
+    st.add_argument("--steam-parked", choices=["include", "exclude"], default=None,
+                    help="agents on their goal: in points but never delayed (include) or in no point (exclude)")
+    st.add_argument("--steam-field", choices=["enter", "exit"], default=None,
+                    help="form of the corrected cost-to-go (see docs/steam.md)")
+    st.add_argument("--steam-pair-group", type=int, default=None,
+                    help="agents sharing a (cell, h) paired by the window scan (static)")
     st.add_argument("--steam-max-points", type=int, default=128, help="congestion-point buffer K (static)")
     st.add_argument("--steam-window", type=int, default=5, help="emergent neighbourhood radius (Chebyshev)")
     st.add_argument("--steam-swaps", action="store_true", help="also predict edge-swap conflicts")

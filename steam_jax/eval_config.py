@@ -10,7 +10,9 @@ Example::
 
     maps: benchmark:mazes            # or a maps.yaml path, or {generator: random, size: 20, density: 0.2, count: 8}
                                      # generator keys: generator (random|maze), size | height+width, density
-                                     # or density_range [lo, hi] (per map, from its seed), count, first_seed
+                                     # or density_range [lo, hi] (per map, from its seed), count, first_seed;
+                                     # generator primal2-maze: size (PRIMAL2 world size), density or
+                                     # density_range, wall_components, connected, count, first_seed
     environment:
       on_target: nothing
       collision_system: soft
@@ -22,6 +24,7 @@ Example::
       greedy: {name: greedy}
       greedy-STEAM: {name: greedy, steam: {alpha: 0.3, gamma_time: 4, gamma_dist: 4, update_interval: 5}}
       gpt-shield: {name: mapf-gpt, checkpoint: checkpoints/x.msgpack, shield: cs-pibt, stall_escape: 3}
+      gpt-argmax: {name: mapf-gpt, action_mode: argmax}   # default: the policy's own (mapf-gpt samples)
 """
 
 from __future__ import annotations
@@ -39,7 +42,8 @@ ENV_IGNORED = {"name", "with_animation", "observation_type"}  # toolbox-only; ob
 ALGO_KEYS = {"name", "checkpoint", "path_to_weights", "steam", "shield", "stall_escape", "action_mode", "temperature", "seed", "chunk_size"}
 ALGO_IGNORED = {"parallel_backend", "num_process", "device"}
 STEAM_KEYS = {"alpha", "gamma_time", "gamma_dist", "update_interval", "spatial", "temporal", "emergent"}
-ALGO_NAMES = {"greedy": "greedy", "mapf-gpt": "mapf-gpt", "MAPF-GPT": "mapf-gpt", "lacam": "lacam"}
+ALGO_NAMES = {"greedy": "greedy", "mapf-gpt": "mapf-gpt", "MAPF-GPT": "mapf-gpt", "lacam": "lacam", "primal2": "primal2",
+              "PRIMAL2": "primal2"}
 TOP_KEYS = {"environment", "algorithms", "maps", "results_views"}
 
 
@@ -51,7 +55,7 @@ class AlgorithmSpec:
     steam: dict | None = None
     shield: str | None = None
     stall_escape: int = 0
-    action_mode: str = "argmax"
+    action_mode: str | None = None  # None: the policy's default (mapf-gpt samples, greedy/lacam argmax)
     temperature: float = 1.0
     seed: int = 0
 
@@ -139,6 +143,10 @@ def parse_config(data: dict, base_dir: str | Path = ".") -> EvalConfig:
                 raise ValueError(f"unknown STEAM key(s) in algorithms.{alias}.steam: {sorted(bad)}; allowed: {sorted(STEAM_KEYS)}")
         else:
             st = None
+        mode = a.get("action_mode")
+        if mode not in (None, "argmax", "sample"):
+            raise ValueError(f"algorithms.{alias}.action_mode must be 'argmax' or 'sample' (omit it for the "
+                             f"policy's default), got {mode!r}")
         ckpt = a.get("checkpoint", a.get("path_to_weights"))
         if ckpt is not None:
             ckpt = str((Path(base_dir) / ckpt).resolve())
@@ -150,7 +158,7 @@ def parse_config(data: dict, base_dir: str | Path = ".") -> EvalConfig:
                 steam=st,
                 shield=a.get("shield"),
                 stall_escape=int(a.get("stall_escape", 0)),
-                action_mode=a.get("action_mode", "argmax"),
+                action_mode=mode,
                 temperature=float(a.get("temperature", 1.0)),
                 seed=int(a.get("seed", 0)),
             )
@@ -186,6 +194,8 @@ def resolve_maps(source) -> dict[str, str]:
     if isinstance(source, dict):
         src = dict(source)
         gen = src.pop("generator", None)
+        if gen == "primal2-maze":
+            return _primal2_maze_maps(src)
         count = int(src.pop("count", 8))
         size = src.pop("size", 20)
         h, w = int(src.pop("height", size)), int(src.pop("width", size))
@@ -204,9 +214,38 @@ def resolve_maps(source) -> dict[str, str]:
             elif gen == "maze":
                 out[f"maze-{h}x{w}-d{density}-seed-{s:03d}"] = maps.maze_map(s, h, w, density=density)
             else:
-                raise ValueError(f"maps.generator must be 'random' or 'maze', got {gen!r}")
+                raise ValueError(f"maps.generator must be 'random', 'maze' or 'primal2-maze', got {gen!r}")
         return out
     raise ValueError(f"cannot interpret maps source {source!r}")
+
+
+def _primal2_maze_maps(src: dict) -> dict[str, str]:
+    """``{generator: primal2-maze, size, density | density_range, wall_components, connected, count,
+    first_seed}``: ``maps.primal2_maze_map(seed)`` for each map seed. A ``density_range`` is PRIMAL2's
+    own d ~ U(lo, hi) draw from the map's RandomState (not the project's per-seed draw of the other
+    generators); ``wall_components`` is an int or [min, max] (default PRIMAL2's training range 1..21)."""
+    from steam_jax import maps
+
+    src = dict(src)
+    allowed = {"size", "density", "density_range", "wall_components", "connected", "count", "first_seed"}
+    if set(src) - allowed:
+        raise ValueError(f"unknown primal2-maze key(s) in maps: {sorted(set(src) - allowed)}; allowed: {sorted(allowed)}")
+    if "density" in src and "density_range" in src:
+        raise ValueError("primal2-maze: give density or density_range, not both")
+    size = src.get("size", 40)
+    size = tuple(size) if isinstance(size, list) else size  # [min, max]: w drawn per map
+    tag = "-".join(str(x) for x in size) if isinstance(size, tuple) else str(size)
+    density = src.get("density_range", src.get("density", (0.3, 0.8)))
+    density = tuple(density) if isinstance(density, list) else density
+    walls = src.get("wall_components", (1, 21))
+    walls = tuple(walls) if isinstance(walls, list) else walls
+    connected = src.get("connected", True)
+    count, first = int(src.get("count", 8)), int(src.get("first_seed", 0))
+    if count < 1:
+        raise ValueError(f"primal2-maze count must be >= 1, got {count}")
+    return {f"primal2-maze-{tag}-seed-{s:03d}": maps.primal2_maze_map(
+        s, env_size=size, wall_components=walls, obstacle_density=density, connected=connected)
+        for s in range(first, first + count)}
 
 
 def select_maps(all_maps: dict[str, str], patterns) -> dict[str, str]:

@@ -5,7 +5,8 @@ pogema 1.4.0 / pogema-toolbox would create), chunking, timing, and writing resul
 is ``runner.batch_rollout`` under one ``jax.jit`` per (num_agents, padded map shape, chunk size).
 
 Results use pogema-toolbox's layout: a list of
-``{"metrics": {...}, "env_grid_search": {"map_name", "num_agents", "seed"}, "algorithm": alias}``.
+``{"metrics": {...}, "env_grid_search": {"map_name", "num_agents", "seed"}, "algorithm": alias}``, plus
+``"action_mode"`` (and ``"temperature"`` when sampling), which the toolbox's views ignore.
 
 Runtime: the compiled chunk is timed on the host after compilation (compile time excluded).
 ``runtime`` per episode = chunk wall time / episodes in the chunk (amortised), and
@@ -26,14 +27,16 @@ import numpy as np
 
 from steam_jax import env as env_lib
 from steam_jax import runner
+from steam_jax.policies.base import resolve_action_mode
 from steam_jax.types import Task
 
 METRIC_KEYS = ("CSR", "ISR", "SoC", "makespan", "runtime_per_step", "agent_density")
 #: the table columns per on_target mode (pogema defines SoC / makespan only for 'nothing')
+#: plus PRIMAL2's reward per agent (docs/primal2.md); its stale variant differs only where agents finish
 TABLE_KEYS = {
-    "nothing": METRIC_KEYS,
-    "finish": ("CSR", "ISR", "ep_length", "runtime_per_step", "agent_density"),
-    "restart": ("avg_throughput", "runtime_per_step", "agent_density"),
+    "nothing": METRIC_KEYS + ("primal2_reward",),
+    "finish": ("CSR", "ISR", "ep_length", "runtime_per_step", "agent_density", "primal2_reward", "primal2_reward_stale"),
+    "restart": ("avg_throughput", "runtime_per_step", "agent_density", "primal2_reward"),
 }
 
 
@@ -58,10 +61,14 @@ def make_specs(maps: dict[str, str], agents: Iterable[int], seeds: Iterable[int]
 
 
 def task_for_spec(spec: EpisodeSpec, env_config: env_lib.EnvConfig) -> Task:
-    """The exact pogema task of ``GridConfig(map=..., num_agents=..., seed=...)`` (raises ValueError)."""
+    """The exact pogema task of ``GridConfig(map=..., num_agents=..., seed=...)`` (raises ValueError,
+    also for a lettered map whose fixed goal is unreachable from its start, which pogema accepts)."""
     from pogema import GridConfig  # host edge
 
     from steam_jax import pogema_bridge
+    from steam_jax.tasks import check_fixed_agents_reachable
+
+    check_fixed_agents_reachable(spec.map_str, spec.map_name)
 
     try:
         gc = GridConfig(
@@ -105,8 +112,13 @@ def build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_ste
 
     pol = make_policy(policy_name, checkpoint=checkpoint, max_episode_steps=max_episode_steps)
     if steam_cfg is not None:
+        import dataclasses
+
         from steam_jax import steam
 
+        if steam_cfg.full_horizon and steam_cfg.episode_steps != max_episode_steps:
+            # horizon='full' is bounded by the episode this arm runs (SteamConfig.episode_steps)
+            steam_cfg = dataclasses.replace(steam_cfg, episode_steps=max_episode_steps)
         pol = steam.wrap(pol, steam_cfg)
     return pol, make_filters(shield, stall, collision_system)
 
@@ -126,12 +138,13 @@ def evaluate(
     seed: int = 0,
     chunk_size: int = 64,
     filters: Sequence[Any] = (),
-    action_mode: str = "argmax",
+    action_mode: str | None = None,
     temperature: float = 1.0,
     progress: bool = True,
     devices: Sequence[Any] | None = None,
     sweep_labels: Sequence[str] | None = None,
-    on_chunk: Callable[[list[dict]], None] | None = None,
+    done: dict[tuple[int, int], dict] | None = None,
+    on_chunk: Callable[[dict[tuple[int, int], dict]], None] | None = None,
 ) -> list[dict]:
     """Evaluate ``policy`` on every spec; returns pogema-toolbox result records (one per episode).
 
@@ -146,13 +159,26 @@ def evaluate(
     ``sweep_labels``: ``params`` carries a leading axis of P hyper-parameter settings and the whole
     grid runs in one compiled function (``runner.sweep_rollout``); record ``algorithm`` is
     ``algorithm + sweep_labels[p]``.
+
+    ``action_mode``: 'argmax' or 'sample'; None = the policy's ``default_action_mode``. Every record
+    says which was used (``record["action_mode"]``, plus ``record["temperature"]`` when sampling).
+
+    Resuming (``steam_jax.resumable``): ``done`` maps (label index, spec index) to records finished
+    earlier; those episodes are not run again and their records take their place in the returned
+    list, so it equals an uninterrupted run's (episode keys do not depend on chunking).
+    ``on_chunk(new)`` is called after every chunk with that chunk's records keyed the same way.
     """
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    action_mode = resolve_action_mode(policy, action_mode)
+    done = dict(done or {})
     tasks = [task_for_spec(s, env_config) for s in specs]  # validates everything before any jit
     base_key = jax.random.PRNGKey(seed)
+    labels = list(sweep_labels) if sweep_labels is not None else [""]
     order: dict[int, list[int]] = {}
     for k, s in enumerate(specs):
+        if all((li, k) in done for li in range(len(labels))):
+            continue
         order.setdefault(s.num_agents, []).append(k)
 
     sharding = None
@@ -163,13 +189,13 @@ def evaluate(
         ndev = len(devices)
         sharding = NamedSharding(Mesh(np.asarray(devices), ("episodes",)), PartitionSpec("episodes"))
 
-    labels = list(sweep_labels) if sweep_labels is not None else [""]
-    results: list[list[dict | None]] = [[None] * len(specs) for _ in labels]
+    results: list[list[dict | None]] = [[done.get((li, k)) for k in range(len(specs))] for li in range(len(labels))]
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(specs), desc=f"eval {algorithm}", unit="ep", leave=False)
+        n_left = sum(len(v) for v in order.values())
+        bar = tqdm(total=len(specs), initial=len(specs) - n_left, desc=f"eval {algorithm}", unit="ep", leave=False)
     kw = dict(filters=tuple(filters), action_mode=action_mode, temperature=temperature)
     episode_params = (policy.extras or {}).get("episode_params")
     if episode_params is not None and sweep_labels is not None:
@@ -206,7 +232,7 @@ def evaluate(
             if sweep_labels is None:
                 m = {name: v[None] for name, v in m.items()}
             steps_max = max(float(np.max(m["steps"])), 1.0)
-            chunk_records = []
+            chunk_records = {}
             for li, label in enumerate(labels):
                 for row, k in enumerate(chunk):
                     spec = specs[k]
@@ -217,9 +243,12 @@ def evaluate(
                         "metrics": rec_m,
                         "env_grid_search": {"map_name": spec.map_name, "num_agents": spec.num_agents, "seed": spec.seed},
                         "algorithm": algorithm + label,
+                        "action_mode": action_mode,
                     }
+                    if action_mode == "sample":
+                        rec["temperature"] = float(temperature)
                     results[li][k] = rec
-                    chunk_records.append(rec)
+                    chunk_records[(li, k)] = rec
             if on_chunk is not None:
                 on_chunk(chunk_records)
             if bar is not None:

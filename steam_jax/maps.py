@@ -14,6 +14,8 @@ blank lines are ignored. Everything here returns numpy arrays or strings; nothin
 
 Generators (all deterministic in an integer ``seed``, using ``numpy.random.default_rng`` because the
 benchmark maps were produced that way): ``random_map``, ``maze_map``, ``warehouse_map``.
+``primal2_maze_map`` is PRIMAL2's own maze generator, seeded through ``numpy.random.RandomState`` as the
+official code's global numpy state is.
 ``benchmark_maps`` regenerates the MAPF-GPT validation sets exactly (see ``_toolbox_generators``).
 """
 
@@ -27,6 +29,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from steam_jax import _toolbox_generators as _tb
+from steam_jax import _primal2_generators as _p2
+from steam_jax._primal2_generators import Primal2MazeGenerator
 
 __all__ = [
     "MapSpec",
@@ -37,6 +41,9 @@ __all__ = [
     "random_map",
     "maze_map",
     "warehouse_map",
+    "primal2_maze_map",
+    "Primal2MazeGenerator",
+    "largest_component",
     "benchmark_maps",
     "benchmark_eval_config",
     "pad_obstacles",
@@ -481,6 +488,62 @@ def warehouse_map(
     start_cols = start_cols + [width - 1 - c for c in start_cols]
     g[np.ix_(band_rows, start_cols)] = "@"
     return "\n".join("".join(row) for row in g.tolist())
+
+
+def largest_component(obstacles) -> np.ndarray:
+    """(H, W) bool obstacles with every free cell outside the largest 4-connected free component made
+    an obstacle (ties: the component reached first in row-major order)."""
+    return _p2.largest_component_only(obstacles)
+
+
+def primal2_maze_map(
+    seed: int,
+    env_size=40,
+    wall_components=(1, 21),
+    obstacle_density=(0.3, 0.8),
+    go_straight: float = 0.8,
+    *,
+    connected: bool = True,
+    border: bool = True,
+) -> str:
+    """PRIMAL2's ``Map_Generator.maze_generator`` (branch ``main``), ported draw for draw.
+
+    The map equals the official ``np.random.seed(seed); maze_generator(env_size, wall_components,
+    obstacle_density, go_straight)()[0]`` (obstacles -1) cell for cell; scalar arguments mean the
+    official ``(x, x)`` ranges. A fresh generator is built per seed, so ``num_components`` (drawn once
+    at construction) is drawn per map here; use ``Primal2MazeGenerator`` for the official stream of
+    several maps from one generator.
+
+    Args:
+      seed: int in [0, 2**32 - 1], seeds ``numpy.random.RandomState`` (the official global state).
+      env_size: world size w (int, or inclusive (min, max) with min >= 6); the side is
+        ``2 * (w // 2) + 3``, a 1-cell obstacle border included: w = 40 gives 43x43.
+      wall_components: segments per wall seed (int or inclusive range, >= 0), drawn once. The
+        default is PRIMAL2's training range.
+      obstacle_density: density parameter d (number or (low, high) in [0, 1]), d ~ U(low, high).
+        The default is the STEAM paper's dense-maze range. The realised obstacle fraction saturates
+        near 0.35-0.43 (docs/maps.md).
+      go_straight: probability of continuing straight, in [0, 1].
+      connected: keep only the largest 4-connected free component (other free cells become
+        obstacles), as PRIMAL2's reference scenes did. The official code never checks, but its mazes
+        are connected by construction (walls grow only onto free even cells, so they form a forest
+        attached to the border and enclose nothing; tested), so this guard changes no map. Default
+        True, so an evaluation map is guaranteed to be one component.
+      border: keep the official 1-cell obstacle border (default; PRIMAL2 observes on it). False
+        drops it (the (S-2)x(S-2) interior; out-of-map cells act as obstacles in the env anyway).
+    Returns:
+      map string of ``.``/``#``.
+    """
+    gen = Primal2MazeGenerator(seed, env_size=env_size, wall_components=wall_components,
+                               obstacle_density=obstacle_density, go_straight=go_straight)
+    if not isinstance(connected, (bool, np.bool_)) or not isinstance(border, (bool, np.bool_)):
+        raise ValueError(f"connected and border must be bools, got {connected!r}, {border!r}")
+    grid = gen()
+    if connected:
+        grid = _p2.largest_component_only(grid)
+    if not border:
+        grid = grid[1:-1, 1:-1]
+    return _grid_to_str(grid)
 
 
 # ---------------------------------------------------------------------------------------------------

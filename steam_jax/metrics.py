@@ -13,6 +13,10 @@ Steps are indexed s = 0..T-1, T = ``state.step`` (the episode length).
 * ``restart`` (LifeLongAverageThroughputMetric): avg_throughput = arrivals / max_episode_steps.
 
 All values are float32 scalars; keys are exactly the ones pogema reports for the mode.
+
+``primal2_step_rewards`` scores one step with PRIMAL2's training reward (spec 6.4) for every policy;
+the runner sums it into ``primal2_reward`` and ``primal2_reward_stale`` (docs/primal2.md, "Reward
+metrics").
 """
 
 from __future__ import annotations
@@ -59,6 +63,36 @@ def episode_metrics(config, state: EnvState) -> dict[str, Array]:
             "makespan": (jnp.max(solve) + 1).astype(f32),
         }
     return {"avg_throughput": jnp.sum(state.num_arrivals).astype(f32) / f32(config.max_episode_steps)}
+
+
+#: PRIMAL2's rewards (``MAPFEnv`` with ``Primal2Env.give_moving_reward``): -0.3 per executed action,
+#: +5 more on reaching the goal, -2 more on any non-executed action. PRIMAL2 scores a stay as a swap
+#: collision with itself, so a wait costs as much as a blocked move.
+PRIMAL2_MOVE, PRIMAL2_ARRIVE, PRIMAL2_STAY = -0.3, -0.3 + 5.0, -0.3 - 2.0
+
+
+def primal2_step_rewards(moved: Array, arrived: Array, active: Array, live: Array, last_reward: Array):
+    """PRIMAL2's per-agent reward for one POGEMA step, plain and stale.
+
+    Args:
+      moved: (N,) bool, the agent changed cell (``StepInfo.moved``).
+      arrived: (N,) bool, the agent is on its goal after the step (``StepInfo.on_goal``).
+      active: (N,) bool, the agent was active before the step. A finished (inactive) agent is not
+        scored: PRIMAL2 removes it.
+      live: () bool, the episode was not over before the step (nothing is scored after the end).
+      last_reward: (N,) float32, each agent's reward at its last scored step (0 before any).
+    Returns:
+      (plain (N,), stale (N,), new_last_reward (N,)). Scored agents (active and live) get the step's
+      reward in both: a move onto the goal +4.7, any other move -0.3, no move (wait, blocked by an
+      agent, into a wall or off the map, an invalid action) -2.3, even when standing on the goal.
+      A finished agent of a live episode gets 0 in ``plain`` and ``last_reward`` in ``stale``
+      (PRIMAL2's one-shot ``individual_rewards`` entry, never updated after removal).
+    """
+    scored = active & live
+    r = jnp.where(moved, jnp.where(arrived, PRIMAL2_ARRIVE, PRIMAL2_MOVE), PRIMAL2_STAY).astype(jnp.float32)
+    plain = jnp.where(scored, r, 0.0)
+    stale = jnp.where(scored, r, jnp.where(live, last_reward, 0.0))
+    return plain, stale, jnp.where(scored, r, last_reward)
 
 
 def local_agent_density(state: EnvState, obs_radius: int) -> Array:

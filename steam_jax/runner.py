@@ -32,7 +32,7 @@ from flax import struct
 from jax import lax
 
 from steam_jax import cost2go, env, metrics
-from steam_jax.policies.base import Policy, select_actions
+from steam_jax.policies.base import Policy, resolve_action_mode, select_actions
 from steam_jax.types import Array, EnvState, Observation, PRNGKey, Task
 
 
@@ -44,7 +44,9 @@ class RolloutOutput:
       final_state: EnvState after the last step.
       metrics: dict of scalars: pogema metrics (CSR, ISR, SoC, makespan, ep_length, avg_throughput) plus
         ``steps`` (steps executed), ``agent_density`` (paper's local density, averaged over agents and
-        steps), ``moves`` (agent moves), ``blocked`` (blocked move attempts), ``invalid_actions``.
+        steps), ``moves`` (agent moves), ``blocked`` (blocked move attempts), ``invalid_actions``,
+        ``primal2_reward`` / ``primal2_reward_stale`` (PRIMAL2's reward summed per agent over the
+        episode, mean over agents; docs/primal2.md).
       positions: (T + 1, N, 2) int32 trajectory (only with ``record=True``, else shape (0, N, 2));
         rows after the episode ended repeat the final positions.
       actions: (T, N) int32 actions sent to the env (``record=True``), -1 after the end.
@@ -70,7 +72,16 @@ def observation(state: EnvState, fields: Array, last_actions: Array) -> Observat
         active=state.active,
         last_actions=last_actions,
         step=state.step,
+        next_goals=next_goals(state),
     )
+
+
+def next_goals(state: EnvState) -> Array:
+    """(N, 2): ``goal_queue[goal_index + 1]`` where the queue has it, else the current goal."""
+    g = state.goal_queue.shape[-2]
+    nxt = jnp.minimum(state.goal_index + 1, g - 1)
+    queued = jnp.take_along_axis(state.goal_queue, nxt[:, None, None], axis=-2)[:, 0]
+    return jnp.where((state.goal_index + 1 < g)[:, None], queued, state.goals)
 
 
 def _refresh_fields(old_goals: Array, state: EnvState, fields: Array) -> Array:
@@ -92,7 +103,7 @@ def rollout(
     *,
     filters: Sequence[Any] = (),
     filter_params: Sequence[Any] | None = None,
-    action_mode: str = "argmax",
+    action_mode: str | None = None,
     temperature: float = 1.0,
     record: bool = False,
     trace: Callable[[Any], Any] | None = None,
@@ -107,12 +118,14 @@ def rollout(
       key: PRNG key; split per step into policy / selection / filter keys.
       filters: action filters applied in order after action selection.
       filter_params: their params (defaults to each filter's ``params``).
-      action_mode: 'argmax' or 'sample'. temperature: for sampling.
+      action_mode: 'argmax' or 'sample'; None = the policy's ``default_action_mode`` (MAPF-GPT samples,
+        greedy / LaCAM replay take the argmax). temperature: for sampling.
       record: keep the (T + 1, N, 2) trajectory and (T, N) actions.
       trace: with ``record``, a static function of the policy state whose (pytree) result after each
         step is stacked into ``RolloutOutput.trace`` with a leading axis T (e.g. STEAM diagnostics
         for pictures).
     """
+    action_mode = resolve_action_mode(policy, action_mode)
     if filter_params is None:
         filter_params = tuple(f.params for f in filters)
     filter_params = tuple(filter_params)
@@ -139,7 +152,8 @@ def rollout(
     if record and trace is not None:
         trace_buf = jax.tree_util.tree_map(lambda x: jnp.zeros((t_max,) + jnp.shape(x), jnp.asarray(x).dtype), trace(pstate))
     zero = jnp.float32(0.0)
-    acc0 = {"agent_density": zero, "moves": zero, "blocked": zero, "invalid_actions": zero}
+    acc0 = {"agent_density": zero, "moves": zero, "blocked": zero, "invalid_actions": zero,
+            "primal2_reward": zero, "primal2_reward_stale": zero, "primal2_last": jnp.zeros((n,), jnp.float32)}
 
     def cond(carry):
         return ~carry[0].done
@@ -158,7 +172,13 @@ def rollout(
         new_state, info = env.step(env_config, state, actions)
         if env_config.on_target == "restart":
             fields = _refresh_fields(state.goals, new_state, fields)
+        # PRIMAL2's reward from what the step did (policy-agnostic; metrics.primal2_step_rewards)
+        r_plain, r_stale, p2_last = metrics.primal2_step_rewards(
+            info.moved, info.on_goal, state.active, ~state.done, acc["primal2_last"])
         acc = {
+            "primal2_reward": acc["primal2_reward"] + jnp.sum(r_plain),
+            "primal2_reward_stale": acc["primal2_reward_stale"] + jnp.sum(r_stale),
+            "primal2_last": p2_last,
             "agent_density": acc["agent_density"] + density,
             "moves": acc["moves"] + jnp.sum(info.moved),
             "blocked": acc["blocked"] + jnp.sum(info.blocked),
@@ -184,6 +204,8 @@ def rollout(
     m["moves"] = acc["moves"]
     m["blocked"] = acc["blocked"]
     m["invalid_actions"] = acc["invalid_actions"]
+    m["primal2_reward"] = acc["primal2_reward"] / n  # per-agent episode sums, averaged over agents
+    m["primal2_reward_stale"] = acc["primal2_reward_stale"] / n
     return RolloutOutput(
         final_state=state, metrics=m, positions=positions_buf, actions=actions_buf, policy_state=pstate,
         trace=trace_buf,

@@ -23,7 +23,8 @@ from scipy import ndimage
 from steam_jax.maps import MapSpec, pad_obstacles, parse_map
 from steam_jax.types import Task
 
-__all__ = ["make_task", "sample_task", "sample_goal_sequence", "batch_tasks", "task_capacity", "components"]
+__all__ = ["make_task", "sample_task", "sample_goal_sequence", "batch_tasks", "task_capacity", "components",
+           "check_fixed_agents_reachable"]
 
 
 def components(obstacles) -> np.ndarray:
@@ -141,6 +142,27 @@ def make_task(obstacles, starts, goals, *, check_reachable: bool = True) -> Task
         goals=jnp.asarray(goals, dtype=jnp.int32),
         map_shape=jnp.asarray(obs.shape, dtype=jnp.int32),
     )
+
+
+def check_fixed_agents_reachable(map_text: str, name: str | None = None) -> None:
+    """A map that fixes its agents with letters (start ``a``, goal ``A``, ...): every goal must lie in
+    its start's 4-connected component, else ``ValueError`` naming the map, the agent (index in
+    POGEMA's order, which sorts the letters, and its letter) and both cells. POGEMA itself accepts such
+    a map and the agent can then never arrive. Maps without letters pass (POGEMA samples reachable
+    pairs for them)."""
+    letters = sorted({ch.lower() for ch in map_text if ("a" <= ch <= "z") or ("A" <= ch <= "Z")})
+    if not letters:  # cheap exit: most maps have no letters
+        return
+    spec = parse_map(map_text, name=name)
+    lab = components(spec.obstacles)
+    for i, (st, gl) in enumerate(zip(spec.starts.tolist(), spec.goals.tolist())):
+        if lab[st[0], st[1]] != lab[gl[0], gl[1]]:
+            where = "" if name is None else f"map {name!r}: "
+            raise ValueError(
+                f"{where}agent {i} ('{letters[i]}'): its goal '{letters[i].upper()}' at (row {gl[0]}, col {gl[1]}) "
+                f"is unreachable from its start '{letters[i]}' at (row {st[0]}, col {st[1]}) "
+                "(different 4-connected component)"
+            )
 
 
 def _host_rng(key) -> np.random.Generator:

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from steam_jax import cost2go
-from steam_jax.policies.base import select_actions
+from steam_jax.policies.base import resolve_action_mode, select_actions
 from steam_jax.types import Observation
 
 
@@ -52,6 +52,8 @@ class SteamJaxAlgorithm:
         self.policy, self.filters = _build_arm(
             cfg.policy, cfg.checkpoint, steam_cfg, cfg.shield, cfg.stall_escape, 128, cfg.collision_system
         )
+        # action_mode None (the default): the policy's own default (MAPF-GPT samples, greedy argmax)
+        self.action_mode = resolve_action_mode(self.policy, cfg.action_mode)
         self._init = jax.jit(self.policy.init)
         self._step = jax.jit(self._step_fn)
         self.reset_states()
@@ -60,7 +62,7 @@ class SteamJaxAlgorithm:
         # Same key schedule as runner.rollout's loop body.
         key, k_pol, k_sel, k_fil = jax.random.split(key, 4)
         logits, pstate = self.policy.apply(params, pstate, obs, k_pol)
-        actions = select_actions(logits, k_sel, self.cfg.action_mode, self.cfg.temperature)
+        actions = select_actions(logits, k_sel, self.action_mode, self.cfg.temperature)
         new_f = []
         for f, fs, kf in zip(self.filters, fstates, jax.random.split(k_fil, max(len(self.filters), 1))):
             actions, fs = f.apply(f.params, fs, obs, logits, actions, kf)
@@ -122,7 +124,7 @@ def _config_class():
         steam_interval: int = 5
         shield: Optional[str] = None
         stall_escape: int = 0
-        action_mode: str = "argmax"
+        action_mode: Optional[str] = None
         temperature: float = 1.0
         obs_radius: int = 5
         on_target: str = "nothing"

@@ -134,6 +134,9 @@ class Observation:
       active: (N,) bool.
       last_actions: (N,) int32, actions chosen at the previous step, -1 before the first step.
       step: () int32.
+      next_goals: (N, 2) int32, the goal each agent gets after its current one (lifelong tasks:
+        ``goal_queue[goal_index + 1]``), or its current goal where there is none (one-shot modes, end
+        of the queue). ``None`` (observations built by hand) means "same as ``goals``". PRIMAL2 reads it.
 
     The observation radius is static (``EnvConfig.obs_radius``), so it is not a field.
     """
@@ -145,6 +148,7 @@ class Observation:
     active: Array
     last_actions: Array
     step: Array
+    next_goals: Array = None
 
 
 PolicyState = Any

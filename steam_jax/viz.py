@@ -173,8 +173,21 @@ def render_gif(obstacles, positions, goals, path: str, *, cell: int = 12, fps: i
         return dots, cross
 
     anim = animation.FuncAnimation(fig, update, frames=t1, blit=True)
-    anim.save(path, writer=animation.PillowWriter(fps=fps))
-    plt.close(fig)
+    # Render to a temporary name, then rename: a killed run never leaves a truncated GIF at ``path``.
+    import os
+    import tempfile
+
+    d = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".gif", dir=d)
+    os.close(fd)
+    try:
+        anim.save(tmp, writer=animation.PillowWriter(fps=fps))
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def plot_vs_agents(rows, path: str, metrics: Sequence[str] = ("CSR", "makespan", "SoC"), title: str = "") -> None:
@@ -231,12 +244,13 @@ def steam_trace(pstate):
 
 def render_episode(
     env_config, policy, task, key, svg_path: str, *, gif_path: str | None = None, title: str = "",
-    action_mode: str = "argmax", temperature: float = 1.0,
+    action_mode: str | None = None, temperature: float = 1.0, filters=(),
 ):
     """Run one episode with ``record=True`` and write an animated SVG (and optionally a GIF).
 
     With a STEAM-wrapped policy (state with ``diag``) the predicted congestion points, penalised cells
-    and re-routed / delayed agents are drawn. Returns the episode metrics.
+    and re-routed / delayed agents are drawn. ``action_mode=None``: the policy's default. ``filters``: action
+    filters (e.g. the CS-PIBT shield), as in ``runner.rollout``. Returns the episode metrics.
     """
     import jax
     import jax.numpy as jnp
@@ -252,7 +266,8 @@ def render_episode(
     has_diag = getattr(probe, "diag", None) is not None
     trace = steam_trace if has_diag else None
     out = jax.jit(lambda p, t, k: runner.rollout(
-        env_config, policy, p, t, k, record=True, trace=trace, action_mode=action_mode, temperature=temperature
+        env_config, policy, p, t, k, record=True, trace=trace, action_mode=action_mode, temperature=temperature,
+        filters=tuple(filters),
     ))(
         policy.params, task, key
     )
@@ -275,8 +290,9 @@ def render_episode(
             delayed=np.concatenate([tr["delayed"][:steps], np.zeros((1, pos.shape[1]), bool)]),
         )
     svg = render_svg(obst, pos, goals, title=title, **kw)
-    with open(svg_path, "w") as f:
-        f.write(svg)
+    from steam_jax._io import atomic_write_bytes
+
+    atomic_write_bytes(svg_path, svg.encode())
     if gif_path:
         render_gif(obst, pos, goals, gif_path, congestion=kw.get("congestion"))
     return {k: float(v) for k, v in out.metrics.items()}

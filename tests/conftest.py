@@ -21,3 +21,14 @@ def benchmark_dir() -> Path:
     if not BENCHMARK_MAPS.is_dir():
         pytest.skip(f"benchmark maps not found at {BENCHMARK_MAPS} (set STEAM_JAX_SHARED)")
     return BENCHMARK_MAPS
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    """A MAPF-GPT checkpoint with RANDOM weights and a tiny shape (2 layers, 2 heads, 16 wide): it
+    compiles in seconds, for tests of the plumbing (CLI, action modes), never of the model's skill."""
+    from steam_jax.policies.mapf_gpt import GPTConfig, init_params, save_checkpoint
+
+    cfg = GPTConfig(n_layer=2, n_head=2, n_embd=16)
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.msgpack"
+    return Path(save_checkpoint(path, cfg, init_params(cfg, jax.random.PRNGKey(0)), metadata={"source": "tests"}))

@@ -23,19 +23,31 @@ CFG = EnvConfig("soft", "nothing", 24, 5)
 def specs():
     m = maps.benchmark_maps("mazes")
     names = ["validation-mazes-seed-000", "validation-mazes-seed-001", "validation-mazes-seed-002"]
-    return evaluation.make_specs({k: m[k] for k in names}, [6, 10], [0, 1])
+    specs = evaluation.make_specs({k: m[k] for k in names}, [6, 10], [0, 1])
+    return specs + [specs[0]]  # the same task again: only its key (episode index 12) differs
+
+
+# Sampled actions plus the stall escape (random moves) and the CS-PIBT shield (random priorities):
+# every episode's key matters, so invariance to chunking / devices checks the per-episode keys.
+SAMPLED = dict(action_mode="sample", filters=evaluation.make_filters("cs-pibt", 2))
 
 
 @pytest.fixture(scope="module")
 def greedy_results(specs):
     pol = make_greedy_policy()
-    return evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="greedy", chunk_size=4, progress=False)
+    return evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="greedy", chunk_size=4, progress=False, **SAMPLED)
+
+
+def _metrics(records):
+    return [{k: v for k, v in r["metrics"].items() if not k.startswith("runtime")} for r in records]
 
 
 def test_results_layout_matches_pogema_toolbox(greedy_results, specs):
-    assert len(greedy_results) == len(specs) == 12
+    assert len(greedy_results) == len(specs) == 13
     for r, s in zip(sorted(greedy_results, key=lambda r: str(r["env_grid_search"])), sorted(specs, key=lambda s: str({"map_name": s.map_name, "num_agents": s.num_agents, "seed": s.seed}))):
-        assert set(r) == {"metrics", "env_grid_search", "algorithm"}
+        # the toolbox's three keys, plus the action selection used (ignored by the toolbox's views)
+        assert set(r) == {"metrics", "env_grid_search", "algorithm", "action_mode", "temperature"}
+        assert r["action_mode"] == "sample" and r["temperature"] == 1.0
         assert set(r["env_grid_search"]) == {"map_name", "num_agents", "seed"}
         for k in ("CSR", "ISR", "SoC", "makespan", "runtime", "runtime_per_step", "agent_density"):
             assert k in r["metrics"]
@@ -45,12 +57,11 @@ def test_results_layout_matches_pogema_toolbox(greedy_results, specs):
 
 def test_chunking_does_not_change_results(greedy_results, specs):
     pol = make_greedy_policy()
-    other = evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="greedy", chunk_size=5, progress=False)
-    key = lambda r: tuple(r["env_grid_search"].values())  # noqa: E731
-    a = {key(r): r["metrics"] for r in greedy_results}
-    for r in other:
-        for m in ("CSR", "ISR", "SoC", "makespan", "steps", "agent_density"):
-            assert r["metrics"][m] == a[key(r)][m]
+    other = evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="greedy", chunk_size=5, progress=False, **SAMPLED)
+    assert [r["env_grid_search"] for r in other] == [r["env_grid_search"] for r in greedy_results]
+    assert _metrics(other) == _metrics(greedy_results)  # every metric of every episode
+    # ...and the keys are really used: the repeated task (another episode key) ran differently
+    assert specs[12] == specs[0] and _metrics(greedy_results)[12] != _metrics(greedy_results)[0]
 
 
 def test_mean_ci_hand_computed():
@@ -72,8 +83,10 @@ def test_multi_device_results_identical_to_one_device(tmp_path):
         specs = evaluation.make_specs({k: m[k] for k in list(m)[:3]}, [8], [0, 1])
         pol = make_greedy_policy()
         cfg = EnvConfig("soft", "nothing", 16, 5)
-        one = evaluation.evaluate(cfg, pol, pol.params, specs, algorithm="g", chunk_size=4, progress=False)
-        four = evaluation.evaluate(cfg, pol, pol.params, specs, algorithm="g", chunk_size=4, progress=False, devices=jax.devices())
+        kw = dict(algorithm="g", chunk_size=4, progress=False, action_mode="sample",
+                  filters=evaluation.make_filters("cs-pibt", 2))
+        one = evaluation.evaluate(cfg, pol, pol.params, specs, **kw)
+        four = evaluation.evaluate(cfg, pol, pol.params, specs, devices=jax.devices(), **kw)
         strip = lambda rs: [{k: v for k, v in r["metrics"].items() if not k.startswith("runtime")} for r in rs]
         print(json.dumps([strip(one) == strip(four), len(one)]))
         """
@@ -86,16 +99,23 @@ def test_multi_device_results_identical_to_one_device(tmp_path):
 
 
 def test_atomic_write_leaves_no_partial_file(tmp_path):
+    from steam_jax._io import atomic_write
+
     path = tmp_path / "r.json"
 
-    class Boom:
-        pass
+    def half_then_fail(f):  # the write dies after bytes reached the (temporary) file
+        f.write(b'[{"metrics": {"CSR": 1.0')
+        f.flush()
+        assert any(n.endswith(".tmp") for n in os.listdir(tmp_path))  # the temporary file holds them
+        raise KeyboardInterrupt
 
-    with pytest.raises(TypeError):
-        evaluation.write_json_atomic(str(path), [{"x": Boom()}])
-    assert not path.exists() and os.listdir(tmp_path) == []
+    with pytest.raises(KeyboardInterrupt):
+        atomic_write(path, half_then_fail)
+    assert os.listdir(tmp_path) == []  # neither the target nor the temporary file
     evaluation.write_json_atomic(str(path), [1, 2])
-    assert json.loads(path.read_text()) == [1, 2]
+    with pytest.raises(KeyboardInterrupt):
+        atomic_write(path, half_then_fail)
+    assert json.loads(path.read_text()) == [1, 2] and os.listdir(tmp_path) == ["r.json"]  # old file intact
 
 
 # ---------------------------------------------------------------- bad input, before any compute
@@ -149,6 +169,20 @@ def test_cli_errors_are_clear(capsys):
     assert "cannot place 100000 agents" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli.main(["eval", "--benchmark", "mazes", "--seeds", "5:2"])
+
+
+def test_lettered_map_with_unreachable_goal_is_refused(tmp_path, capsys):
+    # agent 0 ('a') reaches 'A'; agent 1 ('b') starts left of the wall and its 'B' is right of it
+    split = "aA#.B\nb.#.."
+    with pytest.raises(ValueError, match=r"map 'split': agent 1 \('b'\): its goal 'B' at \(row 0, col 4\) is "
+                                         r"unreachable from its start 'b' at \(row 1, col 0\)"):
+        evaluation.task_for_spec(evaluation.EpisodeSpec("split", split, 2, 0), CFG)
+    ok = evaluation.task_for_spec(evaluation.EpisodeSpec("ok", "aA#.B\nb...#", 2, 0), CFG)
+    assert np.asarray(ok.starts).tolist() == [[0, 0], [1, 0]] and np.asarray(ok.goals)[:, 0].tolist() == [[0, 1], [0, 4]]
+    f = tmp_path / "maps.yaml"
+    f.write_text("split: |-\n  aA#.B\n  b.#..\n")
+    assert cli.main(["eval", "--maps", str(f), "--quiet"]) == 2
+    assert "agent 1 ('b'): its goal 'B' at (row 0, col 4)" in capsys.readouterr().err
 
 
 def test_cli_eval_writes_results(tmp_path, capsys):

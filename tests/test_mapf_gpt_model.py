@@ -129,12 +129,18 @@ def test_chunked_equals_monolithic_and_pads_remainder(tiny_params):
         np.testing.assert_allclose(np.asarray(apply(TINY, tiny_params, toks, chunk_size=chunk)), mono, atol=1e-6)
 
 
+# jax >= 0.8 moved it to jax.extend.core (the jax.core name warns); jax 0.7.1 has only jax.core's.
+import jax.extend.core as _jex_core  # noqa: E402
+
+_jaxprs_in_params = getattr(_jex_core, "jaxprs_in_params", None) or jax.core.jaxprs_in_params
+
+
 def _max_intermediate(jaxpr):
     best = 0
     for eqn in jaxpr.eqns:
         for v in eqn.outvars:
             best = max(best, int(np.prod(v.aval.shape)) if hasattr(v.aval, "shape") else 0)
-        for sub in jax.core.jaxprs_in_params(eqn.params):
+        for sub in _jaxprs_in_params(eqn.params):
             best = max(best, _max_intermediate(sub))
     return best
 

@@ -375,7 +375,9 @@ def test_corridor_rollout_both_pass():
 
     assert run(False) is None
     steps = run(True)
-    assert steps is not None  # the pocket detour makes 8 steps the optimum
+    # Optimum: to pass, one agent must step into the pocket and back, 6 + 2 moves, so no plan is
+    # shorter than 8 steps; the shield finds such a plan (8 exactly: both arrive at step 8).
+    assert steps == 8, steps
 
 
 def _obs(obst, pos, goals, fields, t=0, active=None, last=None):

@@ -26,17 +26,25 @@ def setup():
 
 def test_sweep_equals_separate_runs(setup):
     specs, pol = setup
-    params, labels, settings = sweep.make_param_grid(pol.params, {"alpha": [0.0, 0.3], "gamma_time": [4.0]})
-    assert labels == ["[alpha=0,gamma_time=4]", "[alpha=0.3,gamma_time=4]"]
+    params, labels, settings = sweep.make_param_grid(pol.params, {"alpha": [0.0, 2.0], "gamma_time": [4.0]})
+    assert labels == ["[alpha=0,gamma_time=4]", "[alpha=2,gamma_time=4]"]
     res = evaluation.evaluate(CFG, pol, params, specs, algorithm="s", sweep_labels=labels, progress=False)
     assert len(res) == 4
+    per_label = []
     for label, s in zip(labels, settings):
         single_params = {"inner": pol.params["inner"], "steam": pol.params["steam"].replace(alpha=np.float32(s["alpha"]))}
         single = evaluation.evaluate(CFG, pol, single_params, specs, algorithm="s", progress=False)
         got = [r for r in res if r["algorithm"] == "s" + label]
+        assert len(got) == len(single) == len(specs)
         for a, b in zip(got, single):
-            for k in ("CSR", "ISR", "SoC", "makespan", "agent_density"):
+            assert a["env_grid_search"] == b["env_grid_search"]
+            for k in ("CSR", "ISR", "SoC", "makespan", "agent_density", "moves"):
                 assert a["metrics"][k] == pytest.approx(b["metrics"][k]), (label, k)
+        per_label.append([r["metrics"]["moves"] for r in got] + [r["metrics"]["SoC"] for r in got])
+    # the grid is really applied: the two alphas give different episodes (a sweep that ignored the
+    # grid and ran the default alpha=0.3 twice would fail here or in the comparison above). Here
+    # alpha=0.3 happens to change no action of these short episodes, hence alpha=2.
+    assert per_label[0] != per_label[1]
     rows = sweep.summarize_settings(res, labels, settings, "s")
     assert sweep.best_setting(rows)["label"] in labels
 

@@ -35,7 +35,11 @@ class Policy:
     """A decentralised policy: ``init``/``apply`` pure functions and default ``params``.
 
     ``name`` is for reports. ``needs_fields`` says whether the runner must supply cost-to-go fields
-    (all built-in policies do).
+    (all built-in policies do). ``default_action_mode`` is how the policy is meant to act when the
+    caller does not say ('argmax' or 'sample'): MAPF-GPT samples (the official inference uses
+    ``do_sample=True`` at temperature 1), greedy, LaCAM replay and PRIMAL2 take the argmax. The
+    runner, ``evaluation.evaluate``, ``viz.render_episode``, eval configs and the CLI use it unless an
+    explicit ``action_mode`` is given; wrappers (STEAM, shields) keep the wrapped policy's default.
     """
 
     init: InitFn
@@ -44,6 +48,24 @@ class Policy:
     name: str = "policy"
     needs_fields: bool = True
     extras: dict = field(default_factory=dict)
+    default_action_mode: str = "argmax"
+
+    def __post_init__(self):
+        if self.default_action_mode not in ACTION_MODES:
+            raise ValueError(f"Policy {self.name!r}: default_action_mode must be one of {ACTION_MODES}, "
+                             f"got {self.default_action_mode!r}")
+
+
+#: the action selection modes of ``select_actions``
+ACTION_MODES = ("argmax", "sample")
+
+
+def resolve_action_mode(policy: "Policy", action_mode: str | None) -> str:
+    """``action_mode`` if given, else the policy's ``default_action_mode``; ValueError if unknown."""
+    mode = policy.default_action_mode if action_mode is None else action_mode
+    if mode not in ACTION_MODES:
+        raise ValueError(f"unknown action selection mode {mode!r}; expected 'argmax' or 'sample'")
+    return mode
 
 
 def stateless_init(params, obs, key):

@@ -3,8 +3,11 @@
 Both are :class:`ActionFilter` post-processors that run after action selection; compose them with
 any policy (greedy, MAPF-GPT, STEAM-wrapped) via the runner's filter tuple, :func:`apply_filters`,
 or :func:`filtered_policy`.
+The protocol lives in ``shields/base.py`` (as ``policies/base.py`` for policies); the filters and
+``wrappers`` import it, and no filter imports ``wrappers``.
 """
 
+from steam_jax.shields.base import ActionFilter
 from steam_jax.shields.cs_pibt import (
     COLLISION_SYSTEMS,
     ORDERINGS,
@@ -18,7 +21,6 @@ from steam_jax.shields.cs_pibt import (
 )
 from steam_jax.shields.stall import StallState, make_stall_escape
 from steam_jax.shields.wrappers import (
-    ActionFilter,
     apply_filters,
     filter_params,
     filtered_policy,

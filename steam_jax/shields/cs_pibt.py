@@ -72,6 +72,7 @@ import numpy as np
 from flax import struct
 from jax import lax
 
+from steam_jax.shields.base import ActionFilter
 from steam_jax.types import MOVES, NUM_ACTIONS, Array, PRNGKey
 
 COLLISION_SYSTEMS = ("soft", "priority", "block_both")
@@ -445,7 +446,7 @@ def make_cs_pibt(
     allow_rotations: bool = False,
     temperature: float = 1.0,
 ):
-    """CS-PIBT as an :class:`~steam_jax.shields.wrappers.ActionFilter`.
+    """CS-PIBT as an :class:`~steam_jax.shields.base.ActionFilter`.
 
     The probabilities are ``softmax(logits / temperature)`` (``params = {'temperature': ...}``, traced).
     Priorities come from ``obs.fields`` (cost-to-go at each agent's cell) and the filter's ``eta``
@@ -459,8 +460,6 @@ def make_cs_pibt(
       allow_rotations: soft only.
       temperature: softmax temperature for the probabilities.
     """
-    from steam_jax.shields.wrappers import ActionFilter
-
     check_config(collision_system, ordering, allow_rotations)
     if priority not in PRIORITY_MODES:
         raise ValueError(f"unknown priority {priority!r}; expected one of {PRIORITY_MODES}")

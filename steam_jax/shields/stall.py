@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from steam_jax.shields.base import ActionFilter
 from steam_jax.shields.cs_pibt import candidate_cells
 from steam_jax.types import Array, PRNGKey
 
@@ -69,14 +70,12 @@ def random_valid_moves(obstacles: Array, positions: Array, active: Array, key: P
 
 
 def make_stall_escape(k: int = 3, prefer_free: bool = True):
-    """Stall escape as an :class:`~steam_jax.shields.wrappers.ActionFilter`.
+    """Stall escape as an :class:`~steam_jax.shields.base.ActionFilter`.
 
     Args:
       k: steps without moving before the escape (``params = {'k': k}``, traced), k >= 1.
       prefer_free: draw among moves into currently free cells first (static).
     """
-    from steam_jax.shields.wrappers import ActionFilter
-
     if int(k) != k or k < 1:
         raise ValueError(f"stall escape k must be an integer >= 1, got {k!r}")
 

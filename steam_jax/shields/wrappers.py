@@ -19,40 +19,19 @@ shield can reintroduce conflicts (POGEMA then resolves them).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
 
 from steam_jax.policies.base import Policy, select_actions
+from steam_jax.shields.base import ActionFilter, FilterApply, FilterInit  # noqa: F401  (re-exported)
+from steam_jax.shields.cs_pibt import make_cs_pibt
+from steam_jax.shields.stall import make_stall_escape
 from steam_jax.types import NUM_ACTIONS, Array, Observation, PRNGKey
-
-FilterInit = Callable[[Observation], Any]
-FilterApply = Callable[[Any, Any, Observation, Array, Array, PRNGKey], tuple[Array, Any]]
 
 #: logit given to the actions a filtered policy did not choose (finite, so softmax stays defined).
 _MASKED_LOGIT = -1e9
-
-
-@dataclass(frozen=True, eq=False)
-class ActionFilter:
-    """A pure post-processor of chosen actions, for one episode (vmap for batches).
-
-    Compared and hashed by identity (``eq=False``), so a filter (or a tuple of them) can be a static
-    argument of ``jax.jit`` even though ``params`` holds arrays.
-
-    Attributes:
-      init: ``init(obs) -> fstate`` (a pytree; per-episode memory such as stall counters).
-      apply: ``apply(fparams, fstate, obs, logits (N, 5), actions (N,) int32, key) -> (actions, fstate)``.
-      params: default ``fparams`` (traced numeric hyper-parameters; static options live in the closure).
-      name: for reports.
-    """
-
-    init: FilterInit
-    apply: FilterApply
-    params: Any = None
-    name: str = "filter"
 
 
 def filter_params(filters: Sequence[ActionFilter]) -> tuple:
@@ -103,16 +82,18 @@ def apply_filters(
 def filtered_policy(
     policy: Policy,
     filters: Sequence[ActionFilter],
-    mode: str = "argmax",
+    mode: str | None = None,
     temperature: float = 1.0,
 ) -> Policy:
     """A Policy that selects actions itself and passes them through ``filters``.
 
     Its logits are 0 for the filtered action and -1e9 elsewhere, so any caller's ``select_actions``
     (argmax or sampling) returns the filtered action. ``params = {'policy': ..., 'filters': (...)}``;
-    state = (policy state, filter states).
+    state = (policy state, filter states). ``mode=None``: the wrapped policy's ``default_action_mode``.
     """
     filters = tuple(filters)
+    if mode is None:
+        mode = policy.default_action_mode
     if mode not in ("argmax", "sample"):
         raise ValueError(f"unknown action selection mode {mode!r}; expected 'argmax' or 'sample'")
 
@@ -131,7 +112,7 @@ def filtered_policy(
 
     name = "+".join([policy.name] + [f.name for f in filters])
     return Policy(init=init, apply=apply, params={"policy": policy.params, "filters": filter_params(filters)},
-                  name=name, needs_fields=policy.needs_fields)
+                  name=name, needs_fields=policy.needs_fields, default_action_mode=mode)
 
 
 def make_filters(shield: str | None = None, stall_escape: int | None = None, collision_system: str = "soft",
@@ -141,9 +122,6 @@ def make_filters(shield: str | None = None, stall_escape: int | None = None, col
     Returns ``()`` when both are off; otherwise ``(stall_escape, cs_pibt)`` in the recommended order.
     ``collision_system`` must be the env's (``EnvConfig.collision_system``).
     """
-    from steam_jax.shields.cs_pibt import make_cs_pibt
-    from steam_jax.shields.stall import make_stall_escape
-
     out = []
     if stall_escape is not None and stall_escape > 0:
         out.append(make_stall_escape(int(stall_escape)))

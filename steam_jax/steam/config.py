@@ -16,6 +16,8 @@ from flax import struct
 
 _TEMPORAL_POINTS = ("residual", "all")
 _PHI = ("square", "linear")
+_PARKED = ("include", "exclude")
+_FIELD_FORMS = ("enter", "exit")
 
 
 @dataclass(frozen=True)
@@ -34,9 +36,28 @@ class SteamConfig:
     Static:
       update_interval: congestion-aware update every this many env steps (paper: 5).
       spatial, temporal, emergent: module switches (all False == the bare policy, bit for bit).
-      horizon: H, prediction horizon in steps (>= 1).
+      horizon: H, prediction horizon in steps (an int >= 1), or ``'full'``: the paper's whole
+        shortest path, i.e. ``min(episode_steps, H_map * W_map - 1)`` steps (no shortest path is
+        longer than the map has cells, and nothing after the episode's last step can happen), with
+        the points at offsets beyond the episode's remaining steps dropped at every update.
+      episode_steps: the episode length ``horizon='full'`` is bounded by (the env's
+        ``max_episode_steps``; ``evaluation.build_arm`` and the CLI set it). Unused for an int horizon.
       max_points: K, congestion points kept per update, earliest first (by offset h, then vertex
         before swap conflicts, then agent ids); the rest are counted in ``diagnostics.overflow``.
+      pair_group: agents that share a (cell, h) are paired by a sorted-window scan over this many
+        agents; pairs beyond it (more than ``pair_group`` agents on one cell at one offset) are never
+        formed and are counted in ``diagnostics.unpaired``. ``pair_group >= N`` forms every pair.
+      parked_agents: agents standing on their goal (active, under ``on_target='nothing'``).
+        'include' (default, the paper: an agent at its goal "remains at the goal" in the prediction):
+        they take part in points, so a mover predicted to pass through a parked agent is probed and
+        re-routed if it can be, but the cover never chooses a parked agent (its delay would be zero
+        for every action); the mover of such a residual point is delayed instead. 'exclude': parked
+        agents take part in no point (as if inactive).
+      corrected_field: which weighted cost-to-go the inner policy sees for a re-routed agent.
+        'enter': ``J(u)`` = the weights of the cells entered after u (``cost2go``'s convention),
+        so a penalised cell keeps its static value and looks like a shortcut from its neighbours.
+        'exit': ``J(u) + pen(u)``: the cell's own penalty is paid when it is left, so a penalised
+        cell is uphill from every neighbour and descending the field avoids it (see docs/steam.md).
       window: emergent neighbourhood radius R: neighbours j with Chebyshev distance
         max(|dr|, |dc|) <= R (R = 5 is MAPF-GPT's / POGEMA's 11x11 observation window).
       detect_swaps: also predict edge-swap conflicts (P_i(h-1) = P_j(h) and P_i(h) = P_j(h-1)); each
@@ -65,8 +86,12 @@ class SteamConfig:
     spatial: bool = True
     temporal: bool = True
     emergent: bool = True
-    horizon: int = 16
+    horizon: int | str = 16
+    episode_steps: int = 128
     max_points: int = 128
+    pair_group: int = 4
+    parked_agents: str = "include"
+    corrected_field: str = "enter"
     window: int = 5
     detect_swaps: bool = False
     temporal_points: str = "residual"
@@ -87,6 +112,17 @@ class SteamConfig:
     def needs_update(self) -> bool:
         """Prediction / probing only matters for the spatial and temporal modules."""
         return self.spatial or self.temporal
+
+    @property
+    def full_horizon(self) -> bool:
+        return self.horizon == "full"
+
+    def resolved_horizon(self, map_shape) -> int:
+        """The static number of predicted steps H on a map of ``map_shape`` (see ``horizon``)."""
+        if self.full_horizon:
+            h, w = map_shape
+            return max(1, min(self.episode_steps, int(h) * int(w) - 1))
+        return self.horizon
 
 
 @struct.dataclass
@@ -125,8 +161,13 @@ def validate_config(cfg: SteamConfig) -> None:
         if getattr(cfg, name) <= 0:
             raise ValueError(f"SteamConfig.{name} must be > 0, got {getattr(cfg, name)!r}")
     _check_int("update_interval", cfg.update_interval, 1)
-    _check_int("horizon", cfg.horizon, 1)
+    if cfg.horizon != "full":
+        if isinstance(cfg.horizon, str):
+            raise ValueError(f"SteamConfig.horizon must be an int >= 1 or 'full', got {cfg.horizon!r}")
+        _check_int("horizon", cfg.horizon, 1)
+    _check_int("episode_steps", cfg.episode_steps, 1)
     _check_int("max_points", cfg.max_points, 1)
+    _check_int("pair_group", cfg.pair_group, 2)
     _check_int("window", cfg.window, 0)
     _check_int("cover_exact_limit", cfg.cover_exact_limit, 0)
     if cfg.cover_exact_limit > 16:
@@ -140,6 +181,10 @@ def validate_config(cfg: SteamConfig) -> None:
         raise ValueError(f"SteamConfig.temporal_points must be one of {_TEMPORAL_POINTS}, got {cfg.temporal_points!r}")
     if cfg.phi not in _PHI:
         raise ValueError(f"SteamConfig.phi must be one of {_PHI}, got {cfg.phi!r}")
+    if cfg.parked_agents not in _PARKED:
+        raise ValueError(f"SteamConfig.parked_agents must be one of {_PARKED}, got {cfg.parked_agents!r}")
+    if cfg.corrected_field not in _FIELD_FORMS:
+        raise ValueError(f"SteamConfig.corrected_field must be one of {_FIELD_FORMS}, got {cfg.corrected_field!r}")
 
 
 def make_params(cfg: SteamConfig, **overrides) -> SteamParams:

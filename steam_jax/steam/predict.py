@@ -9,8 +9,12 @@ A congestion point is ``(i, j, v_i, v_j, h)`` with ``i < j`` and ``1 <= h <= H``
 * swap conflict (``detect_swaps``): ``P_i(h-1) = P_j(h)`` and ``P_i(h) = P_j(h-1)``, ``P_i(h) != P_i(h-1)``;
   ``v_r = P_r(h)`` is the vertex agent ``r`` would enter.
 
-At most ``K`` points are kept, earliest first: ordered by ``h``, then vertex before swap conflicts,
-then by cell (see ``congestion_points``). ``num_found`` counts all points, so ``overflow = num_found - K`` when positive.
+Pairs are formed by a sorted-window scan (``group`` agents per shared cell; see ``congestion_points``).
+``num_found`` counts *all* points, ``num_paired`` those the scan formed; ``unpaired = num_found -
+num_paired`` are pairs never formed because more than ``group`` agents share a (cell, offset) or an
+(edge, offset). At most ``K`` of the formed points are kept, earliest first: ordered by ``h``, then
+vertex before swap conflicts, then by cell; ``overflow = num_paired - K`` when positive. So
+``sum(valid) + overflow + unpaired == num_found``.
 Inactive agents (finished under ``on_target='finish'``) occupy nothing and take part in no point.
 """
 
@@ -35,7 +39,8 @@ class CongestionPoints:
       h: (K,) int32 offset (>= 1).
       swap: (K,) bool, edge-swap conflict (False = vertex conflict).
       valid: (K,) bool.
-      num_found: () int32, number of points found before truncation to K.
+      num_found: () int32, number of points that exist (every pair), before pairing and truncation.
+      num_paired: () int32, number of points the window scan formed (<= num_found).
     """
 
     agents: Array
@@ -44,10 +49,17 @@ class CongestionPoints:
     swap: Array
     valid: Array
     num_found: Array
+    num_paired: Array
 
     @property
     def overflow(self) -> Array:
-        return jnp.maximum(self.num_found - self.valid.shape[0], 0)
+        """Formed points beyond the K buffer (dropped, latest first)."""
+        return jnp.maximum(self.num_paired - self.valid.shape[0], 0)
+
+    @property
+    def unpaired(self) -> Array:
+        """Points never formed: more than ``group`` agents shared one (cell, h) or (edge, h)."""
+        return self.num_found - self.num_paired
 
 
 def predict_paths(fields: Array, obstacles: Array, positions: Array, horizon: int) -> Array:
@@ -55,7 +67,7 @@ def predict_paths(fields: Array, obstacles: Array, positions: Array, horizon: in
     return cost2go.shortest_path_rollout(fields, obstacles, positions, horizon)
 
 
-GROUP = 4  # agents sharing a (vertex, h) that are paired by the sorted-window scan
+GROUP = 4  # default window: agents sharing a (vertex, h) that are paired by the sorted-window scan
 
 
 def _window_pairs(keys: Array, ids: Array, group: int):
@@ -91,15 +103,38 @@ def _num_equal_pairs(sk: Array) -> Array:
     return jnp.sum(t - first, dtype=jnp.int32)
 
 
+def _num_swap_pairs(slo: Array, shi: Array, splus: Array, sminus: Array) -> Array:
+    """Number of opposite-direction pairs on each undirected edge, rows sorted by (lo, hi) (all pairs)."""
+    n = slo.shape[1]
+    t = jnp.arange(n)
+    start = jnp.concatenate(
+        [jnp.ones_like(slo[:, :1], bool), (slo[:, 1:] != slo[:, :-1]) | (shi[:, 1:] != shi[:, :-1])], 1
+    )
+    first = lax.cummax(jnp.where(start, t, 0), axis=1)
+    p_ex = jnp.cumsum(splus, axis=1, dtype=jnp.int32) - splus  # count strictly before t
+    m_ex = jnp.cumsum(sminus, axis=1, dtype=jnp.int32) - sminus
+    at_first = lambda x: jnp.take_along_axis(x, first, axis=1)  # noqa: E731
+    later_plus = jnp.where(splus, m_ex - at_first(m_ex), 0)  # earlier opposite agents in the group
+    later_minus = jnp.where(sminus, p_ex - at_first(p_ex), 0)
+    return jnp.sum(later_plus + later_minus, dtype=jnp.int32)
+
+
 def congestion_points(
-    paths: Array, active: Array, width: int, max_points: int, detect_swaps: bool = False
+    paths: Array,
+    active: Array,
+    width: int,
+    max_points: int,
+    detect_swaps: bool = False,
+    group: int = GROUP,
+    h_limit: Array | None = None,
 ) -> CongestionPoints:
     """All pairwise congestion points of the predicted paths, earliest ``max_points`` kept.
 
     Agents are sorted by cell at every offset (``argsort``, O(H N log N), no N x N table); agents that
-    share a cell are paired with the next ``GROUP - 1`` agents in that order, so every pair is listed
-    unless more than ``GROUP`` agents are predicted on one vertex at one offset (``num_found`` still
-    counts all vertex pairs, so such extra pairs show up as overflow). Order within one offset:
+    share a cell are paired with the next ``group - 1`` agents in that order, so every pair is formed
+    unless more than ``group`` agents are predicted on one vertex at one offset (or one edge, for
+    swaps). ``num_found`` counts every pair all the same, so the pairs never formed are reported as
+    ``unpaired`` (``group >= N`` forms them all, at O(H N group) memory). Order within one offset:
     vertex conflicts (by cell id, then agent id), then swap conflicts (by edge).
 
     Args:
@@ -108,20 +143,25 @@ def congestion_points(
       width: static map width (cell id = row * width + col).
       max_points: static K.
       detect_swaps: static; also report edge swaps.
+      group: static pairing window (>= 2).
+      h_limit: optional traced int: offsets h > h_limit are ignored (they lie beyond the episode).
     """
     n, hp1, _ = paths.shape
     cid = paths[..., 0] * width + paths[..., 1]  # (N, H+1)
     big = jnp.iinfo(jnp.int32).max
     ids = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), (hp1 - 1, n))
     sentinel = big - ids  # unique per agent: inactive agents never match
-    cur = jnp.where(active[None, :], cid[:, 1:].T, sentinel)  # (H, N) cell at offset h = 1..H
-    m_v, a_v, b_v, sk = _window_pairs(cur, ids, GROUP)
+    live = jnp.broadcast_to(active[None, :], (hp1 - 1, n))
+    if h_limit is not None:
+        live = live & (jnp.arange(1, hp1)[:, None] <= h_limit)
+    cur = jnp.where(live, cid[:, 1:].T, sentinel)  # (H, N) cell at offset h = 1..H
+    m_v, a_v, b_v, sk = _window_pairs(cur, ids, group)
     num_found = _num_equal_pairs(sk)
     kinds = [(m_v, a_v, b_v)]
     if detect_swaps:
         prev = cid[:, :-1].T
         nxt = cid[:, 1:].T
-        moving = (prev != nxt) & active[None, :]
+        moving = (prev != nxt) & live
         lo, hi = jnp.minimum(prev, nxt), jnp.maximum(prev, nxt)
         # undirected edge id; sorting lo first then hi via a combined stable argsort on each
         o1 = jnp.argsort(hi, axis=1, stable=True)
@@ -131,8 +171,9 @@ def congestion_points(
         smov = jnp.take_along_axis(moving, o2, 1)
         sprev = jnp.take_along_axis(prev, o2, 1)
         snxt = jnp.take_along_axis(nxt, o2, 1)
+        num_found = num_found + _num_swap_pairs(slo, shi, smov & (sprev == slo), smov & (sprev == shi))
         masks, a, b = [], [], []
-        for d in range(1, GROUP):
+        for d in range(1, group):
             if d < n:
                 eq = (slo[:, :-d] == slo[:, d:]) & (shi[:, :-d] == shi[:, d:]) & smov[:, :-d] & smov[:, d:]
                 eq = eq & (sprev[:, :-d] == snxt[:, d:])  # opposite directions (same direction = vertex)
@@ -146,16 +187,16 @@ def congestion_points(
                 b.append(jnp.zeros_like(o2))
         m_s = jnp.stack(masks, -1)
         kinds.append((m_s, jnp.stack(a, -1).astype(jnp.int32), jnp.stack(b, -1).astype(jnp.int32)))
-        num_found = num_found + jnp.sum(m_s, dtype=jnp.int32)
     mask = jnp.stack([k[0] for k in kinds], axis=1)  # (H, kinds, N, G-1): flat order = earliest first
     a_all = jnp.stack([k[1] for k in kinds], axis=1).reshape(-1)
     b_all = jnp.stack([k[2] for k in kinds], axis=1).reshape(-1)
     flat = mask.reshape(-1)
-    per_h = len(kinds) * n * (GROUP - 1)
+    per_h = len(kinds) * n * (group - 1)
     (idx,) = jnp.nonzero(flat, size=max_points, fill_value=0)
-    valid = jnp.arange(max_points) < jnp.sum(flat)
+    num_paired = jnp.sum(flat, dtype=jnp.int32)
+    valid = jnp.arange(max_points) < num_paired
     h = (idx // per_h + 1).astype(jnp.int32)
-    kind = (idx % per_h) // (n * (GROUP - 1))
+    kind = (idx % per_h) // (n * (group - 1))
     ai, bi = a_all[idx], b_all[idx]
     agents = jnp.stack([jnp.minimum(ai, bi), jnp.maximum(ai, bi)], axis=-1).astype(jnp.int32)
     cells = paths[agents, h[:, None]]  # (K, 2, 2): each agent's own cell at offset h
@@ -167,4 +208,5 @@ def congestion_points(
         swap=valid & (kind == 1),
         valid=valid,
         num_found=num_found,
+        num_paired=num_paired,
     )

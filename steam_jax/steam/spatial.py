@@ -178,9 +178,16 @@ def penalty_weights(num_agents: int, shape, agents: Array, cells: Array, values:
 
 
 def corrected_fields(
-    obstacles: Array, goals: Array, fields: Array, pen: Array, priority: Array, max_rerouted: int
+    obstacles: Array, goals: Array, fields: Array, pen: Array, priority: Array, max_rerouted: int,
+    form: str = "enter",
 ) -> tuple[Array, Array, Array]:
     """Weighted cost-to-go ``J^(w^t)`` with ``w^t = 1 + pen`` for the re-routed agents.
+
+    ``form='enter'``: ``cost2go.weighted_distance_fields`` as is (a cell's own weight is paid by the
+    agent entering it, so a penalised cell keeps its static value). ``form='exit'``: ``J(u) + pen(u)
+    - pen(g)``, the cost of the path when every cell is paid on leaving it; the same paths are
+    shortest, ``J(g) = 0``, unit weights give BFS, and a penalised cell is more expensive than the
+    neighbour that would enter it, so descending the field avoids it.
 
     Args:
       priority: (N,) int32, smaller = more urgent (index of the agent's earliest intervention);
@@ -199,6 +206,12 @@ def corrected_fields(
     slot_ok = wanted[order]
     w = 1.0 + pen[order]
     new = cost2go.weighted_distance_fields(obstacles, goals[order], w)
+    if form == "exit":
+        g = goals[order]
+        pen_g = pen[order][jnp.arange(m), g[:, 0], g[:, 1]]
+        new = new + pen[order] - pen_g[:, None, None]  # +inf stays +inf on obstacles
+    elif form != "enter":
+        raise ValueError(f"unknown corrected field form {form!r}; expected 'enter' or 'exit'")
     rows = jnp.where(slot_ok, order, n)
     out = fields.at[rows].set(new, mode="drop")
     applied = jnp.zeros((n,), bool).at[rows].set(True, mode="drop")

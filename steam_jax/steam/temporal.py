@@ -1,7 +1,8 @@
 """Temporal module: delay a minimum set of agents at their earliest unresolvable congestion point.
 
 For each agent of the cover, ``(v_i, h_i)`` is its earliest residual point (smallest h; the vertex is
-the agent's own predicted cell at that offset, unique per h). Each step the logit of action a is
+the agent's own predicted cell at that offset, unique per h; a pair listed at several offsets is one
+edge of the cover's graph, but all its offsets compete for the earliest). Each step the logit of action a is
 corrected by
 
     dl_time(a) = -lambda_i * max(0, J(p, v_i) - J(next(p, a), v_i)),
@@ -71,14 +72,18 @@ def select_delayed(
     max_delayed: int,
     exact_limit: int,
     max_depth: int,
+    forbidden: Array | None = None,
 ):
     """Cover the residual conflict graph and prepare the delayed agents' fixed slots.
+
+    ``forbidden`` (N,) bool: agents the cover must not choose (parked agents, whose correction would
+    be zero for every action); the other agent of each of their residual points is chosen instead.
 
     Returns a dict with ``cover`` (N,) bool, ``cover_exact`` () bool, ``slot`` (N,) int32 (-1 = not
     delayed), ``cell`` (N, 2), ``h`` (N,) int32, ``vfields`` (S, H, W) unit distance to each slot's v,
     ``overflow`` () int32 (cover members without a slot).
     """
-    cover, exact = min_vertex_cover(agents, residual, num_agents, exact_limit)
+    cover, exact = min_vertex_cover(agents, residual, num_agents, exact_limit, forbidden)
     has, h_min, cell = earliest_points(num_agents, agents, h, residual, paths)
     selected = cover & has
     s = min(max_delayed, num_agents)

@@ -2,6 +2,12 @@
 
 Algorithm (one ``lax.while_loop`` then one enumeration; no host round trip):
 
+0. Deduplicate the edges: the same pair (i, j) is listed once per offset h at which it conflicts, and
+   a repeated edge would count twice in the degrees, hide every leaf and push forests into the
+   greedy step. Rows are sorted by the pair id ``min * N + max`` inside the fixed (K,) buffer and
+   only the first row of each pair stays. Then every edge with a *forbidden* endpoint (a parked
+   agent, see ``SteamConfig.parked_agents``) puts its other endpoint into the cover: such a vertex
+   is in every cover that avoids forbidden vertices.
 1. Kernelise with the leaf rule, which is exact: if a vertex u has degree 1, some optimum contains
    its neighbour, so take it and delete its edges. Isolated vertices are dropped.
 2. While the remaining graph has more than ``exact_limit`` vertices and no leaf, take a vertex of
@@ -9,8 +15,10 @@ Algorithm (one ``lax.while_loop`` then one enumeration; no host round trip):
 3. The remaining graph (at most ``exact_limit`` vertices) is solved exactly by enumerating all
    ``2**exact_limit`` subsets (smallest cover; ties -> lowest subset bit mask).
 
-The result is always a vertex cover; it is a minimum one whenever ``exact`` is True (always true on
-forests and on graphs with at most ``exact_limit`` non-isolated vertices). The gap of the greedy
+The result is always a vertex cover (of the edges with at least one allowed endpoint); it is a
+minimum one among the covers without forbidden vertices whenever ``exact`` is True (always true on
+forests, listed once or several times, and on graphs with at most ``exact_limit`` non-isolated
+vertices after step 0). The gap of the greedy
 fallback is measured against scipy's MILP in experiments/steam_ablation.py.
 """
 
@@ -31,17 +39,42 @@ def _degrees(edges: Array, alive: Array, num_nodes: int) -> Array:
     return deg.at[edges[:, 0]].add(a).at[edges[:, 1]].add(a)
 
 
-def min_vertex_cover(edges: Array, valid: Array, num_nodes: int, exact_limit: int = 10) -> tuple[Array, Array]:
+def unique_edges(edges: Array, valid: Array, num_nodes: int) -> Array:
+    """(K,) bool: ``valid`` restricted to the first row of each unordered pair {i, j} (static shapes)."""
+    lo = jnp.minimum(edges[:, 0], edges[:, 1])
+    hi = jnp.maximum(edges[:, 0], edges[:, 1])
+    big = jnp.int32(num_nodes * num_nodes)
+    pid = jnp.where(valid, lo * num_nodes + hi, big)  # invalid rows sort last
+    order = jnp.argsort(pid, stable=True)  # stable: the earliest row of a pair comes first
+    sp = pid[order]
+    first = jnp.concatenate([jnp.ones((1,), bool), sp[1:] != sp[:-1]]) & (sp < big)
+    return jnp.zeros_like(valid).at[order].set(first)
+
+
+def min_vertex_cover(
+    edges: Array, valid: Array, num_nodes: int, exact_limit: int = 10, forbidden: Array | None = None
+) -> tuple[Array, Array]:
     """Vertex cover of the graph with the given edges.
 
     Args:
       edges: (K, 2) int32 endpoints in [0, num_nodes) (self loops are not expected).
-      valid: (K,) bool, which rows are edges (duplicates allowed).
+      valid: (K,) bool, which rows are edges (a pair may be listed several times, in either order;
+        it is counted once).
       num_nodes: static N.
       exact_limit: static; kernel size solved by enumeration (2**exact_limit subsets).
+      forbidden: optional (N,) bool, vertices that must not be chosen; an edge with one forbidden
+        endpoint forces the other one, an edge with two forbidden endpoints is left uncovered.
     Returns:
-      cover: (N,) bool. exact: () bool, True if no greedy step was needed (then the cover is minimum).
+      cover: (N,) bool. exact: () bool, True if no greedy step was needed (then the cover is minimum
+      among the covers without forbidden vertices).
     """
+    valid = unique_edges(edges, valid, num_nodes)
+    cover0 = jnp.zeros((num_nodes,), bool)
+    if forbidden is not None:
+        bad0, bad1 = forbidden[edges[:, 0]], forbidden[edges[:, 1]]
+        force = jnp.where(valid & bad0 & ~bad1, edges[:, 1], jnp.where(valid & bad1 & ~bad0, edges[:, 0], num_nodes))
+        cover0 = cover0.at[force].set(True, mode="drop")
+        valid = valid & ~(bad0 & bad1) & ~cover0[edges[:, 0]] & ~cover0[edges[:, 1]]
     touched = lambda v: (edges[:, 0] == v) | (edges[:, 1] == v)  # noqa: E731
 
     def cond(c):
@@ -62,7 +95,6 @@ def min_vertex_cover(edges: Array, valid: Array, num_nodes: int, exact_limit: in
         pick = jnp.where(has_leaf, nb, greedy)
         return cover.at[pick].set(True), alive & ~touched(pick), exact & has_leaf
 
-    cover0 = jnp.zeros((num_nodes,), bool)
     cover, alive, exact = lax.while_loop(cond, body, (cover0, valid, jnp.bool_(True)))
 
     if exact_limit == 0:
@@ -116,3 +148,4 @@ def milp_cover_size(edges, num_nodes: int) -> int:
 
 
 min_vertex_cover_jit = jax.jit(min_vertex_cover, static_argnames=("num_nodes", "exact_limit"))
+unique_edges_jit = jax.jit(unique_edges, static_argnames=("num_nodes",))

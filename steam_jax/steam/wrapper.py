@@ -44,7 +44,10 @@ class SteamDiagnostics:
     Attributes (N agents, K = max_points):
       num_updates: () int32 updates so far. update_step: () int32 env step of the last update.
       points: ``CongestionPoints`` of the last update (K buffer; ``points.num_found`` all points).
-      overflow: () int32 points beyond K at the last update; total_overflow / total_points: running sums.
+      overflow: () int32 formed points beyond K at the last update; total_overflow / total_points: running sums.
+      unpaired: () int32 points never formed at the last update (more than ``pair_group`` agents on
+        one cell at one offset); total_unpaired: running sum. ``sum(points.valid) + overflow +
+        unpaired == points.num_found``.
       point_spatial: (K,) bool, point re-routed spatially (else residual / temporal).
       point_agent: (K,) int32 agent that got the intervention (-1 for none).
       point_detour: (K,) float32 its detour cost D (0 for none).
@@ -61,6 +64,8 @@ class SteamDiagnostics:
     overflow: Array
     total_overflow: Array
     total_points: Array
+    unpaired: Array
+    total_unpaired: Array
     point_spatial: Array
     point_agent: Array
     point_detour: Array
@@ -114,6 +119,7 @@ def _empty_diag(cfg: SteamConfig, n: int) -> SteamDiagnostics:
         swap=jnp.zeros((k,), bool),
         valid=jnp.zeros((k,), bool),
         num_found=zi,
+        num_paired=zi,
     )
     return SteamDiagnostics(
         num_updates=zi,
@@ -122,6 +128,8 @@ def _empty_diag(cfg: SteamConfig, n: int) -> SteamDiagnostics:
         overflow=zi,
         total_overflow=zi,
         total_points=zi,
+        unpaired=zi,
+        total_unpaired=zi,
         point_spatial=jnp.zeros((k,), bool),
         point_agent=jnp.full((k,), -1, jnp.int32),
         point_detour=jnp.zeros((k,), jnp.float32),
@@ -149,9 +157,15 @@ def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) 
     n = obs.positions.shape[0]
     hm, wm = obs.obstacles.shape
     k = cfg.max_points
-    paths = predict_paths(obs.fields, obs.obstacles, obs.positions, cfg.horizon)
-    pts = congestion_points(paths, obs.active, wm, k, cfg.detect_swaps)
-    out = {"points": pts, "paths": paths}
+    horizon = cfg.resolved_horizon((hm, wm))
+    paths = predict_paths(obs.fields, obs.obstacles, obs.positions, horizon)
+    # Parked: standing on the goal while still active (on_target='nothing'); see SteamConfig.parked_agents.
+    parked = obs.active & jnp.all(obs.positions == obs.goals, axis=-1)
+    in_points = obs.active & ~parked if cfg.parked_agents == "exclude" else obs.active
+    # 'full': offsets past the episode's last step cannot happen (obs.step steps are done).
+    h_limit = (cfg.episode_steps - obs.step).astype(jnp.int32) if cfg.full_horizon else None
+    pts = congestion_points(paths, in_points, wm, k, cfg.detect_swaps, cfg.pair_group, h_limit)
+    out = {"points": pts, "paths": paths, "parked": parked}
 
     need_probe = cfg.spatial or cfg.temporal_points == "residual"
     if need_probe:
@@ -193,7 +207,7 @@ def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) 
             jnp.arange(k, dtype=jnp.int32), mode="drop"
         )  # earliest point first (points are sorted by h)
         fields, rerouted, dropped = sp_mod.corrected_fields(
-            obs.obstacles, obs.goals, obs.fields, pen, priority, min(n, k, cfg.max_rerouted)
+            obs.obstacles, obs.goals, obs.fields, pen, priority, min(n, k, cfg.max_rerouted), cfg.corrected_field
         )
         out.update(fields=fields, penalties=pen, rerouted=rerouted, rerouted_dropped=dropped)
 
@@ -201,7 +215,8 @@ def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) 
         residual = pts.valid & ~spatial_pt if cfg.temporal_points == "residual" else pts.valid
         sel = select_delayed(
             obs.obstacles, pts.agents, pts.h, residual, paths, n, _num_slots(cfg, n), cfg.cover_exact_limit,
-            cfg.horizon + cfg.update_interval + 1,
+            min(horizon + cfg.update_interval + 1, hm * wm),
+            parked if cfg.parked_agents == "include" else None,
         )
         out.update(residual=residual, **sel)
     return out
@@ -221,6 +236,8 @@ def _apply_update(cfg: SteamConfig, sparams: SteamParams, state: SteamState, obs
         overflow=pts.overflow,
         total_overflow=d.total_overflow + pts.overflow,
         total_points=d.total_points + pts.num_found,
+        unpaired=pts.unpaired,
+        total_unpaired=d.total_unpaired + pts.unpaired,
         point_spatial=u["point_spatial"],
         point_agent=u["point_agent"].astype(jnp.int32),
         point_detour=u["point_detour"].astype(jnp.float32),
@@ -315,6 +332,7 @@ def wrap(policy: Policy, steam_config: SteamConfig | None = None) -> Policy:
         params={"inner": policy.params, "steam": make_params(cfg)},
         name=f"{policy.name}+steam",
         needs_fields=True,
+        default_action_mode=policy.default_action_mode,  # STEAM corrects logits; selection is the policy's
         extras={**dict(policy.extras), "steam_config": cfg},
     )
 

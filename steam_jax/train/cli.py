@@ -24,9 +24,11 @@ def _data_config(args):
 
 
 def cmd_data(args) -> int:
+    from steam_jax._io import check_writable
     from steam_jax.train.data import generate_dataset
 
     try:
+        check_writable(args.out, directory=True)  # in seconds, before any expert runs
         cfg = _data_config(args)
         m = generate_dataset(args.out, cfg, budget=args.budget, workers=args.workers,
                              max_shards=args.max_shards, progress=not args.quiet)
@@ -78,9 +80,11 @@ def _train_config(args):
 
 
 def cmd_train(args) -> int:
+    from steam_jax._io import check_writable
     from steam_jax.train.trainer import train
 
     try:
+        check_writable(args.out, directory=True)  # in seconds, before any data is loaded or compiled
         cfg = _train_config(args)
         out = train(cfg, args.data, args.out, val_dir=args.val, resume=args.resume, resume_from=args.resume_from,
                     allow_changes=tuple(args.allow_change or ()), stop_step=args.stop_step,

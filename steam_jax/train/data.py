@@ -214,7 +214,8 @@ def _traj_tokens_fn():
     return jax.jit(f)
 
 
-def trajectory_samples(obstacles, paths, goals, *, pad_to: int | None = None, time_block: int = 16):
+def trajectory_samples(obstacles, paths, goals, *, pad_to: int | None = None, time_block: int = 16,
+                       prefix_actions=None):
     """Tokens and labels of one solved instance, in the official order (agent-major, then time).
 
     Args:
@@ -222,6 +223,9 @@ def trajectory_samples(obstacles, paths, goals, *, pad_to: int | None = None, ti
       goals: (N, 2) int.
       pad_to: pad the map to ``pad_to x pad_to`` with obstacles (no token changes; fixed jit shapes).
       time_block: the time axis is padded to a multiple of this (fewer compilations).
+      prefix_actions: optional (P, N) int actions taken *before* ``paths[0]`` (-1 = none), e.g. the
+        policy's last moves when the plan starts from a state the policy reached (active fine-tuning):
+        the history tokens then continue from them instead of starting from 'n'. Labels unchanged.
     Returns:
       ``tokens (N * (T + 1), 256) int8``, ``labels (N * (T + 1),) int8`` in 0..5.
     """
@@ -236,7 +240,19 @@ def trajectory_samples(obstacles, paths, goals, *, pad_to: int | None = None, ti
     if not np.array_equal(paths[-1], goals):
         raise ValueError("trajectory_samples: paths[T] must equal the goals (a solved, replayed plan)")
     actions = plan_to_actions(paths)
-    hist = build_history(actions)
+    if prefix_actions is None:
+        hist = build_history(actions)
+    else:
+        pre = np.asarray(prefix_actions)
+        if pre.ndim != 2 or pre.shape[1] != n or not np.issubdtype(pre.dtype, np.integer):
+            raise ValueError(f"trajectory_samples: prefix_actions must be (P, {n}) integers, got "
+                             f"{pre.shape} {pre.dtype}")
+        if pre.size and (pre.min() < -1 or pre.max() > 4):
+            raise ValueError(f"trajectory_samples: prefix_actions must lie in -1..4, got "
+                             f"{int(pre.min())}..{int(pre.max())}")
+        hist = build_history(np.concatenate([pre.astype(np.int32), actions]))[len(pre):]
+        if len(actions) == 0 and len(pre):  # the final-step 'w' quirk belongs to a plan with moves only
+            hist[-1, :, -1] = pre[-1]
     labels = build_labels(actions)
     tp = -(-t1 // time_block) * time_block
     p_pad = np.concatenate([paths, np.repeat(paths[-1:], tp - t1, axis=0)], axis=0)

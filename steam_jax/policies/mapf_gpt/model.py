@@ -19,6 +19,20 @@ up to float rounding, and saves ~1/n_layer of the work.
 Public entry point: :func:`apply` ``(config, params, tokens (B, 256) int32) -> (B, 67) float32``, which
 splits large batches into chunks inside the jitted function (``lax.map`` over chunks, the batch padded
 to a multiple of the chunk) so 10k+ sequences never build one giant attention tensor.
+
+``dtype='bfloat16'`` has two implementations (``bf16_dot``, static), because the fast one depends on
+the stack (docs/cpu_stack.md, measured by experiments/bench_cpu_stack.py):
+
+* ``'f32-out'``: every matmul is bf16 x bf16 -> float32 (``preferred_element_type=float32``); all
+  activations, LayerNorm, softmax and GELU stay float32, only the dot operands are rounded to bf16.
+  The backward pass (custom VJP) rounds the cotangent to bf16 too, so the gradient matmuls are also
+  bf16 x bf16 -> float32 (the plain JAX transpose would give f32 x bf16 dots, which run at f32 speed).
+  GPUs and XLA:CPU from jaxlib 0.10 (oneDNN/AMX) run these dots several times faster than float32.
+* ``'bf16-out'``: the dots take and give bf16 (flax ``Dense(dtype=bfloat16)``). jaxlib 0.7.1's XLA:CPU
+  has no fast bf16 x bf16 -> float32 dot (it runs at half the float32 rate), and this path runs at
+  about the float32 rate there.
+
+``bf16_dot=None`` picks ``'bf16-out'`` on XLA:CPU before jaxlib 0.10 and ``'f32-out'`` otherwise.
 """
 
 from __future__ import annotations
@@ -42,6 +56,29 @@ NUM_ACTIONS = 5
 DEFAULT_CHUNK_SIZE = None
 _AUTO_CHUNK = {"cpu": 16}
 _AUTO_CHUNK_ACCEL = 512
+
+
+BF16_DOTS = ("f32-out", "bf16-out")
+#: First jaxlib whose XLA:CPU runs bf16 x bf16 -> f32 dots fast (AMX / AVX512-BF16 through oneDNN);
+#: 0.7.1 runs them at ~half the f32 rate. Versions in between were not measured.
+_CPU_FAST_BF16_JAXLIB = (0, 10)
+
+
+def _jaxlib_version() -> tuple:
+    import jaxlib
+
+    return tuple(int(p) for p in jaxlib.__version__.split(".")[:2])
+
+
+def resolve_bf16_dot(bf16_dot=None) -> str:
+    """``None`` -> the fast bf16 matmul form of this stack (see the module docstring); else validate."""
+    if bf16_dot is None:
+        if jax.default_backend() == "cpu" and _jaxlib_version() < _CPU_FAST_BF16_JAXLIB:
+            return "bf16-out"
+        return "f32-out"
+    if bf16_dot not in BF16_DOTS:
+        raise ValueError(f"bf16_dot must be one of {BF16_DOTS} or None (auto), got {bf16_dot!r}")
+    return bf16_dot
 
 
 def resolve_chunk_size(chunk_size=None) -> int:
@@ -121,7 +158,60 @@ def _ln(name):
     return nn.LayerNorm(epsilon=1e-5, use_bias=False, name=name, dtype=jnp.float32)
 
 
-def _dense(features, name, dtype, std):
+def _grad_specs(spec):
+    ins, out = spec.split("->")
+    a, b = ins.split(",")
+    return f"{out},{b}->{a}", f"{a},{out}->{b}"
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _einsum_bf16_f32(spec, a, b):
+    """``einsum(spec, a, b)`` with bf16 operands and a float32 product.
+
+    Only for canonical (batched) matmul specs: leading batch dims shared by both operands, one free
+    and one contracted dim per operand, e.g. ``zmk,zkn->zmn``, ``mk,nk->mn``; their gradient specs
+    are canonical too. XLA:CPU (jaxlib 0.7.1 and 0.10.2) rejects some other bf16 x bf16 -> f32 dot
+    layouts at run time ("Unsupported element type for DotThunk"), e.g. ``bqhc,bhqk->bkhc``.
+    """
+    return jnp.einsum(spec, a.astype(jnp.bfloat16), b.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
+
+
+def _einsum_bf16_f32_fwd(spec, a, b):
+    a16, b16 = a.astype(jnp.bfloat16), b.astype(jnp.bfloat16)
+    out = jnp.einsum(spec, a16, b16, preferred_element_type=jnp.float32)
+    # zero-size arrays carry the primal dtypes (residuals must be arrays)
+    return out, (a16, b16, jnp.zeros((0,), a.dtype), jnp.zeros((0,), b.dtype))
+
+
+def _einsum_bf16_f32_bwd(spec, res, g):
+    a16, b16, a_dt, b_dt = res
+    ga, gb = _grad_specs(spec)
+    g16 = g.astype(jnp.bfloat16)
+    da = jnp.einsum(ga, g16, b16, preferred_element_type=jnp.float32).astype(a_dt.dtype)
+    db = jnp.einsum(gb, a16, g16, preferred_element_type=jnp.float32).astype(b_dt.dtype)
+    return da, db
+
+
+_einsum_bf16_f32.defvjp(_einsum_bf16_f32_fwd, _einsum_bf16_f32_bwd)
+
+
+class _DenseF32Out(nn.Module):
+    """Bias-free Dense (same ``kernel`` param as ``nn.Dense``) as a bf16 x bf16 -> float32 matmul."""
+
+    features: int
+    std: float
+
+    @nn.compact
+    def __call__(self, x):
+        kernel = self.param("kernel", nn.initializers.normal(stddev=self.std), (x.shape[-1], self.features),
+                            jnp.float32)
+        y = _einsum_bf16_f32("mk,kn->mn", x.reshape(-1, x.shape[-1]), kernel)  # 2-D: a canonical dot
+        return y.reshape(*x.shape[:-1], self.features)
+
+
+def _dense(features, name, dtype, std, f32_out=False):
+    if f32_out:
+        return _DenseF32Out(features, std, name=name)
     return nn.Dense(features, use_bias=False, name=name, dtype=dtype,
                     kernel_init=nn.initializers.normal(stddev=std))
 
@@ -132,13 +222,26 @@ class _Attention(nn.Module):
     config: GPTConfig
     dtype: Any
     last_only: bool
+    f32_out: bool = False  # bf16 x bf16 -> f32 matmuls (bf16_dot='f32-out'); activations stay f32
 
     @nn.compact
-    def __call__(self, h):  # h (B, T, d) in compute dtype
+    def __call__(self, h):  # h (B, T, d) in compute dtype (float32 when f32_out)
         cfg = self.config
         d, nh, hd = cfg.n_embd, cfg.n_head, cfg.head_dim
         b, t, _ = h.shape
-        qkv = _dense(3 * d, "c_attn", self.dtype, 0.02)(h)  # Flax kernel (d, 3d) = torch weight.T
+        f32o = self.f32_out
+        qkv = _dense(3 * d, "c_attn", self.dtype, 0.02, f32o)(h)  # Flax kernel (d, 3d) = torch weight.T
+        if f32o:
+            # head-major (b, h, t, c) so every attention matmul is a canonical batched dot
+            qkv = qkv.reshape(b, t, 3, nh, hd).transpose(2, 0, 3, 1, 4)
+            q, k, v = qkv[0], qkv[1], qkv[2]
+            if self.last_only:
+                q = q[:, :, -1:]
+            s = _einsum_bf16_f32("zyqc,zykc->zyqk", q, k) / math.sqrt(hd)
+            p = jax.nn.softmax(s, axis=-1)  # float32
+            y = _einsum_bf16_f32("zyqk,zykc->zyqc", p, v)
+            y = y.transpose(0, 2, 1, 3).reshape(b, q.shape[2], d)
+            return _dense(d, "c_proj", self.dtype, 0.02 / math.sqrt(2 * cfg.n_layer), f32o)(y)
         q, k, v = jnp.split(qkv, 3, axis=-1)  # q, k, v in that order
         if self.last_only:
             q = q[:, -1:]
@@ -146,7 +249,8 @@ class _Attention(nn.Module):
         q = q.reshape(b, tq, nh, hd)
         k = k.reshape(b, t, nh, hd)
         v = v.reshape(b, t, nh, hd)
-        # (XLA:CPU has no bf16 x bf16 -> f32 dot, so products come out in the compute dtype.)
+        # (float32, or bf16-out: products come out in the compute dtype; jaxlib 0.7.1's XLA:CPU has no
+        # fast bf16 x bf16 -> f32 dot and rejects some of its layouts.)
         s = jnp.einsum("bqhc,bkhc->bhqk", q, k).astype(jnp.float32) / math.sqrt(hd)
         p = jax.nn.softmax(s, axis=-1).astype(self.dtype)  # softmax in float32
         y = jnp.einsum("bhqk,bkhc->bqhc", p, v).reshape(b, tq, d)
@@ -159,28 +263,31 @@ class Block(nn.Module):
     config: GPTConfig
     dtype: Any = jnp.float32
     last_only: bool = False  # the final block: only the last position is needed downstream
+    f32_out: bool = False
 
     @nn.compact
     def __call__(self, x):  # x (B, T, d) float32
         cfg = self.config
-        a = _Attention(cfg, self.dtype, self.last_only, name="attn")(_ln("ln_1")(x).astype(self.dtype))
+        act = jnp.float32 if self.f32_out else self.dtype  # dtype of the matmul inputs handed over
+        a = _Attention(cfg, self.dtype, self.last_only, self.f32_out, name="attn")(_ln("ln_1")(x).astype(act))
         if self.last_only:
             x = x[:, -1:]
         x = x + a.astype(jnp.float32)
-        m = _Mlp(cfg.n_embd, self.dtype, 0.02 / math.sqrt(2 * cfg.n_layer), name="mlp")
-        return x + m(_ln("ln_2")(x).astype(self.dtype)).astype(jnp.float32)
+        m = _Mlp(cfg.n_embd, self.dtype, 0.02 / math.sqrt(2 * cfg.n_layer), self.f32_out, name="mlp")
+        return x + m(_ln("ln_2")(x).astype(act)).astype(jnp.float32)
 
 
 class _Mlp(nn.Module):
     d: int
     dtype: Any
     std_proj: float
+    f32_out: bool = False
 
     @nn.compact
     def __call__(self, h):
-        h = _dense(4 * self.d, "c_fc", self.dtype, 0.02)(h)
+        h = _dense(4 * self.d, "c_fc", self.dtype, 0.02, self.f32_out)(h)
         h = nn.gelu(h, approximate=False)  # exact erf GELU like torch nn.GELU()
-        return _dense(self.d, "c_proj", self.dtype, self.std_proj)(h)
+        return _dense(self.d, "c_proj", self.dtype, self.std_proj, self.f32_out)(h)
 
 
 class MapfGPT(nn.Module):
@@ -188,6 +295,8 @@ class MapfGPT(nn.Module):
 
     config: GPTConfig
     dtype: Any = jnp.float32
+    #: only read when dtype is bfloat16: 'f32-out' or 'bf16-out' (resolved, see resolve_bf16_dot)
+    bf16_dot: str = "bf16-out"
 
     @nn.compact
     def __call__(self, tokens):
@@ -197,10 +306,13 @@ class MapfGPT(nn.Module):
         wpe = self.param("wpe", init, (cfg.block_size, cfg.n_embd), jnp.float32)
         t = tokens.shape[-1]
         x = wte(tokens).astype(jnp.float32) + wpe[None, :t]
+        f32o = self.dtype == jnp.bfloat16 and self.bf16_dot == "f32-out"
         for i in range(cfg.n_layer):
-            x = Block(cfg, self.dtype, last_only=(i == cfg.n_layer - 1), name=f"h_{i}")(x)
+            x = Block(cfg, self.dtype, last_only=(i == cfg.n_layer - 1), f32_out=f32o, name=f"h_{i}")(x)
         x = _ln("ln_f")(x[:, -1])  # (B, d)
         # Tied head: logits = x @ wte^T.
+        if f32o:
+            return _einsum_bf16_f32("bd,vd->bv", x, wte.embedding)
         emb = wte.embedding.astype(self.dtype)
         return jnp.einsum("bd,vd->bv", x.astype(self.dtype), emb).astype(jnp.float32)
 
@@ -217,10 +329,10 @@ def _dtype(dtype) -> Any:
     return _DTYPES[name]
 
 
-def make_module(config: GPTConfig, dtype="float32") -> MapfGPT:
+def make_module(config: GPTConfig, dtype="float32", bf16_dot: str | None = None) -> MapfGPT:
     """The linen module; ``dtype='bfloat16'`` runs matmuls in bf16 (params, LayerNorm, softmax and the
-    residual stream stay float32)."""
-    return MapfGPT(get_config(config), dtype=_dtype(dtype))
+    residual stream stay float32) in the form ``bf16_dot`` (None: this stack's fast one)."""
+    return MapfGPT(get_config(config), dtype=_dtype(dtype), bf16_dot=resolve_bf16_dot(bf16_dot))
 
 
 def init_params(config, key) -> dict:
@@ -323,13 +435,14 @@ def _forward_chunked(module, params, tokens, chunk_size: int):
     return out.reshape(n_chunks * chunk_size, -1)[:b]
 
 
-@functools.partial(jax.jit, static_argnames=("config", "chunk_size", "dtype"))
-def _apply_jit(config, params, tokens, chunk_size, dtype):
-    module = MapfGPT(config, dtype=_DTYPES[dtype])
+@functools.partial(jax.jit, static_argnames=("config", "chunk_size", "dtype", "bf16_dot"))
+def _apply_jit(config, params, tokens, chunk_size, dtype, bf16_dot):
+    module = MapfGPT(config, dtype=_DTYPES[dtype], bf16_dot=bf16_dot)
     return _forward_chunked(module, params, tokens.astype(jnp.int32), chunk_size)
 
 
-def apply(config, params, tokens, *, chunk_size: int | None = DEFAULT_CHUNK_SIZE, dtype: str = "float32"):
+def apply(config, params, tokens, *, chunk_size: int | None = DEFAULT_CHUNK_SIZE, dtype: str = "float32",
+          bf16_dot: str | None = None):
     """Logits at the last position.
 
     Args:
@@ -339,21 +452,25 @@ def apply(config, params, tokens, *, chunk_size: int | None = DEFAULT_CHUNK_SIZE
       chunk_size: static; batches larger than this run as ``ceil(B/chunk)`` chunks in ``lax.map``
         (None: 16 on CPU, 512 on accelerators).
       dtype: 'float32' (default) or 'bfloat16' matmul compute.
+      bf16_dot: static; 'f32-out', 'bf16-out' or None (this stack's fast form; see the module docstring).
     Returns:
       (B, 67) float32 logits; the actions are ``logits[:, :5]``.
     """
     cfg = get_config(config)
     check_tokens(tokens, cfg.block_size, cfg.vocab_size)
     chunk = resolve_chunk_size(chunk_size)
-    return _apply_jit(cfg, params, jnp.asarray(tokens), chunk, jnp.dtype(_dtype(dtype)).name)
+    return _apply_jit(cfg, params, jnp.asarray(tokens), chunk, jnp.dtype(_dtype(dtype)).name,
+                      resolve_bf16_dot(bf16_dot))
 
 
-def action_logits(config, params, tokens, *, chunk_size: int | None = DEFAULT_CHUNK_SIZE, dtype: str = "float32"):
+def action_logits(config, params, tokens, *, chunk_size: int | None = DEFAULT_CHUNK_SIZE, dtype: str = "float32",
+                  bf16_dot: str | None = None):
     """(B, 256) -> (B, 5): the action part of :func:`apply` (what the official ``act`` samples from)."""
-    return apply(config, params, tokens, chunk_size=chunk_size, dtype=dtype)[:, :NUM_ACTIONS]
+    return apply(config, params, tokens, chunk_size=chunk_size, dtype=dtype, bf16_dot=bf16_dot)[:, :NUM_ACTIONS]
 
 
-def make_batched_forward(config, *, chunk_size: int | None = DEFAULT_CHUNK_SIZE, dtype: str = "float32"):
+def make_batched_forward(config, *, chunk_size: int | None = DEFAULT_CHUNK_SIZE, dtype: str = "float32",
+                         bf16_dot: str | None = None):
     """A jittable ``f(params, tokens (B, 256)) -> (B, 67)`` whose vmap rule merges the vmapped axes into
     the sequence batch before chunking.
 
@@ -363,7 +480,7 @@ def make_batched_forward(config, *, chunk_size: int | None = DEFAULT_CHUNK_SIZE,
     Inference only (custom_vmap functions are not differentiable); training uses :func:`apply`.
     """
     cfg = get_config(config)
-    module = MapfGPT(cfg, dtype=_dtype(dtype))
+    module = make_module(cfg, dtype, bf16_dot)
     chunk = resolve_chunk_size(chunk_size)
 
     def plain(params, tokens):

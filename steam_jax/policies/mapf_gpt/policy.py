@@ -69,5 +69,7 @@ def make_mapf_gpt_policy(config, params, *, variant: str = "inference",
 
     known = [k for k, v in CONFIGS.items() if v == cfg]
     label = name or (f"mapf-gpt-{known[0]}" if known else f"mapf-gpt-{cfg.n_layer}L{cfg.n_head}H{cfg.n_embd}")
+    # The official inference samples (do_sample=True, temperature 1): that is how MAPF-GPT is meant to act.
     return Policy(init=init, apply=apply, params=params, name=label,
-                  extras={"config": cfg, "variant": variant, "chunk_size": chunk_size, "dtype": dtype})
+                  extras={"config": cfg, "variant": variant, "chunk_size": chunk_size, "dtype": dtype},
+                  default_action_mode="sample")

@@ -1,0 +1,262 @@
+"""The STEAM paper's PRIMAL2 protocol (Section IV, Table I), resumable per cell.
+
+Sets (docs/primal2.md, "Protocol"):
+
+* ``dense_mazes``: PRIMAL2's own maze generator (``maps.primal2_maze_map``: w = 40, so 43x43 with the
+  obstacle border; density parameter d ~ U(0.3, 0.8) and wall components from PRIMAL2's training
+  range 1..21, both drawn from each map's seed), episode e on map seed 1000 + e with task seed e;
+  32/64/128/146/160 agents.
+* ``warehouse``: the POGEMA benchmark ``wfi_warehouse`` (33x46, 192 start cells), task seeds 0..E-1;
+  128/160/172/184/192 agents.
+
+All cells: on_target ``finish`` (one-shot, as PRIMAL2's published tests and the paper's "all agents
+reach their goals"), soft collisions, 256 steps, argmax actions unless the policy says otherwise. Arms
+``P`` (alone), ``P+STEAM`` (paper defaults: alpha 0.3, gamma_time = gamma_dist = 4, every 5 steps),
+``P+CS-PIBT`` and ``P+CS-PIBT+STEAM``; every arm of a row runs the same episodes with the same keys
+(``evaluation.evaluate``: episode k gets ``fold_in(PRNGKey(0), k)``). The two paper arms run on every
+cell first; the shield arms (``--shield-cells``) by default only on the two densest cells of each set.
+
+Metrics per episode: CSR (success), ISR, makespan (= episode steps: the last arrival + 1, or the limit
+when some agent never arrives), SoC (sum over agents of arrival step + 1, the limit for non-arrivals),
+runtime per step, ``primal2_reward`` and ``primal2_reward_stale`` (PRIMAL2's reward per agent, plain
+and stale; docs/primal2.md "Reward metrics"). Tables give mean +- 95% CI, with the paper's Table I
+beside them.
+
+Each finished (set, agents, arm) cell is one entry of ``--out``, written at once (atomically), so an
+interrupted run resumes where it stopped; a file made with another setting is refused. ``--time-budget``
+stops starting new cells after that many seconds; the script then names the missing cells.
+
+    python experiments/paper/primal2_protocol.py --episodes 8 --time-budget 36000
+    python experiments/paper/primal2_protocol.py --policy greedy --episodes 2 --agents 8,16 --out /tmp/p.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import importlib
+import json
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))  # experiments/: reuse model_card_eval's helpers
+
+from model_card_eval import sha256  # noqa: E402
+
+from steam_jax import evaluation, maps  # noqa: E402
+from steam_jax.env import EnvConfig  # noqa: E402
+from steam_jax.steam import SteamConfig  # noqa: E402
+
+AGENTS = {"dense_mazes": (32, 64, 128, 146, 160), "warehouse": (128, 160, 172, 184, 192)}
+MAZE = dict(env_size=40, wall_components=(1, 21), obstacle_density=(0.3, 0.8))
+MAZE_FIRST_SEED = 1000  # apart from the benchmark's validation seeds
+MAX_STEPS = 256
+ARMS = [  # (alias suffix, steam, shield)
+    ("", False, None),
+    ("+STEAM", True, None),
+    ("+CS-PIBT", False, "cs-pibt"),
+    ("+CS-PIBT+STEAM", True, "cs-pibt"),
+]
+KEYS = ("CSR", "ISR", "makespan", "SoC", "runtime_per_step", "primal2_reward", "primal2_reward_stale")
+# The paper's Table I (PRIMAL2, 128 episodes per cell): (w/o, w/STEAM) pairs of (mean, 95% CI).
+PAPER = {
+    "dense_mazes": {
+        32: dict(CSR=((1.00, 0.00), (1.00, 0.00)), makespan=((102.23, 3.29), (99.56, 3.93)),
+                 runtime=((97.69, 2.64), (112.74, 1.38)), reward=((247.31, 12.10), (233.35, 11.24))),
+        64: dict(CSR=((0.98, 0.02), (1.00, 0.00)), makespan=((148.65, 5.79), (139.05, 4.47)),
+                 runtime=((206.27, 2.04), (232.13, 2.48)), reward=((389.53, 20.02), (360.97, 15.64))),
+        128: dict(CSR=((0.53, 0.09), (0.75, 0.08)), makespan=((232.72, 5.23), (219.35, 5.58)),
+                  runtime=((413.69, 3.21), (476.70, 43.20)), reward=((555.29, 23.79), (542.41, 20.20))),
+        146: dict(CSR=((0.34, 0.08), (0.49, 0.09)), makespan=((247.08, 3.15), (239.27, 4.04)),
+                  runtime=((617.82, 75.88), (623.97, 24.78)), reward=((596.80, 27.48), (574.56, 22.34))),
+        160: dict(CSR=((0.19, 0.07), (0.34, 0.08)), makespan=((250.99, 2.29), (246.09, 3.20)),
+                  runtime=((536.58, 10.96), (586.06, 24.44)), reward=((585.17, 27.41), (574.13, 23.02))),
+    },
+    "warehouse": {
+        128: dict(CSR=((1.00, 0.00), (1.00, 0.00)), makespan=((141.00, 3.61), (128.63, 2.57)),
+                  runtime=((317.29, 1.59), (378.87, 2.25)), reward=((365.90, 15.10), (320.79, 10.54))),
+        160: dict(CSR=((1.00, 0.00), (1.00, 0.00)), makespan=((177.78, 4.19), (154.37, 3.06)),
+                  runtime=((391.00, 1.80), (483.28, 2.74)), reward=((472.16, 15.37), (386.10, 11.79))),
+        172: dict(CSR=((0.98, 0.02), (1.00, 0.00)), makespan=((191.30, 4.38), (168.50, 3.58)),
+                  runtime=((425.17, 2.00), (525.41, 3.15)), reward=((505.45, 16.13), (423.75, 13.48))),
+        184: dict(CSR=((0.92, 0.04), (0.98, 0.02)), makespan=((206.76, 4.87), (180.24, 3.56)),
+                  runtime=((454.04, 2.17), (563.45, 3.36)), reward=((548.47, 16.65), (457.44, 12.59))),
+        192: dict(CSR=((0.86, 0.06), (0.99, 0.01)), makespan=((213.67, 4.54), (186.80, 3.82)),
+                  runtime=((467.21, 2.01), (556.97, 9.04)), reward=((561.11, 14.42), (472.95, 13.74))),
+    },
+}
+
+
+def cell_specs(set_name: str, agents: int, episodes: int) -> list:
+    """The episodes of one cell; the same for every arm (and every agent count) of a set."""
+    if set_name == "dense_mazes":
+        out = []
+        for e in range(episodes):
+            s = MAZE_FIRST_SEED + e
+            out.append(evaluation.EpisodeSpec(f"primal2-maze-40-seed-{s}", _maze(s), agents, e))
+        return out
+    return evaluation.make_specs({"wfi_warehouse": maps.warehouse_map()}, [agents], range(episodes))
+
+
+_MAZES: dict = {}
+
+
+def _maze(seed: int) -> str:
+    if seed not in _MAZES:
+        _MAZES[seed] = maps.primal2_maze_map(seed, **MAZE)
+    return _MAZES[seed]
+
+
+def finish_metrics(rec: dict) -> dict:
+    """Makespan and SoC of a one-shot ('finish') episode from pogema's finish metrics: ``steps`` ends
+    at the last arrival (or the limit), ``ep_length`` = mean over agents of (arrival step + 1)."""
+    m = rec["metrics"]
+    m["makespan"] = m["steps"]
+    m["SoC"] = m["ep_length"] * rec["env_grid_search"]["num_agents"]
+    return rec
+
+
+def plan(sets, agents_override, shield_cells: str):
+    """Paper arms on every cell first (densest cells last within a set), then the shield arms."""
+    jobs = []
+    for arms in (ARMS[:2], ARMS[2:]):
+        for s in sets:
+            counts = agents_override or AGENTS[s]
+            shielded = {"all": counts, "none": (), "densest2": tuple(sorted(counts)[-2:])}[shield_cells]
+            for n in counts:
+                for arm in arms:
+                    if arm[2] is None or n in shielded:
+                        jobs.append((s, n, arm))
+    return jobs
+
+
+def _checkpoint_for(policy: str, checkpoint: str | None) -> str | None:
+    """The checkpoint the policy will load (its package default when none is given), or None."""
+    if checkpoint is not None or policy in ("greedy", "lacam"):
+        return checkpoint
+    mod = {"mapf-gpt": "steam_jax.policies.mapf_gpt", "primal2": "steam_jax.policies.primal2.policy"}.get(policy)
+    try:
+        return importlib.import_module(mod).default_checkpoint() if mod else None
+    except (ImportError, AttributeError, ValueError, FileNotFoundError):
+        return None  # make_policy then raises its own message
+
+
+def load_cells(out: Path, setting: dict) -> list:
+    """Finished cells of an earlier (partial) run; a file made with another setting is refused."""
+    if not out.exists():
+        return []
+    data = json.loads(out.read_text())
+    if data.get("setting") != setting:
+        raise SystemExit(f"{out} was made with {data.get('setting')}, not {setting}; pass another --out")
+    return data["cells"]
+
+
+def _paper_cell(set_name, n, arm_suffix, key):
+    row = PAPER[set_name].get(n)
+    col = {"": 0, "+STEAM": 1}.get(arm_suffix)
+    if row is None or col is None:
+        return "–"
+    m, c = row[key][col]
+    return f"{m:.2f}±{c:.2f}"
+
+
+def tables(cells, sets, policy: str) -> str:
+    md = []
+    for s in sets:
+        recs = [r for c in cells if c["set"] == s for r in c["records"]]
+        if not recs:
+            continue
+        rows = evaluation.summarize(recs, keys=KEYS)
+        order = {policy + a[0]: i for i, a in enumerate(ARMS)}
+        rows.sort(key=lambda r: (r["num_agents"], order.get(r["algorithm"], 99)))
+        head = ["agents", "arm", "episodes", "success", "ISR", "makespan", "SoC", "runtime/step (ms)", "reward",
+                "reward (stale)", "paper success", "paper makespan", "paper runtime (ms)", "paper reward"]
+        md += [f"### {s} (PRIMAL2 Table I beside ours)\n", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for r in rows:
+            suffix = r["algorithm"][len(policy):]
+            ours = [evaluation._fmt(k, r[k]) for k in KEYS]
+            paper = [_paper_cell(s, r["num_agents"], suffix, k) for k in ("CSR", "makespan", "runtime", "reward")]
+            md.append("| " + " | ".join([str(r["num_agents"]), r["algorithm"], str(r["episodes"]), *ours, *paper]) + " |")
+        md.append("")
+    return "\n".join(md)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", default="primal2", help="registry name (default primal2)")
+    ap.add_argument("--checkpoint", default=None, help="default: the policy's own default checkpoint")
+    ap.add_argument("--episodes", type=int, default=8, help="episodes per cell")
+    ap.add_argument("--sets", default="dense_mazes,warehouse")
+    ap.add_argument("--agents", default=None, help="comma-separated agent counts for every set (smoke tests)")
+    ap.add_argument("--max-steps", type=int, default=MAX_STEPS)
+    ap.add_argument("--shield-cells", default="densest2", choices=["densest2", "all", "none"],
+                    help="cells that also get the CS-PIBT arms")
+    ap.add_argument("--chunk-size", type=int, default=16)
+    ap.add_argument("--time-budget", type=float, default=float("inf"), help="seconds; no new cell starts after this")
+    ap.add_argument("--out", default=str(HERE / "results" / "primal2_protocol.json"))
+    ap.add_argument("--md", default=None, help="also write the tables to this markdown file")
+    args = ap.parse_args(argv)
+    sets = [s for s in args.sets.split(",") if s]
+    for s in sets:
+        if s not in AGENTS:
+            raise SystemExit(f"unknown set {s!r}; choose from {sorted(AGENTS)}")
+    if args.episodes < 1 or args.max_steps < 1 or args.chunk_size < 1:
+        raise SystemExit("--episodes, --max-steps and --chunk-size must be >= 1")
+    agents = None
+    if args.agents:
+        try:
+            agents = tuple(int(x) for x in args.agents.split(","))
+        except ValueError:
+            raise SystemExit(f"--agents expects comma-separated integers, got {args.agents!r}") from None
+        if any(n < 1 for n in agents):
+            raise SystemExit(f"--agents must be positive, got {args.agents!r}")
+    ckpt = _checkpoint_for(args.policy, args.checkpoint)
+    cfg = EnvConfig("soft", "finish", args.max_steps, 5)
+    setting = {
+        "policy": args.policy, "checkpoint": Path(ckpt).name if ckpt else None, "sha256": sha256(ckpt) if ckpt else None,
+        "episodes": args.episodes, "env": {"collision_system": "soft", "on_target": "finish", "max_episode_steps": args.max_steps},
+        "maze": {**MAZE, "first_seed": MAZE_FIRST_SEED}, "warehouse": "wfi_warehouse", "steam": "SteamConfig() defaults",
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cells = load_cells(out, setting)
+    done = {(c["set"], c["num_agents"], c["algorithm"]) for c in cells}
+    t_start = time.time()
+    missing = []
+    for set_name, n, (suffix, steam_on, shield) in plan(sets, agents, args.shield_cells):
+        alias = args.policy + suffix
+        if (set_name, n, alias) in done:
+            continue
+        if time.time() - t_start > args.time_budget:
+            missing.append(f"{set_name}-{n} {alias}")
+            continue
+        pol, filters = evaluation.build_arm(args.policy, ckpt, SteamConfig() if steam_on else None, shield, 0,
+                                            args.max_steps, "soft")
+        t0 = time.time()
+        res = evaluation.evaluate(cfg, pol, pol.params, cell_specs(set_name, n, args.episodes), algorithm=alias,
+                                  chunk_size=min(args.chunk_size, args.episodes), filters=filters, progress=False)
+        res = [finish_metrics(r) for r in res]
+        cells.append({"set": set_name, "num_agents": n, "algorithm": alias, "wall_s": round(time.time() - t0, 1),
+                      "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                      "records": res})
+        evaluation.write_json_atomic(str(out), {"setting": setting, "cells": cells})
+        row = evaluation.summarize(res, keys=("CSR", "makespan", "primal2_reward_stale"))[0]
+        print(f"[{set_name}-{n}] {alias}: success {row['CSR'][0]:.3f} makespan {row['makespan'][0]:.1f} "
+              f"reward(stale) {row['primal2_reward_stale'][0]:.1f} ({time.time() - t0:.0f} s)", flush=True)
+
+    text = (f"PRIMAL2 protocol, policy `{args.policy}`"
+            + (f" (checkpoint `{setting['checkpoint']}`, sha256 {setting['sha256'][:12]}…)" if ckpt else "")
+            + f", {args.episodes} episodes per cell, finish, soft collisions, {args.max_steps} steps; ± = 95% CI. "
+            "Paper columns: the STEAM paper's Table I (128 episodes, its own PRIMAL2 run; runtime on its machine).\n\n"
+            + tables(cells, sets, args.policy))
+    if missing:
+        text += "\nNot run (time budget): " + ", ".join(missing) + "\n"
+    print("\n" + text)
+    if args.md:
+        Path(args.md).write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,158 @@
+"""Resumable evaluation: a long ``steam-jax eval --out FILE`` can be stopped and resumed.
+
+While the run is going, ``FILE.partial`` (beside ``FILE``) holds every finished chunk::
+
+    {"format": "steam-jax-partial-eval/1", "final": "FILE", "config": {...},
+     "arms": {alias: [[label_index, spec_index, record], ...]}}
+
+It is rewritten atomically after every chunk (``_io.atomic_write_json``: complete or absent, even if
+the process is killed), and its name does not end in ``.json``, so neither a reader of ``FILE`` nor
+pogema-toolbox's ``load_from_folder`` (which globs ``*.json``) can take it for results. ``FILE`` itself
+is written only when every arm is complete, then ``FILE.partial`` is removed.
+
+``--resume`` continues from ``FILE.partial``: the stored config must equal the requested one (else a
+``ValueError`` names every field that differs); finished episodes are not run again. Episode k's key
+is ``fold_in(PRNGKey(seed), k)`` whatever the chunking, so the final file equals an uninterrupted
+run's episode for episode (only the measured ``runtime`` fields differ). Without ``--resume`` an
+existing ``FILE.partial`` is an error, so an interrupted run is never overwritten by accident.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from steam_jax._io import atomic_write_json
+
+FORMAT = "steam-jax-partial-eval/1"
+SUFFIX = ".partial"
+
+
+def partial_path(out) -> Path:
+    return Path(str(out) + SUFFIX)
+
+
+def file_digest(path) -> str:
+    """sha256 of a file's bytes (so a checkpoint replaced under the same name is a config change)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def text_digest(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def jsonable(obj) -> Any:
+    """Dataclasses -> dicts, tuples -> lists, recursively: the form the config is stored (and compared) in."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    return obj
+
+
+def _flatten(obj, prefix: str = "") -> dict[str, Any]:
+    if isinstance(obj, dict):
+        out: dict[str, Any] = {}
+        for k, v in obj.items():
+            out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+        return out or {prefix: {}}
+    if isinstance(obj, list) and any(isinstance(v, (dict, list)) for v in obj):
+        out = {}
+        for i, v in enumerate(obj):
+            out.update(_flatten(v, f"{prefix}[{i}]"))
+        return out or {prefix: []}
+    return {prefix: obj}
+
+
+_ABSENT = object()
+
+
+def config_diff(stored: dict, requested: dict) -> list[str]:
+    """Human-readable differences, one per flattened field: 'field: stored X, requested Y'."""
+    a, b = _flatten(jsonable(stored)), _flatten(jsonable(requested))
+    out = []
+    for k in sorted(set(a) | set(b)):
+        x, y = a.get(k, _ABSENT), b.get(k, _ABSENT)
+        if x != y:
+            out.append(f"{k}: stored {_short(x)}, requested {_short(y)}")
+    return out
+
+
+def _short(v) -> str:
+    if v is _ABSENT:
+        return "absent"
+    s = json.dumps(v) if not isinstance(v, str) else repr(v)
+    return s if len(s) <= 80 else s[:77] + "..."
+
+
+class PartialRun:
+    """The finished chunks of one evaluation bound for ``out`` (see the module docstring)."""
+
+    def __init__(self, out, config: dict, arms: dict[str, dict] | None = None):
+        self.out = Path(out)
+        self.path = partial_path(out)
+        self.config = jsonable(config)
+        self.arms: dict[str, dict[tuple[int, int], dict]] = arms or {}
+
+    @classmethod
+    def open(cls, out, config: dict, *, resume: bool) -> "PartialRun":
+        """Start (or, with ``resume``, continue) a run. Raises ``ValueError`` before any compute when
+        a partial file exists without ``resume``, is unreadable, or holds another config."""
+        path = partial_path(out)
+        if not path.exists():
+            return cls(out, config)
+        if not resume:
+            raise ValueError(
+                f"{path} holds the finished chunks of an interrupted run for {out}; pass --resume to "
+                f"continue it, or delete {path} to start over"
+            )
+        try:
+            with open(path) as f:
+                data = json.load(f)
+        except (OSError, json.JSONDecodeError) as e:  # written atomically, so this is outside damage
+            raise ValueError(f"{path} is unreadable ({e}); delete it to start over") from None
+        if not isinstance(data, dict) or data.get("format") != FORMAT:
+            raise ValueError(f"{path} is not a steam-jax partial evaluation ({FORMAT}); delete it to start over")
+        diff = config_diff(data["config"], config)
+        if diff:
+            raise ValueError(
+                f"--resume: {path} was written by another evaluation; it differs in "
+                + "; ".join(diff)
+                + f". Rerun with the stored settings, or delete {path} to start over"
+            )
+        arms = {alias: {(int(li), int(k)): rec for li, k, rec in rows} for alias, rows in data["arms"].items()}
+        return cls(out, data["config"], arms)
+
+    @property
+    def num_done(self) -> int:
+        return sum(len(v) for v in self.arms.values())
+
+    def done(self, alias: str) -> dict[tuple[int, int], dict]:
+        return dict(self.arms.get(alias, {}))
+
+    def add(self, alias: str, new: dict[tuple[int, int], dict]) -> None:
+        """Record a finished chunk and rewrite the partial file atomically."""
+        self.arms.setdefault(alias, {}).update(new)
+        payload = {
+            "format": FORMAT,
+            "final": self.out.name,
+            "config": self.config,
+            "arms": {a: [[li, k, rec] for (li, k), rec in sorted(recs.items())] for a, recs in self.arms.items()},
+        }
+        atomic_write_json(self.path, payload, indent=None)
+
+    def finish(self, results: list[dict]) -> None:
+        """Write the complete results file (atomically), then drop the partial file."""
+        atomic_write_json(self.out, results)
+        if self.path.exists():
+            os.unlink(self.path)

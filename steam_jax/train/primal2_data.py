@@ -1,0 +1,490 @@
+"""Imitation data for PRIMAL2: PRIMAL2-style instances -> LaCAM expert -> replay check -> compact plans.
+
+Unlike the MAPF-GPT data (``steam_jax.train.data``), a PRIMAL2 shard stores no observations: it stores
+each episode's *plan* (map, starts, goals, executed actions). The trainer replays the actions in JAX
+and computes every observation with ``steam_jax.policies.primal2`` at training time, so the observer
+is the single source of truth and a dataset of a million agent-steps is a few megabytes.
+
+Episode ``j`` of a dataset (all choices from ``numpy.random.default_rng([map_seed_offset, j])``):
+
+1. Map. With probability ``warehouse_fraction`` a warehouse (``maps.warehouse_map`` with random shelf
+   layout, starts/goals on its ``@``/``$`` cells as in the benchmark); otherwise a PRIMAL2 maze as
+   PRIMAL2 trains on (spec 6.2): world size ``w ~ U{world_min..world_max}``, density parameter
+   ``d ~ U(density_min, density_max)``, wall components ``~ U{walls_min..walls_max}``. The maze is
+   PRIMAL2's ``maze_generator`` (``maps.primal2_maze_map``) without its one-cell obstacle ring: side
+   ``2 * (w // 2) + 1``. The ring changes no observation (out-of-map cells read as obstacles, hold
+   no agent and no distance) and costs ~10 % more cells per map.
+2. Agents. ``num_agents`` is drawn uniformly from the entries of ``agents`` that fit the map: at most
+   ``max_agent_fraction`` of its free cells and within ``tasks.task_capacity``. Maps that fit none
+   are skipped (counted). Task: ``tasks.sample_task`` with a key derived from the episode seed.
+3. Expert. ``experts.solve`` (LaCAM, then ``refine_iters`` LNS iterations: an iteration cap, so the
+   plan depends on the seed only, given enough ``time_limit``). ``NoSolutionError`` -> skipped and
+   counted. The plan is checked by ``experts.validate_solution`` and replayed in ``steam_jax.env``
+   (soft collisions, on_target 'nothing') by ``experts.replay_in_env``: every move happens and every
+   agent ends on its goal, so the stored actions reproduce the plan exactly in the env.
+4. Shards. ``shard_NNNNN.npz`` (``np.savez_compressed``, written atomically, complete or absent),
+   one entry per solved episode, ragged arrays with offsets:
+
+   ========================  ===============  =====================================================
+   key                       shape / dtype    content
+   ========================  ===============  =====================================================
+   ``obstacles``             (E, P, P) bool   map, padded bottom/right with obstacles to ``pad_to``
+   ``map_shape``             (E, 2) int32     unpadded (H, W)
+   ``num_agents``            (E,) int32       N_e
+   ``lengths``               (E,) int32       T_e, the plan's makespan (steps)
+   ``agent_offsets``         (E + 1,) int64   episode e's agents are rows ``[o[e], o[e+1])``
+   ``starts``, ``goals``     (A, 2) int16     (row, col)
+   ``action_offsets``        (E + 1,) int64   episode e's actions are ``[o[e], o[e+1])``
+   ``actions``               (sum T_e N_e,)   int8 POGEMA actions (0 wait, 1 up, 2 down, 3 left,
+                                              4 right), row-major ``(T_e, N_e)``: they drive the replay
+   ``stats``                 () str           JSON: per-shard counts and per-episode metadata
+   ========================  ===============  =====================================================
+
+   Labels are the executed actions (the expert's). An on-policy (DAgger-style) dataset would add a
+   ``labels`` array in the layout of ``actions``: ``actions`` (the policy's moves) drive the replay and
+   ``labels`` (the expert's choice in each visited state) are the targets; ``load_episodes`` and the
+   trainer already take ``labels`` when a shard has them. See docs/primal2.md "Training".
+5. ``manifest.json`` (rewritten after every shard) lists the shards; generation is resumable (rerun
+   the same command: complete shards are kept), parallel over shards, and stops once the dataset
+   holds ``budget`` agent-steps (sum of ``T_e * N_e``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from steam_jax._io import atomic_write, atomic_write_json
+
+FORMAT = "steam_jax.primal2_data"
+VERSION = 1
+MANIFEST = "manifest.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class Primal2DataConfig:
+    """What a PRIMAL2 imitation dataset is made of (stored in the manifest; a resumed run must match).
+
+    Attributes:
+      episodes_per_shard: episode *seeds* per shard (unsolved or skipped ones leave gaps).
+      world_min, world_max: PRIMAL2 world size range (inclusive); the maze interior side is
+        ``2 * (w // 2) + 1``. PRIMAL2 trains on 10..60.
+      density_min, density_max: PRIMAL2 obstacle-density parameter range; PRIMAL2 trains on U(0, 0.75).
+      walls_min, walls_max: wall-component range (inclusive); PRIMAL2 draws 1..21.
+      warehouse_fraction: probability that an episode is on a warehouse map instead of a maze.
+      agents: the agent counts an episode may have (the trainer's lanes group episodes by count).
+      max_agent_fraction: at most this share of the map's free cells is occupied by agents.
+      map_seed_offset: episode ``j`` uses seeds from ``[map_seed_offset, j]``; use disjoint offsets for
+        training and validation sets (the closed-loop validation of the trainer uses its own).
+      time_limit: expert seconds per instance (LaCAM + refinement).
+      refine_iters: LNS iterations after LaCAM's first plan (0 = LaCAM's first plan, which is often
+        far from optimal in dense mazes: 58 % above the lower bound vs 18 % after 100 iterations on a
+        41x41 maze with 64 agents).
+      expert_seed: LaCAM seed.
+      pad_to: maps are padded to ``pad_to x pad_to`` (>= the largest side: 61 for world 60).
+    """
+
+    episodes_per_shard: int = 16
+    world_min: int = 10
+    world_max: int = 60
+    density_min: float = 0.0
+    density_max: float = 0.75
+    walls_min: int = 1
+    walls_max: int = 21
+    warehouse_fraction: float = 0.1
+    agents: tuple = (8, 16, 32, 64)
+    max_agent_fraction: float = 0.15
+    map_seed_offset: int = 0
+    time_limit: float = 20.0
+    refine_iters: int = 100
+    expert_seed: int = 0
+    pad_to: int = 61
+
+    def __post_init__(self):
+        object.__setattr__(self, "agents", tuple(sorted({int(a) for a in self.agents})))
+        if self.episodes_per_shard < 1:
+            raise ValueError("Primal2DataConfig: episodes_per_shard must be >= 1")
+        if not 2 <= self.world_min <= self.world_max:
+            raise ValueError(f"Primal2DataConfig: need 2 <= world_min <= world_max, got {self.world_min}..{self.world_max}")
+        if not 0.0 <= self.density_min <= self.density_max <= 1.0:
+            raise ValueError(f"Primal2DataConfig: need 0 <= density_min <= density_max <= 1, got "
+                             f"{self.density_min}..{self.density_max}")
+        if not 1 <= self.walls_min <= self.walls_max:
+            raise ValueError(f"Primal2DataConfig: need 1 <= walls_min <= walls_max, got {self.walls_min}..{self.walls_max}")
+        if not 0.0 <= self.warehouse_fraction <= 1.0:
+            raise ValueError(f"Primal2DataConfig: warehouse_fraction must be in [0, 1], got {self.warehouse_fraction}")
+        if not self.agents or self.agents[0] < 1:
+            raise ValueError(f"Primal2DataConfig: agents must be positive counts, got {self.agents}")
+        if not 0.0 < self.max_agent_fraction <= 0.5:
+            raise ValueError(f"Primal2DataConfig: max_agent_fraction must be in (0, 0.5], got {self.max_agent_fraction}")
+        if self.map_seed_offset < 0:
+            raise ValueError("Primal2DataConfig: map_seed_offset must be >= 0")
+        if self.time_limit <= 0 or self.refine_iters < 0:
+            raise ValueError("Primal2DataConfig: time_limit must be > 0 and refine_iters >= 0")
+        side = 2 * (self.world_max // 2) + 1
+        if self.warehouse_fraction > 0:
+            side = max(side, WAREHOUSE_MAX_SIDE)
+        if self.pad_to < side:
+            raise ValueError(f"Primal2DataConfig: pad_to={self.pad_to} is smaller than the largest map side ({side})")
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["agents"] = list(self.agents)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Primal2DataConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        if set(d) - known:
+            raise ValueError(f"Primal2DataConfig: unknown keys {sorted(set(d) - known)}")
+        return cls(**{k: tuple(v) if k == "agents" else v for k, v in d.items()})
+
+
+# ----------------------------------------------------------------------------- instances
+
+#: training mazes draw their generator seed from [2**21, 2**32): the evaluation protocols and the
+#: trainer's closed-loop validation use seeds below that (1000.., 1_000_000..).
+TRAIN_MAP_SEED_MIN = 2**21
+WAREHOUSE_MAX_SIDE = 42  # the largest warehouse side the sampler below can draw (checked in the tests)
+
+
+def maze_interior(seed: int, world: int, density: float, walls: int) -> np.ndarray:
+    """PRIMAL2's maze (``maps.primal2_maze_map``, the exact port) for world size ``world`` without its
+    obstacle ring: (S, S) bool, S = 2 (w // 2) + 1. Not reduced to one component (PRIMAL2 trains on
+    unchecked maps; ``tasks.sample_task`` keeps each goal in its start's component)."""
+    from steam_jax import maps
+
+    text = maps.primal2_maze_map(int(seed), env_size=int(world), wall_components=int(walls),
+                                 obstacle_density=float(density), connected=False, border=False)
+    return maps.parse_map(text).obstacles
+
+
+def _warehouse_spec(rng: np.random.Generator):
+    from steam_jax import maps
+
+    params = dict(shelf_rows=int(rng.integers(2, 7)), shelves_per_row=int(rng.integers(1, 4)),
+                  shelf_width=int(rng.integers(3, 9)), shelf_height=1, shelf_gap=int(rng.integers(1, 3)),
+                  aisle_height=int(rng.integers(1, 3)), start_columns=int(rng.integers(1, 3)), start_width=2)
+    return maps.parse_map(maps.warehouse_map(**params)), params
+
+
+def episode_instance(cfg: Primal2DataConfig, j: int):
+    """Instance of episode ``j``: ``(meta dict, obstacles (H, W) bool, starts (N, 2), goals (N, 2))``, or
+    ``(meta, None, None, None)`` when no agent count of ``cfg.agents`` fits the map (``meta['skip']``)."""
+    import jax
+
+    from steam_jax import tasks
+
+    seed = [int(cfg.map_seed_offset), int(j)]
+    rng = np.random.default_rng(seed)
+    if rng.random() < cfg.warehouse_fraction:
+        spec, params = _warehouse_spec(rng)
+        meta = {"kind": "warehouse", **params}
+        obstacles = spec.obstacles
+        target = spec
+    else:
+        world = int(rng.integers(cfg.world_min, cfg.world_max + 1))
+        density = float(rng.uniform(cfg.density_min, cfg.density_max))
+        walls = int(rng.integers(cfg.walls_min, cfg.walls_max + 1))
+        map_seed = int(rng.integers(TRAIN_MAP_SEED_MIN, 2**32 - 1))  # never an evaluation / validation seed
+        obstacles = maze_interior(map_seed, world, density, walls)
+        meta = {"kind": "maze", "world": world, "density": round(density, 6), "walls": walls, "map_seed": map_seed}
+        target = obstacles
+    free = int((~obstacles).sum())
+    cap = tasks.task_capacity(target)
+    fits = [n for n in cfg.agents if n <= cfg.max_agent_fraction * free and n <= cap]
+    meta.update({"episode": int(j), "shape": list(obstacles.shape), "free": free})
+    if not fits:
+        meta["skip"] = "no agent count fits"
+        return meta, None, None, None
+    n = int(fits[rng.integers(0, len(fits))])
+    key = jax.random.PRNGKey(int(rng.integers(0, 2**31 - 1)))
+    task = tasks.sample_task(key, target, n)
+    meta["num_agents"] = n
+    return meta, np.asarray(obstacles, bool), np.asarray(task.starts, np.int32), np.asarray(task.goals[:, 0], np.int32)
+
+
+def solve_episode(cfg: Primal2DataConfig, obstacles, starts, goals):
+    """Expert plan (LaCAM + LNS), validated and replayed in the JAX env -> ``(actions (T, N) int8, info)``.
+
+    Raises ``experts.NoSolutionError`` / ``experts.InvalidPlanError`` (the caller counts them)."""
+    from steam_jax import experts
+
+    sol = experts.solve(obstacles, starts, goals, time_limit=cfg.time_limit, seed=cfg.expert_seed,
+                        refine=cfg.refine_iters > 0, refine_iters=cfg.refine_iters or None, portfolio=0)
+    paths = np.asarray(sol.paths, np.int32)
+    experts.validate_solution(obstacles, starts, goals, paths)
+    from steam_jax.maps import pad_obstacles
+
+    # every move happens and everyone arrives; padded so that all maps share one compiled replay
+    experts.replay_in_env(pad_obstacles(obstacles, (cfg.pad_to, cfg.pad_to)), starts, goals, paths)
+    actions = experts.plan_to_actions(paths).astype(np.int8)
+    return actions, {"soc": int(sol.soc), "makespan": int(sol.makespan), "lower_bound": int(sol.lower_bound),
+                     "solve_s": round(float(sol.runtime), 3)}
+
+
+# ----------------------------------------------------------------------------- shards
+
+
+def shard_path(out_dir, index: int) -> Path:
+    return Path(out_dir) / f"shard_{index:05d}.npz"
+
+
+def pack_episodes(episodes: Sequence[dict], pad_to: int) -> dict:
+    """Episodes ``{obstacles (H, W), starts (N, 2), goals (N, 2), actions (T, N)[, labels (T, N)]}`` ->
+    the shard arrays (see the module docstring). All or none of the episodes may carry ``labels``."""
+    from steam_jax.maps import pad_obstacles
+
+    e = len(episodes)
+    with_labels = [("labels" in ep) for ep in episodes]
+    if any(with_labels) and not all(with_labels):
+        raise ValueError("pack_episodes: either every episode has labels or none has")
+    obst = np.ones((e, pad_to, pad_to), bool)
+    shapes = np.zeros((e, 2), np.int32)
+    nums = np.zeros(e, np.int32)
+    lens = np.zeros(e, np.int32)
+    for i, ep in enumerate(episodes):
+        o = np.asarray(ep["obstacles"], bool)
+        obst[i] = pad_obstacles(o, (pad_to, pad_to))
+        shapes[i] = o.shape
+        a = np.asarray(ep["actions"])
+        n = np.asarray(ep["starts"]).shape[0]
+        if a.ndim != 2 or a.shape[1] != n or np.asarray(ep["goals"]).shape != (n, 2):
+            raise ValueError(f"pack_episodes: episode {i} has starts {np.shape(ep['starts'])}, goals "
+                             f"{np.shape(ep['goals'])}, actions {a.shape}; expected (N, 2), (N, 2), (T, N)")
+        if a.size and (a.min() < 0 or a.max() > 4):
+            raise ValueError(f"pack_episodes: episode {i} has actions outside 0..4")
+        nums[i], lens[i] = n, a.shape[0]
+    out = {
+        "obstacles": obst, "map_shape": shapes, "num_agents": nums, "lengths": lens,
+        "agent_offsets": np.r_[0, np.cumsum(nums)].astype(np.int64),
+        "action_offsets": np.r_[0, np.cumsum(nums.astype(np.int64) * lens)].astype(np.int64),
+        "starts": np.concatenate([np.asarray(ep["starts"]) for ep in episodes]).astype(np.int16) if e else np.zeros((0, 2), np.int16),
+        "goals": np.concatenate([np.asarray(ep["goals"]) for ep in episodes]).astype(np.int16) if e else np.zeros((0, 2), np.int16),
+        "actions": np.concatenate([np.asarray(ep["actions"]).reshape(-1) for ep in episodes]).astype(np.int8) if e else np.zeros(0, np.int8),
+    }
+    if e and all(with_labels):
+        out["labels"] = np.concatenate([np.asarray(ep["labels"]).reshape(-1) for ep in episodes]).astype(np.int8)
+    return out
+
+
+def write_shard(path, episodes: Sequence[dict], pad_to: int, stats: dict) -> Path:
+    arrays = pack_episodes(episodes, pad_to)
+    return atomic_write(path, lambda f: np.savez_compressed(f, stats=np.asarray(json.dumps(stats)), **arrays))
+
+
+def generate_shard(cfg: Primal2DataConfig, index: int, out_dir) -> dict:
+    """Build shard ``index`` (episode seeds ``index * episodes_per_shard ...``), write it, return its stats."""
+    from steam_jax.experts import InvalidPlanError, NoSolutionError
+
+    t0 = time.time()
+    episodes, metas = [], []
+    stats = {"shard": index, "episodes": 0, "skipped": 0, "unsolved": 0, "invalid": 0, "samples": 0}
+    for j in range(index * cfg.episodes_per_shard, (index + 1) * cfg.episodes_per_shard):
+        meta, obstacles, starts, goals = episode_instance(cfg, j)
+        if obstacles is None:
+            stats["skipped"] += 1
+            continue
+        try:
+            actions, info = solve_episode(cfg, obstacles, starts, goals)
+        except NoSolutionError:
+            stats["unsolved"] += 1
+            continue
+        except InvalidPlanError:
+            stats["invalid"] += 1
+            continue
+        episodes.append({"obstacles": obstacles, "starts": starts, "goals": goals, "actions": actions})
+        metas.append({**meta, **info})
+        stats["episodes"] += 1
+        stats["samples"] += int(actions.size)
+    stats["seconds"] = round(time.time() - t0, 2)
+    stats["episode_meta"] = metas
+    write_shard(shard_path(out_dir, index), episodes, cfg.pad_to, stats)
+    return stats
+
+
+def read_shard_stats(path) -> dict:
+    with np.load(path) as z:
+        return json.loads(str(z["stats"]))
+
+
+def _worker(args):
+    cfg_dict, index, out_dir = args
+    return generate_shard(Primal2DataConfig.from_dict(cfg_dict), index, out_dir)
+
+
+def _write_manifest(out_dir: Path, cfg: Primal2DataConfig, shard_stats: dict) -> dict:
+    shards = [shard_stats[i] for i in sorted(shard_stats)]
+    manifest = {
+        "format": FORMAT, "version": VERSION, "config": cfg.to_dict(),
+        "num_samples": int(sum(s["samples"] for s in shards)),
+        "num_episodes": int(sum(s["episodes"] for s in shards)),
+        "num_skipped": int(sum(s["skipped"] for s in shards)),
+        "num_unsolved": int(sum(s["unsolved"] for s in shards)),
+        "num_invalid": int(sum(s["invalid"] for s in shards)),
+        "shards": [{"file": shard_path(out_dir, s["shard"]).name, "shard": s["shard"], "episodes": s["episodes"],
+                    "samples": s["samples"]} for s in shards],
+    }
+    atomic_write_json(out_dir / MANIFEST, manifest)
+    return manifest
+
+
+def read_manifest(data_dir) -> dict:
+    path = Path(data_dir) / MANIFEST
+    if not path.is_file():
+        raise ValueError(f"{data_dir}: no {MANIFEST} (generate the data with `steam-jax data-primal2` first)")
+    m = json.loads(path.read_text())
+    if m.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a steam_jax PRIMAL2 dataset manifest (format {m.get('format')!r})")
+    if m.get("version") != VERSION:
+        raise ValueError(f"{path}: unsupported PRIMAL2 dataset version {m.get('version')!r}")
+    return m
+
+
+def generate_dataset(out_dir, cfg: Primal2DataConfig = Primal2DataConfig(), *, budget: int, workers: int = 1,
+                     max_shards: int | None = None, progress: bool = True) -> dict:
+    """Generate shards until the dataset holds ``budget`` agent-steps (resumable; parallel over shards).
+
+    Existing complete shards are kept; a directory holding a dataset of another config is refused with
+    the differing fields. Returns the manifest (also written after every shard).
+    """
+    out_dir = Path(out_dir)
+    if int(budget) != budget or budget < 1 or workers < 1:
+        raise ValueError("budget and workers must be positive integers")
+    if max_shards is not None and max_shards < 1:
+        raise ValueError("max_shards must be >= 1")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if (out_dir / MANIFEST).is_file():
+        old = Primal2DataConfig.from_dict(read_manifest(out_dir)["config"])
+        if old != cfg:
+            diff = {k: (v, cfg.to_dict()[k]) for k, v in old.to_dict().items() if cfg.to_dict()[k] != v}
+            raise ValueError(f"{out_dir} holds a PRIMAL2 dataset with another config (field: (stored, requested)): {diff}")
+    stats = {}
+    for p in sorted(out_dir.glob("shard_*.npz")):
+        try:
+            s = read_shard_stats(p)
+        except Exception as e:  # shards are written atomically: this is outside damage
+            raise ValueError(f"{p} is unreadable ({e}); delete it and rerun") from e
+        stats[s["shard"]] = s
+    _write_manifest(out_dir, cfg, stats)
+    total = sum(s["samples"] for s in stats.values())
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=budget, initial=min(total, budget), unit="agent-steps", desc=f"data-primal2 {out_dir.name}")
+    next_index = 0
+    pool = mp.get_context("spawn").Pool(workers) if workers > 1 else None
+    try:
+        while total < budget and (max_shards is None or next_index < max_shards):
+            todo = []
+            while len(todo) < workers and (max_shards is None or next_index < max_shards):
+                if next_index not in stats:
+                    todo.append(next_index)
+                next_index += 1
+            if not todo:
+                break
+            jobs = [(cfg.to_dict(), i, str(out_dir)) for i in todo]
+            for s in (pool.imap_unordered(_worker, jobs) if pool else map(_worker, jobs)):
+                stats[s["shard"]] = s
+                total += s["samples"]
+                _write_manifest(out_dir, cfg, stats)
+                if bar is not None:
+                    bar.update(min(s["samples"], max(0, budget - bar.n)))
+                    bar.set_postfix(episodes=sum(x["episodes"] for x in stats.values()),
+                                    unsolved=sum(x["unsolved"] for x in stats.values()))
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+        if bar is not None:
+            bar.close()
+    return _write_manifest(out_dir, cfg, stats)
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+@dataclasses.dataclass
+class EpisodeSet:
+    """All episodes of a dataset in memory (host numpy), ragged with offsets as in the shards.
+
+    ``episode(e)`` returns one episode's unpacked arrays. ``labels`` is None for expert data (the
+    labels are the actions)."""
+
+    obstacles: np.ndarray
+    map_shape: np.ndarray
+    num_agents: np.ndarray
+    lengths: np.ndarray
+    agent_offsets: np.ndarray
+    action_offsets: np.ndarray
+    starts: np.ndarray
+    goals: np.ndarray
+    actions: np.ndarray
+    labels: np.ndarray | None
+    shard_files: list
+
+    def __len__(self) -> int:
+        return len(self.lengths)
+
+    @property
+    def num_samples(self) -> int:
+        return int(np.sum(self.lengths.astype(np.int64) * self.num_agents))
+
+    def episode(self, e: int) -> dict:
+        a0, a1 = self.agent_offsets[e], self.agent_offsets[e + 1]
+        b0, b1 = self.action_offsets[e], self.action_offsets[e + 1]
+        t, n = int(self.lengths[e]), int(self.num_agents[e])
+        acts = self.actions[b0:b1].reshape(t, n)
+        labs = acts if self.labels is None else self.labels[b0:b1].reshape(t, n)
+        return {"obstacles": self.obstacles[e], "map_shape": self.map_shape[e], "starts": self.starts[a0:a1],
+                "goals": self.goals[a0:a1], "actions": acts, "labels": labs}
+
+
+def load_episodes(data_dir, shard_files: Sequence[str] | None = None) -> EpisodeSet:
+    """Load shards (default: every shard of the manifest, in shard order) -> :class:`EpisodeSet`."""
+    data_dir = Path(data_dir)
+    if shard_files is None:
+        shard_files = [s["file"] for s in read_manifest(data_dir)["shards"]]
+    parts = []
+    for name in shard_files:
+        p = data_dir / name
+        if not p.is_file():
+            raise ValueError(f"shard {p} is missing")
+        with np.load(p) as z:
+            parts.append({k: z[k] for k in z.files if k != "stats"})
+    if not parts:
+        raise ValueError(f"{data_dir}: no shards")
+    has_labels = ["labels" in p for p in parts]
+    if any(has_labels) and not all(has_labels):
+        raise ValueError(f"{data_dir}: some shards carry labels and some do not")
+    cat = lambda k: np.concatenate([p[k] for p in parts])
+
+    def offsets(k):  # re-base per-shard offsets
+        out, base = [np.zeros(1, np.int64)], 0
+        for p in parts:
+            out.append(p[k][1:] + base)
+            base += int(p[k][-1])
+        return np.concatenate(out)
+
+    sizes = {p["obstacles"].shape[1:] for p in parts}
+    if len(sizes) != 1:
+        raise ValueError(f"{data_dir}: shards padded to different sizes {sorted(sizes)}")
+    ep = EpisodeSet(
+        obstacles=cat("obstacles"), map_shape=cat("map_shape"), num_agents=cat("num_agents"),
+        lengths=cat("lengths"), agent_offsets=offsets("agent_offsets"), action_offsets=offsets("action_offsets"),
+        starts=cat("starts").astype(np.int32), goals=cat("goals").astype(np.int32), actions=cat("actions"),
+        labels=cat("labels") if all(has_labels) else None, shard_files=list(shard_files))
+    if len(ep.actions) != ep.action_offsets[-1] or len(ep.starts) != ep.agent_offsets[-1]:
+        raise ValueError(f"{data_dir}: shard arrays and offsets disagree")
+    if ep.actions.size and (ep.actions.min() < 0 or ep.actions.max() > 4):
+        raise ValueError(f"{data_dir}: actions outside 0..4")
+    if ep.labels is not None and ep.labels.size and (ep.labels.min() < 0 or ep.labels.max() > 4):
+        raise ValueError(f"{data_dir}: labels outside 0..4")
+    return ep

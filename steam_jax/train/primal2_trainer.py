@@ -1,0 +1,819 @@
+"""PRIMAL2 imitation training: per-agent LSTM sequences, truncated BPTT, exact resume.
+
+Data: the plans of ``steam_jax.train.primal2_data`` (map, starts, goals, actions). Observations are
+computed here, in JAX, from a replay of the actions in ``steam_jax.env``, with the policy's own code
+(``policies.primal2.policy.observe_step``): the same history, next-goal and cost-to-go handling as
+at inference.
+
+**Lanes (truncated BPTT).** ``lanes = ((N, L), ...)``: L lanes that each hold one episode with N
+agents. A lane walks through its episode in chunks of ``chunk_len`` steps: one optimiser step
+processes one chunk of every lane, i.e. ``sum(N * L)`` agent sequences of ``chunk_len`` steps, and
+the LSTM carry of every agent is passed from one chunk to the next of the same episode (gradients are
+truncated at chunk boundaries). A lane whose episode is exhausted loads the next episode with N
+agents at the next step, with a zero carry (PRIMAL2: each agent's episode is one sequence from a
+zero state). Steps after an episode's end inside its last chunk are masked out of the loss, and so
+are agents that left the map (``replay_on_target='finish'``, the default: an agent's sequence ends
+at its first arrival, as in PRIMAL2's one-shot setting and the paper protocol; the plans come from
+LaCAM with agents staying on their goals, which stays valid when arrived agents vanish).
+Lanes of the same N are vmapped; the groups of different N are a static loop inside one jit.
+
+**Loss.** Mean over valid (agent, step) pairs of the cross-entropy of the softmax over PRIMAL2's 5
+logits against the expert action (mapped POGEMA -> PRIMAL2 order). The official Keras loss clips
+probabilities at 1e-7; here ``log_softmax`` is used unclipped (equal wherever p > 1e-7).
+
+**Optimiser.** ``clip_by_global_norm(grad_clip)`` then Nadam (PRIMAL2's) or Adam, learning rate
+``lr * min(1, (step + 1) / warmup_steps) / sqrt(1 + lr_decay * step)`` (PRIMAL2's schedule form, with
+a linear warm-up).
+
+**Data order.** Group N's episodes (all episodes with N agents in the shards listed at the start of
+its epoch, in shard order) are visited in the permutation ``default_rng([data_seed, N, epoch])``.
+Shards added to a growing dataset join at the group's next epoch. No other randomness is drawn, so
+the data cursor is the whole random state.
+
+**Checkpoints** (``train_state.msgpack``, atomic, every ``ckpt_every_s`` seconds and at the end):
+configs, step, params, optimiser state, every group's cursor, every lane's episode and offset, and
+the lanes' dynamic state (env state, position histories, LSTM carries); the static per-episode parts
+(cost-to-go fields, corridor tables) are recomputed on resume by the same jitted function. A resumed
+run is bit-identical to an uninterrupted one (tested). ``policy.msgpack`` is the params-only PRIMAL2
+checkpoint that ``--policy primal2 --checkpoint`` loads.
+
+**Validation.** Every ``val_every_s`` seconds: closed-loop success of the current params on
+``val_episodes`` held-out PRIMAL2 mazes (world ``val_world``, densities spread over 0.3..0.8,
+``val_agents`` agents, ``val_max_steps`` steps, soft collisions, ``val_on_target``), one jitted batch
+rollout of the same policy ``--policy primal2`` runs; optionally the teacher-forced loss on a held-out
+dataset. ``log.jsonl`` rows carry samples, wall seconds and process CPU seconds, so the learning curve
+is success vs samples and vs CPU-hours (``curve.png``).
+
+**On-policy data (DAgger-style), to add later.** A shard may carry ``labels`` beside ``actions``: the
+replay follows ``actions`` (the policy's own moves, which may be blocked: the env decides positions)
+and the loss uses ``labels`` (the expert's action in each visited state). Producing such shards
+(roll out the current policy with ``runner.batch_rollout(record=True)``, relabel visited states with
+``experts.solve`` from the current positions) needs no change here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+from functools import partial
+import resource
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import serialization, struct
+from jax import lax
+
+from steam_jax._io import atomic_write_bytes
+from steam_jax.train import primal2_data as data_lib
+
+STATE_FORMAT = "steam_jax.primal2_train_state"
+STATE_VERSION = 1
+STATE_FILE = "train_state.msgpack"
+POLICY_FILE = "policy.msgpack"
+LOG_FILE = "log.jsonl"
+#: the replay env (soft collisions, ``replay_on_target``) has no time limit within a plan
+REPLAY_ENV_STEPS = 1 << 20
+
+# Fields that may change between a run and its resumption (they do not change the trajectory).
+_RESUME_FREE = ("val_every_s", "val_episodes", "val_agents", "val_world", "val_max_steps", "val_on_target",
+                "val_seed", "ckpt_every_s", "log_every")
+
+
+class CheckpointMismatchError(ValueError):
+    """A PRIMAL2 training checkpoint is corrupt or does not match the requested run."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Primal2TrainConfig:
+    """Hyper-parameters (static; stored in every checkpoint).
+
+    Attributes:
+      lanes: ``((num_agents, num_lanes), ...)``; one step trains ``sum(N * L)`` agent sequences.
+      chunk_len: T, steps per chunk (truncated BPTT length).
+      replay_on_target: how the stored plans are replayed: 'finish' (an agent leaves the map at its
+        first arrival: it is invisible to the others and has no more samples; PRIMAL2's one-shot
+        setting and the paper protocol's) or 'nothing' (agents stay on their goals, occupy them and
+        keep a "stay" label, the project's benchmark setting).
+      optimizer: 'nadam' (PRIMAL2's) or 'adam'. lr, warmup_steps, lr_decay: the schedule above.
+      beta1, beta2, eps: the optimiser's moments. grad_clip: global-norm clip (PRIMAL2 uses 10).
+      max_steps: stop after this many optimiser steps.
+      dtype: network compute, 'float32' or 'bfloat16' (params and optimiser state stay float32).
+      data_seed: seeds the episode order. param_seed: seeds the initial params (official initialisers).
+      val_*: closed-loop validation (see the module docstring); val_every_s <= 0 disables it.
+      ckpt_every_s: seconds between checkpoints; log_every: steps between log rows.
+    """
+
+    lanes: tuple = ((8, 2), (16, 1), (32, 1), (64, 1))
+    chunk_len: int = 16
+    replay_on_target: str = "finish"
+    optimizer: str = "nadam"
+    lr: float = 2e-4
+    warmup_steps: int = 20
+    lr_decay: float = 0.0
+    beta1: float = 0.9
+    beta2: float = 0.999
+    eps: float = 1e-8
+    grad_clip: float = 10.0
+    max_steps: int = 100_000
+    dtype: str = "float32"
+    data_seed: int = 0
+    param_seed: int = 0
+    val_every_s: float = 1800.0
+    val_episodes: int = 8
+    val_agents: int = 32
+    val_world: int = 40
+    val_max_steps: int = 256
+    val_on_target: str = "finish"
+    val_seed: int = 1_000_000
+    ckpt_every_s: float = 300.0
+    log_every: int = 1
+
+    def __post_init__(self):
+        try:
+            lanes = tuple((int(n), int(l)) for n, l in self.lanes)
+        except (TypeError, ValueError):
+            raise ValueError(f"Primal2TrainConfig: lanes must be ((num_agents, num_lanes), ...), got {self.lanes!r}") from None
+        object.__setattr__(self, "lanes", lanes)
+        if not lanes or any(n < 1 or l < 1 for n, l in lanes):
+            raise ValueError(f"Primal2TrainConfig: lanes need positive agent and lane counts, got {lanes}")
+        if len({n for n, _ in lanes}) != len(lanes):
+            raise ValueError(f"Primal2TrainConfig: each agent count may appear once in lanes, got {lanes}")
+        if self.chunk_len < 1 or self.max_steps < 1 or self.warmup_steps < 0:
+            raise ValueError("Primal2TrainConfig: need chunk_len >= 1, max_steps >= 1, warmup_steps >= 0")
+        if self.replay_on_target not in ("finish", "nothing"):
+            raise ValueError(f"Primal2TrainConfig: replay_on_target must be 'finish' or 'nothing', got {self.replay_on_target!r}")
+        if self.optimizer not in ("nadam", "adam"):
+            raise ValueError(f"Primal2TrainConfig: optimizer must be 'nadam' or 'adam', got {self.optimizer!r}")
+        if not self.lr > 0 or self.lr_decay < 0 or not self.grad_clip > 0:
+            raise ValueError("Primal2TrainConfig: need lr > 0, lr_decay >= 0, grad_clip > 0")
+        if self.dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"Primal2TrainConfig: dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
+        if self.val_episodes < 1 or self.val_agents < 1 or self.val_max_steps < 1 or self.val_world < 6:
+            raise ValueError("Primal2TrainConfig: need val_episodes, val_agents, val_max_steps >= 1 and val_world >= 6")
+        if self.val_on_target not in ("nothing", "finish"):
+            raise ValueError(f"Primal2TrainConfig: val_on_target must be 'nothing' or 'finish', got {self.val_on_target!r}")
+        if self.log_every < 1:
+            raise ValueError("Primal2TrainConfig: log_every must be >= 1")
+
+    @property
+    def sequences_per_step(self) -> int:
+        return sum(n * l for n, l in self.lanes)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["lanes"] = [list(x) for x in self.lanes]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Primal2TrainConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        if set(d) - known:
+            raise ValueError(f"Primal2TrainConfig: unknown keys {sorted(set(d) - known)}")
+        return cls(**{k: tuple(tuple(x) for x in v) if k == "lanes" else v for k, v in d.items()})
+
+
+def lr_schedule(cfg: Primal2TrainConfig):
+    def sched(step):
+        step = jnp.asarray(step, jnp.float32)
+        warm = jnp.minimum(1.0, (step + 1.0) / max(cfg.warmup_steps, 1)) if cfg.warmup_steps else 1.0
+        return cfg.lr * warm / jnp.sqrt(1.0 + cfg.lr_decay * step)
+
+    return sched
+
+
+def make_optimizer(cfg: Primal2TrainConfig) -> optax.GradientTransformation:
+    opt = optax.nadam if cfg.optimizer == "nadam" else optax.adam
+    return optax.chain(optax.clip_by_global_norm(cfg.grad_clip),
+                       opt(lr_schedule(cfg), b1=cfg.beta1, b2=cfg.beta2, eps=cfg.eps))
+
+
+def _step_key(cfg: Primal2TrainConfig) -> Primal2TrainConfig:
+    # cadence, validation, seeds and the run length do not change the compiled train step
+    free = (*_RESUME_FREE, "max_steps", "data_seed", "param_seed")
+    return dataclasses.replace(cfg, **{k: getattr(Primal2TrainConfig, k) for k in free})
+
+
+# ----------------------------------------------------------------------------- lanes (device side)
+
+
+@struct.dataclass
+class LaneState:
+    """One lane's device state (a leading lane axis L inside a group).
+
+    Attributes:
+      env: the replay's ``EnvState``.
+      fields: (N, P, P) unit cost-to-go fields to the episode's goals (static per episode).
+      policy: ``Primal2State`` (LSTM carry, position history, corridor tables, next-goal cache).
+    """
+
+    env: object
+    fields: jax.Array
+    policy: object
+
+
+def _replay_config(on_target: str):
+    from steam_jax.env import EnvConfig
+
+    return EnvConfig(collision_system="soft", on_target=on_target, max_episode_steps=REPLAY_ENV_STEPS)
+
+
+@functools.lru_cache(maxsize=None)
+def _lane_init_fn(on_target: str):
+    from steam_jax import cost2go, env, runner
+    from steam_jax.policies.primal2.policy import init_state
+    from steam_jax.types import Task
+
+    cfg = _replay_config(on_target)
+
+    def f(obstacles, starts, goals, map_shape):
+        task = Task(obstacles=obstacles, starts=starts, goals=goals[:, None, :], map_shape=map_shape)
+        st = env.reset(cfg, task)
+        fields = cost2go.distance_fields(obstacles, goals)
+        obs = runner.observation(st, fields, jnp.full((starts.shape[0],), -1, jnp.int32))
+        return LaneState(env=st, fields=fields, policy=init_state(obs))
+
+    return jax.jit(f)
+
+
+def lane_init(ep: dict, on_target: str) -> LaneState:
+    """A lane at the start of episode ``ep`` (an ``EpisodeSet.episode`` dict)."""
+    return _lane_init_fn(on_target)(jnp.asarray(ep["obstacles"]), jnp.asarray(ep["starts"], jnp.int32),
+                           jnp.asarray(ep["goals"], jnp.int32), jnp.asarray(ep["map_shape"], jnp.int32))
+
+
+@jax.jit
+def _set_lane(group: LaneState, index, lane: LaneState) -> LaneState:
+    return jax.tree_util.tree_map(lambda a, v: a.at[index].set(v), group, lane)
+
+
+def _chunk_observations(on_target: str, lane: LaneState, actions):
+    """Replay ``actions`` (T, N) from the lane's state, observing before each step (as the runner
+    does) -> (lane after T steps, maps (T, N, 11, 11, 11), vectors (T, N, 3), active (T, N) before
+    each step)."""
+    from steam_jax import env, runner
+    from steam_jax.policies.primal2.policy import observe_step
+
+    cfg = _replay_config(on_target)
+    n = actions.shape[1]
+
+    def body(c, a_t):
+        st, ps = c
+        obs = runner.observation(st, lane.fields, jnp.zeros((n,), jnp.int32))
+        maps, vec, ps = observe_step(obs, ps)
+        active = st.active & ~st.done
+        st, _ = env.step(cfg, st, a_t)
+        return (st, ps), (maps, vec, active)
+
+    (st, ps), (maps, vec, active) = lax.scan(body, (lane.env, lane.policy), actions)
+    return lane.replace(env=st, policy=ps), maps, vec, active
+
+
+def _sequences(on_target, groups, actions, labels, valid):
+    """Observe every group's chunk and flatten (lane, agent) into sequences.
+
+    Returns (groups after the chunk, maps (B, T, ...), vectors (B, T, 3), labels (B, T) PRIMAL2 order,
+    mask (B, T) bool: a step of the plan and the agent still on the map, carry (c, h) each (B, 512))."""
+    from steam_jax.policies.primal2.policy import to_primal2_actions
+
+    new_groups, ms, vs, ls, ks, cs, hs = [], [], [], [], [], [], []
+    for g, a, lab, val in zip(groups, actions, labels, valid):
+        g2, maps, vec, act = jax.vmap(partial(_chunk_observations, on_target))(g, a)  # (L, T, N, ...)
+        l_, t_, n_ = a.shape
+        new_groups.append(g2)
+        ms.append(jnp.swapaxes(maps, 1, 2).reshape((l_ * n_, t_) + maps.shape[3:]))
+        vs.append(jnp.swapaxes(vec, 1, 2).reshape(l_ * n_, t_, 3))
+        ls.append(jnp.swapaxes(to_primal2_actions(lab), 1, 2).reshape(l_ * n_, t_))
+        ks.append((val[:, None, :] & jnp.swapaxes(act, 1, 2)).reshape(l_ * n_, t_))
+        c, h = g.policy.carry  # the state before the chunk
+        cs.append(c.reshape(l_ * n_, -1))
+        hs.append(h.reshape(l_ * n_, -1))
+    cat = lambda xs: jnp.concatenate(xs, axis=0)
+    return new_groups, cat(ms), cat(vs), cat(ls), cat(ks), (cat(cs), cat(hs))
+
+
+def _split_carry(groups, carry):
+    out, i = [], 0
+    for g in groups:
+        l_, n_ = g.policy.positions.shape[:2]
+        c, h = carry[0][i:i + l_ * n_], carry[1][i:i + l_ * n_]
+        out.append(g.replace(policy=g.policy.replace(carry=(c.reshape(l_, n_, -1), h.reshape(l_, n_, -1)))))
+        i += l_ * n_
+    return out
+
+
+def _nll(dtype, params, maps, vecs, labels, mask, carry):
+    from steam_jax.policies.primal2.network import network_apply_sequence
+
+    logits, _, carry = network_apply_sequence(params, maps, vecs, carry, dtype=dtype)
+    logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
+    nll = -jnp.take_along_axis(logp, labels[..., None], axis=-1)[..., 0]
+    correct = (jnp.argmax(logits, axis=-1) == labels) & mask
+    return jnp.where(mask, nll, 0.0), correct, carry
+
+
+def _global_norm(tree):
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree_util.tree_leaves(tree)))
+
+
+def make_train_step(cfg: Primal2TrainConfig):
+    """Jitted ``step(params, opt_state, groups, actions, labels, valid) -> (params, opt_state, groups,
+    metrics)``; ``groups`` a tuple of ``LaneState`` (one per entry of ``cfg.lanes``), ``actions`` /
+    ``labels`` tuples of (L, T, N) int32 POGEMA ids, ``valid`` tuples of (L, T) bool."""
+    return _make_train_step(_step_key(cfg))
+
+
+@functools.lru_cache(maxsize=8)
+def _make_train_step(cfg: Primal2TrainConfig):
+    opt = make_optimizer(cfg)
+
+    def step(params, opt_state, groups, actions, labels, valid):
+        groups, maps, vecs, labs, mask, carry0 = _sequences(cfg.replay_on_target, groups, actions, labels, valid)
+        count = jnp.maximum(jnp.sum(mask), 1)
+
+        def loss_fn(p):
+            nll, correct, carry = _nll(cfg.dtype, p, maps, vecs, labs, mask, carry0)
+            return jnp.sum(nll) / count, (jnp.sum(correct) / count, carry)
+
+        (loss, (acc, carry)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        updates, opt_state = opt.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        groups = _split_carry(groups, jax.lax.stop_gradient(carry))
+        return params, opt_state, tuple(groups), {"loss": loss, "acc": acc, "grad_norm": _global_norm(grads),
+                                                  "valid": jnp.sum(mask)}
+
+    return jax.jit(step, donate_argnums=(0, 1, 2))
+
+
+@functools.lru_cache(maxsize=8)
+def _make_eval_step(dtype: str, on_target: str):
+    def step(params, groups, actions, labels, valid):
+        groups, maps, vecs, labs, mask, carry0 = _sequences(on_target, groups, actions, labels, valid)
+        nll, correct, carry = _nll(dtype, params, maps, vecs, labs, mask, carry0)
+        return tuple(_split_carry(groups, carry)), jnp.sum(nll), jnp.sum(correct), jnp.sum(mask)
+
+    return jax.jit(step)
+
+
+# ----------------------------------------------------------------------------- lanes (host side)
+
+
+class _Shards:
+    """Shards loaded once each, by file name."""
+
+    def __init__(self, data_dir):
+        self.data_dir = Path(data_dir)
+        self._sets: dict[str, data_lib.EpisodeSet] = {}
+
+    def get(self, name: str) -> data_lib.EpisodeSet:
+        if name not in self._sets:
+            self._sets[name] = data_lib.load_episodes(self.data_dir, [name])
+        return self._sets[name]
+
+    def episode(self, ref) -> dict:
+        return self.get(ref[0]).episode(int(ref[1]))
+
+
+class _Group:
+    """The episodes with N agents and the lanes that walk through them."""
+
+    def __init__(self, shards: _Shards, cfg: Primal2TrainConfig, n: int, num_lanes: int, cursor: dict | None):
+        self.shards, self.cfg, self.n, self.num_lanes = shards, cfg, n, num_lanes
+        if cursor is None:
+            self._start_epoch(0)
+            self.lanes = [None] * num_lanes  # {"ref": (shard, e), "t0": int, "length": int}
+        else:
+            self.epoch, self.index = int(cursor["epoch"]), int(cursor["index"])
+            self._load(list(cursor["shards"]))
+            self.lanes = [None if x is None else {"ref": (str(x["ref"][0]), int(x["ref"][1])), "t0": int(x["t0"]),
+                                                  "length": int(x["length"])} for x in cursor["lanes"]]
+            if len(self.lanes) != num_lanes:
+                raise CheckpointMismatchError(f"checkpoint has {len(self.lanes)} lanes for N={n}, config {num_lanes}")
+
+    def _load(self, shard_files):
+        self.shard_files = list(shard_files)
+        refs = []
+        for name in self.shard_files:
+            es = self.shards.get(name)
+            refs += [(name, int(e)) for e in np.flatnonzero(es.num_agents == self.n)]
+        if not refs:
+            raise ValueError(f"{self.shards.data_dir}: no episode with {self.n} agents; lanes {self.cfg.lanes} need "
+                             f"one (the dataset's agent counts are set by `data-primal2 --agents`)")
+        self.refs = refs
+        self.perm = np.random.default_rng([self.cfg.data_seed, self.n, self.epoch]).permutation(len(refs))
+
+    def _start_epoch(self, epoch):
+        self.epoch, self.index = epoch, 0
+        self._load([s["file"] for s in data_lib.read_manifest(self.shards.data_dir)["shards"]])
+
+    def next_ref(self):
+        if self.index >= len(self.perm):
+            self._start_epoch(self.epoch + 1)
+        ref = self.refs[self.perm[self.index]]
+        self.index += 1
+        return ref
+
+    def cursor(self) -> dict:
+        return {"n": self.n, "epoch": self.epoch, "index": self.index, "shards": list(self.shard_files),
+                "lanes": [None if x is None else {"ref": list(x["ref"]), "t0": x["t0"], "length": x["length"]}
+                          for x in self.lanes]}
+
+
+def _empty_group_state(num_lanes: int, ep: dict, on_target: str) -> LaneState:
+    lane = lane_init(ep, on_target)
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (num_lanes,) + x.shape), lane)
+
+
+class _Lanes:
+    """Host bookkeeping + device state of all lane groups."""
+
+    def __init__(self, data_dir, cfg: Primal2TrainConfig, cursor: dict | None = None, dynamic: dict | None = None):
+        self.cfg = cfg
+        self.shards = _Shards(data_dir)
+        curs = {int(c["n"]): c for c in cursor["groups"]} if cursor else {}
+        if cursor and set(curs) != {n for n, _ in cfg.lanes}:
+            raise CheckpointMismatchError(f"checkpoint lane groups {sorted(curs)} differ from the config's {cfg.lanes}")
+        self.groups = [_Group(self.shards, cfg, n, l, curs.get(n)) for n, l in cfg.lanes]
+        self.pad = None
+        self.states = []
+        for g in self.groups:
+            first = self.shards.episode(g.refs[g.perm[0]])
+            if self.pad is None:
+                self.pad = first["obstacles"].shape
+            st = _empty_group_state(g.num_lanes, first, cfg.replay_on_target)
+            for i, lane in enumerate(g.lanes):  # resumed lanes: rebuild the static parts
+                if lane is not None:
+                    st = _set_lane(st, i, lane_init(self.shards.episode(lane["ref"]), cfg.replay_on_target))
+            self.states.append(st)
+        if dynamic is not None:
+            self._restore_dynamic(dynamic)
+
+    # dynamic lane state (what a checkpoint must hold besides the cursor): env state, LSTM carry,
+    # history, next-goal cache; the corridor tables and fields are static per episode
+    @staticmethod
+    def _dynamic_part(s: LaneState):
+        return (s.env, s.policy.replace(tables=None))
+
+    def dynamic(self) -> dict:
+        return {str(i): [np.asarray(x) for x in jax.tree_util.tree_leaves(self._dynamic_part(s))]
+                for i, s in enumerate(self.states)}
+
+    def _restore_dynamic(self, d: dict):
+        out = []
+        for i, s in enumerate(self.states):
+            template, treedef = jax.tree_util.tree_flatten(self._dynamic_part(s))
+            got = d.get(str(i))
+            if got is None or len(got) != len(template):
+                raise CheckpointMismatchError(f"lane state of group {i} does not match the lanes")
+            leaves = []
+            for t, x in zip(template, got):
+                x = np.asarray(x)
+                if x.shape != t.shape or x.dtype != t.dtype:
+                    raise CheckpointMismatchError(f"lane state of group {i}: {x.shape} {x.dtype} vs {t.shape} {t.dtype}")
+                leaves.append(jnp.asarray(x))
+            env_state, pol = jax.tree_util.tree_unflatten(treedef, leaves)
+            out.append(s.replace(env=env_state, policy=pol.replace(tables=s.policy.tables)))
+        self.states = out
+
+    def cursor(self) -> dict:
+        return {"groups": [g.cursor() for g in self.groups]}
+
+    def next_batch(self):
+        """Refill exhausted lanes, then the chunk inputs: tuples of actions / labels (L, T, N) int32
+        and valid (L, T) bool, one entry per group."""
+        t_len = self.cfg.chunk_len
+        acts, labs, vals = [], [], []
+        for gi, g in enumerate(self.groups):
+            a = np.zeros((g.num_lanes, t_len, g.n), np.int32)
+            lb = np.zeros_like(a)
+            v = np.zeros((g.num_lanes, t_len), bool)
+            for li in range(g.num_lanes):
+                lane = g.lanes[li]
+                if lane is None or lane["t0"] >= lane["length"]:
+                    ref = g.next_ref()
+                    ep = self.shards.episode(ref)
+                    g.lanes[li] = lane = {"ref": ref, "t0": 0, "length": int(ep["actions"].shape[0])}
+                    self.states[gi] = _set_lane(self.states[gi], li, lane_init(ep, self.cfg.replay_on_target))
+                ep = self.shards.episode(lane["ref"])
+                t0, t1 = lane["t0"], min(lane["t0"] + t_len, lane["length"])
+                a[li, : t1 - t0] = ep["actions"][t0:t1]
+                lb[li, : t1 - t0] = ep["labels"][t0:t1]
+                v[li, : t1 - t0] = True
+            acts.append(a)
+            labs.append(lb)
+            vals.append(v)
+        return tuple(acts), tuple(labs), tuple(vals)
+
+    def advance(self):
+        for g in self.groups:
+            for lane in g.lanes:
+                lane["t0"] += self.cfg.chunk_len
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def validation_tasks(cfg: Primal2TrainConfig):
+    """The closed-loop validation episodes: ``val_episodes`` PRIMAL2 mazes (world ``val_world``, one
+    component, obstacle ring kept, densities evenly over 0.3..0.8, PRIMAL2's wall range), seeds
+    ``val_seed + i``, ``val_agents`` agents each -> a batched ``Task``."""
+    from steam_jax import maps, tasks
+
+    ts = []
+    for i, d in enumerate(np.linspace(0.3, 0.8, cfg.val_episodes)):
+        spec = maps.parse_map(maps.primal2_maze_map(cfg.val_seed + i, env_size=cfg.val_world, obstacle_density=float(d)))
+        ts.append(tasks.sample_task(jax.random.fold_in(jax.random.PRNGKey(cfg.val_seed), i), spec, cfg.val_agents))
+    return tasks.batch_tasks(ts)
+
+
+class _ClosedLoop:
+    def __init__(self, cfg: Primal2TrainConfig, params):
+        from steam_jax import runner
+        from steam_jax.env import EnvConfig
+        from steam_jax.policies.primal2.policy import make_primal2_policy
+
+        self.tasks = validation_tasks(cfg)
+        self.env_config = EnvConfig(collision_system="soft", on_target=cfg.val_on_target,
+                                    max_episode_steps=cfg.val_max_steps)
+        self.policy = make_primal2_policy(params, dtype=cfg.dtype)
+        self.fn = runner.make_batch_rollout_fn(self.env_config, self.policy)
+        self.keys = jax.random.split(jax.random.PRNGKey(cfg.val_seed), cfg.val_episodes)
+
+    def __call__(self, params) -> dict:
+        t0 = time.time()
+        out = self.fn(params, self.tasks, self.keys)
+        m = jax.tree_util.tree_map(np.asarray, out.metrics)
+        r = {f"val_{k}": float(np.mean(m[k])) for k in ("CSR", "ISR", "ep_length") if k in m}
+        for k in ("SoC", "makespan"):
+            if k in m:
+                r[f"val_{k}"] = float(np.mean(m[k]))
+        r["val_s"] = round(time.time() - t0, 1)
+        return r
+
+
+def teacher_forced_loss(cfg: Primal2TrainConfig, params, episodes: data_lib.EpisodeSet, max_episodes: int = 8) -> dict:
+    """Mean cross-entropy and accuracy of ``params`` on whole held-out episodes (zero carry at each
+    episode start, chunks of ``chunk_len`` with the carry passed on; the expert's moves drive the replay)."""
+    step = _make_eval_step(cfg.dtype, cfg.replay_on_target)
+    t_len = cfg.chunk_len
+    tot = cor = cnt = 0.0
+    for e in range(min(len(episodes), max_episodes)):
+        ep = episodes.episode(e)
+        lane = jax.tree_util.tree_map(lambda x: x[None], lane_init(ep, cfg.replay_on_target))
+        length = ep["actions"].shape[0]
+        for t0 in range(0, length, t_len):
+            t1 = min(t0 + t_len, length)
+            a = np.zeros((1, t_len, ep["actions"].shape[1]), np.int32)
+            lb = np.zeros_like(a)
+            a[0, : t1 - t0] = ep["actions"][t0:t1]
+            lb[0, : t1 - t0] = ep["labels"][t0:t1]
+            v = (np.arange(t_len) < t1 - t0)[None]
+            (lane,), s_nll, s_cor, s_cnt = step(params, (lane,), (jnp.asarray(a),), (jnp.asarray(lb),), (jnp.asarray(v),))
+            tot, cor, cnt = tot + float(s_nll), cor + float(s_cor), cnt + float(s_cnt)
+    if cnt == 0:
+        raise ValueError("teacher_forced_loss: no validation samples")
+    return {"val_loss": tot / cnt, "val_acc": cor / cnt, "val_samples": int(cnt)}
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def _np_tree(tree):
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+def save_train_state(path, cfg: Primal2TrainConfig, params, opt_state, *, step: int, lanes: _Lanes,
+                     extra: dict | None = None):
+    payload = {
+        "format": STATE_FORMAT, "version": STATE_VERSION, "train_config": cfg.to_dict(), "step": int(step),
+        "cursor": json.dumps(lanes.cursor()), "lanes": lanes.dynamic(), "extra": json.dumps(extra or {}),
+        "params": _np_tree(params), "opt_state": _np_tree(serialization.to_state_dict(opt_state)),
+    }
+    atomic_write_bytes(path, serialization.msgpack_serialize(payload))
+    return Path(path)
+
+
+def _config_diff(stored: dict, wanted: dict, allow=()) -> list[str]:
+    keys = sorted(set(stored) | set(wanted))
+    return [f"{k}: checkpoint {stored.get(k)!r} vs requested {wanted.get(k)!r}" for k in keys
+            if k not in _RESUME_FREE and k not in allow and stored.get(k) != wanted.get(k)]
+
+
+def load_train_state(path, cfg: Primal2TrainConfig | None = None, allow_changes=()):
+    """-> ``(cfg, params, opt_state, step, cursor, lanes_dynamic, extra)``; CheckpointMismatchError
+    naming the differing fields when ``cfg`` differs in a trajectory-relevant field (cadence and
+    validation fields may differ; ``allow_changes`` lists more, e.g. ``max_steps`` or ``lr``)."""
+    from steam_jax.policies.primal2.network import check_params
+
+    fixed = {"lanes", "chunk_len", "optimizer"} & set(allow_changes)
+    if fixed:
+        raise CheckpointMismatchError(f"{sorted(fixed)} cannot change when resuming")
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointMismatchError(f"training checkpoint {path} does not exist")
+    try:
+        payload = serialization.msgpack_restore(path.read_bytes())
+    except Exception as e:
+        raise CheckpointMismatchError(f"{path} is corrupt or not a training checkpoint (msgpack decode failed: {e})") from e
+    if not isinstance(payload, dict) or payload.get("format") != STATE_FORMAT:
+        raise CheckpointMismatchError(f"{path} is not a steam_jax PRIMAL2 training checkpoint")
+    if payload.get("version") != STATE_VERSION:
+        raise CheckpointMismatchError(f"{path}: unsupported version {payload.get('version')!r}")
+    missing = [k for k in ("train_config", "params", "opt_state", "step", "cursor", "lanes") if k not in payload]
+    if missing:
+        raise CheckpointMismatchError(f"{path}: checkpoint lacks {missing}")
+    try:
+        stored = Primal2TrainConfig.from_dict(dict(payload["train_config"]))
+    except (TypeError, ValueError) as e:
+        raise CheckpointMismatchError(f"{path}: stored train config is invalid: {e}") from e
+    if cfg is not None:
+        diff = _config_diff(stored.to_dict(), cfg.to_dict(), allow_changes)
+        if diff:
+            raise CheckpointMismatchError(f"{path} does not match the requested run: " + "; ".join(diff))
+        stored = dataclasses.replace(stored, **{k: getattr(cfg, k) for k in (*_RESUME_FREE, *allow_changes)})
+    try:
+        check_params(payload["params"])
+    except ValueError as e:
+        raise CheckpointMismatchError(f"{path}: {e}") from e
+    params = jax.tree_util.tree_map(jnp.asarray, payload["params"])
+    template = make_optimizer(stored).init(params)
+    try:
+        opt_state = serialization.from_state_dict(template, payload["opt_state"])
+        want = jax.tree_util.tree_map(lambda x: (tuple(np.shape(x)), np.asarray(x).dtype.name), template)
+        got = jax.tree_util.tree_map(lambda x: (tuple(np.shape(x)), np.asarray(x).dtype.name), opt_state)
+        if want != got:
+            raise ValueError("optimizer state shapes/dtypes differ from the model's")
+    except Exception as e:
+        raise CheckpointMismatchError(f"{path}: optimizer state does not match: {e}") from e
+    opt_state = jax.tree_util.tree_map(jnp.asarray, opt_state)
+    return (stored, params, opt_state, int(payload["step"]), json.loads(payload["cursor"]), payload["lanes"],
+            json.loads(payload.get("extra", "{}")))
+
+
+def export_policy_checkpoint(path, params, metadata: dict | None = None):
+    """Params only, in the project's PRIMAL2 checkpoint format (what ``--checkpoint`` loads)."""
+    from steam_jax.policies.primal2.checkpoint import save_checkpoint
+
+    return save_checkpoint(path, _np_tree(params), metadata or {})
+
+
+# ----------------------------------------------------------------------------- loop
+
+
+def _append_jsonl(path: Path, row: dict):
+    with open(path, "a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
+def _cpu_seconds() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)  # all threads of this process
+    return r.ru_utime + r.ru_stime
+
+
+def plot_log(log_path, png_path) -> None:
+    """Training loss / accuracy and closed-loop success vs samples and vs CPU-hours."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(l) for l in Path(log_path).read_text().splitlines() if l.strip()]
+    tr = [r for r in rows if r.get("kind") == "train"]
+    va = [r for r in rows if r.get("kind") == "val" and "val_CSR" in r]
+    if not tr:
+        return
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    x = np.array([r["samples"] for r in tr])
+    for ax, key in zip(axes[:2], ("loss", "acc")):
+        y = np.array([r[key] for r in tr])
+        k = max(1, min(25, len(y) // 10))
+        ax.plot(x, y, alpha=0.25, color="C0")
+        ax.plot(x[k - 1:], np.convolve(y, np.ones(k) / k, mode="valid"), color="C0", label="train (smoothed)")
+        tf = [r for r in rows if r.get("kind") == "val" and f"val_{key}" in r]
+        if tf:
+            ax.plot([r["samples"] for r in tf], [r[f"val_{key}"] for r in tf], "o-", color="C1", label="held-out")
+        ax.set_xlabel("agent-steps seen")
+        ax.set_ylabel({"loss": "cross-entropy", "acc": "expert-action accuracy"}[key])
+    ax = axes[2]
+    if va:
+        ax.plot([r["cpu_s"] / 3600 for r in va], [r["val_CSR"] for r in va], "o-", label="success (CSR)")
+        ax.plot([r["cpu_s"] / 3600 for r in va], [r["val_ISR"] for r in va], "s--", label="ISR")
+    ax.set_xlabel("CPU-hours")
+    ax.set_ylabel("closed-loop validation")
+    ax.set_ylim(-0.02, 1.02)
+    for a in axes:
+        a.grid(alpha=0.3)
+        a.legend()
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=100)
+    plt.close(fig)
+
+
+def train(cfg: Primal2TrainConfig, data_dir, out_dir, *, val_dir=None, resume: bool = False, resume_from=None,
+          allow_changes=(), stop_step: int | None = None, time_budget_s: float | None = None,
+          progress: bool = True, plot: bool = True) -> dict:
+    """Train (or resume) PRIMAL2 by imitation of the expert plans in ``data_dir``.
+
+    Args:
+      cfg: hyper-parameters; on resume they must match the checkpoint (except cadence / validation).
+      data_dir: a ``data-primal2`` dataset (new shards join each lane group at its next epoch).
+      out_dir: run directory: ``train_state.msgpack``, ``policy.msgpack``, ``log.jsonl``, ``curve.png``.
+      val_dir: optional held-out dataset for the teacher-forced validation loss.
+      resume: continue from ``out_dir/train_state.msgpack``; resume_from: from this train state.
+      allow_changes: config fields that may differ on resume (e.g. ``max_steps``, ``lr``).
+      stop_step: stop after this step (default ``max_steps``); time_budget_s: stop after this much wall
+        time in this call (a checkpoint is written either way).
+    Returns:
+      summary dict (step, samples, wall and CPU seconds, last metrics).
+    """
+    from steam_jax.policies.primal2.network import init_params
+
+    out_dir = Path(out_dir)
+    state_path, log_path = out_dir / STATE_FILE, out_dir / LOG_FILE
+    if not resume and resume_from is None and state_path.exists():
+        raise ValueError(f"{state_path} exists: pass resume=True (--resume) or use another out dir")
+    data_lib.read_manifest(data_dir)  # clear error before any compute
+    if resume or resume_from is not None:
+        src = Path(resume_from) if resume_from is not None else state_path
+        cfg, params, opt_state, step, cursor, dynamic, extra = load_train_state(src, cfg, allow_changes)
+        lanes = _Lanes(data_dir, cfg, cursor, dynamic)
+    else:
+        lanes = _Lanes(data_dir, cfg)
+        params = init_params(jax.random.PRNGKey(cfg.param_seed))
+        opt_state = make_optimizer(cfg).init(params)
+        step, extra = 0, {}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if step == 0 and log_path.exists():
+        log_path.unlink()
+    stop = cfg.max_steps if stop_step is None else min(int(stop_step), cfg.max_steps)
+    step_fn = make_train_step(cfg)
+    sched = lr_schedule(cfg)
+    val_eps = data_lib.load_episodes(val_dir) if val_dir is not None else None
+    closed = _ClosedLoop(cfg, params) if cfg.val_every_s > 0 else None
+    samples = int(extra.get("samples", 0))
+    wall0, cpu0 = float(extra.get("wall_s", 0.0)), float(extra.get("cpu_s", 0.0))
+    t_start, c_start = time.time(), _cpu_seconds()
+    t_ckpt = t_val = t_start
+    last = dict(extra.get("last", {}))
+    clock = lambda: {"wall_s": round(wall0 + time.time() - t_start, 1),  # noqa: E731
+                     "cpu_s": round(cpu0 + _cpu_seconds() - c_start, 1)}
+
+    def bookkeeping():
+        return {"samples": samples, **clock(), "last": last, "data_dir": str(data_dir),
+                "val_dir": None if val_dir is None else str(val_dir)}
+
+    def checkpoint():
+        save_train_state(state_path, cfg, params, opt_state, step=step, lanes=lanes, extra=bookkeeping())
+        export_policy_checkpoint(out_dir / POLICY_FILE, params, {
+            "step": step, "samples": samples, **clock(),
+            **{k: v for k, v in last.items() if isinstance(v, (int, float))}})
+        if plot and log_path.exists():
+            plot_log(log_path, out_dir / "curve.png")
+
+    def validate():
+        r = {}
+        if closed is not None:
+            r.update(closed(params))
+        if val_eps is not None:
+            r.update(teacher_forced_loss(cfg, params, val_eps))
+        if r:
+            last.update(r)
+            _append_jsonl(log_path, {"kind": "val", "step": step, "samples": samples, **clock(), **r})
+            if progress:
+                print("[val] step", step, " ".join(f"{k} {v:.4g}" for k, v in r.items()), flush=True)
+
+    if step == 0:
+        validate()
+    while step < stop:
+        if time_budget_s is not None and time.time() - t_start > time_budget_s:
+            break
+        acts, labs, vals = lanes.next_batch()
+        lr = float(sched(step))
+        t0 = time.time()
+        params, opt_state, states, m = step_fn(params, opt_state, tuple(lanes.states), tuple(map(jnp.asarray, acts)),
+                                               tuple(map(jnp.asarray, labs)), tuple(map(jnp.asarray, vals)))
+        lanes.states = list(states)
+        lanes.advance()
+        m = {k: float(v) for k, v in m.items()}
+        step += 1
+        samples += int(m.pop("valid"))
+        last.update({"loss": m["loss"], "acc": m["acc"]})
+        if step % cfg.log_every == 0 or step == stop:
+            row = {"kind": "train", "step": step, "samples": samples, "lr": lr, **m,
+                   "step_s": round(time.time() - t0, 3), **clock()}
+            _append_jsonl(log_path, row)
+            if progress:
+                print(f"step {step} samples {samples} loss {m['loss']:.4f} acc {m['acc']:.3f} "
+                      f"|g| {m['grad_norm']:.3f} lr {lr:.2e} {row['step_s']:.2f}s/step", flush=True)
+        if cfg.val_every_s > 0 and time.time() - t_val > cfg.val_every_s:
+            validate()
+            t_val = time.time()
+        if time.time() - t_ckpt > cfg.ckpt_every_s:
+            checkpoint()
+            t_ckpt = time.time()
+    checkpoint()
+    return {"step": step, "samples": samples, **clock(), **last}

@@ -1,0 +1,72 @@
+"""experiments/paper/primal2_protocol.py: cells, episodes, derived metrics and resume rules (no rollouts)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from steam_jax import maps
+
+SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "paper" / "primal2_protocol.py"
+
+
+@pytest.fixture(scope="module")
+def proto():
+    spec = importlib.util.spec_from_file_location("primal2_protocol", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["primal2_protocol"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_paper_table_is_complete_and_matches_the_protocol(proto):
+    for s, counts in proto.AGENTS.items():
+        assert tuple(sorted(proto.PAPER[s])) == counts
+        for row in proto.PAPER[s].values():
+            assert set(row) == {"CSR", "makespan", "runtime", "reward"}
+    assert proto.PAPER["dense_mazes"][160]["CSR"] == ((0.19, 0.07), (0.34, 0.08))
+    assert proto.PAPER["warehouse"][192]["reward"] == ((561.11, 14.42), (472.95, 13.74))
+
+
+def test_plan_runs_paper_arms_first_and_shields_on_the_two_densest_cells(proto):
+    jobs = proto.plan(["dense_mazes", "warehouse"], None, "densest2")
+    first_shield = next(i for i, j in enumerate(jobs) if j[2][2] is not None)
+    assert all(j[2][2] is None for j in jobs[:first_shield]) and len(jobs[:first_shield]) == 2 * 2 * 5
+    shielded = {(j[0], j[1]) for j in jobs if j[2][2] is not None}
+    assert shielded == {("dense_mazes", 146), ("dense_mazes", 160), ("warehouse", 184), ("warehouse", 192)}
+    assert len(jobs) == 20 + 4 * 2
+    assert len(proto.plan(["warehouse"], (4,), "none")) == 2
+
+
+def test_cells_share_episodes_across_arms_and_agent_counts(proto):
+    a = proto.cell_specs("dense_mazes", 32, 3)
+    b = proto.cell_specs("dense_mazes", 160, 3)
+    assert [(s.map_name, s.map_str, s.seed) for s in a] == [(s.map_name, s.map_str, s.seed) for s in b]
+    assert a[0].map_str == maps.primal2_maze_map(1000, 40, (1, 21), (0.3, 0.8))
+    assert len({s.map_str for s in a}) == 3 and [s.seed for s in a] == [0, 1, 2]
+    w = proto.cell_specs("warehouse", 128, 2)
+    assert [s.seed for s in w] == [0, 1] and w[0].map_str == maps.benchmark_maps("warehouse")["wfi_warehouse"]
+
+
+def test_finish_metrics(proto):
+    rec = {"metrics": {"steps": 37.0, "ep_length": 20.5, "CSR": 0.0}, "env_grid_search": {"num_agents": 4}}
+    m = proto.finish_metrics(rec)["metrics"]
+    assert m["makespan"] == 37.0 and m["SoC"] == 82.0
+
+
+def test_resume_refuses_other_settings_and_writes_nothing_without_cells(proto, tmp_path, capsys):
+    out = tmp_path / "p.json"
+    out.write_text(json.dumps({"setting": {"policy": "other"}, "cells": []}))
+    with pytest.raises(SystemExit, match="was made with"):
+        proto.main(["--policy", "greedy", "--episodes", "2", "--out", str(out)])
+    fresh = tmp_path / "q.json"
+    proto.main(["--policy", "greedy", "--episodes", "2", "--agents", "4", "--time-budget", "-1", "--out", str(fresh)])
+    assert not fresh.exists()  # no cell finished: no file that could look like results
+    assert "Not run (time budget): dense_mazes-4 greedy" in capsys.readouterr().out
+    for bad in (["--agents", "x"], ["--agents", "0"], ["--episodes", "0"], ["--sets", "random"]):
+        with pytest.raises(SystemExit):
+            proto.main(["--policy", "greedy", "--out", str(tmp_path / "r.json"), *bad])

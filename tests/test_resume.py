@@ -1,0 +1,115 @@
+"""Resumable evaluation: a killed ``steam-jax eval --out`` keeps its finished chunks in OUT.partial,
+``--resume`` continues, and the final file equals an uninterrupted run's episode for episode; a resume
+with other settings is refused naming the difference."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from steam_jax import cli, resumable
+
+# 4 maps x 2 agent counts x 3 seeds = 24 episodes, one per chunk; sampled greedy + stall escape, so
+# every episode's key matters. Two agent counts = two compiles: the second one leaves a window in which
+# the run is surely unfinished when we kill it.
+ARGS = ["eval", "--generator", "random", "--size", "8", "--num-maps", "4", "--agents", "2", "--agents", "3",
+        "--seeds", "0:3", "--max-steps", "12", "--chunk-size", "1", "--action-mode", "sample",
+        "--stall-escape", "2", "--quiet"]
+TOTAL = 24
+
+
+def _strip(records):
+    """Records without the measured wall times (the only fields that may differ between runs)."""
+    return [{**r, "metrics": {k: v for k, v in r["metrics"].items() if not k.startswith("runtime")}} for r in records]
+
+
+def _kill_when_partial(out, timeout=300.0):
+    part = resumable.partial_path(out)
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    proc = subprocess.Popen([sys.executable, "-m", "steam_jax.cli", *ARGS, "--out", str(out)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    try:
+        while not part.exists():
+            if proc.poll() is not None:
+                pytest.fail(f"eval ended (rc {proc.returncode}) before writing {part}: {proc.stderr.read()[-2000:]}")
+            if time.time() - t0 > timeout:
+                pytest.fail("no partial file after {timeout} s")
+            time.sleep(0.01)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        proc.stderr.close()
+
+
+def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, capsys):
+    out = tmp_path / "res.json"
+    _kill_when_partial(out)
+    part = resumable.partial_path(out)
+    assert not out.exists(), "the final file must not exist before the run completes"
+    stored = json.loads(part.read_text())  # atomic writes: always complete JSON
+    assert stored["format"] == resumable.FORMAT and not part.name.endswith(".json")
+    n_done = sum(len(v) for v in stored["arms"].values())
+    assert 1 <= n_done < TOTAL, n_done
+
+    # without --resume the interrupted run is never overwritten
+    assert cli.main([*ARGS, "--out", str(out)]) == 2
+    assert "pass --resume" in capsys.readouterr().err
+    # other settings are refused, naming each difference
+    assert cli.main([*ARGS[:-1], "--seeds", "0:4", "--out", str(out), "--resume", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "seeds: stored [0, 1, 2], requested [0, 1, 2, 3]" in err
+    bad = [a if a != "sample" else "argmax" for a in ARGS]
+    assert cli.main([*bad, "--out", str(out), "--resume"]) == 2
+    assert "arms[0].action_mode: stored 'sample', requested 'argmax'" in capsys.readouterr().err
+    assert json.loads(part.read_text()) == stored  # refusals leave the partial file alone
+
+    assert cli.main([*ARGS, "--out", str(out), "--resume"]) == 0
+    assert f"resuming: {n_done} finished episode records" in capsys.readouterr().out
+    assert not part.exists()
+    resumed = json.loads(out.read_text())
+
+    straight = tmp_path / "straight.json"
+    assert cli.main([*ARGS, "--out", str(straight)]) == 0
+    want = json.loads(straight.read_text())
+    assert len(want) == TOTAL
+    assert _strip(resumed) == _strip(want)  # same episodes, same order, same metrics
+    # the kept chunks really were kept (not recomputed): their runtimes are the stored ones
+    kept = {(li, k): rec for li, k, rec in stored["arms"]["greedy+stall2"]}
+    assert all(resumed[k]["metrics"]["runtime"] == rec["metrics"]["runtime"] for (_, k), rec in kept.items())
+
+
+def test_config_diff_names_fields():
+    a = {"env": {"max_episode_steps": 12}, "arms": [{"alias": "g", "steam": None}], "seeds": [0, 1]}
+    b = {"env": {"max_episode_steps": 16}, "arms": [{"alias": "g", "steam": {"alpha": 0.3}}], "seeds": (0, 1)}
+    assert resumable.config_diff(a, a) == [] and resumable.config_diff(a, {**a, "seeds": (0, 1)}) == []
+    assert resumable.config_diff(a, b) == [
+        "arms[0].steam: stored null, requested absent",
+        "arms[0].steam.alpha: stored absent, requested 0.3",
+        "env.max_episode_steps: stored 12, requested 16",
+    ]
+
+
+def test_config_out_dir_resume_reuses_finished_algorithms(tmp_path, capsys):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("maps: {generator: random, size: 8, count: 1}\nenvironment:\n  max_episode_steps: 6\n"
+                   "  num_agents: 2\nalgorithms:\n  a: {name: greedy}\n  b: {name: greedy, stall_escape: 2}\n")
+    out = tmp_path / "out"
+    assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--quiet"]) == 0
+    mtime = (out / "a.json").stat().st_mtime_ns
+    os.unlink(out / "b.json")
+    # an interrupted b: its partial file is what --resume continues from
+    resumable.PartialRun(out / "b.json", {"fingerprint": json.loads((out / "config_fingerprint.json").read_text())["fingerprint"],
+                                         "alias": "b"}).add("b", {})
+    assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--quiet"]) == 2
+    assert "pass --resume" in capsys.readouterr().err
+    assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--quiet", "--resume"]) == 0
+    assert (out / "a.json").stat().st_mtime_ns == mtime  # finished earlier: reused, not rerun
+    assert json.loads((out / "b.json").read_text())[0]["algorithm"] == "b"
+    assert sorted(os.listdir(out)) == ["a.json", "b.json", "config_fingerprint.json"]
