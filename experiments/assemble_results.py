@@ -19,6 +19,7 @@ PARTS = [
     ("Paper protocol (issue 6)", "results/paper.md"),
     ("STEAM vs CS-PIBT (issue 7)", "results/shield_comparison.md"),
     ("Shield speed (issue 7)", "results/shields.md"),
+    ("STEAM fidelity (issue 12)", "results/steam_fidelity.md"),
 ]
 
 

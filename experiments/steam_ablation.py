@@ -5,7 +5,8 @@ Cells: benchmark mazes (first E maps, seed 0) with 48 and 64 agents, the warehou
 collisions, ``on_target='nothing'``, 128 steps. Variants: bare greedy, full STEAM and each module
 alone (plus optional extra rows). Reports mean +- 95% CI (normal approx.) of CSR, ISR, makespan, SoC,
 the paired ISR difference against the bare policy, and STEAM's own counters (points per update,
-overflow, re-routed / delayed agents per update, moves per agent-step).
+pairs never formed (``unpaired``: more than ``pair_group`` agents on one cell at one offset), overflow
+beyond K, re-routed / delayed agents per update, moves per agent-step).
 
 Also measures the vertex-cover approximation gap: residual (and, to get bigger graphs, all)
 conflict graphs recorded along the full-STEAM trajectories, jitted cover vs scipy MILP.
@@ -134,8 +135,8 @@ def main():
         tlist = [task_for_spec(s, env_cfg) for s in specs]
         tasks = stack_tasks(tlist)
         print(f"\n## {cell}: {len(specs)} episodes, map {tuple(tasks.obstacles.shape[1:])} (padded)", flush=True)
-        print("| variant | CSR | ISR | ISR - greedy (paired) | makespan | SoC | moves/agent-step | points/update | overflow/update | rerouted/update | delayed/update | wall s |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+        print("| variant | CSR | ISR | ISR - greedy (paired) | makespan | SoC | moves/agent-step | points/update | unpaired/update | overflow/update | rerouted/update | delayed/update | wall s |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         base_isr = None
         for name, cfg in variants.items():
             pol = greedy if cfg is None else wrap(greedy, cfg)
@@ -150,10 +151,11 @@ def main():
             if cfg is not None and cfg.needs_update:
                 d = jax.tree.map(np.asarray, out.policy_state.diag)
                 nu = np.maximum(d.num_updates, 1)
-                extra = (f"{np.mean(d.total_points / nu):.1f} | {np.mean(d.total_overflow / nu):.1f} | "
+                extra = (f"{np.mean(d.total_points / nu):.1f} | {np.mean(d.total_unpaired / nu):.2f} | "
+                         f"{np.mean(d.total_overflow / nu):.1f} | "
                          f"{np.mean(d.total_rerouted / nu):.1f} | {np.mean(d.total_delayed / nu):.2f}")
             else:
-                extra = "- | - | - | -"
+                extra = "- | - | - | - | -"
             print(f"| {name} | {fmt(m['CSR'])} | {fmt(isr)} | {fmt(isr - base_isr)} | {fmt(m['makespan'])} | "
                   f"{fmt(m['SoC'])} | {np.mean(mv):.4f} | {extra} | {wall:.0f} |", flush=True)
             raw[f"{cell}/{name}"] = {k: v.tolist() for k, v in m.items()}

@@ -9,10 +9,11 @@ Cells (as in experiments/steam_ablation.py): ``bmaze-N`` = the first E benchmark
 (metric ISR) or ``restart`` (lifelong; metric avg_throughput).
 
     python experiments/steam_fidelity.py --cells bmaze-32,bmaze-48,wh-96 --episodes 16 \
-        --variants greedy,STEAM,parked-exclude --ref STEAM
+        --variants old,greedy,parked-exclude,H-full,field-exit,H-full+exit --ref old
     python experiments/steam_fidelity.py --on-target restart --variants greedy,STEAM --ref greedy
 
-Variants: every key of VARIANTS (``greedy`` = no STEAM).
+Variants: every key of VARIANTS (``greedy`` = no STEAM; ``old`` = the defaults before issue 12, H = 16
+and the 'enter' field; the others change one option of ``old``, except ``STEAM*``).
 """
 
 from __future__ import annotations
@@ -38,15 +39,14 @@ from steam_jax.evaluation import mean_ci, stack_tasks, task_for_spec  # noqa: E4
 from steam_jax.policies.greedy import make_greedy_policy  # noqa: E402
 from steam_jax.steam import SteamConfig, wrap  # noqa: E402
 
-BASE = SteamConfig()
+BASE = SteamConfig(horizon=16, corrected_field="enter")  # the defaults before issue 12
 VARIANTS = {
     "greedy": None,
-    "STEAM": BASE,  # the current defaults
-    "parked-include": dataclasses.replace(BASE, parked_agents="include"),
+    "STEAM": SteamConfig(),  # the current defaults (horizon 'full', 'exit' field, parked 'include')
+    "STEAM-parked-exclude": SteamConfig(parked_agents="exclude"),
+    "old": BASE,
     "parked-exclude": dataclasses.replace(BASE, parked_agents="exclude"),
-    "H16": dataclasses.replace(BASE, horizon=16),
     "H-full": dataclasses.replace(BASE, horizon="full"),
-    "field-enter": dataclasses.replace(BASE, corrected_field="enter"),
     "field-exit": dataclasses.replace(BASE, corrected_field="exit"),
     "H-full+exit": dataclasses.replace(BASE, horizon="full", corrected_field="exit"),
 }

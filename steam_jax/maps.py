@@ -198,7 +198,8 @@ def parse_map(text, name: str | None = None) -> MapSpec:
     known = np.isin(chars, list(".#@$!")) | ascii_letter
     if not known.all():
         r, c = np.argwhere(~known)[0]
-        raise ValueError(f"unknown map symbol {chars[r, c]!r} at row {r}, col {c}")
+        # str(): numpy 2 reprs a numpy scalar as np.str_('?'); the message names the character itself
+        raise ValueError(f"unknown map symbol {str(chars[r, c])!r} at row {r}, col {c}")
     obstacles = chars == "#"
     free = ~obstacles
     has_special = bool(np.isin(chars, list(_SPECIALS)).any())

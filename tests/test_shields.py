@@ -781,3 +781,21 @@ def test_runner_steam_stall_shield_never_blocked(system, warehouse_like):
     assert float(out.metrics["invalid_actions"]) == 0.0
     bare = run(task, jax.random.PRNGKey(0), make_greedy_policy(), ())
     assert float(bare.metrics["blocked"]) > 0  # unshielded greedy does bump into others in this scene
+
+
+def test_filter_protocol_has_its_own_module_and_no_import_circle():
+    # cs_pibt and stall import the protocol from shields/base.py, never shields/wrappers (which imports them)
+    import ast
+    import inspect
+
+    from steam_jax.shields import base, cs_pibt, stall, wrappers
+
+    for mod in (cs_pibt, stall, base):
+        names = set()
+        for node in ast.walk(ast.parse(inspect.getsource(mod))):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                names.add(node.module)
+            elif isinstance(node, ast.Import):
+                names.update(a.name for a in node.names)
+        assert "steam_jax.shields.wrappers" not in names and "steam_jax.shields" not in names, mod.__name__
+    assert wrappers.ActionFilter is base.ActionFilter is ActionFilter

@@ -502,7 +502,7 @@ def test_full_horizon_resolution_and_episode_bound():
     assert SteamConfig(horizon="full").resolved_horizon((1, 40)) == 39
     assert SteamConfig(horizon="full", episode_steps=20).resolved_horizon((1, 40)) == 20
     assert SteamConfig(horizon="full").resolved_horizon((5, 5)) == 24
-    c16 = SteamConfig(spatial=False, emergent=False, max_points=4)
+    c16 = SteamConfig(spatial=False, emergent=False, max_points=4, horizon=16)
     assert int(update_jit(c16, make_params(c16), obs)["points"].num_found) == 0
     full = SteamConfig(spatial=False, emergent=False, max_points=4, horizon="full")
     u = update_jit(full, make_params(full), obs)
@@ -510,7 +510,8 @@ def test_full_horizon_resolution_and_episode_bound():
     np.testing.assert_array_equal(u["points"].cells[0, 0], [0, 18])
     # the meeting lies beyond the episode when fewer than 18 steps are left
     short = SteamConfig(spatial=False, emergent=False, max_points=4, horizon="full", episode_steps=30)
-    for step, found in ((12, 1), (13, 0)):
+    # ... and an episode that outlives episode_steps (a mismatched config) falls back to the static H
+    for step, found in ((12, 1), (13, 0), (29, 0), (30, 1)):
         assert int(update_jit(short, make_params(short), obs.replace(step=jnp.int32(step)))["points"].num_found) == found
 
 

@@ -36,12 +36,15 @@ class SteamConfig:
     Static:
       update_interval: congestion-aware update every this many env steps (paper: 5).
       spatial, temporal, emergent: module switches (all False == the bare policy, bit for bit).
-      horizon: H, prediction horizon in steps (an int >= 1), or ``'full'``: the paper's whole
-        shortest path, i.e. ``min(episode_steps, H_map * W_map - 1)`` steps (no shortest path is
+      horizon: H, prediction horizon in steps (an int >= 1), or ``'full'`` (default): the paper's
+        whole shortest path, i.e. ``min(episode_steps, H_map * W_map - 1)`` steps (no shortest path is
         longer than the map has cells, and nothing after the episode's last step can happen), with
         the points at offsets beyond the episode's remaining steps dropped at every update.
       episode_steps: the episode length ``horizon='full'`` is bounded by (the env's
-        ``max_episode_steps``; ``evaluation.build_arm`` and the CLI set it). Unused for an int horizon.
+        ``max_episode_steps``; ``evaluation.build_arm`` and the CLI set it; set it yourself when you
+        wrap a policy by hand for longer episodes: past this step the points are no longer cut by
+        the remaining steps and H stays ``min(episode_steps, H_map * W_map - 1)``). Unused for an
+        int horizon.
       max_points: K, congestion points kept per update, earliest first (by offset h, then vertex
         before swap conflicts, then agent ids); the rest are counted in ``diagnostics.overflow``.
       pair_group: agents that share a (cell, h) are paired by a sorted-window scan over this many
@@ -56,8 +59,8 @@ class SteamConfig:
       corrected_field: which weighted cost-to-go the inner policy sees for a re-routed agent.
         'enter': ``J(u)`` = the weights of the cells entered after u (``cost2go``'s convention),
         so a penalised cell keeps its static value and looks like a shortcut from its neighbours.
-        'exit': ``J(u) + pen(u)``: the cell's own penalty is paid when it is left, so a penalised
-        cell is uphill from every neighbour and descending the field avoids it (see docs/steam.md).
+        'exit' (default): ``J(u) + pen(u)``: the cell's own penalty is paid when it is left, so a
+        penalised cell is uphill from every neighbour and descending the field avoids it (see docs/steam.md).
       window: emergent neighbourhood radius R: neighbours j with Chebyshev distance
         max(|dr|, |dc|) <= R (R = 5 is MAPF-GPT's / POGEMA's 11x11 observation window).
       detect_swaps: also predict edge-swap conflicts (P_i(h-1) = P_j(h) and P_i(h) = P_j(h-1)); each
@@ -86,12 +89,12 @@ class SteamConfig:
     spatial: bool = True
     temporal: bool = True
     emergent: bool = True
-    horizon: int | str = 16
+    horizon: int | str = "full"
     episode_steps: int = 128
     max_points: int = 128
     pair_group: int = 4
     parked_agents: str = "include"
-    corrected_field: str = "enter"
+    corrected_field: str = "exit"
     window: int = 5
     detect_swaps: bool = False
     temporal_points: str = "residual"

@@ -162,8 +162,13 @@ def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) 
     # Parked: standing on the goal while still active (on_target='nothing'); see SteamConfig.parked_agents.
     parked = obs.active & jnp.all(obs.positions == obs.goals, axis=-1)
     in_points = obs.active & ~parked if cfg.parked_agents == "exclude" else obs.active
-    # 'full': offsets past the episode's last step cannot happen (obs.step steps are done).
-    h_limit = (cfg.episode_steps - obs.step).astype(jnp.int32) if cfg.full_horizon else None
+    # 'full': offsets past the episode's last step cannot happen (obs.step steps are done). An episode
+    # that outlives episode_steps (a config that does not match the env) keeps the static bound H
+    # instead of switching STEAM off.
+    h_limit = None
+    if cfg.full_horizon:
+        left = (cfg.episode_steps - obs.step).astype(jnp.int32)
+        h_limit = jnp.where(left >= 1, left, horizon)
     pts = congestion_points(paths, in_points, wm, k, cfg.detect_swaps, cfg.pair_group, h_limit)
     out = {"points": pts, "paths": paths, "parked": parked}
 

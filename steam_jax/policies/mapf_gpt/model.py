@@ -20,19 +20,21 @@ Public entry point: :func:`apply` ``(config, params, tokens (B, 256) int32) -> (
 splits large batches into chunks inside the jitted function (``lax.map`` over chunks, the batch padded
 to a multiple of the chunk) so 10k+ sequences never build one giant attention tensor.
 
-``dtype='bfloat16'`` has two implementations (``bf16_dot``, static), because the fast one depends on
-the stack (docs/cpu_stack.md, measured by experiments/bench_cpu_stack.py):
+``dtype='bfloat16'`` has two implementations (``bf16_dot``, static); docs/cpu_stack.md has the
+measurements (experiments/bench_cpu_stack.py):
 
-* ``'f32-out'``: every matmul is bf16 x bf16 -> float32 (``preferred_element_type=float32``); all
+* ``'f32-out'`` (the default): every matmul is bf16 x bf16 -> float32 (``preferred_element_type``);
   activations, LayerNorm, softmax and GELU stay float32, only the dot operands are rounded to bf16.
   The backward pass (custom VJP) rounds the cotangent to bf16 too, so the gradient matmuls are also
-  bf16 x bf16 -> float32 (the plain JAX transpose would give f32 x bf16 dots, which run at f32 speed).
-  GPUs and XLA:CPU from jaxlib 0.10 (oneDNN/AMX) run these dots several times faster than float32.
-* ``'bf16-out'``: the dots take and give bf16 (flax ``Dense(dtype=bfloat16)``). jaxlib 0.7.1's XLA:CPU
-  has no fast bf16 x bf16 -> float32 dot (it runs at half the float32 rate), and this path runs at
-  about the float32 rate there.
-
-``bf16_dot=None`` picks ``'bf16-out'`` on XLA:CPU before jaxlib 0.10 and ``'f32-out'`` otherwise.
+  bf16 x bf16 -> float32 (JAX's own transpose would multiply the float32 cotangent by a bf16
+  operand). XLA:CPU in jaxlib 0.10 runs these dots several times faster than float32 on AMX /
+  AVX512-BF16 (through XNNPACK: ``--xla_cpu_use_xnnpack=false`` loses most of the gain).
+  jaxlib 0.7.1's XLA:CPU has no fast bf16 x bf16 -> f32 dot (its forward runs at or below the
+  float32 rate, so float32 is the fast inference there), yet its train step is still the fastest
+  of the three forms. Every dot is written as a canonical (batched) matmul: both XLA:CPU versions
+  reject some other bf16 x bf16 -> f32 layouts at run time.
+* ``'bf16-out'``: the dots take and give bf16 (flax ``Dense(dtype=bfloat16)``): the form used up
+  to issue 15 (the shipped checkpoint was trained with it); slower than 'f32-out' on both stacks.
 """
 
 from __future__ import annotations
@@ -59,22 +61,11 @@ _AUTO_CHUNK_ACCEL = 512
 
 
 BF16_DOTS = ("f32-out", "bf16-out")
-#: First jaxlib whose XLA:CPU runs bf16 x bf16 -> f32 dots fast (AMX / AVX512-BF16 through oneDNN);
-#: 0.7.1 runs them at ~half the f32 rate. Versions in between were not measured.
-_CPU_FAST_BF16_JAXLIB = (0, 10)
-
-
-def _jaxlib_version() -> tuple:
-    import jaxlib
-
-    return tuple(int(p) for p in jaxlib.__version__.split(".")[:2])
 
 
 def resolve_bf16_dot(bf16_dot=None) -> str:
-    """``None`` -> the fast bf16 matmul form of this stack (see the module docstring); else validate."""
+    """``None`` -> ``'f32-out'`` (the faster form on every stack measured); else validate."""
     if bf16_dot is None:
-        if jax.default_backend() == "cpu" and _jaxlib_version() < _CPU_FAST_BF16_JAXLIB:
-            return "bf16-out"
         return "f32-out"
     if bf16_dot not in BF16_DOTS:
         raise ValueError(f"bf16_dot must be one of {BF16_DOTS} or None (auto), got {bf16_dot!r}")
@@ -249,8 +240,7 @@ class _Attention(nn.Module):
         q = q.reshape(b, tq, nh, hd)
         k = k.reshape(b, t, nh, hd)
         v = v.reshape(b, t, nh, hd)
-        # (float32, or bf16-out: products come out in the compute dtype; jaxlib 0.7.1's XLA:CPU has no
-        # fast bf16 x bf16 -> f32 dot and rejects some of its layouts.)
+        # float32, or bf16-out: products come out in the compute dtype.
         s = jnp.einsum("bqhc,bkhc->bhqk", q, k).astype(jnp.float32) / math.sqrt(hd)
         p = jax.nn.softmax(s, axis=-1).astype(self.dtype)  # softmax in float32
         y = jnp.einsum("bhqk,bkhc->bqhc", p, v).reshape(b, tq, d)
