@@ -560,3 +560,27 @@ def test_goal_change_drops_a_live_delay():
     np.testing.assert_allclose(l1[2], ref_greedy(SCENE, POS[2], ref_field(SCENE, (6, 1))), rtol=1e-5)
     for i in (0, 1, 3):
         np.testing.assert_allclose(l1[i], ref_greedy(SCENE, POS[i], ref_field(SCENE, GOALS[i])), rtol=1e-5)
+
+
+def test_cli_and_build_arm_bound_the_full_horizon_by_the_episode():
+    from steam_jax import cli, evaluation
+
+    p = cli.build_parser()
+    a = p.parse_args(["eval", "--benchmark", "mazes", "--steam", "--steam-horizon", "full", "--max-steps", "64",
+                      "--steam-field", "enter", "--steam-parked", "exclude", "--steam-pair-group", "6"])
+    c = cli._steam_config(a)
+    assert (c.horizon, c.episode_steps, c.corrected_field, c.parked_agents, c.pair_group) == ("full", 64, "enter", "exclude", 6)
+    d = cli._steam_config(p.parse_args(["eval", "--benchmark", "mazes", "--steam", "--steam-horizon", "12"]))
+    assert d.horizon == 12 and d.corrected_field == SteamConfig().corrected_field  # unset flags keep the defaults
+    with pytest.raises(SystemExit):
+        p.parse_args(["eval", "--benchmark", "mazes", "--steam-horizon", "fulll"])
+    pol, _ = evaluation.build_arm("greedy", None, SteamConfig(horizon="full"), None, 0, 256)
+    assert pol.extras["steam_config"].episode_steps == 256
+    with pytest.raises(ValueError, match="horizon"):
+        SteamConfig(horizon="whole")
+    with pytest.raises(ValueError, match="parked_agents"):
+        SteamConfig(parked_agents="ignore")
+    with pytest.raises(ValueError, match="corrected_field"):
+        SteamConfig(corrected_field="both")
+    with pytest.raises(ValueError, match="pair_group"):
+        SteamConfig(pair_group=1)
