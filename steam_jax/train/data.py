@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import multiprocessing as mp
 import time
 from pathlib import Path
 from typing import Sequence
@@ -36,6 +35,7 @@ from typing import Sequence
 import numpy as np
 
 from steam_jax._io import atomic_write
+from steam_jax.train._common import generate_shards, refuse_other_config
 
 SEQ_LEN = 256
 NUM_HISTORY = 5
@@ -412,53 +412,13 @@ def generate_dataset(out_dir, cfg: DataConfig = DataConfig(), *, budget: int, wo
     out_dir.mkdir(parents=True, exist_ok=True)
     if budget < 1 or workers < 1:
         raise ValueError("budget and workers must be >= 1")
-    mpath = out_dir / "manifest.json"
-    if mpath.is_file():
-        old = DataConfig.from_dict(read_manifest(out_dir)["config"])
-        if old != cfg:
-            diff = {k: (v, getattr(cfg, k)) for k, v in old.to_dict().items() if cfg.to_dict()[k] != v}
-            raise ValueError(f"{out_dir} holds a dataset with another config (field: (stored, requested)): {diff}")
-    stats = {}
-    for p in sorted(out_dir.glob("shard_*.npz")):
-        try:
-            s = read_shard_stats(p)
-        except Exception as e:  # a shard is written atomically, so this means outside damage
-            raise ValueError(f"{p} is unreadable ({e}); delete it and rerun") from e
-        stats[s["shard"]] = s
-    _write_manifest(out_dir, cfg, stats)
-    total = sum(s["num_samples"] for s in stats.values())
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=budget, initial=min(total, budget), unit="samples", desc=f"data {out_dir.name}")
-    next_index = 0
-    pool = mp.get_context("spawn").Pool(workers) if workers > 1 else None
-    try:
-        while total < budget and (max_shards is None or next_index < max_shards):
-            todo = []
-            while len(todo) < workers and (max_shards is None or next_index < max_shards):
-                if next_index not in stats:
-                    todo.append(next_index)
-                next_index += 1
-            if not todo:
-                break
-            jobs = [(cfg.to_dict(), i, str(out_dir)) for i in todo]
-            results = pool.imap_unordered(_worker, jobs) if pool else map(_worker, jobs)
-            for s in results:
-                stats[s["shard"]] = s
-                total += s["num_samples"]
-                _write_manifest(out_dir, cfg, stats)
-                if bar is not None:
-                    bar.update(min(s["num_samples"], max(0, budget - bar.n)))
-                    bar.set_postfix(unsolved=sum(x["unsolved"] for x in stats.values()), shards=len(stats))
-    finally:
-        if pool is not None:
-            pool.close()
-            pool.join()
-        if bar is not None:
-            bar.close()
-    return _write_manifest(out_dir, cfg, stats)
+    if (out_dir / "manifest.json").is_file():
+        refuse_other_config(out_dir, DataConfig.from_dict(read_manifest(out_dir)["config"]), cfg, "dataset")
+    return generate_shards(
+        out_dir, cfg, worker=_worker, read_stats=read_shard_stats, write_manifest=_write_manifest,
+        count_key="num_samples", budget=budget, workers=workers, max_shards=max_shards, progress=progress,
+        unit="samples", desc=f"data {out_dir.name}",
+        postfix=lambda st: {"unsolved": sum(x["unsolved"] for x in st.values()), "shards": len(st)})
 
 
 def load_dataset(data_dir, shard_files: Sequence[str] | None = None, max_samples: int | None = None):

@@ -61,6 +61,7 @@ import numpy as np
 
 from steam_jax._io import atomic_write, atomic_write_json
 from steam_jax.train import data as data_lib
+from steam_jax.train._common import config_diff
 
 RUN_FORMAT = "steam_jax.ddg_run"
 RUN_VERSION = 1
@@ -500,11 +501,6 @@ class _Run:
         return self.dir / "init_state.msgpack", self.dir / "init_policy.msgpack"
 
 
-def _config_diff(stored: dict, wanted: dict) -> list[str]:
-    return [f"{k}: run {stored.get(k)!r} vs requested {wanted.get(k)!r}" for k in sorted(set(stored) | set(wanted))
-            if k not in _RESUME_FREE and stored.get(k) != wanted.get(k)]
-
-
 def _check_seed_ranges(cfg: DDGConfig, rounds: int, old: dict | None) -> None:
     train = (cfg.map_seed_offset, cfg.map_seed_offset + rounds * cfg.episodes_per_round)
     held = (cfg.eval_map_seed_offset, cfg.eval_map_seed_offset + cfg.eval_episodes)
@@ -529,7 +525,7 @@ def _init_run(run: _Run, cfg: DDGConfig, *, init_train_state, init_checkpoint, t
         meta = _read_json(run.meta_path)
         if meta.get("format") != RUN_FORMAT:
             raise ValueError(f"{run.meta_path} is not a steam_jax DDG run")
-        diff = _config_diff(meta["ddg_config"], cfg.to_dict())
+        diff = config_diff(meta["ddg_config"], cfg.to_dict(), _RESUME_FREE, label="run")
         if diff:
             raise ValueError(f"{run.dir} holds a DDG run with another config: " + "; ".join(diff))
         for what, given in (("init", init_train_state or init_checkpoint), ("old_data", old_data)):

@@ -53,7 +53,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import multiprocessing as mp
 import time
 from pathlib import Path
 from typing import Sequence
@@ -61,6 +60,7 @@ from typing import Sequence
 import numpy as np
 
 from steam_jax._io import atomic_write, atomic_write_json
+from steam_jax.train._common import generate_shards, refuse_other_config
 
 FORMAT = "steam_jax.primal2_data"
 VERSION = 1
@@ -361,51 +361,14 @@ def generate_dataset(out_dir, cfg: Primal2DataConfig = Primal2DataConfig(), *, b
         raise ValueError("max_shards must be >= 1")
     out_dir.mkdir(parents=True, exist_ok=True)
     if (out_dir / MANIFEST).is_file():
-        old = Primal2DataConfig.from_dict(read_manifest(out_dir)["config"])
-        if old != cfg:
-            diff = {k: (v, cfg.to_dict()[k]) for k, v in old.to_dict().items() if cfg.to_dict()[k] != v}
-            raise ValueError(f"{out_dir} holds a PRIMAL2 dataset with another config (field: (stored, requested)): {diff}")
-    stats = {}
-    for p in sorted(out_dir.glob("shard_*.npz")):
-        try:
-            s = read_shard_stats(p)
-        except Exception as e:  # shards are written atomically: this is outside damage
-            raise ValueError(f"{p} is unreadable ({e}); delete it and rerun") from e
-        stats[s["shard"]] = s
-    _write_manifest(out_dir, cfg, stats)
-    total = sum(s["samples"] for s in stats.values())
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=budget, initial=min(total, budget), unit="agent-steps", desc=f"data-primal2 {out_dir.name}")
-    next_index = 0
-    pool = mp.get_context("spawn").Pool(workers) if workers > 1 else None
-    try:
-        while total < budget and (max_shards is None or next_index < max_shards):
-            todo = []
-            while len(todo) < workers and (max_shards is None or next_index < max_shards):
-                if next_index not in stats:
-                    todo.append(next_index)
-                next_index += 1
-            if not todo:
-                break
-            jobs = [(cfg.to_dict(), i, str(out_dir)) for i in todo]
-            for s in (pool.imap_unordered(_worker, jobs) if pool else map(_worker, jobs)):
-                stats[s["shard"]] = s
-                total += s["samples"]
-                _write_manifest(out_dir, cfg, stats)
-                if bar is not None:
-                    bar.update(min(s["samples"], max(0, budget - bar.n)))
-                    bar.set_postfix(episodes=sum(x["episodes"] for x in stats.values()),
-                                    unsolved=sum(x["unsolved"] for x in stats.values()))
-    finally:
-        if pool is not None:
-            pool.close()
-            pool.join()
-        if bar is not None:
-            bar.close()
-    return _write_manifest(out_dir, cfg, stats)
+        refuse_other_config(out_dir, Primal2DataConfig.from_dict(read_manifest(out_dir)["config"]), cfg,
+                            "PRIMAL2 dataset")
+    return generate_shards(
+        out_dir, cfg, worker=_worker, read_stats=read_shard_stats, write_manifest=_write_manifest,
+        count_key="samples", budget=budget, workers=workers, max_shards=max_shards, progress=progress,
+        unit="agent-steps", desc=f"data-primal2 {out_dir.name}",
+        postfix=lambda st: {"episodes": sum(x["episodes"] for x in st.values()),
+                            "unsolved": sum(x["unsolved"] for x in st.values())})
 
 
 # ----------------------------------------------------------------------------- loading

@@ -70,6 +70,8 @@ from jax import lax
 
 from steam_jax._io import atomic_write_bytes
 from steam_jax.train import primal2_data as data_lib
+from steam_jax.train._common import (CheckpointMismatchError, append_jsonl, config_diff, global_norm, np_tree,
+                                     read_state_payload, restore_opt_state)
 
 STATE_FORMAT = "steam_jax.primal2_train_state"
 STATE_VERSION = 1
@@ -82,10 +84,6 @@ REPLAY_ENV_STEPS = 1 << 20
 # Fields that may change between a run and its resumption (they do not change the trajectory).
 _RESUME_FREE = ("val_every_s", "val_episodes", "val_agents", "val_world", "val_max_steps", "val_on_target",
                 "val_seed", "ckpt_every_s", "log_every")
-
-
-class CheckpointMismatchError(ValueError):
-    """A PRIMAL2 training checkpoint is corrupt or does not match the requested run."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -316,10 +314,6 @@ def _nll(dtype, params, maps, vecs, labels, mask, carry):
     return jnp.where(mask, nll, 0.0), correct, carry
 
 
-def _global_norm(tree):
-    return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree_util.tree_leaves(tree)))
-
-
 def make_train_step(cfg: Primal2TrainConfig):
     """Jitted ``step(params, opt_state, groups, actions, labels, valid) -> (params, opt_state, groups,
     metrics)``; ``groups`` a tuple of ``LaneState`` (one per entry of ``cfg.lanes``), ``actions`` /
@@ -343,7 +337,7 @@ def _make_train_step(cfg: Primal2TrainConfig):
         updates, opt_state = opt.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         groups = _split_carry(groups, jax.lax.stop_gradient(carry))
-        return params, opt_state, tuple(groups), {"loss": loss, "acc": acc, "grad_norm": _global_norm(grads),
+        return params, opt_state, tuple(groups), {"loss": loss, "acc": acc, "grad_norm": global_norm(grads),
                                                   "valid": jnp.sum(mask)}
 
     return jax.jit(step, donate_argnums=(0, 1, 2))
@@ -582,25 +576,15 @@ def teacher_forced_loss(cfg: Primal2TrainConfig, params, episodes: data_lib.Epis
 # ----------------------------------------------------------------------------- checkpoints
 
 
-def _np_tree(tree):
-    return jax.tree_util.tree_map(np.asarray, tree)
-
-
 def save_train_state(path, cfg: Primal2TrainConfig, params, opt_state, *, step: int, lanes: _Lanes,
                      extra: dict | None = None):
     payload = {
         "format": STATE_FORMAT, "version": STATE_VERSION, "train_config": cfg.to_dict(), "step": int(step),
         "cursor": json.dumps(lanes.cursor()), "lanes": lanes.dynamic(), "extra": json.dumps(extra or {}),
-        "params": _np_tree(params), "opt_state": _np_tree(serialization.to_state_dict(opt_state)),
+        "params": np_tree(params), "opt_state": np_tree(serialization.to_state_dict(opt_state)),
     }
     atomic_write_bytes(path, serialization.msgpack_serialize(payload))
     return Path(path)
-
-
-def _config_diff(stored: dict, wanted: dict, allow=()) -> list[str]:
-    keys = sorted(set(stored) | set(wanted))
-    return [f"{k}: checkpoint {stored.get(k)!r} vs requested {wanted.get(k)!r}" for k in keys
-            if k not in _RESUME_FREE and k not in allow and stored.get(k) != wanted.get(k)]
 
 
 def load_train_state(path, cfg: Primal2TrainConfig | None = None, allow_changes=()):
@@ -612,26 +596,14 @@ def load_train_state(path, cfg: Primal2TrainConfig | None = None, allow_changes=
     fixed = {"lanes", "chunk_len", "optimizer"} & set(allow_changes)
     if fixed:
         raise CheckpointMismatchError(f"{sorted(fixed)} cannot change when resuming")
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointMismatchError(f"training checkpoint {path} does not exist")
-    try:
-        payload = serialization.msgpack_restore(path.read_bytes())
-    except Exception as e:
-        raise CheckpointMismatchError(f"{path} is corrupt or not a training checkpoint (msgpack decode failed: {e})") from e
-    if not isinstance(payload, dict) or payload.get("format") != STATE_FORMAT:
-        raise CheckpointMismatchError(f"{path} is not a steam_jax PRIMAL2 training checkpoint")
-    if payload.get("version") != STATE_VERSION:
-        raise CheckpointMismatchError(f"{path}: unsupported version {payload.get('version')!r}")
-    missing = [k for k in ("train_config", "params", "opt_state", "step", "cursor", "lanes") if k not in payload]
-    if missing:
-        raise CheckpointMismatchError(f"{path}: checkpoint lacks {missing}")
+    payload = read_state_payload(path, fmt=STATE_FORMAT, version=STATE_VERSION, kind="PRIMAL2 training",
+                                 required=("train_config", "params", "opt_state", "step", "cursor", "lanes"))
     try:
         stored = Primal2TrainConfig.from_dict(dict(payload["train_config"]))
     except (TypeError, ValueError) as e:
         raise CheckpointMismatchError(f"{path}: stored train config is invalid: {e}") from e
     if cfg is not None:
-        diff = _config_diff(stored.to_dict(), cfg.to_dict(), allow_changes)
+        diff = config_diff(stored.to_dict(), cfg.to_dict(), _RESUME_FREE, allow_changes)
         if diff:
             raise CheckpointMismatchError(f"{path} does not match the requested run: " + "; ".join(diff))
         stored = dataclasses.replace(stored, **{k: getattr(cfg, k) for k in (*_RESUME_FREE, *allow_changes)})
@@ -640,16 +612,7 @@ def load_train_state(path, cfg: Primal2TrainConfig | None = None, allow_changes=
     except ValueError as e:
         raise CheckpointMismatchError(f"{path}: {e}") from e
     params = jax.tree_util.tree_map(jnp.asarray, payload["params"])
-    template = make_optimizer(stored).init(params)
-    try:
-        opt_state = serialization.from_state_dict(template, payload["opt_state"])
-        want = jax.tree_util.tree_map(lambda x: (tuple(np.shape(x)), np.asarray(x).dtype.name), template)
-        got = jax.tree_util.tree_map(lambda x: (tuple(np.shape(x)), np.asarray(x).dtype.name), opt_state)
-        if want != got:
-            raise ValueError("optimizer state shapes/dtypes differ from the model's")
-    except Exception as e:
-        raise CheckpointMismatchError(f"{path}: optimizer state does not match: {e}") from e
-    opt_state = jax.tree_util.tree_map(jnp.asarray, opt_state)
+    opt_state = restore_opt_state(path, make_optimizer(stored).init(params), payload["opt_state"])
     return (stored, params, opt_state, int(payload["step"]), json.loads(payload["cursor"]), payload["lanes"],
             json.loads(payload.get("extra", "{}")))
 
@@ -658,15 +621,10 @@ def export_policy_checkpoint(path, params, metadata: dict | None = None):
     """Params only, in the project's PRIMAL2 checkpoint format (what ``--checkpoint`` loads)."""
     from steam_jax.policies.primal2.checkpoint import save_checkpoint
 
-    return save_checkpoint(path, _np_tree(params), metadata or {})
+    return save_checkpoint(path, np_tree(params), metadata or {})
 
 
 # ----------------------------------------------------------------------------- loop
-
-
-def _append_jsonl(path: Path, row: dict):
-    with open(path, "a") as f:
-        f.write(json.dumps(row) + "\n")
 
 
 def _cpu_seconds() -> float:
@@ -782,7 +740,7 @@ def train(cfg: Primal2TrainConfig, data_dir, out_dir, *, val_dir=None, resume: b
             r.update(teacher_forced_loss(cfg, params, val_eps))
         if r:
             last.update(r)
-            _append_jsonl(log_path, {"kind": "val", "step": step, "samples": samples, **clock(), **r})
+            append_jsonl(log_path, {"kind": "val", "step": step, "samples": samples, **clock(), **r})
             if progress:
                 print("[val] step", step, " ".join(f"{k} {v:.4g}" for k, v in r.items()), flush=True)
 
@@ -805,7 +763,7 @@ def train(cfg: Primal2TrainConfig, data_dir, out_dir, *, val_dir=None, resume: b
         if step % cfg.log_every == 0 or step == stop:
             row = {"kind": "train", "step": step, "samples": samples, "lr": lr, **m,
                    "step_s": round(time.time() - t0, 3), **clock()}
-            _append_jsonl(log_path, row)
+            append_jsonl(log_path, row)
             if progress:
                 print(f"step {step} samples {samples} loss {m['loss']:.4f} acc {m['acc']:.3f} "
                       f"|g| {m['grad_norm']:.3f} lr {lr:.2e} {row['step_s']:.2f}s/step", flush=True)

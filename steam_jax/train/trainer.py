@@ -35,6 +35,8 @@ from jax import lax
 from steam_jax._io import atomic_write_bytes
 from steam_jax.policies.mapf_gpt.model import GPTConfig, check_params, init_params, make_module
 from steam_jax.train import data as data_lib
+from steam_jax.train._common import (CheckpointMismatchError, append_jsonl, config_diff, global_norm, np_tree,
+                                     read_state_payload, restore_opt_state)
 
 STATE_FORMAT = "steam_jax.mapf_gpt_train_state"
 STATE_VERSION = 1
@@ -43,10 +45,6 @@ POLICY_FILE = "policy.msgpack"
 
 # Fields that may change between a run and its resumption (they do not change the trajectory).
 _RESUME_FREE = ("eval_every", "eval_samples", "ckpt_every_s", "log_every", "eval_batch")
-
-
-class CheckpointMismatchError(ValueError):
-    """A training checkpoint is corrupt or does not match the requested run (the message says what)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,10 +139,6 @@ def _loss_and_acc(module, params, tokens, labels):
     return nll, acc
 
 
-def _global_norm(tree):
-    return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree_util.tree_leaves(tree)))
-
-
 def _step_key(cfg: TrainConfig) -> TrainConfig:
     # cadence fields do not change the compiled functions: one compilation per model/optimiser
     return dataclasses.replace(cfg, **{k: getattr(TrainConfig, k) for k in _RESUME_FREE})
@@ -177,7 +171,7 @@ def _make_train_step(cfg: TrainConfig):
         grads = jax.tree_util.tree_map(lambda g: g / tokens.shape[0], g_sum)
         updates, opt_state = opt.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
-        return params, opt_state, {"loss": loss.mean(), "acc": acc.mean(), "grad_norm": _global_norm(grads)}
+        return params, opt_state, {"loss": loss.mean(), "acc": acc.mean(), "grad_norm": global_norm(grads)}
 
     return jax.jit(step, donate_argnums=(0, 1))
 
@@ -221,10 +215,6 @@ def evaluate_loss(cfg: TrainConfig, params, tokens, labels, eval_fn=None) -> dic
 # ----------------------------------------------------------------------------- checkpoints
 
 
-def _np_tree(tree):
-    return jax.tree_util.tree_map(lambda x: np.asarray(x), tree)
-
-
 def save_train_state(path, cfg: TrainConfig, params, opt_state, *, step: int, cursor: dict, extra: dict | None = None):
     """Write the full training state atomically (msgpack): configs, step, params, optimiser state,
     data cursor ``{epoch, index, shards}`` and bookkeeping ``extra`` (samples seen, wall time, ...)."""
@@ -234,17 +224,11 @@ def save_train_state(path, cfg: TrainConfig, params, opt_state, *, step: int, cu
         "step": int(step), "cursor": {"epoch": int(cursor["epoch"]), "index": int(cursor["index"]),
                                       "shards": list(cursor["shards"])},
         "extra": json.dumps(extra or {}),
-        "params": _np_tree(params),
-        "opt_state": _np_tree(serialization.to_state_dict(opt_state)),
+        "params": np_tree(params),
+        "opt_state": np_tree(serialization.to_state_dict(opt_state)),
     }
     atomic_write_bytes(path, serialization.msgpack_serialize(payload))
     return Path(path)
-
-
-def _config_diff(stored: dict, wanted: dict, allow=()) -> list[str]:
-    keys = sorted(set(stored) | set(wanted))
-    return [f"{k}: checkpoint {stored.get(k)!r} vs requested {wanted.get(k)!r}" for k in keys
-            if k not in _RESUME_FREE and k not in allow and stored.get(k) != wanted.get(k)]
 
 
 def load_train_state(path, cfg: TrainConfig | None = None, allow_changes=()):
@@ -259,27 +243,14 @@ def load_train_state(path, cfg: TrainConfig | None = None, allow_changes=()):
     fixed = {"n_layer", "n_head", "n_embd", "batch_size", "micro_batch"} & set(allow_changes)
     if fixed:
         raise CheckpointMismatchError(f"{sorted(fixed)} cannot change when resuming")
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointMismatchError(f"training checkpoint {path} does not exist")
-    try:
-        payload = serialization.msgpack_restore(path.read_bytes())
-    except Exception as e:
-        raise CheckpointMismatchError(f"{path} is corrupt or not a training checkpoint (msgpack decode failed: {e})") from e
-    if not isinstance(payload, dict) or payload.get("format") != STATE_FORMAT:
-        raise CheckpointMismatchError(f"{path} is not a steam_jax training checkpoint (format "
-                                      f"{payload.get('format') if isinstance(payload, dict) else None!r})")
-    if payload.get("version") != STATE_VERSION:
-        raise CheckpointMismatchError(f"{path}: unsupported training-checkpoint version {payload.get('version')!r}")
-    missing = [k for k in ("train_config", "params", "opt_state", "step", "cursor") if k not in payload]
-    if missing:
-        raise CheckpointMismatchError(f"{path}: checkpoint lacks {missing}")
+    payload = read_state_payload(path, fmt=STATE_FORMAT, version=STATE_VERSION, kind="training",
+                                 required=("train_config", "params", "opt_state", "step", "cursor"))
     try:
         stored = TrainConfig.from_dict(dict(payload["train_config"]))
     except (TypeError, ValueError) as e:
         raise CheckpointMismatchError(f"{path}: stored train config is invalid: {e}") from e
     if cfg is not None:
-        diff = _config_diff(stored.to_dict(), cfg.to_dict(), allow_changes)
+        diff = config_diff(stored.to_dict(), cfg.to_dict(), _RESUME_FREE, allow_changes)
         if diff:
             raise CheckpointMismatchError(f"{path} does not match the requested run: " + "; ".join(diff))
         stored = dataclasses.replace(stored, **{k: getattr(cfg, k) for k in (*_RESUME_FREE, *allow_changes)})
@@ -288,16 +259,7 @@ def load_train_state(path, cfg: TrainConfig | None = None, allow_changes=()):
     except ValueError as e:
         raise CheckpointMismatchError(f"{path}: {e}") from e
     params = jax.tree_util.tree_map(jnp.asarray, payload["params"])
-    template = make_optimizer(stored).init(params)
-    try:
-        opt_state = serialization.from_state_dict(template, payload["opt_state"])
-        want = jax.tree_util.tree_map(lambda x: (tuple(np.shape(x)), np.asarray(x).dtype.name), template)
-        got = jax.tree_util.tree_map(lambda x: (tuple(np.shape(x)), np.asarray(x).dtype.name), opt_state)
-        if want != got:
-            raise ValueError("optimizer state shapes/dtypes differ from the model's")
-    except Exception as e:
-        raise CheckpointMismatchError(f"{path}: optimizer state does not match the model/optimiser: {e}") from e
-    opt_state = jax.tree_util.tree_map(jnp.asarray, opt_state)
+    opt_state = restore_opt_state(path, make_optimizer(stored).init(params), payload["opt_state"])
     cur = payload["cursor"]
     cursor = {"epoch": int(cur["epoch"]), "index": int(cur["index"]), "shards": [str(s) for s in cur["shards"]]}
     return stored, params, opt_state, int(payload["step"]), cursor, json.loads(payload.get("extra", "{}"))
@@ -307,7 +269,7 @@ def export_policy_checkpoint(path, cfg: TrainConfig, params, metadata: dict | No
     """Params only, in the project's MAPF-GPT checkpoint format (what ``--checkpoint`` loads)."""
     from steam_jax.policies.mapf_gpt.checkpoint import save_checkpoint
 
-    return save_checkpoint(path, cfg.model_config(), _np_tree(params), metadata or {})
+    return save_checkpoint(path, cfg.model_config(), np_tree(params), metadata or {})
 
 
 # ----------------------------------------------------------------------------- data stream
@@ -349,11 +311,6 @@ class _Stream:
 
 
 # ----------------------------------------------------------------------------- loop
-
-
-def _append_jsonl(path: Path, row: dict):
-    with open(path, "a") as f:
-        f.write(json.dumps(row) + "\n")
 
 
 def plot_log(log_path, png_path) -> None:
@@ -458,7 +415,7 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, val_dir=None, resume: bool = F
         r = evaluate_loss(cfg, params, *val, eval_fn=eval_fn)
         last.update(r)
         val_step[0] = step
-        _append_jsonl(log_path, {"kind": "val", "step": step, "samples": samples, **r,
+        append_jsonl(log_path, {"kind": "val", "step": step, "samples": samples, **r,
                                  "wall_s": round(wall_before + time.time() - t_start, 1)})
         if progress:
             print(f"[val] step {step} samples {samples} loss {r['val_loss']:.4f} acc {r['val_acc']:.4f}", flush=True)
@@ -479,7 +436,7 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, val_dir=None, resume: bool = F
         if step % cfg.log_every == 0 or step == stop:
             row = {"kind": "train", "step": step, "samples": samples, "epoch": stream.epoch, "lr": lr, **m,
                    "step_s": round(time.time() - t0, 3), "wall_s": round(wall_before + time.time() - t_start, 1)}
-            _append_jsonl(log_path, row)
+            append_jsonl(log_path, row)
             if progress:
                 print(f"step {step} samples {samples} loss {m['loss']:.4f} acc {m['acc']:.3f} lr {lr:.2e} "
                       f"{row['step_s']:.2f}s/step", flush=True)
