@@ -27,6 +27,10 @@ Collision systems (verified step for step against pogema, see tests/test_env_par
   keeps moving; then, to a fixed point, a mover whose target holds a staying agent stays. Following in
   any index order and rotations of cycles of length >= 3 are allowed; there is never an overlap.
 
+Implementation: one small-integer H x W grid per step (``_move``; uint8 up to 126 agents) holds the
+obstacles and the occupants, and the soft / block_both rules scatter their claims onto it; on CPU a
+step's cost is mostly these grid passes (experiments/bench_env_step.py, tests/test_env_collision_grid.py).
+
 Out-of-range actions inside jit are treated as wait (0) and flagged in ``StepInfo.invalid_action``;
 use ``check_actions`` on the host to reject them instead. Cells outside the (possibly padded)
 obstacle array behave as obstacles, as pogema's border ring does.
@@ -166,7 +170,22 @@ def reset(config: EnvConfig, task: Task) -> EnvState:
     )
 
 
-def _move_priority(free_t, t_flat, p_flat, active, is_move, hw):
+def _index_dtype(n: int):
+    """Smallest integer dtype for the values 0..n of a per-cell grid.
+
+    The per-step H x W grids are the main cost of a step on CPU (every scatter copies or fills the
+    whole grid), and it scales with their bytes, hence uint8 where the values fit.
+    """
+    return jnp.uint8 if n < 2 ** 8 else (jnp.int16 if n < 2 ** 15 else jnp.int32)
+
+
+def _index_grid(cells, mask, hw, n):
+    """(hw,) lowest agent index with ``mask`` whose cell is ``cells``, n where there is none."""
+    dt = _index_dtype(n)
+    return jnp.full((hw,), n, dt).at[jnp.where(mask, cells, hw)].min(jnp.arange(n, dtype=dt), mode="drop")
+
+
+def _move_priority(free_t, t_flat, p_flat, active, is_move, occupant, grid):
     """pogema's sequential priority rule, solved as a fixed point over agents (vectorised).
 
     At its turn agent i finds its target t_i occupied iff (A) a lower index j already moved into t_i,
@@ -176,17 +195,17 @@ def _move_priority(free_t, t_flat, p_flat, active, is_move, hw):
     change is exact. Equal to ``_move_priority_scan`` (tested), much faster for one episode.
     """
     n = p_flat.shape[0]
+    hw = grid.shape[0]
     idx = jnp.arange(n, dtype=jnp.int32)
-    occ = jnp.full((hw,), n, jnp.int32).at[jnp.where(active, p_flat, hw)].set(idx, mode="drop")
     base = active & is_move & free_t
-    k = occ[t_flat]
+    k = occupant
     kk = jnp.minimum(k, n - 1)
     k_after = (k < n) & (k > idx)  # occupant processed after me: still there at my turn
     k_before = (k < n) & (k < idx)
 
-    def resolve(m):
-        claim = jnp.full((hw,), n, jnp.int32).at[jnp.where(m, t_flat, hw)].min(idx, mode="drop")
-        return base & ~(claim[t_flat] < idx) & ~k_after & ~(k_before & ~m[kk])
+    def resolve(m):  # a fresh claim grid each round (the claims change)
+        claim = _index_grid(t_flat, m, hw, n)[t_flat].astype(jnp.int32)
+        return base & ~(claim < idx) & ~k_after & ~(k_before & ~m[kk])
 
     def cond(c):
         _, changed, r = c
@@ -217,30 +236,45 @@ def _move_priority_scan(free_t, t_flat, p_flat, active, hw):
     return moved
 
 
-def _move_block_both(free_t, t_flat, p_flat, active, hw):
+def _move_block_both(free_t, t_flat, p_flat, active, is_move, occupant, grid):
     """One shot: target free, not anyone's current cell, targeted by exactly one agent."""
-    occ = jnp.zeros((hw,), bool).at[jnp.where(active, p_flat, hw)].set(True, mode="drop")
-    # Only non-obstacle targets can be entered, and agents aiming at the same obstacle or at their own
-    # (occupied) cell never move anyway, so counting free targets of active agents is enough.
-    cnt = jnp.zeros((hw,), jnp.int32).at[jnp.where(active & free_t, t_flat, hw)].add(1, mode="drop")
-    return active & free_t & ~occ[t_flat] & (cnt[t_flat] == 1)
+    del is_move  # a wait targets its own (occupied) cell and never moves
+    n = p_flat.shape[0]
+    # Count the targets on the cell grid itself: an empty cell holds n, so it reads n + (number of
+    # agents aiming at it) (<= n + 5); occupied targets are ruled out by `occupant` anyway. Only
+    # non-obstacle targets can be entered, and agents aiming at an obstacle or at their own (occupied)
+    # cell never move anyway, so counting free targets of active agents is enough.
+    cnt = grid.at[jnp.where(active & free_t, t_flat, grid.shape[0])].add(1, mode="drop")[t_flat]
+    return active & free_t & (occupant == n) & (cnt.astype(jnp.int32) == n + 1)
 
 
-def _move_soft(free_t, t_flat, p_flat, active, is_move, hw):
+def _move_soft(free_t, t_flat, p_flat, active, is_move, occupant, grid):
     """Swap check, lowest-index claim, then the monotone 'blocked by a stayer' fixed point."""
     n = p_flat.shape[0]
     idx = jnp.arange(n, dtype=jnp.int32)
-    occ = jnp.full((hw,), n, jnp.int32).at[jnp.where(active, p_flat, hw)].set(idx, mode="drop")
     mover0 = active & is_move & free_t
-    j = occ[t_flat]                     # active agent on my target cell (n: none)
+    j = occupant                        # active agent on my target cell (n: none)
     has_j = mover0 & (j < n)
     jj = jnp.minimum(j, n - 1)
     swap = has_j & mover0[jj] & (t_flat[jj] == p_flat)
     mover = mover0 & ~swap
-    claim = jnp.full((hw,), n, jnp.int32).at[jnp.where(mover, t_flat, hw)].min(idx, mode="drop")
-    mover = mover & (claim[t_flat] == idx)
+    # Lowest index wins a contested cell: claims are scattered onto the cell grid as 2n + 2 - i with
+    # `max`; they exceed every value already there (<= n + 1), so a cell reads its best claim.
+    top = 2 * n + 2
+    claim = grid.at[jnp.where(mover, t_flat, grid.shape[0])].max((top - idx).astype(grid.dtype), mode="drop")
+    mover = mover & (claim[t_flat].astype(jnp.int32) == top - idx)
     # After the claim every cell has <= 1 incoming mover, so only stayer chains remain to resolve.
-    # Monotone: movers only ever turn into stayers; <= N rounds, usually a handful.
+    return _resolve_stayer_chains(mover, has_j, jj)
+
+
+def _resolve_stayer_chains(mover, has_j, j):
+    """Greatest fixed point of ``m = mover & ~(has_j & ~m[j])``: a mover whose target holds a stayer stays.
+
+    Monotone: movers only ever turn into stayers; <= N rounds, usually a handful. (A fixed
+    log2(N)-round pointer doubling and extra unrolled rounds were both slower on CPU: chains are
+    short, and the loop stops at the first round without a change.)
+    """
+    n = mover.shape[0]
 
     def cond(c):
         m, changed, k = c
@@ -248,7 +282,7 @@ def _move_soft(free_t, t_flat, p_flat, active, is_move, hw):
 
     def body(c):
         m, _, k = c
-        new = m & ~(has_j & ~m[jj])
+        new = m & ~(has_j & ~m[j])
         return new, jnp.any(new != m), k + 1
 
     mover, _, _ = lax.while_loop(cond, body, (mover, jnp.bool_(True), jnp.int32(0)))
@@ -258,22 +292,26 @@ def _move_soft(free_t, t_flat, p_flat, active, is_move, hw):
 def _move(config: EnvConfig, state: EnvState, a: Array):
     h, w = state.obstacles.shape
     hw = h * w
+    n = state.positions.shape[0]
     pos = state.positions
     tgt = pos + MOVES[a]
     inb = (tgt[:, 0] >= 0) & (tgt[:, 0] < h) & (tgt[:, 1] >= 0) & (tgt[:, 1] < w)
-    tr = jnp.clip(tgt[:, 0], 0, h - 1)
-    tc = jnp.clip(tgt[:, 1], 0, w - 1)
-    free_t = inb & ~state.obstacles[tr, tc]
     p_flat = pos[:, 0] * w + pos[:, 1]
-    # a non-enterable target is replaced by the agent's own cell (it cannot move there anyway)
-    t_flat = jnp.where(free_t, tr * w + tc, p_flat)
+    t_in = jnp.where(inb, tgt[:, 0] * w + tgt[:, 1], p_flat)
     active = state.active
-    if config.collision_system == "priority":
-        moved = _move_priority(free_t, t_flat, p_flat, active, a != 0, hw)
-    elif config.collision_system == "block_both":
-        moved = _move_block_both(free_t, t_flat, p_flat, active, hw)
-    else:
-        moved = _move_soft(free_t, t_flat, p_flat, active, a != 0, hw)
+    # One H x W grid per step: n + 1 on obstacles, the index of the active agent on its cell, n
+    # elsewhere. A single gather per agent answers "obstacle?" and "who stands there?"; the collision
+    # rule then scatters onto the same grid instead of filling another one (values up to 2n + 2).
+    dt = _index_dtype(2 * n + 2)
+    grid = jnp.where(state.obstacles.reshape(-1), n + 1, n).astype(dt)
+    grid = grid.at[jnp.where(active, p_flat, hw)].set(jnp.arange(n, dtype=dt), mode="drop")
+    cell = grid[t_in].astype(jnp.int32)
+    free_t = inb & (cell != n + 1)
+    # a non-enterable target is replaced by the agent's own cell (it cannot move there anyway)
+    t_flat = jnp.where(free_t, t_in, p_flat)
+    occupant = jnp.where(free_t, cell, n)   # active agent on the (free) target; n: none
+    move = {"priority": _move_priority, "block_both": _move_block_both, "soft": _move_soft}
+    moved = move[config.collision_system](free_t, t_flat, p_flat, active, a != 0, occupant, grid)
     moved = moved & (a != 0)
     new_pos = jnp.where(moved[:, None], tgt, pos)
     blocked = active & (a != 0) & free_t & ~moved

@@ -353,7 +353,8 @@ def test_priority_fixed_point_equals_sequential_scan(random_batch, monkeypatch):
     run = lambda: jax.jit(jax.vmap(partial(E.scan_actions, cfg)))(tasks, actions)  # noqa: E731
     _, fixed_point = run()
     monkeypatch.setattr(E, "_move_priority",
-                        lambda free_t, t, p, act, is_move, hw: E._move_priority_scan(free_t, t, p, act, hw))
+                        lambda free_t, t, p, act, is_move, occupant, grid: E._move_priority_scan(free_t, t, p, act,
+                                                                                               grid.shape[0]))
     _, sequential = run()
     assert np.asarray(sequential["blocked"]).any()  # conflicts happen
     chex.assert_trees_all_equal(fixed_point, sequential)

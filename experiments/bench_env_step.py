@@ -1,0 +1,293 @@
+"""Env-step throughput on *distinct* tasks: steam_jax.env vs pogema 1.4.0 in one run (issue 13).
+
+    python experiments/bench_env_step.py                          # 64 agents, 64x64 d=0.3, 256 tasks, soft/nothing
+    python experiments/bench_env_step.py --alt /tmp/env_old.py     # also time another env.py, interleaved
+    python experiments/bench_env_step.py --ablate                  # + rng_only / no_collide / no_chains
+    python experiments/bench_env_step.py --collision priority --on-target finish
+
+Every episode has its own pogema task (``GridConfig(seed=i)``: its own map, starts and goals; nothing
+tiled). The JAX side is one jit of ``vmap`` over episodes of a ``lax.scan`` over steps, and the random
+actions are drawn inside that loop (one draw per step and episode, ``--draw``, see ``draw_actions``),
+so their cost is counted. Compilation is excluded (one warm-up call), every call ends in ``block_until_ready``.
+pogema steps the first ``--pogema-tasks`` of the same tasks with uniform random actions for the same
+number of steps (both ``env.step``, which also builds observations, and ``move_agents`` alone).
+JAX, the ``--alt`` module and pogema are timed interleaved in each of ``--repeats`` rounds and the
+median is reported, because the machine is shared.
+
+Agent-steps/s = episodes x steps x agents / seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import importlib.util
+import os
+import platform
+import statistics
+import sys
+import time
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+warnings.filterwarnings("ignore")
+
+from steam_jax import env as E  # noqa: E402
+from steam_jax import pogema_bridge as B  # noqa: E402
+
+
+def load_env_module(path):
+    """An env.py from another path (e.g. a saved pre-optimisation copy), as its own module."""
+    spec = importlib.util.spec_from_file_location(f"alt_env_{abs(hash(path))}", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def make_tasks(args):
+    from pogema import GridConfig
+
+    out, seed = [], 0
+    while len(out) < args.episodes:
+        gc = GridConfig(size=args.size, density=args.density, num_agents=args.agents, seed=seed,
+                        collision_system=args.collision, on_target=args.on_target,
+                        max_episode_steps=args.steps, obs_radius=5)
+        seed += 1
+        try:
+            out.append((gc, B.task_from_grid_config(gc)))
+        except OverflowError:  # pogema could not place the agents on this map
+            continue
+    return out
+
+
+def _lowbias32(x):
+    """A 32-bit integer hash (Wellons' lowbias32): good avalanche, a handful of fused integer ops."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = x * jnp.uint32(0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def draw_actions(key, shape, how):
+    """Uniform actions 0..4 of ``shape`` from ``key`` (a jax.random key; for 'hash' a (seed, draw index)
+    uint32 pair).
+
+    'bits16' (default): 16 jax.random bits per agent mapped to floor(u * 5 / 2^16) (Lemire's
+    multiply-shift; one action has probability 13108/65536 instead of 13107/65536), ~3x cheaper than
+    'randint' (jax.random.randint, exactly uniform). On CPU each jax.random call is a rolled 5-round
+    threefry loop of small ops, still ~15% of a step; 'hash' (a counter-based integer hash of
+    seed, step and agent, same mapping) shows the env step with almost no RNG cost. ``--chunk K``
+    draws K steps' actions per call instead (same stream kind, K times fewer calls).
+    """
+    if how == "randint":
+        return jax.random.randint(key, shape, 0, 5, jnp.int32)
+    if how == "hash":
+        seed, t = key[0], key[1]
+        size = int(np.prod(shape))
+        ctr = t * jnp.uint32(size) + jnp.arange(size, dtype=jnp.uint32).reshape(shape)
+        u = _lowbias32(seed ^ _lowbias32(ctr)) >> 16
+    else:
+        u = jax.random.bits(key, shape, jnp.uint16)
+    return (u.astype(jnp.int32) * 5) >> 16
+
+
+def _step_keys(key, steps, how):
+    """Per-step keys for ``draw_actions``."""
+    if how == "hash":
+        seed = jax.random.bits(key, (), jnp.uint32)
+        return jnp.stack([jnp.full((steps,), seed), jnp.arange(steps, dtype=jnp.uint32)], axis=1)
+    return jax.random.split(key, steps)
+
+
+def make_runner(env_mod, config, n, steps, variant="full", draw="bits16", chunk=1):
+    """jit(vmap(episode)): reset, then ``steps`` steps with actions drawn in the loop (``draw_actions``,
+    one draw per step, or per ``chunk`` steps: an outer scan over chunks around an inner one over steps).
+
+    ``variant`` (ablations, timing only; results are not POGEMA-exact except for 'full'):
+      full       the real step;
+      rng_only   only the action draws and a trivial carry (the floor of this harness);
+      no_collide the step with collisions ignored (every mover moves);
+      no_chains  soft only: swap check + lowest-index claim, no 'blocked by a stayer' resolution.
+    """
+    shape = (n,) if chunk == 1 else (chunk, n)
+    if variant == "rng_only":
+        def episode(task, key):
+            def body(c, k):
+                return c + draw_actions(k, shape, draw).reshape(-1, n).sum(0), None
+            c, _ = jax.lax.scan(body, jnp.zeros((n,), jnp.int32), _step_keys(key, steps // chunk, draw))
+            return c
+        return jax.jit(jax.vmap(episode))
+
+    def env_step(st, a):
+        return env_mod.step(config, st, a)[0], None
+
+    def episode(task, key):
+        state = env_mod.reset(config, task)
+
+        def body(st, k):
+            a = draw_actions(k, shape, draw)
+            return env_step(st, a) if chunk == 1 else (jax.lax.scan(env_step, st, a)[0], None)
+
+        final, _ = jax.lax.scan(body, state, _step_keys(key, steps // chunk, draw))
+        return final.replace(obstacles=None, goal_queue=None)
+
+    return jax.jit(jax.vmap(episode))
+
+
+class _Patched:
+    """Context manager: temporarily replace parts of an env module while a runner is traced (ablations)."""
+
+    def __init__(self, mod, variant):
+        self.mod, self.variant, self.saved = mod, variant, {}
+
+    def __enter__(self):
+        m = self.mod
+        if self.variant == "no_collide":  # the grid is still built, the rule is "every mover moves"
+            patch = {k: (lambda free_t, t_flat, p_flat, active, *rest: active & free_t)
+                     for k in ("_move_soft", "_move_priority", "_move_block_both")}
+        else:  # no_chains: soft without its last stage (stayer chains)
+            patch = {"_resolve_stayer_chains": lambda mover, has_j, j: mover}
+        self.saved = {k: getattr(m, k) for k in patch}
+        for k, v in patch.items():
+            setattr(m, k, v)
+        return self
+
+    def __exit__(self, *exc):
+        for k, v in self.saved.items():
+            setattr(self.mod, k, v)
+
+
+def time_call(fn, *xs):
+    """(wall s, process CPU s) of one call. CPU time is the steadier number on a shared machine."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    jax.block_until_ready(fn(*xs))
+    return time.perf_counter() - t0, time.process_time() - c0
+
+
+def time_pogema(gcs, steps, rng):
+    """Agent-steps over the given tasks and [wall, CPU] seconds of env.step and of move_agents."""
+    full_t, move_t = np.zeros(2), np.zeros(2)
+    agent_steps = 0
+    clock = lambda: np.array([time.perf_counter(), time.process_time()])  # noqa: E731
+    for gc in gcs:
+        acts = rng.integers(0, 5, size=(steps, gc.num_agents))
+        env = B.make_pogema_env(gc)
+        t0 = clock()
+        for t in range(steps):
+            env.step(list(acts[t]))
+        full_t += clock() - t0
+        u = B.make_pogema_env(gc).unwrapped
+        t0 = clock()
+        for t in range(steps):
+            u.move_agents(list(acts[t]))
+        move_t += clock() - t0
+        agent_steps += steps * gc.num_agents
+    return agent_steps, full_t, move_t
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--agents", type=int, default=64)
+    p.add_argument("--size", type=int, default=64, help="square map side")
+    p.add_argument("--density", type=float, default=0.3)
+    p.add_argument("--episodes", type=int, default=256, help="distinct tasks, one per episode")
+    p.add_argument("--steps", type=int, default=128, help="steps per episode (= max_episode_steps)")
+    p.add_argument("--collision", default="soft", choices=E.COLLISION_SYSTEMS)
+    p.add_argument("--on-target", default="nothing", choices=E.ON_TARGET_MODES)
+    p.add_argument("--pogema-tasks", type=int, default=8, help="how many of the tasks pogema steps")
+    p.add_argument("--repeats", type=int, default=5, help="interleaved rounds; medians are reported")
+    p.add_argument("--alt", action="append", default=[], help="path of another env.py to time too")
+    p.add_argument("--chunk", type=int, default=1, help="steps per action draw (must divide --steps)")
+    p.add_argument("--ablate", action="store_true", help="also time rng_only / no_collide / no_chains")
+    p.add_argument("--no-pogema", action="store_true")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--draw", default="bits16", choices=("bits16", "randint", "hash"),
+                   help="how actions are drawn in the loop (see draw_actions)")
+    args = p.parse_args(argv)
+    if args.episodes < 1 or args.steps < 1 or args.repeats < 1 or args.pogema_tasks > args.episodes:
+        raise ValueError("need episodes, steps, repeats >= 1 and pogema-tasks <= episodes")
+    if args.chunk < 1 or args.steps % args.chunk:
+        raise ValueError(f"--chunk must be >= 1 and divide --steps={args.steps}, got {args.chunk}")
+
+    now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    print(f"# bench_env_step {now}; {platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} "
+          f"({jax.default_backend()}); load {os.getloadavg()}")
+    print(f"# {args.episodes} distinct tasks {args.size}x{args.size} d={args.density}, N={args.agents}, "
+          f"{args.steps} steps, {args.collision}/{args.on_target}, actions {args.draw} every {args.chunk} "
+          f"step(s), {args.repeats} rounds")
+    t0 = time.perf_counter()
+    pairs = make_tasks(args)
+    print(f"# tasks made in {time.perf_counter() - t0:.1f} s")
+    tasks = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack(xs)), *[t for _, t in pairs])
+    keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
+    config = E.EnvConfig(collision_system=args.collision, on_target=args.on_target,
+                         max_episode_steps=args.steps)
+    n = args.agents
+
+    runners = {"steam_jax": make_runner(E, config, n, args.steps, draw=args.draw, chunk=args.chunk)}
+    for path in args.alt:
+        mod = load_env_module(path)
+        runners[f"alt:{path}"] = make_runner(mod, mod.EnvConfig(**vars(config)), n, args.steps, draw=args.draw,
+                                             chunk=args.chunk)
+    if args.ablate:
+        runners["rng_only"] = make_runner(E, config, n, args.steps, "rng_only", args.draw, args.chunk)
+        for v in ("no_collide", "no_chains"):
+            if v == "no_chains" and (args.collision != "soft" or not hasattr(E, "_resolve_stayer_chains")):
+                continue
+            with _Patched(E, v):  # patched only while tracing/compiling
+                f = make_runner(E, config, n, args.steps, v, args.draw, args.chunk)
+                t0 = time.perf_counter()
+                jax.block_until_ready(f(tasks, keys))
+            runners[v] = (f, time.perf_counter() - t0)
+    compile_s = {}
+    for name, f in list(runners.items()):
+        if isinstance(f, tuple):
+            runners[name], compile_s[name] = f
+            continue
+        compile_s[name] = time_call(f, tasks, keys)[0]  # warm-up: compile + first run
+
+    agent_steps = args.episodes * args.steps * n
+    wall = {k: [] for k in runners}
+    cpu = {k: [] for k in runners}
+    pg = {"step": ([], []), "move": ([], [])}  # agent-steps/s by wall and by CPU time
+    rng = np.random.default_rng(args.seed)
+    for r in range(args.repeats):
+        for name, f in runners.items():
+            w, c = time_call(f, tasks, keys)
+            wall[name].append(w)
+            cpu[name].append(c)
+        if not args.no_pogema:
+            st, ft, mt = time_pogema([gc for gc, _ in pairs[:args.pogema_tasks]], args.steps, rng)
+            for key, t in (("step", ft), ("move", mt)):
+                pg[key][0].append(st / t[0])
+                pg[key][1].append(st / t[1])
+        print(f"# round {r}: " + ", ".join(f"{k} {wall[k][-1]:.3f}s (cpu {cpu[k][-1]:.3f})" for k in runners)
+              + (f", pogema step {pg['step'][0][-1]:,.0f}/s" if pg["step"][0] else ""), flush=True)
+
+    med = statistics.median
+    print(f"# load after: {os.getloadavg()}")
+    print("Medians over rounds; 'wall' = elapsed time, 'cpu' = this process's CPU time (steadier when shared).")
+    print("")
+    print("| variant | wall s | agent-steps/s (wall) | x pogema step (wall) | agent-steps/s (cpu) "
+          "| x pogema step (cpu) | x pogema move_agents (cpu) | compile+1st s |")
+    print("|---|---|---|---|---|---|---|---|")
+    nan = float("nan")
+    pf_w, pf_c = (med(pg["step"][0]), med(pg["step"][1])) if pg["step"][0] else (nan, nan)
+    pm_c = med(pg["move"][1]) if pg["move"][1] else nan
+    for name in runners:
+        rw, rc = agent_steps / med(wall[name]), agent_steps / med(cpu[name])
+        print(f"| {name} | {med(wall[name]):.3f} | {rw:,.0f} | {rw / pf_w:,.0f}x | {rc:,.0f} | {rc / pf_c:,.0f}x "
+              f"| {rc / pm_c:,.0f}x | {compile_s[name]:.1f} |")
+    if pg["step"][0]:
+        print(f"| pogema 1.4.0 env.step ({args.pogema_tasks} tasks) | | {pf_w:,.0f} | 1x | {pf_c:,.0f} | 1x | | |")
+        print(f"| pogema 1.4.0 move_agents only | | {med(pg['move'][0]):,.0f} | | {pm_c:,.0f} | | 1x | |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
