@@ -107,10 +107,10 @@ def _filters(args):
     return make_filters(args.shield, args.stall_escape, args.collision)
 
 
-def _build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps=128, collision_system="soft"):
+def _build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps=128, collision_system="soft", dtype=None):
     from steam_jax.evaluation import build_arm
 
-    return build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps, collision_system)
+    return build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps, collision_system, dtype=dtype)
 
 
 def cmd_eval_config(args) -> int:
@@ -119,11 +119,17 @@ def cmd_eval_config(args) -> int:
     import json
     import os
 
-    from steam_jax import eval_config, evaluation, resumable
+    from steam_jax import distributed, eval_config, evaluation, resumable
     from steam_jax.env import EnvConfig
 
+    if distributed.is_multi_process():  # every process raises this, so the job shuts down normally
+        raise distributed.JobMismatchError("eval --config runs on one process; a multi-process job takes the "
+                                           "flag form of eval (or sweep), see docs/distributed.md")
     if args.out:
         raise ValueError("with --config, results go to --out-dir (one <alias>.json per algorithm), not --out")
+    if getattr(args, "dtype", None) is not None:  # not silently dropped: configs have no dtype key yet
+        raise ValueError("--dtype applies to a single-policy eval; a --config run computes in float32 "
+                         "(the YAML algorithms have no dtype key yet)")
     if args.resume and not args.out_dir:
         raise ValueError("--resume needs --out-dir (the interrupted run's directory)")
     _check_out(args.out_dir, directory=True, what="--out-dir")
@@ -141,7 +147,9 @@ def cmd_eval_config(args) -> int:
         arms.append((a, *_build_arm(a.policy, a.checkpoint, steam_cfg, a.shield, a.stall_escape, env_config.max_episode_steps, env_config.collision_system)))
     out_dir = args.out_dir
     if out_dir:
-        fp = hashlib.sha256(repr((cfg.env, cfg.maps_source, cfg.num_agents, cfg.seeds, cfg.map_patterns, cfg.algorithms)).encode()).hexdigest()
+        ckpts = tuple(repr(_checkpoint_record(a.policy, a.checkpoint)) for a in cfg.algorithms)
+        fp = hashlib.sha256(repr((cfg.env, cfg.maps_source, cfg.num_agents, cfg.seeds, cfg.map_patterns, cfg.algorithms,
+                                  ckpts)).encode()).hexdigest()
         marker = os.path.join(out_dir, "config_fingerprint.json")
         if os.path.exists(marker):
             with open(marker) as f:
@@ -167,7 +175,8 @@ def cmd_eval_config(args) -> int:
             results += finished
             continue
         res = evaluation.evaluate(
-            env_config, pol, pol.params, specs, algorithm=a.alias, seed=a.seed, chunk_size=args.chunk_size,
+            env_config, pol, pol.params, specs, algorithm=a.alias, seed=a.seed,
+            chunk_size=args.chunk_size if a.chunk_size is None else a.chunk_size,
             filters=filters, action_mode=a.action_mode, temperature=a.temperature, progress=not args.quiet,
             devices=_devices(args), done=run.done(a.alias) if run else None,
             on_chunk=(lambda new, al=a.alias, r=run: r.add(al, new)) if run else None,
@@ -182,6 +191,15 @@ def cmd_eval_config(args) -> int:
 
 
 def _devices(args):
+    from steam_jax import distributed
+
+    if distributed.is_multi_process():  # one job: the global mesh, every device of every process
+        if getattr(args, "devices", None) not in (None, "all"):
+            raise ValueError(f"--devices {args.devices}: a multi-process job shards over every device of every "
+                             "process; give --devices all or leave it out")
+        import jax
+
+        return jax.devices()
     if getattr(args, "devices", None) in (None, "default", "1"):
         return None
     import jax
@@ -205,38 +223,77 @@ def _check_out(path, directory: bool = False, what: str = "--out") -> None:
         check_writable(path, directory=directory, what=what)
 
 
+def _checkpoint_record(policy_name, checkpoint) -> dict | None:
+    """The checkpoint an arm loads (its policy's default when none is given) by path and content, so a
+    resumed run whose default changed, or whose file was replaced under the same name, is refused."""
+    from steam_jax import resumable
+    from steam_jax.policies.registry import default_checkpoint
+
+    checkpoint = default_checkpoint(policy_name) if checkpoint is None else checkpoint
+    return None if checkpoint is None else {"path": str(checkpoint), "sha256": resumable.file_digest(checkpoint)}
+
+
 def _arm_config(alias, policy_name, checkpoint, pol, steam_cfg, shield, stall, action_mode, temperature, seed):
     """What fixes an arm's results, as stored in a resumable run's partial file."""
     from steam_jax import resumable
     from steam_jax.policies.base import resolve_action_mode
 
-    if checkpoint is None and policy_name == "mapf-gpt":
-        from steam_jax.policies import mapf_gpt
-
-        checkpoint = mapf_gpt.default_checkpoint()
-    if checkpoint is None and policy_name == "primal2":
-        from steam_jax.policies.primal2.policy import default_checkpoint
-
-        checkpoint = default_checkpoint()
     mode = resolve_action_mode(pol, action_mode)
     return {
-        "alias": alias, "policy": policy_name,
-        "checkpoint": None if checkpoint is None else {"path": str(checkpoint), "sha256": resumable.file_digest(checkpoint)},
+        "alias": alias, "policy": policy_name, "checkpoint": _checkpoint_record(policy_name, checkpoint),
         "steam": resumable.jsonable(steam_cfg), "shield": shield, "stall_escape": stall,
         "action_mode": mode, "temperature": temperature if mode == "sample" else None, "seed": seed,
+        # the network's compute dtype (mapf-gpt / primal2 only): a bf16 run never resumes an f32 one
+        **({"dtype": pol.extras["dtype"]} if "dtype" in (pol.extras or {}) else {}),
     }
+
+
+def _agree(args, maps_) -> None:
+    """In a multi-process job, stop every process (JobMismatchError) unless all parsed the same
+    arguments and loaded the same maps and checkpoint; a no-op on one process."""
+    from steam_jax import distributed, resumable
+
+    if not distributed.is_multi_process():
+        return
+    named = {"--" + k.replace("_", "-"): v for k, v in vars(args).items() if k not in ("process_id", "func")}
+    named["maps"] = [[k, resumable.text_digest(v)] for k, v in maps_.items()]
+    named["checkpoint"] = _checkpoint_record(args.policy, args.checkpoint)
+    distributed.check_same(named)
+
+
+def _done(run, alias):
+    """A resumed run's finished records. In a multi-process job only process 0 holds the partial
+    file; the others learn which episodes it has (their records stay None) so every process runs
+    the same chunks."""
+    from steam_jax import distributed
+
+    if not distributed.is_multi_process():
+        return run.done(alias) if run else None
+    have = run.done(alias) if run else {}
+    pairs = distributed.broadcast_pairs(sorted(have))
+    return have if distributed.is_main() else dict.fromkeys(pairs)
+
+
+def _worker_done() -> int:
+    import jax
+
+    print(f"steam-jax: process {jax.process_index()} of {jax.process_count()} done (process 0 prints and "
+          "writes the results)", file=sys.stderr)
+    return 0
 
 
 def cmd_eval(args) -> int:
     if args.config:
         return cmd_eval_config(args)
-    from steam_jax import evaluation, resumable
+    from steam_jax import distributed, evaluation, resumable
     from steam_jax.env import EnvConfig
     from steam_jax.policies.registry import make_policy
 
     if args.resume and not args.out:
         raise ValueError("--resume needs --out (the interrupted run's results file)")
-    _check_out(args.out)
+    main_proc = distributed.is_main()  # in a multi-process job only process 0 prints and writes
+    if main_proc:
+        _check_out(args.out)
 
     env_config = EnvConfig(
         collision_system=args.collision,
@@ -246,7 +303,7 @@ def cmd_eval(args) -> int:
     )
     maps_ = _select_maps(args)
     specs = evaluation.make_specs(maps_, args.agents or [16], args.seeds)
-    base = make_policy(args.policy, checkpoint=args.checkpoint, max_episode_steps=args.max_steps)
+    base = make_policy(args.policy, checkpoint=args.checkpoint, max_episode_steps=args.max_steps, dtype=args.dtype)
     filters = _filters(args)
     suffix = ("+" + args.shield if args.shield not in (None, "none") else "") + (
         f"+stall{args.stall_escape}" if args.stall_escape else ""
@@ -261,8 +318,9 @@ def cmd_eval(args) -> int:
     if args.steam or args.compare_steam:
         arms.append((args.policy + "-STEAM" + suffix, steam_policy, _steam_config(args)))
 
+    _agree(args, maps_)  # a multi-process job: same settings on every process, before any compile
     run = None
-    if args.out:  # finished chunks go to OUT.partial; --resume continues from it
+    if args.out and main_proc:  # finished chunks go to OUT.partial; --resume continues from it
         config = {
             "command": "eval", "env": resumable.jsonable(env_config),
             "maps": [[k, resumable.text_digest(v)] for k, v in maps_.items()],
@@ -286,17 +344,19 @@ def cmd_eval(args) -> int:
             filters=filters,
             action_mode=args.action_mode,
             temperature=args.temperature,
-            progress=not args.quiet,
+            progress=not args.quiet and main_proc,
             devices=_devices(args),
-            done=run.done(alias) if run else None,
+            done=_done(run, alias),
             on_chunk=(lambda new, a=alias: run.add(a, new)) if run else None,
         )
+    if not main_proc:
+        return _worker_done()
     keys = evaluation.TABLE_KEYS[env_config.on_target]
     rows = evaluation.summarize(results, keys=keys)
     print(
         f"{len(specs)} episodes per algorithm; {env_config.collision_system} collisions, on_target="
         f"{env_config.on_target}, {env_config.max_episode_steps} steps; {results[0]['action_mode']} actions; "
-        "mean ± 95% CI"
+        + (f"{results[0]['dtype']} compute; " if "dtype" in results[0] else "") + "mean ± 95% CI"
     )
     print(evaluation.format_table(rows, keys=keys))
     if run is not None:
@@ -315,24 +375,31 @@ def _floats(text: str) -> list[float]:
 def cmd_sweep(args) -> int:
     import os
 
-    from steam_jax import evaluation, steam, sweep
+    from steam_jax import distributed, evaluation, steam, sweep
     from steam_jax.env import EnvConfig
     from steam_jax.policies.registry import make_policy
 
-    _check_out(args.out_dir, directory=True, what="--out-dir")
+    main_proc = distributed.is_main()  # in a multi-process job only process 0 prints and writes
+    if main_proc:
+        _check_out(args.out_dir, directory=True, what="--out-dir")
     env_config = EnvConfig(args.collision, args.on_target, args.max_steps, args.obs_radius)
-    specs = evaluation.make_specs(_select_maps(args), args.agents or [16], args.seeds)
-    wrapped = steam.wrap(make_policy(args.policy, checkpoint=args.checkpoint, max_episode_steps=args.max_steps), _steam_config(args))
+    maps_ = _select_maps(args)
+    specs = evaluation.make_specs(maps_, args.agents or [16], args.seeds)
+    wrapped = steam.wrap(make_policy(args.policy, checkpoint=args.checkpoint, max_episode_steps=args.max_steps,
+                                     dtype=args.dtype), _steam_config(args))
     grid = {"alpha": args.alpha, "gamma_time": args.gamma_time}
     if args.gamma_dist is not None:
         grid["gamma_dist"] = args.gamma_dist
     params, labels, settings = sweep.make_param_grid(wrapped.params, grid)
     alias = args.policy + "-STEAM"
+    _agree(args, maps_)
     results = evaluation.evaluate(
         env_config, wrapped, params, specs, algorithm=alias, seed=args.seed, chunk_size=args.chunk_size,
         filters=_filters(args), action_mode=args.action_mode, temperature=args.temperature,
-        progress=not args.quiet, sweep_labels=labels,
+        progress=not args.quiet and main_proc, sweep_labels=labels, devices=_devices(args),
     )
+    if not main_proc:
+        return _worker_done()
     rows = sweep.summarize_settings(results, labels, settings, alias)
     print(f"{len(settings)} settings x {len(specs)} episodes in one compiled function; mean ± 95% CI")
     print("| setting | episodes | CSR | ISR | SoC | makespan |\n|---|---|---|---|---|---|")
@@ -365,7 +432,7 @@ def cmd_render(args) -> int:
     spec = evaluation.EpisodeSpec(name, maps_[name], (args.agents or [16])[0], args.seeds[0])
     task = evaluation.task_for_spec(spec, env_config)
     pol, filters = _build_arm(args.policy, args.checkpoint, _steam_config(args) if args.steam else None, args.shield,
-                              args.stall_escape, args.max_steps, args.collision)
+                              args.stall_escape, args.max_steps, args.collision, dtype=args.dtype)
     from steam_jax.policies.base import resolve_action_mode
 
     mode = resolve_action_mode(pol, args.action_mode)
@@ -441,6 +508,7 @@ def cmd_convert(args) -> int:
 def cmd_export(args) -> int:
     from steam_jax.policies.mapf_gpt.export import export_torch_checkpoint
 
+    _check_out(args.output, what="output")  # before the input is read or torch is imported
     cfg, out = export_torch_checkpoint(args.input, args.output, to=args.to)
     print(f"exported {args.input} -> {out} ({args.to}: {cfg.n_layer} layers, {cfg.n_head} heads, {cfg.n_embd} wide)")
     return 0
@@ -454,6 +522,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--config", help="a pogema-toolbox style YAML eval config (see steam_jax/eval_config.py)")
     e.add_argument("--out-dir", help="with --config: write <alias>.json per algorithm here")
     _add_common(e)
+    _add_distributed(e)
     e.add_argument("--out", help="write per-episode results (pogema-toolbox JSON layout); finished chunks are "
                    "kept in OUT.partial until the run completes")
     e.add_argument("--resume", action="store_true", help="continue an interrupted run from OUT.partial (same settings)")
@@ -463,6 +532,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sw = sub.add_parser("sweep", help="STEAM hyper-parameter grid in one compiled function (vmap over params)")
     _add_common(sw)
+    _add_distributed(sw)
     sw.add_argument("--alpha", type=_floats, default=[0.0, 0.3, 1.0], help="comma-separated values")
     sw.add_argument("--gamma-time", type=_floats, default=[0.0, 4.0, 8.0], help="comma-separated values")
     sw.add_argument("--gamma-dist", type=_floats, default=None, help="comma-separated values (default: fixed)")
@@ -517,6 +587,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _add_distributed(e) -> None:
+    """One job over P processes (jax.distributed; docs/distributed.md). Unset values come from the
+    cluster environment (SLURM under srun, Open MPI, Kubernetes, TPU) or JAX_COORDINATOR_ADDRESS."""
+    g = e.add_argument_group("multi-process job (docs/distributed.md)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="process 0's address and a free port")
+    g.add_argument("--num-processes", type=int, default=None, metavar="P")
+    g.add_argument("--process-id", type=int, default=None, metavar="I", help="0..P-1; process 0 writes the results")
+    g.add_argument("--distributed", action="store_true",
+                   help="join a job whose unset parameters come from the cluster environment (srun, mpirun)")
+    g.add_argument("--init-timeout", type=int, default=300, metavar="S",
+                   help="seconds for all processes to join before the job stops (default 300)")
+    g.add_argument("--heartbeat-timeout", type=int, default=100, metavar="S",
+                   help="seconds after which a silent process is declared dead and the job stops (default 100)")
+
+
 def _add_common(e) -> None:
     src = e.add_argument_group("maps (exactly one source)")
     src.add_argument("--maps", help="a pogema-toolbox maps.yaml file or a MovingAI .map file")
@@ -532,6 +617,9 @@ def _add_common(e) -> None:
     e.add_argument("--seeds", type=_parse_seeds, default=[0], help="task seeds: A:B (B exclusive), A or A,B,C")
     e.add_argument("--policy", default="greedy", choices=["greedy", "mapf-gpt", "lacam", "primal2"])
     e.add_argument("--checkpoint", help="MAPF-GPT or PRIMAL2 checkpoint (project format); default: the shipped one")
+    e.add_argument("--dtype", default=None, choices=["float32", "bfloat16"],
+                   help="MAPF-GPT / PRIMAL2 network compute dtype (default float32; bfloat16 = bf16 x bf16 -> f32 "
+                        "matmuls, docs/cpu_stack.md); refused for greedy / lacam")
     e.add_argument("--max-steps", type=int, default=128)
     e.add_argument("--collision", default="soft", choices=["soft", "priority", "block_both"])
     e.add_argument("--on-target", default="nothing", choices=["nothing", "finish", "restart"])
@@ -569,13 +657,59 @@ def _add_common(e) -> None:
     sh.add_argument("--stall-escape", type=int, default=0, metavar="K", help="random valid move after K stalled steps")
 
 
+def _join_job(argv):
+    """``eval`` / ``sweep`` with multi-process flags: join the ``jax.distributed`` job now, before the
+    full parser is built (its imports start a JAX backend, after which no job can be joined)."""
+    if not argv or argv[0] not in ("eval", "sweep"):
+        return None
+    early = argparse.ArgumentParser(prog=f"steam-jax {argv[0]}", add_help=False, allow_abbrev=False)
+    _add_distributed(early)
+    ns, _ = early.parse_known_args(argv[1:])
+    if not (ns.distributed or ns.coordinator or ns.num_processes is not None or ns.process_id is not None):
+        return None
+    from steam_jax import distributed
+
+    return distributed.initialize(ns.coordinator, ns.num_processes, ns.process_id,
+                                  init_timeout=ns.init_timeout, heartbeat_timeout=ns.heartbeat_timeout)
+
+
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        job = _join_job(argv)
+    except ValueError as e:
+        print(f"steam-jax: error: {e}", file=sys.stderr)
+        return 2
     args = build_parser().parse_args(argv)
+    if job is None and (getattr(args, "coordinator", None) or getattr(args, "num_processes", None) is not None
+                        or getattr(args, "process_id", None) is not None):
+        print("steam-jax: error: write --coordinator / --num-processes / --process-id in full", file=sys.stderr)
+        return 2
     try:
         return args.func(args)
     except ValueError as e:
         print(f"steam-jax: error: {e}", file=sys.stderr)
+        if job is not None and job.num_processes > 1 and not getattr(e, "collective", False):
+            _abandon_job(2)  # an error of this process alone: the others stop on the missed heartbeats
         return 2
+    except BaseException:
+        if job is not None and job.num_processes > 1:
+            import traceback
+
+            traceback.print_exc()
+            _abandon_job(1)
+        raise
+
+
+def _abandon_job(code: int):
+    """Leave a multi-process job at once. A normal exit would wait in jax's shutdown barrier for
+    processes that wait in a collective for this one; without heartbeats they stop within
+    --heartbeat-timeout s, naming this process."""
+    import os
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ Example::
       greedy-STEAM: {name: greedy, steam: {alpha: 0.3, gamma_time: 4, gamma_dist: 4, update_interval: 5}}
       gpt-shield: {name: mapf-gpt, checkpoint: checkpoints/x.msgpack, shield: cs-pibt, stall_escape: 3}
       gpt-argmax: {name: mapf-gpt, action_mode: argmax}   # default: the policy's own (mapf-gpt samples)
+      gpt-small-chunks: {name: mapf-gpt, chunk_size: 8}   # episodes per jitted call (default --chunk-size)
 """
 
 from __future__ import annotations
@@ -58,6 +59,9 @@ class AlgorithmSpec:
     action_mode: str | None = None  # None: the policy's default (mapf-gpt samples, greedy/lacam argmax)
     temperature: float = 1.0
     seed: int = 0
+    # Episodes per jitted call (None: --chunk-size). Results do not depend on it (episode keys are
+    # fold_in(seed, k) whatever the chunking), so it is left out of repr/eq: the --out-dir fingerprint.
+    chunk_size: int | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass(frozen=True)
@@ -147,6 +151,10 @@ def parse_config(data: dict, base_dir: str | Path = ".") -> EvalConfig:
         if mode not in (None, "argmax", "sample"):
             raise ValueError(f"algorithms.{alias}.action_mode must be 'argmax' or 'sample' (omit it for the "
                              f"policy's default), got {mode!r}")
+        chunk = a.get("chunk_size")
+        if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
+            raise ValueError(f"algorithms.{alias}.chunk_size (episodes per jitted call) must be an integer >= 1, "
+                             f"got {chunk!r}")
         ckpt = a.get("checkpoint", a.get("path_to_weights"))
         if ckpt is not None:
             ckpt = str((Path(base_dir) / ckpt).resolve())
@@ -161,6 +169,7 @@ def parse_config(data: dict, base_dir: str | Path = ".") -> EvalConfig:
                 action_mode=mode,
                 temperature=float(a.get("temperature", 1.0)),
                 seed=int(a.get("seed", 0)),
+                chunk_size=chunk,
             )
         )
     if not algos:

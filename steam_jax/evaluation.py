@@ -6,7 +6,8 @@ is ``runner.batch_rollout`` under one ``jax.jit`` per (num_agents, padded map sh
 
 Results use pogema-toolbox's layout: a list of
 ``{"metrics": {...}, "env_grid_search": {"map_name", "num_agents", "seed"}, "algorithm": alias}``, plus
-``"action_mode"`` (and ``"temperature"`` when sampling), which the toolbox's views ignore.
+``"action_mode"`` (and ``"temperature"`` when sampling; ``"dtype"``, the network's compute dtype, for
+mapf-gpt / primal2), which the toolbox's views ignore.
 
 Runtime: the compiled chunk is timed on the host after compilation (compile time excluded).
 ``runtime`` per episode = chunk wall time / episodes in the chunk (amortised), and
@@ -25,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from steam_jax import distributed
 from steam_jax import env as env_lib
 from steam_jax import runner
 from steam_jax.policies.base import resolve_action_mode
@@ -106,11 +108,13 @@ def make_filters(shield, stall, collision_system: str = "soft"):
     return tuple(shields.make_filters(shield, stall or None, collision_system=collision_system))
 
 
-def build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps: int = 128, collision_system: str = "soft"):
-    """(policy, filters) for one algorithm; STEAM wraps the base policy when steam_cfg is given."""
+def build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps: int = 128, collision_system: str = "soft",
+              dtype: str | None = None):
+    """(policy, filters) for one algorithm; STEAM wraps the base policy when steam_cfg is given.
+    ``dtype``: the network's compute dtype (``make_policy``; None = float32, refused for greedy/lacam)."""
     from steam_jax.policies.registry import make_policy
 
-    pol = make_policy(policy_name, checkpoint=checkpoint, max_episode_steps=max_episode_steps)
+    pol = make_policy(policy_name, checkpoint=checkpoint, max_episode_steps=max_episode_steps, dtype=dtype)
     if steam_cfg is not None:
         import dataclasses
 
@@ -142,6 +146,7 @@ def evaluate(
     temperature: float = 1.0,
     progress: bool = True,
     devices: Sequence[Any] | None = None,
+    mesh: Any | None = None,
     sweep_labels: Sequence[str] | None = None,
     done: dict[tuple[int, int], dict] | None = None,
     on_chunk: Callable[[dict[tuple[int, int], dict]], None] | None = None,
@@ -155,13 +160,18 @@ def evaluate(
 
     ``devices``: shard each chunk's episode axis over these devices (``jax.sharding.NamedSharding``
     on a 1-D mesh); the chunk is padded to a multiple of their number. ``None`` = default device.
+    ``mesh``: instead of ``devices``, a ``jax.sharding.Mesh`` (episodes split over all its axes). Either
+    may span the processes of a ``jax.distributed`` job (``steam_jax.distributed``): every process then
+    calls ``evaluate`` with the same arguments, supplies its devices' shards, and every process gets all
+    records (the caller writes them on process 0 only).
 
     ``sweep_labels``: ``params`` carries a leading axis of P hyper-parameter settings and the whole
     grid runs in one compiled function (``runner.sweep_rollout``); record ``algorithm`` is
     ``algorithm + sweep_labels[p]``.
 
     ``action_mode``: 'argmax' or 'sample'; None = the policy's ``default_action_mode``. Every record
-    says which was used (``record["action_mode"]``, plus ``record["temperature"]`` when sampling).
+    says which was used (``record["action_mode"]``, plus ``record["temperature"]`` when sampling), and
+    a policy with a compute dtype (``policy.extras["dtype"]``) its dtype (``record["dtype"]``).
 
     Resuming (``steam_jax.resumable``): ``done`` maps (label index, spec index) to records finished
     earlier; those episodes are not run again and their records take their place in the returned
@@ -183,11 +193,15 @@ def evaluate(
 
     sharding = None
     ndev = 1
-    if devices is not None and len(devices) > 1:
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-        ndev = len(devices)
-        sharding = NamedSharding(Mesh(np.asarray(devices), ("episodes",)), PartitionSpec("episodes"))
+    if mesh is not None and devices is not None:
+        raise ValueError("give devices or mesh, not both")
+    if mesh is None and devices is not None and len(devices) > 1:
+        mesh = distributed.episode_mesh(devices)
+    if mesh is not None:
+        ndev = mesh.size
+        sharding = distributed.episode_sharding(mesh)
+        if (policy.extras or {}).get("episode_params") is None:  # shared params: replicated once, over processes too
+            params = distributed.put(params, distributed.replicated(mesh))
 
     results: list[list[dict | None]] = [[done.get((li, k)) for k in range(len(specs))] for li in range(len(labels))]
     bar = None
@@ -198,6 +212,7 @@ def evaluate(
         bar = tqdm(total=len(specs), initial=len(specs) - n_left, desc=f"eval {algorithm}", unit="ep", leave=False)
     kw = dict(filters=tuple(filters), action_mode=action_mode, temperature=temperature)
     episode_params = (policy.extras or {}).get("episode_params")
+    dtype = (policy.extras or {}).get("dtype")  # network compute dtype; None for greedy / lacam
     if episode_params is not None and sweep_labels is not None:
         raise ValueError(f"policy {policy.name!r} has per-episode params and cannot be swept")
     if episode_params is not None:  # host-side per-episode params (e.g. a planner's solution)
@@ -206,6 +221,9 @@ def evaluate(
         fn = runner.make_batch_rollout_fn(env_config, policy, **kw)
     else:
         fn = jax.jit(lambda p, t, k: runner.sweep_rollout(env_config, policy, p, t, k, **kw))
+    if mesh is not None:  # each device runs its own episodes, no collective inside the loop
+        fn = distributed.over_episodes(fn, mesh, params_per_episode=episode_params is not None,
+                                       sweep=sweep_labels is not None)
     compiled_cache: dict[str, Any] = {}
     for n_agents, idx in order.items():
         group_shape = tuple(int(max(tasks[k].obstacles.shape[i] for k in idx)) for i in (0, 1))
@@ -219,7 +237,9 @@ def evaluate(
             if episode_params is not None:
                 params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[episode_params(tasks[k]) for k in pad])
             if sharding is not None:
-                batch, keys = jax.device_put((batch, keys), sharding)
+                batch, keys = distributed.put((batch, keys), sharding)
+                if episode_params is not None:
+                    params = distributed.put(params, sharding)
             sig = str(jax.tree_util.tree_map(lambda x: (x.shape, x.dtype), (batch, keys)))
             if sig not in compiled_cache:  # compile once per shape, outside the timed region
                 compiled_cache[sig] = fn.lower(params, batch, keys).compile()
@@ -228,7 +248,7 @@ def evaluate(
             out = compiled(params, batch, keys)
             jax.block_until_ready(out.metrics)
             wall = time.perf_counter() - t0
-            m = jax.tree_util.tree_map(np.asarray, out.metrics)
+            m = distributed.to_host(out.metrics)  # all-gathered when the mesh spans processes
             if sweep_labels is None:
                 m = {name: v[None] for name, v in m.items()}
             steps_max = max(float(np.max(m["steps"])), 1.0)
@@ -245,6 +265,8 @@ def evaluate(
                         "algorithm": algorithm + label,
                         "action_mode": action_mode,
                     }
+                    if dtype is not None:
+                        rec["dtype"] = str(dtype)
                     if action_mode == "sample":
                         rec["temperature"] = float(temperature)
                     results[li][k] = rec

@@ -33,11 +33,13 @@ def _boom(*args, **kwargs):
 def no_compute(monkeypatch):
     """Anything past the up-front checks (building maps or tasks, evaluating, rendering, running the
     expert, training) fails the test."""
-    from steam_jax.train import data, trainer
+    from steam_jax.policies.mapf_gpt import export
+    from steam_jax.train import data, ddg, primal2_data, primal2_trainer, trainer
 
     for mod, name in [(evaluation, "evaluate"), (evaluation, "task_for_spec"), (maps, "random_map"),
                       (maps, "benchmark_maps"), (viz, "render_episode"), (eval_config, "load_config"),
-                      (data, "generate_dataset"), (trainer, "train")]:
+                      (data, "generate_dataset"), (trainer, "train"), (primal2_data, "generate_dataset"),
+                      (primal2_trainer, "train"), (ddg, "run_ddg"), (export, "export_torch_checkpoint")]:
         monkeypatch.setattr(mod, name, _boom)
 
 
@@ -56,7 +58,13 @@ def test_unwritable_output_fails_before_any_compute(tmp_path, capsys, no_compute
         ["demo", "--out-dir", str(blocker)],
         ["data", "--out", str(bad), "--budget", "1"],
         ["train", "--data", str(tmp_path), "--out", str(bad)],
+        ["train", "--data", str(tmp_path), "--out", str(blocker)],  # the run directory is a file
+        ["data-primal2", "--out", str(bad), "--budget", "1"],
+        ["train-primal2", "--data", str(tmp_path), "--out", str(bad)],
+        ["train-primal2", "--data", str(tmp_path), "--out", str(blocker)],
+        ["finetune", "--out", str(bad), "--rounds", "1"],
         ["convert", str(tmp_path / "in.pt"), str(bad / "out.msgpack")],
+        ["export", "--to", "mapf-gpt-torch", str(tmp_path / "in.msgpack"), str(bad / "out.pt")],
     ]
     for argv in cases:
         t0 = time.perf_counter()

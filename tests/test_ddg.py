@@ -145,7 +145,8 @@ def test_config_and_seed_ranges_are_checked(tmp_path):
 
 TC = trainer.TrainConfig(n_layer=1, n_head=2, n_embd=16, batch_size=8, micro_batch=8, lr=1e-3, warmup_iters=0,
                          max_iters=10, dtype="float32", ckpt_every_s=1e9)
-CFG = ddg.DDGConfig(episodes_per_round=2, agents=(4,), max_episode_steps=16, window=4, min_gain=0, time_limit=5.0,
+# agents=(3, 4): a round mixes agent counts (as the CLI default 16/24/32 does), which once crashed the collect
+CFG = ddg.DDGConfig(episodes_per_round=2, agents=(3, 4), max_episode_steps=16, window=4, min_gain=0, time_limit=5.0,
                     label_steps=8, steps_per_round=2, eval_episodes=2, eval_agents=(4,), rollout_chunk=2,
                     eval_chunk=2, lr=1e-3, new_fraction=0.5)
 

@@ -174,14 +174,18 @@ def test_sequence_equals_successive_steps_with_reset(params):
     logits, value, carry = network_apply_sequence(params, maps, vec, c0, reset=reset)
     assert logits.shape == (B, t, 5) and value.shape == (B, t)
     step_carry = c0
+    # The scan body and the single step are compiled separately, so XLA may sum in another order:
+    # jaxlib 0.10.2 differs by up to 5e-6 on logits of magnitude 8 (~10 ulp; 0.7.1: <= 1.1e-6). A
+    # mishandled reset moves later logits by > 1e-3 (asserted below), far outside this tolerance.
+    tol = 1e-5
     for s in range(t):
         keep = ~reset[:, s, None]
         step_carry = tuple(jnp.where(keep, a, 0.0) for a in step_carry)
         lg, v, step_carry = network_apply(params, maps[:, s], vec[:, s], step_carry)
-        np.testing.assert_allclose(np.asarray(logits[:, s]), np.asarray(lg), atol=2e-6, rtol=0)
-        np.testing.assert_allclose(np.asarray(value[:, s]), np.asarray(v), atol=2e-6, rtol=0)
+        np.testing.assert_allclose(np.asarray(logits[:, s]), np.asarray(lg), atol=tol, rtol=0)
+        np.testing.assert_allclose(np.asarray(value[:, s]), np.asarray(v), atol=tol, rtol=0)
     for a, b in zip(carry, step_carry):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-6, rtol=0)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=tol, rtol=0)
     # reset=None is the same as all-False, and the reset really changed row 1's later steps
     l2, _, _ = network_apply_sequence(params, maps, vec, c0)
     np.testing.assert_array_equal(np.asarray(l2[0]), np.asarray(logits[0]))

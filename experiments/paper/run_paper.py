@@ -100,7 +100,7 @@ def main(argv=None):
             results = []
             for a in cfg.algorithms:
                 pol, filters = evaluation.build_arm(a.policy, a.checkpoint, SteamConfig(**a.steam) if a.steam is not None else None, a.shield, a.stall_escape, env_config.max_episode_steps, env_config.collision_system)
-                results += evaluation.evaluate(env_config, pol, pol.params, specs, algorithm=a.alias, chunk_size=args.chunk_size, filters=filters, action_mode=a.action_mode, temperature=a.temperature, seed=a.seed, progress=True)
+                results += evaluation.evaluate(env_config, pol, pol.params, specs, algorithm=a.alias, chunk_size=args.chunk_size if a.chunk_size is None else a.chunk_size, filters=filters, action_mode=a.action_mode, temperature=a.temperature, seed=a.seed, progress=True)
             evaluation.write_json_atomic(str(path), {"tag": tag, "wall_seconds": time.time() - t0, "results": results})
         rows = evaluation.summarize(results, keys=("CSR", "ISR", "makespan", "SoC", "runtime_per_step", "agent_density"))
         by_alias = {}

@@ -121,11 +121,11 @@ def _check_inputs(obstacles, starts, goals, time_limit):
         bad = (a[:, 0] < 0) | (a[:, 0] >= h) | (a[:, 1] < 0) | (a[:, 1] >= w)
         if bad.any():
             k = int(np.argmax(bad))
-            raise ValueError(f"{name}[{k}] = {tuple(a[k])} lies outside the {h}x{w} grid")
+            raise ValueError(f"{name}[{k}] = {tuple(a[k].tolist())} lies outside the {h}x{w} grid")
         on_obs = obstacles[a[:, 0], a[:, 1]]
         if on_obs.any():
             k = int(np.argmax(on_obs))
-            raise ValueError(f"{name}[{k}] = {tuple(a[k])} is on an obstacle")
+            raise ValueError(f"{name}[{k}] = {tuple(a[k].tolist())} is on an obstacle")
         flat = a[:, 0] * w + a[:, 1]
         uniq, first, counts = np.unique(flat, return_index=True, return_counts=True)
         if (counts > 1).any():
@@ -307,7 +307,7 @@ def solve(
     if (d0 >= UNREACHED).any():
         k = int(np.argmax(d0 >= UNREACHED))
         raise NoSolutionError(
-            f"no solution: agent {k}'s goal {tuple(goals[k])} is unreachable from its start {tuple(starts[k])}",
+            f"no solution: agent {k}'s goal {tuple(goals[k].tolist())} is unreachable from its start {tuple(starts[k].tolist())}",
             "unreachable",
         )
     lower_bound = int(d0.sum())

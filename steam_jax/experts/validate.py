@@ -46,25 +46,25 @@ def validate_solution(obstacles, starts, goals, paths) -> None:
     bad = np.nonzero(np.any(paths[0] != starts, axis=-1))[0]
     if bad.size:
         a = int(bad[0])
-        raise InvalidPlanError(f"agent {a} starts at {tuple(paths[0, a])}, expected {tuple(starts[a])}")
+        raise InvalidPlanError(f"agent {a} starts at {tuple(paths[0, a].tolist())}, expected {tuple(starts[a].tolist())}")
     bad = np.nonzero(np.any(paths[-1] != goals, axis=-1))[0]
     if bad.size:
         a = int(bad[0])
-        raise InvalidPlanError(f"agent {a} ends at {tuple(paths[-1, a])}, not on its goal {tuple(goals[a])}")
+        raise InvalidPlanError(f"agent {a} ends at {tuple(paths[-1, a].tolist())}, not on its goal {tuple(goals[a].tolist())}")
     r, c = paths[..., 0], paths[..., 1]
     outside = (r < 0) | (r >= h) | (c < 0) | (c >= w)
     if outside.any():
         t, a = (int(x[0]) for x in np.nonzero(outside))
-        raise InvalidPlanError(f"step {t}: agent {a} at {tuple(paths[t, a])} is outside the {h}x{w} grid")
+        raise InvalidPlanError(f"step {t}: agent {a} at {tuple(paths[t, a].tolist())} is outside the {h}x{w} grid")
     on_obs = obstacles[r, c]
     if on_obs.any():
         t, a = (int(x[0]) for x in np.nonzero(on_obs))
-        raise InvalidPlanError(f"step {t}: agent {a} is on the obstacle {tuple(paths[t, a])}")
+        raise InvalidPlanError(f"step {t}: agent {a} is on the obstacle {tuple(paths[t, a].tolist())}")
     step = np.abs(np.diff(paths, axis=0)).sum(-1)  # (T, N) Manhattan length of each move
     if (step > 1).any():
         t, a = (int(x[0]) for x in np.nonzero(step > 1))
         raise InvalidPlanError(
-            f"step {t}->{t + 1}: agent {a} jumps {tuple(paths[t, a])} -> {tuple(paths[t + 1, a])} (not a wait or a 4-neighbour move)"
+            f"step {t}->{t + 1}: agent {a} jumps {tuple(paths[t, a].tolist())} -> {tuple(paths[t + 1, a].tolist())} (not a wait or a 4-neighbour move)"
         )
     flat = r.astype(np.int64) * w + c  # (T + 1, N)
     for t in range(flat.shape[0]):
@@ -86,7 +86,7 @@ def validate_solution(obstacles, starts, goals, paths) -> None:
             if b is not None and b != a and row[b] == prev[a]:
                 raise InvalidPlanError(
                     f"step {t - 1}->{t}: swap conflict of agents {a} and {b} on the edge "
-                    f"{tuple(paths[t - 1, a])} <-> {tuple(paths[t - 1, b])}"
+                    f"{tuple(paths[t - 1, a].tolist())} <-> {tuple(paths[t - 1, b].tolist())}"
                 )
     return None
 
@@ -109,7 +109,7 @@ def plan_to_actions(paths) -> np.ndarray:
     acts = np.where(ok, table[np.clip(code, 0, 8)], -1)
     if (acts < 0).any():
         t, a = (int(x[0]) for x in np.nonzero(acts < 0))
-        raise InvalidPlanError(f"step {t}->{t + 1}: agent {a} makes no single move {tuple(d[t, a])}")
+        raise InvalidPlanError(f"step {t}->{t + 1}: agent {a} makes no single move {tuple(d[t, a].tolist())}")
     return acts.astype(np.int32)
 
 
@@ -172,11 +172,11 @@ def replay_in_env(obstacles, starts, goals, paths) -> dict:
         if diff.any():
             t, a = (int(x[0]) for x in np.nonzero(diff))
             raise InvalidPlanError(
-                f"step {t}->{t + 1}: env put agent {a} at {tuple(positions[t, a])}, plan says {tuple(paths[t + 1, a])}"
+                f"step {t}->{t + 1}: env put agent {a} at {tuple(positions[t, a].tolist())}, plan says {tuple(paths[t + 1, a].tolist())}"
             )
         pos = positions[-1]
     off = np.any(pos != goals, axis=-1)
     if off.any():
         a = int(np.argmax(off))
-        raise InvalidPlanError(f"after replay agent {a} is at {tuple(pos[a])}, not on its goal {tuple(goals[a])}")
+        raise InvalidPlanError(f"after replay agent {a} is at {tuple(pos[a].tolist())}, not on its goal {tuple(goals[a].tolist())}")
     return {"steps": t_len, "positions": pos}

@@ -40,6 +40,24 @@ def config_diff(stored: dict, wanted: dict, free=(), allow=(), label: str = "che
             if k not in free and k not in allow and stored.get(k) != wanted.get(k)]
 
 
+def check_run_dir(out_dir, state_file: str, *, resume: bool, resume_from=None) -> None:
+    """Refuse, before any compute, a start that would overwrite the train state already in ``out_dir``.
+
+    A fresh start (neither ``resume`` nor ``resume_from``) on top of ``out_dir/state_file`` is refused,
+    and so is ``resume_from`` another file while ``out_dir`` holds its own run (its checkpoints would
+    be replaced by the other run's continuation; ``--resume`` alone continues the run in place)."""
+    state = Path(out_dir) / state_file
+    if not state.exists():
+        return
+    if resume_from is None:
+        if not resume:
+            raise ValueError(f"{state} exists: pass resume=True (--resume) to continue that run, or use another out dir")
+        return
+    if not Path(resume_from).exists() or not state.samefile(resume_from):
+        raise ValueError(f"{state} exists and --resume-from {resume_from} would overwrite it with another run's "
+                         "continuation: continue it with --resume alone (no --resume-from), or use another out dir")
+
+
 def read_state_payload(path, *, fmt: str, version: int, required, kind: str) -> dict:
     """Decode a train-state msgpack file and check its format tag, version and top-level keys."""
     path = Path(path)

@@ -409,9 +409,9 @@ def generate_dataset(out_dir, cfg: DataConfig = DataConfig(), *, budget: int, wo
     Returns the manifest dict (also written to ``out_dir/manifest.json`` after every shard).
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if budget < 1 or workers < 1:
+    if budget < 1 or workers < 1:  # before mkdir: a refused call leaves nothing behind
         raise ValueError("budget and workers must be >= 1")
+    out_dir.mkdir(parents=True, exist_ok=True)
     if (out_dir / "manifest.json").is_file():
         refuse_other_config(out_dir, DataConfig.from_dict(read_manifest(out_dir)["config"]), cfg, "dataset")
     return generate_shards(

@@ -245,6 +245,26 @@ def detect_failures(obstacles, positions, goals, steps, *, window: int) -> dict:
     return {k: np.asarray(v) for k, v in out.items()}
 
 
+def _detect_by_agents(obstacles, positions: list, goals: list, steps, *, window: int) -> dict:
+    """:func:`detect_failures` over episodes of mixed agent counts (a round cycles through several):
+    one call per agent count, results put back in episode order (``agents`` / ``pair`` as lists)."""
+    groups: dict[int, list[int]] = {}
+    for i, g in enumerate(goals):
+        groups.setdefault(int(np.shape(g)[0]), []).append(i)
+    b = len(goals)
+    out = {"t": np.zeros(b, np.int32), "kind": np.zeros(b, np.int32), "solved": np.zeros(b, bool),
+           "pair": [None] * b, "agents": [None] * b}
+    steps = np.asarray(steps)
+    for _, idx in sorted(groups.items()):
+        d = detect_failures(obstacles[idx], np.stack([positions[i] for i in idx]),
+                            np.stack([goals[i] for i in idx]), steps[idx], window=window)
+        for row, i in enumerate(idx):
+            for k in ("t", "kind", "solved"):
+                out[k][i] = d[k][row]
+            out["pair"][i], out["agents"][i] = d["pair"][row], d["agents"][row]
+    return out
+
+
 # ----------------------------------------------------------------------------- rollouts
 
 
@@ -360,8 +380,8 @@ def collect_failures(cfg: DDGConfig, instances, rollout: dict, *, progress: bool
     b = len(instances)
     shape = (cfg.pad_to, cfg.pad_to)
     obst = np.stack([_pad(g, shape) for _, g, _, _ in instances])
-    det = detect_failures(obst, np.stack(rollout["positions"]), np.stack([gl for *_, gl in instances]),
-                          rollout["steps"], window=cfg.window)
+    det = _detect_by_agents(obst, rollout["positions"], [gl for *_, gl in instances], rollout["steps"],
+                            window=cfg.window)
     records, jobs = [], []
     for i, (name, grid, _, goals) in enumerate(instances):
         t, kind = int(det["t"][i]), KINDS[int(det["kind"][i])]

@@ -20,9 +20,11 @@ def _lanes(text: str):
 
 
 def cmd_data(args) -> int:
+    from steam_jax._io import check_writable
     from steam_jax.train.primal2_data import Primal2DataConfig, generate_dataset
 
     try:
+        check_writable(args.out, directory=True)  # in seconds, before any expert runs
         cfg = Primal2DataConfig(
             episodes_per_shard=args.episodes_per_shard, world_min=args.world_min, world_max=args.world_max,
             density_min=args.density_min, density_max=args.density_max, walls_min=args.walls_min,
@@ -83,9 +85,11 @@ def _train_config(args):
 
 
 def cmd_train(args) -> int:
+    from steam_jax._io import check_writable
     from steam_jax.train.primal2_trainer import train
 
     try:
+        check_writable(args.out, directory=True)  # in seconds, before any data is loaded or compiled
         cfg = _train_config(args)
         out = train(cfg, args.data, args.out, val_dir=args.val, resume=args.resume, resume_from=args.resume_from,
                     allow_changes=tuple(args.allow_change or ()), stop_step=args.stop_step,

@@ -70,8 +70,8 @@ from jax import lax
 
 from steam_jax._io import atomic_write_bytes
 from steam_jax.train import primal2_data as data_lib
-from steam_jax.train._common import (CheckpointMismatchError, append_jsonl, config_diff, global_norm, np_tree,
-                                     read_state_payload, restore_opt_state)
+from steam_jax.train._common import (CheckpointMismatchError, append_jsonl, check_run_dir, config_diff, global_norm,
+                                     np_tree, read_state_payload, restore_opt_state)
 
 STATE_FORMAT = "steam_jax.primal2_train_state"
 STATE_VERSION = 1
@@ -692,8 +692,7 @@ def train(cfg: Primal2TrainConfig, data_dir, out_dir, *, val_dir=None, resume: b
 
     out_dir = Path(out_dir)
     state_path, log_path = out_dir / STATE_FILE, out_dir / LOG_FILE
-    if not resume and resume_from is None and state_path.exists():
-        raise ValueError(f"{state_path} exists: pass resume=True (--resume) or use another out dir")
+    check_run_dir(out_dir, STATE_FILE, resume=resume, resume_from=resume_from)
     data_lib.read_manifest(data_dir)  # clear error before any compute
     if resume or resume_from is not None:
         src = Path(resume_from) if resume_from is not None else state_path

@@ -35,8 +35,8 @@ from jax import lax
 from steam_jax._io import atomic_write_bytes
 from steam_jax.policies.mapf_gpt.model import GPTConfig, check_params, init_params, make_module
 from steam_jax.train import data as data_lib
-from steam_jax.train._common import (CheckpointMismatchError, append_jsonl, config_diff, global_norm, np_tree,
-                                     read_state_payload, restore_opt_state)
+from steam_jax.train._common import (CheckpointMismatchError, append_jsonl, check_run_dir, config_diff, global_norm,
+                                     np_tree, read_state_payload, restore_opt_state)
 
 STATE_FORMAT = "steam_jax.mapf_gpt_train_state"
 STATE_VERSION = 1
@@ -370,6 +370,7 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, val_dir=None, resume: bool = F
       summary dict (step, samples, last losses, wall time).
     """
     out_dir = Path(out_dir)
+    check_run_dir(out_dir, STATE_FILE, resume=resume, resume_from=resume_from)
     out_dir.mkdir(parents=True, exist_ok=True)
     state_path = out_dir / STATE_FILE
     log_path = out_dir / "log.jsonl"
@@ -377,8 +378,6 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, val_dir=None, resume: bool = F
         src = Path(resume_from) if resume_from is not None else state_path
         cfg, params, opt_state, step, cursor, extra = load_train_state(src, cfg, allow_changes)
     else:
-        if state_path.exists():
-            raise ValueError(f"{state_path} exists: pass resume=True (--resume) or use another out dir")
         params = init_params(cfg.model_config(), jax.random.PRNGKey(cfg.param_seed))
         opt_state = make_optimizer(cfg).init(params)
         step, cursor, extra = 0, None, {}

@@ -15,13 +15,13 @@ Checkpoints are at most ~340 MB (85M, float32), far inside what msgpack handles 
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 from flax import serialization
 
 from steam_jax._io import atomic_write_bytes
+from steam_jax.policies.checkpoints import REPO_CHECKPOINTS, find_default_checkpoint
 from steam_jax.policies.mapf_gpt.model import GPTConfig, check_params, get_config
 
 FORMAT = "steam_jax.mapf_gpt"
@@ -118,7 +118,7 @@ def load_metadata(path) -> dict:
 
 #: Environment variable naming the default project checkpoint (used by the CLI / registry).
 CHECKPOINT_ENV = "STEAM_JAX_MAPF_GPT_CHECKPOINT"
-_REPO_CHECKPOINTS = Path(__file__).resolve().parents[3] / "checkpoints"
+_REPO_CHECKPOINTS = REPO_CHECKPOINTS
 # A converted official 2M checkpoint wins when a user put one there; otherwise the project's own
 # CPU-trained checkpoint (see checkpoints/mapf-gpt-3l128-cpu.md) is the default.
 DEFAULT_NAMES = ("mapf-gpt-2M.msgpack", "MAPF-GPT-2M.msgpack", "mapf-gpt-3l128-cpu.msgpack")
@@ -129,19 +129,10 @@ def default_checkpoint() -> str:
     the first of ``DEFAULT_NAMES`` found in the repository's ``checkpoints/``: a converted official
     ``mapf-gpt-2M.msgpack`` if present, else the shipped ``mapf-gpt-3l128-cpu.msgpack``.
 
-    Raises FileNotFoundError with instructions when there is none (e.g. a non-editable install, which
-    does not carry ``checkpoints/``).
+    Raises ``MissingCheckpointError`` (a FileNotFoundError and a ValueError) with instructions when
+    there is none (e.g. a non-editable install, which does not carry ``checkpoints/``).
     """
-    env = os.environ.get(CHECKPOINT_ENV)
-    if env:
-        if not Path(env).is_file():
-            raise FileNotFoundError(f"${CHECKPOINT_ENV}={env} does not exist")
-        return env
-    for name in DEFAULT_NAMES:
-        p = _REPO_CHECKPOINTS / name
-        if p.is_file():
-            return str(p)
-    raise FileNotFoundError(
-        f"no MAPF-GPT checkpoint: set ${CHECKPOINT_ENV} or put one at {_REPO_CHECKPOINTS / DEFAULT_NAMES[0]} "
-        "(download MAPF-GPT-2M.pt from huggingface.co/aandreychuk/MAPF-GPT and run "
-        "`steam-jax convert MAPF-GPT-2M.pt checkpoints/mapf-gpt-2M.msgpack`)")
+    return find_default_checkpoint(
+        "MAPF-GPT", CHECKPOINT_ENV, DEFAULT_NAMES, repo_dir=_REPO_CHECKPOINTS,
+        how="download MAPF-GPT-2M.pt from huggingface.co/aandreychuk/MAPF-GPT and run "
+            "`steam-jax convert MAPF-GPT-2M.pt checkpoints/mapf-gpt-2M.msgpack`")

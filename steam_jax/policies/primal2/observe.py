@@ -370,12 +370,12 @@ def _as_cells(name, x, n, h, w, obstacles, free_required=True):
     off = (a[:, 0] < 0) | (a[:, 0] >= h) | (a[:, 1] < 0) | (a[:, 1] >= w)
     if off.any():
         k = int(np.argmax(off))
-        raise ValueError(f"{name}[{k}] = {tuple(a[k])} is off the {h}x{w} map")
+        raise ValueError(f"{name}[{k}] = {tuple(a[k].tolist())} is off the {h}x{w} map")
     if free_required:
         blocked = obstacles[a[:, 0], a[:, 1]]
         if blocked.any():
             k = int(np.argmax(blocked))
-            raise ValueError(f"{name}[{k}] = {tuple(a[k])} is an obstacle cell")
+            raise ValueError(f"{name}[{k}] = {tuple(a[k].tolist())} is an obstacle cell")
     return a.astype(np.int32)
 
 
@@ -439,8 +439,8 @@ def observe(obstacles, positions, goals, next_goals, last_positions, still, fiel
     if bad.any():
         k = int(np.argmax(bad))
         raise ValueError(
-            f"agent {k}: still={bool(st[k])} but last_positions {tuple(last[k])} "
-            f"{'equals' if same[k] else 'differs from'} its position {tuple(pos[k])}; "
+            f"agent {k}: still={bool(st[k])} but last_positions {tuple(last[k].tolist())} "
+            f"{'equals' if same[k] else 'differs from'} its position {tuple(pos[k].tolist())}; "
             "still must be True exactly when last_positions is the current cell"
         )
     f = None if fields is None else _as_fields("fields", fields, n, h, w)

@@ -27,8 +27,6 @@ Argmax at inference, as the official tester (``default_action_mode='argmax'``).
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
 from typing import Any
 
 import jax
@@ -38,6 +36,7 @@ from jax import lax
 
 from steam_jax import cost2go
 from steam_jax.policies.base import Policy
+from steam_jax.policies.checkpoints import REPO_CHECKPOINTS, find_default_checkpoint
 from steam_jax.types import Array
 
 #: PRIMAL2 action i is POGEMA action PRIMAL2_TO_POGEMA[i]; the map is its own inverse, so it also
@@ -46,7 +45,7 @@ PRIMAL2_TO_POGEMA = (0, 4, 2, 3, 1)
 POGEMA_TO_PRIMAL2 = PRIMAL2_TO_POGEMA
 CHECKPOINT_ENV = "STEAM_JAX_PRIMAL2_CHECKPOINT"
 DEFAULT_CHECKPOINT_NAME = "primal2-cpu.msgpack"
-_REPO_CHECKPOINTS = Path(__file__).resolve().parents[3] / "checkpoints"
+_REPO_CHECKPOINTS = REPO_CHECKPOINTS
 
 
 def to_pogema_logits(logits: Array) -> Array:
@@ -157,18 +156,12 @@ def init_state(obs) -> Primal2State:
 def default_checkpoint() -> str:
     """``$STEAM_JAX_PRIMAL2_CHECKPOINT`` if set, else the shipped ``checkpoints/primal2-cpu.msgpack``.
 
-    ValueError with instructions when there is none (e.g. a non-editable install)."""
-    env = os.environ.get(CHECKPOINT_ENV)
-    if env:
-        if not Path(env).is_file():
-            raise ValueError(f"${CHECKPOINT_ENV}={env} does not exist")
-        return env
-    p = _REPO_CHECKPOINTS / DEFAULT_CHECKPOINT_NAME
-    if p.is_file():
-        return str(p)
-    raise ValueError(f"no PRIMAL2 checkpoint: {p} does not exist. Pass --checkpoint FILE (a project PRIMAL2 "
-                     "checkpoint: trained with `steam-jax train-primal2`, or converted from an official one "
-                     f"with `steam-jax convert --from primal2 PREFIX OUT`) or set ${CHECKPOINT_ENV}")
+    ``MissingCheckpointError`` (a FileNotFoundError and a ValueError) with instructions when there is
+    none (e.g. a non-editable install)."""
+    return find_default_checkpoint(
+        "PRIMAL2", CHECKPOINT_ENV, (DEFAULT_CHECKPOINT_NAME,), repo_dir=_REPO_CHECKPOINTS,
+        how="make one (`steam-jax train-primal2`, or `steam-jax convert --from primal2 PREFIX OUT` from an "
+            "official TF1 checkpoint)")
 
 
 def make_primal2_policy(params, *, dtype: str = "float32", name: str = "primal2") -> Policy:

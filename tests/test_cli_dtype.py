@@ -1,0 +1,84 @@
+"""``--dtype`` (eval / sweep / render): the network policies compute at the dtype asked for, every result
+record says which, and a policy without a network refuses it before any compute (as ``--checkpoint``)."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import pytest
+
+from steam_jax import cli, evaluation, maps, runner, viz
+from steam_jax.env import EnvConfig
+from steam_jax.policies.registry import make_policy
+
+SMALL = ["--generator", "random", "--size", "8", "--num-maps", "2", "--agents", "3", "--max-steps", "10", "--quiet"]
+
+
+def _boom(*args, **kwargs):
+    raise AssertionError("computed before the refusal")
+
+
+def _float_dots(pol) -> list[tuple[tuple[str, ...], str]]:
+    """(operand dtypes, result dtype) of every floating-point dot_general in the traced (not compiled)
+    rollout of one tiny episode, nested jaxprs (scan, while, custom_vjp, pjit) included."""
+    cfg = EnvConfig("soft", "nothing", 4, 5)
+    task = evaluation.task_for_spec(evaluation.EpisodeSpec("m", maps.random_map(0, 8, 8, 0.2), 3, 0), cfg)
+    closed = jax.make_jaxpr(lambda p, t, k: runner.rollout(cfg, pol, p, t, k))(pol.params, task, jax.random.PRNGKey(0))
+
+    def walk(jaxpr):
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "dot_general":
+                yield tuple(str(v.aval.dtype) for v in eqn.invars), str(eqn.outvars[0].aval.dtype)
+            for value in eqn.params.values():
+                for sub in value if isinstance(value, (tuple, list)) else (value,):
+                    if hasattr(sub, "eqns"):
+                        yield from walk(sub)
+                    elif hasattr(getattr(sub, "jaxpr", None), "eqns"):
+                        yield from walk(sub.jaxpr)
+
+    return [d for d in walk(closed.jaxpr) if d[1].startswith(("float", "bfloat"))]
+
+
+def test_policy_computes_at_the_dtype_asked_for(tiny_checkpoint):
+    f32 = make_policy("mapf-gpt", checkpoint=str(tiny_checkpoint))  # default: float32
+    bf16 = make_policy("mapf-gpt", checkpoint=str(tiny_checkpoint), dtype="bfloat16")
+    assert f32.extras["dtype"] == "float32" and bf16.extras["dtype"] == "bfloat16"
+    dots32, dots16 = _float_dots(f32), _float_dots(bf16)
+    # 2 layers: qkv, 2 attention, proj, fc, proj each, plus the output head, all in the asked dtype;
+    # bfloat16 is the default bf16_dot='f32-out' form: bf16 operands, float32 products
+    assert len(dots32) == len(dots16) >= 13
+    assert set(dots32) == {(("float32", "float32"), "float32")}
+    assert set(dots16) == {(("bfloat16", "bfloat16"), "float32")}
+    # the resume record keeps the dtype, so a bf16 run never continues an f32 one
+    arm = cli._arm_config("a", "mapf-gpt", str(tiny_checkpoint), bf16, None, None, 0, None, 1.0, 0)
+    assert arm["dtype"] == "bfloat16"
+    assert "dtype" not in cli._arm_config("g", "greedy", None, make_policy("greedy"), None, None, 0, None, 1.0, 0)
+    with pytest.raises(ValueError, match="unknown dtype 'float16'"):
+        make_policy("mapf-gpt", checkpoint=str(tiny_checkpoint), dtype="float16")
+
+
+def test_bf16_eval_runs_and_records_the_dtype(tiny_checkpoint, tmp_path, capsys):
+    out = tmp_path / "r.json"
+    assert cli.main(["eval", *SMALL, "--policy", "mapf-gpt", "--checkpoint", str(tiny_checkpoint), "--dtype", "bfloat16",
+                     "--action-mode", "argmax", "--out", str(out)]) == 0
+    assert "bfloat16 compute" in capsys.readouterr().out
+    recs = json.loads(out.read_text())
+    assert len(recs) == 2 and all(r["dtype"] == "bfloat16" and r["action_mode"] == "argmax" for r in recs)
+    assert all(0.0 <= r["metrics"]["ISR"] <= 1.0 for r in recs)
+
+
+def test_dtype_refused_for_policies_without_a_network(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(evaluation, "evaluate", _boom)
+    monkeypatch.setattr(viz, "render_episode", _boom)
+    for policy in ("greedy", "lacam"):
+        for command in (["eval"], ["sweep"], ["render", "--out", str(tmp_path / "e.svg")]):
+            assert cli.main([*command, *SMALL, "--policy", policy, "--dtype", "bfloat16"]) == 2
+            err = capsys.readouterr().err
+            assert f"policy {policy!r} has no compute dtype" in err and "drop --dtype" in err, (command, err)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("maps: {generator: random, size: 8, count: 1}\nenvironment: {num_agents: 2}\n"
+                   "algorithms: {g: {name: greedy}}\n")
+    assert cli.main(["eval", "--config", str(cfg), "--dtype", "bfloat16"]) == 2
+    assert "--dtype applies to a single-policy eval" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.yaml"]  # nothing written
