@@ -20,9 +20,13 @@ Public functions: :func:`network_apply` (one step per agent, the official tester
 
 Precision: ``dtype='float32'`` (default) runs every conv/matmul at ``Precision.HIGHEST`` so results
 match TF float32 on CPU within ~1e-6 even on accelerators whose default is TF32/bf16.
-``dtype='bfloat16'`` feeds bf16 operands to convs/matmuls with float32 accumulation
-(``preferred_element_type``), for training speed; bias adds, ReLUs, LSTM gates, the carry and the
-outputs stay float32, and params are stored float32 either way.
+``dtype='bfloat16'`` runs every conv and matmul as bf16 x bf16 -> float32 dots (bf16 operands,
+float32 accumulation and outputs), for training speed; bias adds, ReLUs, pooling, LSTM gates, the
+carry and the outputs stay float32, and params are stored float32 either way. XLA:CPU runs a bf16
+``conv_general_dilated`` as a float32 conv (it converts the operands), and on jaxlib 0.10.2 its
+weight-gradient conv is ~4x slower than 0.7.1's, so the bf16 convs are written as dots
+(:func:`_conv_bf16_f32`: im2col or row-shifted dots, custom VJP whose gradients are bf16 dots too);
+see docs/cpu_stack.md "PRIMAL2".
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from steam_jax.policies.mapf_gpt.model import _flat, raise_on_shape_diff
+from steam_jax.policies.mapf_gpt.model import _einsum_bf16_f32, _flat, raise_on_shape_diff
 
 OBS_SIZE = 11
 NUM_CHANNELS = 11
@@ -94,6 +98,8 @@ class _Conv(nn.Module):
         k = self.kernel_size
         kernel = self.param("kernel", _tf_variance_scaling, (k, k, x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        if self.dtype != jnp.float32:
+            return _conv_bf16_f32(x, kernel, self.padding) + bias
         y = lax.conv_general_dilated(
             x.astype(self.dtype), kernel.astype(self.dtype), (1, 1), self.padding,
             dimension_numbers=("NHWC", "HWIO", "NHWC"), precision=_precision(self.dtype),
@@ -121,8 +127,103 @@ def _precision(dtype):
 
 
 def _matmul(x, w, dtype):
+    if dtype != jnp.float32:  # 2-D bf16 x bf16 -> f32 dot with bf16 gradient dots (mapf_gpt.model)
+        y = _einsum_bf16_f32("mk,kn->mn", x.reshape(-1, x.shape[-1]), w)
+        return y.reshape(*x.shape[:-1], w.shape[-1])
     return jnp.matmul(x.astype(dtype), w.astype(dtype), precision=_precision(dtype),
                       preferred_element_type=jnp.float32)
+
+
+# ---- bf16 convs as bf16 x bf16 -> f32 dots (stride 1, NHWC / HWIO) ----
+#
+# Why: XLA:CPU (jaxlib 0.7.1 and 0.10.2) converts a bf16 conv's operands to float32 and runs a float32
+# conv, so bf16 convs gain nothing, while bf16 dots run 3-8x faster on jaxlib 0.10.2 (AMX). And the
+# autodiff transpose of a bf16 conv with a float32 result mixes bf16 and f32 operands, which jax 0.7.1
+# refuses outright. So a bf16 conv here is a sum of dots over shifted windows of the padded input:
+# one im2col dot when the patch (kh*kw*C) is short (the 11-channel input conv, the 2x2 conv to 500),
+# else kh dots over row shifts of the kw column-shifted windows concatenated on channels (K = kw*C:
+# 384 for the 128-channel 3x3 convs; measured faster than 9 dots or a 9x im2col on this CPU, where
+# these layers are bound by memory traffic). Pads/concats go through a uint16 view of the bf16 data:
+# XLA:CPU would otherwise do them in float32 (convert, copy, convert back).
+_IM2COL_MAX_K = 512
+
+
+def _u16(a):
+    return lax.bitcast_convert_type(a, jnp.uint16)
+
+
+def _bf16(a):
+    return lax.bitcast_convert_type(a, jnp.bfloat16)
+
+
+def _same_pads(k: int, padding: str) -> tuple:
+    if padding == "SAME":  # TF: total k-1, the smaller half before
+        return ((k - 1) // 2, k - 1 - (k - 1) // 2)
+    if padding == "VALID":
+        return (0, 0)
+    raise ValueError(f"padding must be 'SAME' or 'VALID', got {padding!r}")
+
+
+def _conv_operands(x16, kshape, pads):
+    """-> (list of (lhs (M, K) bf16, rows of the (kh*kw*C, F) kernel it multiplies), (B, OH, OW)).
+
+    The kernel rows of term r are ``kernel.reshape(-1, F)[r*K:(r+1)*K]`` (HWIO order, C fastest)."""
+    b, h, w, c = x16.shape
+    kh, kw = kshape
+    oh, ow = h + sum(pads[0]) - kh + 1, w + sum(pads[1]) - kw + 1
+    # the barrier stops XLA from constant-folding the uint16 chain when x is a jit-time constant
+    # (jaxlib 0.10.2 folded it to wrong kernel gradients, caught by tests/test_primal2_bf16.py)
+    xp = jnp.pad(_u16(lax.optimization_barrier(x16)), ((0, 0), pads[0], pads[1], (0, 0)))
+    if kh * kw * c <= _IM2COL_MAX_K:
+        p = jnp.concatenate([xp[:, i:i + oh, j:j + ow] for i in range(kh) for j in range(kw)], axis=-1)
+        return [_bf16(p).reshape(b * oh * ow, kh * kw * c)], (b, oh, ow)
+    cols = jnp.concatenate([xp[:, :, j:j + ow] for j in range(kw)], axis=-1)  # (B, H+pad, OW, kw*C)
+    return [_bf16(cols[:, i:i + oh]).reshape(b * oh * ow, kw * c) for i in range(kh)], (b, oh, ow)
+
+
+def _conv_dots(x16, w16, pads):
+    """bf16 x (B, H, W, C), bf16 w (kh, kw, C, F) -> float32 (B, OH, OW, F)."""
+    kh, kw, _, f = w16.shape
+    lhs, (b, oh, ow) = _conv_operands(x16, (kh, kw), pads)
+    wf, k = w16.reshape(-1, f), lhs[0].shape[1]
+    y = sum(jnp.einsum("mk,kn->mn", a, wf[r * k:(r + 1) * k], preferred_element_type=jnp.float32)
+            for r, a in enumerate(lhs))
+    return y.reshape(b, oh, ow, f)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _conv_bf16_f32(x, w, padding):
+    """``conv(x, w)`` (stride 1, 'SAME'/'VALID', NHWC x HWIO) with bf16 operands, float32 result.
+
+    Custom VJP: the input gradient is the full correlation of the bf16-rounded cotangent with the
+    flipped kernel, the kernel gradient ``windows^T @ cotangent``, both bf16 x bf16 -> f32 dots;
+    they come back in the primal dtypes (float32 params get unrounded float32 gradients)."""
+    p = _same_pads(w.shape[0], padding), _same_pads(w.shape[1], padding)
+    return _conv_dots(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16), p)
+
+
+def _conv_bf16_f32_fwd(x, w, padding):
+    x16, w16 = x.astype(jnp.bfloat16), w.astype(jnp.bfloat16)
+    p = _same_pads(w.shape[0], padding), _same_pads(w.shape[1], padding)
+    # zero-size arrays carry the primal dtypes (residuals must be arrays)
+    return _conv_dots(x16, w16, p), (x16, w16, jnp.zeros((0,), x.dtype), jnp.zeros((0,), w.dtype))
+
+
+def _conv_bf16_f32_bwd(padding, res, g):
+    x16, w16, x_dt, w_dt = res
+    kh, kw, c, f = w16.shape
+    p = _same_pads(kh, padding), _same_pads(kw, padding)
+    g16 = g.astype(jnp.bfloat16)
+    # dx: pad the cotangent by (k-1-lo, k-1-hi) and correlate with the flipped, in/out-swapped kernel
+    full = tuple((k - 1 - lo, k - 1 - hi) for k, (lo, hi) in zip((kh, kw), p))
+    dx = _conv_dots(g16, jnp.transpose(w16[::-1, ::-1], (0, 1, 3, 2)), full)
+    lhs, _ = _conv_operands(x16, (kh, kw), p)
+    gf = g16.reshape(-1, f)
+    dw = jnp.concatenate([jnp.einsum("mk,mn->kn", a, gf, preferred_element_type=jnp.float32) for a in lhs])
+    return dx.astype(x_dt.dtype), dw.reshape(kh, kw, c, f).astype(w_dt.dtype)
+
+
+_conv_bf16_f32.defvjp(_conv_bf16_f32_fwd, _conv_bf16_f32_bwd)
 
 
 class Primal2LSTMCell(nn.Module):
