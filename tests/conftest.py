@@ -32,3 +32,25 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
     cfg = GPTConfig(n_layer=2, n_head=2, n_embd=16)
     path = tmp_path_factory.mktemp("ckpt") / "tiny.msgpack"
     return Path(save_checkpoint(path, cfg, init_params(cfg, jax.random.PRNGKey(0)), metadata={"source": "tests"}))
+
+
+@pytest.fixture(scope="session")
+def primal2_noisy_params():
+    """Builder of PRIMAL2 params: the official init, every bias replaced by noise and the heads rescaled
+    to column norm 10 (as the reference fixture does), so the logits spread and a dropped bias or a
+    swapped gate shows in the outputs. A builder, so each module gets its own (mutable) copy."""
+    def build():
+        import numpy as np
+
+        from steam_jax.policies.primal2 import network
+
+        p = jax.tree_util.tree_map(np.asarray, network.init_params(jax.random.PRNGKey(0)))
+        rng = np.random.default_rng(1)
+        for layer in p.values():
+            if "bias" in layer:
+                layer["bias"] = rng.normal(0, 0.3, layer["bias"].shape).astype(np.float32)
+        for head in ("policy", "value"):
+            k = p[head]["kernel"]
+            p[head]["kernel"] = (k * 10 / np.linalg.norm(k, axis=0, keepdims=True)).astype(np.float32)
+        return p
+    return build

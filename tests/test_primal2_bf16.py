@@ -67,23 +67,9 @@ def test_bad_padding_is_refused():
         net._conv_bf16_f32(jnp.zeros((1, 4, 4, 2)), jnp.zeros((3, 3, 2, 2)), "FULL")
 
 
-def _params():
-    """Official init with noisy biases and heads rescaled to column norm 10 (as test_primal2_network's
-    fixture), so the logits spread and a dropped bias would show."""
-    p = jax.tree_util.tree_map(np.asarray, net.init_params(jax.random.PRNGKey(0)))
-    rng = np.random.default_rng(1)
-    for layer in p.values():
-        if "bias" in layer:
-            layer["bias"] = rng.normal(0, 0.3, layer["bias"].shape).astype(np.float32)
-    for head in ("policy", "value"):
-        k = p[head]["kernel"]
-        p[head]["kernel"] = (k * 10 / np.linalg.norm(k, axis=0, keepdims=True)).astype(np.float32)
-    return p
-
-
 @pytest.fixture(scope="module")
-def params():
-    return _params()
+def params(primal2_noisy_params):
+    return primal2_noisy_params()
 
 
 @pytest.fixture(scope="module")

@@ -52,18 +52,8 @@ def _rand_inputs(rng, lead):
 
 
 @pytest.fixture(scope="module")
-def params():
-    """Official init, then every bias replaced by noise and the heads rescaled to column norm 10 (as
-    the reference fixture does), so a dropped bias or a swapped gate shows in the outputs."""
-    p = jax.tree_util.tree_map(np.asarray, init_params(jax.random.PRNGKey(0)))
-    rng = np.random.default_rng(1)
-    for layer in p.values():
-        if "bias" in layer:
-            layer["bias"] = rng.normal(0, 0.3, layer["bias"].shape).astype(np.float32)
-    for head in ("policy", "value"):
-        k = p[head]["kernel"]
-        p[head]["kernel"] = (k * 10 / np.linalg.norm(k, axis=0, keepdims=True)).astype(np.float32)
-    return p
+def params(primal2_noisy_params):
+    return primal2_noisy_params()
 
 
 # ---------------------------------------------------------------- shapes, init
