@@ -65,3 +65,39 @@ def check_writable(path, *, directory: bool = False, what: str = "--out") -> Pat
     except OSError as e:
         raise ValueError(f"{what} {path}: cannot write in {probe} ({e.strerror or e})") from None
     return path
+
+
+def read_tagged_msgpack(path, *, fmt: str, version: int, kind: str, noun: str, required=(),
+                        error: type[Exception] = ValueError, sniff: Callable[[Path, bytes], str | None] | None = None,
+                        foreign: dict[str, str] | None = None) -> dict:
+    """Decode a msgpack file written as ``{"format": fmt, "version": version, ...}`` and check its header.
+
+    Every project checkpoint (policy weights, training states) goes through here, so they fail alike:
+    ``error`` naming the file for a missing file (``"{noun} PATH does not exist"``), undecodable bytes
+    (``"PATH is corrupt or not a {kind} (msgpack decode failed: ...)"``), another format tag, another version, or
+    a missing top-level key in ``required``. ``sniff(path, raw)`` may return a hint string (or raise)
+    to recognise a foreign file (a PyTorch or TensorFlow checkpoint); ``foreign`` maps other project
+    format tags to the message for them (a MAPF-GPT file handed to the PRIMAL2 loader).
+    """
+    from flax import serialization  # here, so the atomic writers stay importable without flax
+
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{noun} {path} does not exist")
+    raw = path.read_bytes()
+    hint = (sniff(path, raw) or "") if sniff is not None else ""
+    try:
+        payload = serialization.msgpack_restore(raw)
+    except Exception as e:
+        raise error(f"{path} is corrupt or not a {kind} (msgpack decode failed: {e}){hint}") from e
+    tag = payload.get("format") if isinstance(payload, dict) else None
+    if foreign and tag in foreign:
+        raise error(f"{path} {foreign[tag]}")
+    if tag != fmt:
+        raise error(f"{path} is not a {kind} (format field {tag!r})")
+    if payload.get("version") != version:
+        raise error(f"{path}: unsupported {noun} version {payload.get('version')!r} (expected {version})")
+    missing = [k for k in required if k not in payload]
+    if missing:
+        raise error(f"{path}: {noun} has no {', '.join(map(repr, missing))} entr{'y' if len(missing) == 1 else 'ies'}")
+    return payload

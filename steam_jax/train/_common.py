@@ -14,6 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from steam_jax._io import read_tagged_msgpack
+
 
 class CheckpointMismatchError(ValueError):
     """A training checkpoint is corrupt or does not match the requested run."""
@@ -60,22 +62,8 @@ def check_run_dir(out_dir, state_file: str, *, resume: bool, resume_from=None) -
 
 def read_state_payload(path, *, fmt: str, version: int, required, kind: str) -> dict:
     """Decode a train-state msgpack file and check its format tag, version and top-level keys."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointMismatchError(f"training checkpoint {path} does not exist")
-    try:
-        payload = serialization.msgpack_restore(path.read_bytes())
-    except Exception as e:
-        raise CheckpointMismatchError(f"{path} is corrupt or not a training checkpoint (msgpack decode failed: {e})") from e
-    if not isinstance(payload, dict) or payload.get("format") != fmt:
-        raise CheckpointMismatchError(f"{path} is not a steam_jax {kind} checkpoint (format "
-                                      f"{payload.get('format') if isinstance(payload, dict) else None!r})")
-    if payload.get("version") != version:
-        raise CheckpointMismatchError(f"{path}: unsupported training-checkpoint version {payload.get('version')!r}")
-    missing = [k for k in required if k not in payload]
-    if missing:
-        raise CheckpointMismatchError(f"{path}: checkpoint lacks {missing}")
-    return payload
+    return read_tagged_msgpack(path, fmt=fmt, version=version, kind=f"steam_jax {kind} checkpoint",
+                               noun="training checkpoint", required=required, error=CheckpointMismatchError)
 
 
 def restore_opt_state(path, template, raw):

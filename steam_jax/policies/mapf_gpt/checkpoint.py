@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from flax import serialization
 
-from steam_jax._io import atomic_write_bytes
+from steam_jax._io import atomic_write_bytes, read_tagged_msgpack
 from steam_jax.policies.checkpoints import REPO_CHECKPOINTS, find_default_checkpoint
 from steam_jax.policies.mapf_gpt.model import GPTConfig, check_params, get_config
 
@@ -68,28 +68,16 @@ def save_checkpoint(path, config, params, metadata: dict | None = None) -> Path:
     return path
 
 
-def read_checkpoint(path) -> dict:
-    """The raw payload dict (format, version, config, metadata, params), validated."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"checkpoint {path} does not exist")
-    raw = path.read_bytes()
-    if raw[:2] == b"PK" or raw[:1] == b"\x80":
+def _sniff_torch(path, raw):
+    if raw[:2] == b"PK" or raw[:1] == b"\x80":  # zip (torch >= 1.6) or pickle protocol header
         raise ValueError(f"{path} looks like a PyTorch checkpoint; convert it first with "
                          "convert_torch_checkpoint (steam-jax convert IN.pt OUT)")
-    try:
-        payload = serialization.msgpack_restore(raw)
-    except Exception as e:
-        raise ValueError(f"{path} is not a steam_jax MAPF-GPT checkpoint (msgpack decode failed: {e})") from e
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a steam_jax MAPF-GPT checkpoint (format field "
-                         f"{payload.get('format') if isinstance(payload, dict) else None!r})")
-    if payload.get("version") != VERSION:
-        raise ValueError(f"{path}: unsupported checkpoint version {payload.get('version')!r} (expected {VERSION})")
-    for k in ("config", "params"):
-        if k not in payload:
-            raise ValueError(f"{path}: checkpoint has no {k!r} entry")
-    return payload
+
+
+def read_checkpoint(path) -> dict:
+    """The raw payload dict (format, version, config, metadata, params), validated."""
+    return read_tagged_msgpack(path, fmt=FORMAT, version=VERSION, kind="steam_jax MAPF-GPT checkpoint",
+                               noun="checkpoint", required=("config", "params"), sniff=_sniff_torch)
 
 
 def load_checkpoint(path, expected_config=None) -> tuple[GPTConfig, dict]:

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from flax import serialization
 
-from steam_jax._io import atomic_write_bytes
+from steam_jax._io import atomic_write_bytes, read_tagged_msgpack
 from steam_jax.policies.mapf_gpt.checkpoint import FORMAT as _MAPF_GPT_FORMAT
 from steam_jax.policies.mapf_gpt.checkpoint import _check_metadata, _to_numpy
 from steam_jax.policies.mapf_gpt.model import _flat
@@ -41,30 +41,17 @@ def save_checkpoint(path, params, metadata: dict | None = None) -> Path:
     return atomic_write_bytes(path, serialization.msgpack_serialize(payload))
 
 
+def _sniff_tf(path, raw):
+    if path.name.endswith((".index", ".meta")) or ".data-" in path.name or ".cptk" in path.name:
+        return "; it looks like a TensorFlow checkpoint: convert it with `steam-jax convert --from primal2 PREFIX OUT`"
+    return None
+
+
 def read_checkpoint(path) -> dict:
     """The raw payload dict (format, version, metadata, params), with its header validated."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"PRIMAL2 checkpoint {path} does not exist")
-    raw = path.read_bytes()
-    try:
-        payload = serialization.msgpack_restore(raw)
-    except Exception as e:
-        hint = ""
-        if path.name.endswith((".index", ".meta")) or ".data-" in path.name or ".cptk" in path.name:
-            hint = "; it looks like a TensorFlow checkpoint: convert it with `steam-jax convert --from primal2 PREFIX OUT`"
-        raise ValueError(f"{path} is not a steam_jax PRIMAL2 checkpoint (msgpack decode failed: {e}){hint}") from e
-    fmt = payload.get("format") if isinstance(payload, dict) else None
-    if fmt == _MAPF_GPT_FORMAT:
-        raise ValueError(f"{path} is a MAPF-GPT checkpoint, not a PRIMAL2 one")
-    if fmt != FORMAT:
-        raise ValueError(f"{path} is not a steam_jax PRIMAL2 checkpoint (format field {fmt!r})")
-    if payload.get("version") != VERSION:
-        raise ValueError(f"{path}: unsupported PRIMAL2 checkpoint version {payload.get('version')!r} "
-                         f"(expected {VERSION})")
-    if "params" not in payload:
-        raise ValueError(f"{path}: checkpoint has no 'params' entry")
-    return payload
+    return read_tagged_msgpack(path, fmt=FORMAT, version=VERSION, kind="steam_jax PRIMAL2 checkpoint",
+                               noun="PRIMAL2 checkpoint", required=("params",), sniff=_sniff_tf,
+                               foreign={_MAPF_GPT_FORMAT: "is a MAPF-GPT checkpoint, not a PRIMAL2 one"})
 
 
 def load_checkpoint(path) -> dict:
