@@ -22,6 +22,7 @@ Failure behaviour (docs/distributed.md):
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import os
 import socket
@@ -232,11 +233,38 @@ def put(tree, sharding):
     return jax.tree_util.tree_map(one, tree)
 
 
+# How long a process waits at a barrier for the others (seconds). Processes finish a chunk at
+# different times (their episodes differ, STEAM's while loops run different trip counts), and a gloo
+# collective entered more than ~30 s apart fails ("Gloo context initialization failed: ... GetKeyValue()
+# timed out"), so every collective here is preceded by a coordination-service barrier with this
+# timeout. A process that *died* is still caught within heartbeat_timeout: the service then fails
+# the barrier on every process.
+BARRIER_TIMEOUT_S = 24 * 3600
+_barriers = itertools.count()
+
+
+def barrier(tag: str = "collective", timeout_s: float | None = None) -> None:
+    """Wait until every process of the job reaches this point (no-op in a single-process run).
+
+    Every process must call it in the same order (ids are numbered per process). ``timeout_s``
+    defaults to ``BARRIER_TIMEOUT_S``."""
+    if jax.process_count() == 1:
+        return
+    from jax._src import distributed as _jd
+
+    ms = int(1000 * (BARRIER_TIMEOUT_S if timeout_s is None else timeout_s))
+    _jd.global_state.client.wait_at_barrier(f"steam_jax:{tag}:{next(_barriers)}", min(ms, 2**31 - 1))
+
+
 def to_host(tree):
     """Global (or local) arrays -> numpy arrays holding the whole value, on every process.
 
     Arrays spread over processes are all-gathered (``multihost_utils.process_allgather``): a
-    collective every process must enter, in the same order."""
+    collective every process must enter, in the same order. A ``barrier`` first, so processes that
+    reach it minutes apart do not time out inside gloo."""
+    if any(isinstance(x, jax.Array) and not x.is_fully_addressable for x in jax.tree_util.tree_leaves(tree)):
+        barrier("to_host")
+
     def one(x):
         if isinstance(x, jax.Array) and not x.is_fully_addressable:
             from jax.experimental import multihost_utils
@@ -273,6 +301,7 @@ def check_same(named: dict, what: str = "arguments") -> None:
 
     names = sorted(named)
     mine = np.concatenate([words(named), words(names)])
+    barrier("check_same")
     every = np.asarray(multihost_utils.process_allgather(mine)).reshape(jax.process_count(), -1)
     differ = [i for i in range(every.shape[0]) if not np.array_equal(every[i], every[0])]
     if not differ:
@@ -294,6 +323,7 @@ def broadcast_pairs(pairs: Sequence[tuple[int, int]] | None):
     from jax.experimental import multihost_utils
 
     arr = np.asarray(list(pairs or []), dtype=np.int32).reshape(-1, 2)
+    barrier("broadcast_pairs")
     n = int(multihost_utils.broadcast_one_to_all(np.int32(len(arr) if is_main() else 0)))
     buf = arr if is_main() else np.zeros((n, 2), np.int32)
     if n == 0:

@@ -163,3 +163,30 @@ def test_bad_job_arguments_are_refused_before_joining():
     jax.devices()
     with pytest.raises(ValueError, match="before any JAX backend starts"):
         distributed.initialize("127.0.0.1:1", 2, 0)
+
+
+def test_processes_reaching_the_gather_far_apart_still_gather(tmp_path):
+    """A process that finishes its episodes minutes after the others (uneven STEAM work) must not
+    fail the job: gloo's own rendezvous gives up after ~30 s, so ``to_host`` waits at a
+    coordination-service barrier first. Here process 1 arrives 40 s late; both get the whole array."""
+    script = textwrap.dedent(
+        """
+        import sys, time, json
+        from steam_jax import distributed
+        pid = int(sys.argv[2])
+        distributed.initialize(sys.argv[1], 2, pid, init_timeout=60, heartbeat_timeout=20, announce=False)
+        import jax, numpy as np
+        mesh = distributed.episode_mesh()
+        x = distributed.put(np.arange(4, dtype=np.int32), distributed.episode_sharding(mesh))
+        if pid == 1:
+            time.sleep(40)  # > gloo's 30 s rendezvous timeout
+        print(json.dumps(distributed.to_host(x).tolist()), flush=True)
+        """
+    )
+    port = _port()
+    ps = [subprocess.Popen([sys.executable, "-c", script, f"127.0.0.1:{port}", str(i)], env=ENV, text=True,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path) for i in range(2)]
+    outs = [p.communicate(timeout=240) for p in ps]
+    for p, (out, err) in zip(ps, outs):
+        assert p.returncode == 0, err[-3000:]
+        assert json.loads(out.strip().splitlines()[-1]) == [0, 1, 2, 3]
