@@ -12,6 +12,13 @@ refused. ``--time-budget`` stops before starting a cell once that many seconds h
 tables then list only finished cells and the script names the missing ones.
 
     python experiments/model_card_eval.py --episodes 4 --time-budget 5400
+    # issue 14's target cells first, model alone and + STEAM, 32 paired episodes, bf16 compute
+    python experiments/model_card_eval.py --episodes 32 --cells random-16,random-32,mazes-16,mazes-32,warehouse-64 \
+        --arms model,model+STEAM --dtype bfloat16 --out experiments/results/model_card_targets.json
+
+``--cells`` / ``--arms`` restrict the plan (names as in the tables: ``set-agents``; arm aliases). The
+``+STEAM - model`` column is the mean per-episode difference over the episodes both arms played
+(same map, task seed and PRNG key), with its 95% CI.
 """
 
 from __future__ import annotations
@@ -53,17 +60,47 @@ def cell_specs(set_name: str, agents: int, episodes: int):
     return evaluation.make_specs({k: m[k] for k in list(m)[:episodes]}, [agents], [0])
 
 
-def plan(sets):
+def plan(sets, cells=None, arms=None):
     """Work in the order that makes a partial run most useful: the model-card arms on every cell
-    first, the shield arms after."""
+    first, the shield arms after. ``cells`` ({"mazes-32", ...}) / ``arms`` (aliases) restrict it."""
     jobs = []
-    for arms in (ARMS[:3], ARMS[3:]):
+    for group in (ARMS[:3], ARMS[3:]):
         for s in sets:
             for n in AGENTS[s]:
-                for arm in arms:
-                    if arm[3] is None or n in SHIELD_CELLS.get(s, ()):
+                if cells is not None and f"{s}-{n}" not in cells:
+                    continue
+                for arm in group:
+                    if arms is not None and arm[0] not in arms:
+                        continue
+                    if arm[3] is None or n in SHIELD_CELLS.get(s, ()) or cells is not None:
                         jobs.append((s, n, arm))
     return jobs
+
+
+def parse_cells(text: str | None):
+    """'random-16,mazes-32' -> ({'random-16', 'mazes-32'}, the sets they use); None -> (None, None)."""
+    if not text:
+        return None, None
+    cells = [c.strip() for c in text.split(",") if c.strip()]
+    for c in cells:
+        set_name, _, n = c.rpartition("-")
+        if set_name not in AGENTS or not n.isdigit() or int(n) not in AGENTS[set_name]:
+            raise SystemExit(f"unknown cell {c!r}: expected SET-AGENTS with SET in {sorted(AGENTS)} and "
+                             f"AGENTS one of its columns {AGENTS}")
+    return set(cells), sorted({c.rpartition("-")[0] for c in cells}, key=list(AGENTS).index)
+
+
+def paired_diff(records, set_name: str, n: int, arm: str, ref: str):
+    """Mean and 95% CI of ``arm - ref`` CSR / ISR over the episodes both played (same map and seed)."""
+    by = {}
+    for r in records:
+        g = r["env_grid_search"]
+        if g["set"] == set_name and g["num_agents"] == n and r["algorithm"] in (arm, ref):
+            by.setdefault((g["map_name"], g["seed"]), {})[r["algorithm"]] = r["metrics"]
+    pairs = [v for v in by.values() if arm in v and ref in v]
+    if not pairs:
+        return None
+    return {k: evaluation.mean_ci([p[arm][k] - p[ref][k] for p in pairs]) for k in ("CSR", "ISR")} | {"n": len(pairs)}
 
 
 def sha256(path: str) -> str:
@@ -83,15 +120,19 @@ def load_records(out: Path, setting: dict) -> list:
 def model_card_table(records, set_name: str) -> str:
     rows = {(r["algorithm"], r["num_agents"]): r for r in evaluation.summarize([x for x in records if x["env_grid_search"]["set"] == set_name], keys=KEYS)}
     head = ("| agents | episodes | greedy CSR | greedy ISR | model CSR | model ISR | model SoC "
-            "| +STEAM CSR | +STEAM ISR | +STEAM SoC | official 2M CSR |")
-    lines = [head, "|" + "---|" * 11]
+            "| +STEAM CSR | +STEAM ISR | +STEAM SoC | +STEAM - model CSR (paired) | +STEAM - model ISR (paired) "
+            "| official 2M CSR |")
+    lines = [head, "|" + "---|" * 13]
     for i, n in enumerate(AGENTS[set_name]):
         g, b, s = (rows.get((a, n)) for a in ("greedy", "model", "model+STEAM"))
         if b is None:
             continue
         f = lambda r, k: evaluation._fmt(k, r[k]) if r is not None else "–"  # noqa: E731
+        d = paired_diff(records, set_name, n, "model+STEAM", "model")
+        fd = lambda k: f"{d[k][0]:+.3f} ± {d[k][1]:.3f}" if d else "–"  # noqa: E731
         lines.append(f"| {n} | {b['episodes']} | {f(g, 'CSR')} | {f(g, 'ISR')} | {f(b, 'CSR')} | {f(b, 'ISR')} | {f(b, 'SoC')} "
-                     f"| {f(s, 'CSR')} | {f(s, 'ISR')} | {f(s, 'SoC')} | {OFFICIAL_2M_CSR[set_name][i]:.3f} |")
+                     f"| {f(s, 'CSR')} | {f(s, 'ISR')} | {f(s, 'SoC')} | {fd('CSR')} | {fd('ISR')} "
+                     f"| {OFFICIAL_2M_CSR[set_name][i]:.3f} |")
     return "\n".join(lines)
 
 
@@ -104,19 +145,31 @@ def main(argv=None):
     ap.add_argument("--time-budget", type=float, default=float("inf"), help="seconds; no new cell starts after this")
     ap.add_argument("--out", default=str(HERE / "results" / "model_card.json"))
     ap.add_argument("--md", default=None, help="also write the tables to this markdown file")
+    ap.add_argument("--cells", default=None, help="only these cells, e.g. random-16,mazes-32 (overrides --sets)")
+    ap.add_argument("--arms", default=None, help=f"only these arms, from {[a[0] for a in ARMS]}")
+    ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="MAPF-GPT compute dtype")
     args = ap.parse_args(argv)
-    sets = [s for s in args.sets.split(",") if s]
+    cells, cell_sets = parse_cells(args.cells)
+    arms = None
+    if args.arms:
+        arms = {a.strip() for a in args.arms.split(",") if a.strip()}
+        unknown = sorted(arms - {a[0] for a in ARMS})
+        if unknown:
+            raise SystemExit(f"unknown arm(s) {unknown}; choose from {[a[0] for a in ARMS]}")
+    sets = cell_sets or [s for s in args.sets.split(",") if s]
     for s in sets:
         if s not in AGENTS:
             raise SystemExit(f"unknown set {s!r}; choose from {sorted(AGENTS)}")
     ckpt = args.checkpoint or default_checkpoint()
     setting = {"checkpoint": Path(ckpt).name, "sha256": sha256(ckpt), "episodes": args.episodes, "action_mode": args.action_mode}
+    if args.dtype != "float32":  # float32 files written before the flag existed stay resumable
+        setting["dtype"] = args.dtype
     out = Path(args.out)
     records = load_records(out, setting)
     done = {(r["env_grid_search"]["set"], r["env_grid_search"]["num_agents"], r["algorithm"]) for r in records}
     cfg = EnvConfig("soft", "nothing", 128, 5)
     t_start = time.time()
-    jobs = plan(sets)
+    jobs = plan(sets, cells, arms)
     missing = []
     for set_name, n, (alias, policy, steam_on, shield) in jobs:
         if (set_name, n, alias) in done:
@@ -124,7 +177,8 @@ def main(argv=None):
         if time.time() - t_start > args.time_budget:
             missing.append(f"{set_name}-{n} {alias}")
             continue
-        pol, filters = evaluation.build_arm(policy, ckpt if policy == "mapf-gpt" else None, SteamConfig() if steam_on else None, shield, 0, 128, "soft")
+        pol, filters = evaluation.build_arm(policy, ckpt if policy == "mapf-gpt" else None, SteamConfig() if steam_on else None, shield, 0, 128, "soft",
+                                     dtype=args.dtype if policy == "mapf-gpt" else None)
         t0 = time.time()
         res = evaluation.evaluate(cfg, pol, pol.params, cell_specs(set_name, n, args.episodes), algorithm=alias,
                                   chunk_size=args.episodes, filters=filters, action_mode=args.action_mode, progress=False)
@@ -136,7 +190,7 @@ def main(argv=None):
         print(f"[{set_name}-{n}] {alias}: CSR {rows[0]['CSR'][0]:.3f} ISR {rows[0]['ISR'][0]:.3f} ({time.time() - t0:.0f} s)", flush=True)
 
     md = [f"Checkpoint `{setting['checkpoint']}` (sha256 {setting['sha256'][:12]}…), {args.episodes} episodes per cell, "
-          f"{args.action_mode} actions; ± = 95% CI over episodes.\n"]
+          f"{args.action_mode} actions, {args.dtype} compute; ± = 95% CI over episodes.\n"]
     for s in sets:
         md += [f"### {s}\n", model_card_table(records, s), ""]
     shield_recs = [r for r in records if r["env_grid_search"]["num_agents"] in SHIELD_CELLS.get(r["env_grid_search"]["set"], ())

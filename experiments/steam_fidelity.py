@@ -11,6 +11,13 @@ Cells (as in experiments/steam_ablation.py): ``bmaze-N`` = the first E benchmark
     python experiments/steam_fidelity.py --cells bmaze-32,bmaze-48,wh-96 --episodes 16 \
         --variants old,greedy,parked-exclude,H-full,field-exit,H-full+exit --ref old
     python experiments/steam_fidelity.py --on-target restart --variants greedy,STEAM --ref greedy
+    # the same with the MAPF-GPT checkpoint (sampled actions, its default; bf16 compute)
+    python experiments/steam_fidelity.py --policy mapf-gpt --dtype bfloat16 --on-target restart \
+        --variants base,STEAM --episodes 32
+
+``--policy mapf-gpt`` (default checkpoint unless ``--checkpoint``) samples at temperature 1 unless
+``--action-mode argmax``; the per-episode keys are the same for every variant, so sampled runs stay
+paired. Its results are stored under keys prefixed with the policy, dtype and action mode.
 
 Variants: every key of VARIANTS (``greedy`` = no STEAM; ``old`` = the defaults before issue 12, H = 16
 and the 'enter' field; the others change one option of ``old``, except ``STEAM*``).
@@ -41,7 +48,8 @@ from steam_jax.steam import SteamConfig, wrap  # noqa: E402
 
 BASE = SteamConfig(horizon=16, corrected_field="enter")  # the defaults before issue 12
 VARIANTS = {
-    "greedy": None,
+    "greedy": None,  # no STEAM (the name is historical: the base policy, whichever --policy is)
+    "base": None,
     "STEAM": SteamConfig(),  # the current defaults (horizon 'full', 'exit' field, parked 'include')
     "STEAM-parked-exclude": SteamConfig(parked_agents="exclude"),
     "old": BASE,
@@ -60,7 +68,13 @@ def main(argv=None):
     ap.add_argument("--ref", default=None, help="paired reference variant (default: the first)")
     ap.add_argument("--on-target", default="nothing", choices=["nothing", "restart"])
     ap.add_argument("--out", default=None, help="per-episode metrics of every finished variant (JSON; a rerun resumes)")
+    ap.add_argument("--policy", default="greedy", choices=["greedy", "mapf-gpt"])
+    ap.add_argument("--checkpoint", default=None, help="MAPF-GPT checkpoint (default: the shipped one)")
+    ap.add_argument("--dtype", default=None, choices=["float32", "bfloat16"], help="MAPF-GPT compute dtype")
+    ap.add_argument("--action-mode", default=None, choices=["argmax", "sample"], help="default: the policy's own")
     args = ap.parse_args(argv)
+    if args.policy == "greedy" and (args.checkpoint or args.dtype):
+        raise SystemExit("--checkpoint / --dtype are for --policy mapf-gpt")
     names = args.variants.split(",")
     unknown = [v for v in names if v not in VARIANTS]
     if unknown:
@@ -70,9 +84,20 @@ def main(argv=None):
         raise SystemExit(f"--ref {ref!r} is not among --variants")
     metric = "ISR" if args.on_target == "nothing" else "avg_throughput"
     env_cfg = env.EnvConfig(collision_system="soft", on_target=args.on_target, max_episode_steps=128)
-    greedy = make_greedy_policy(beta=2.0)
+    if args.policy == "greedy":
+        greedy, prefix = make_greedy_policy(beta=2.0), ""
+    else:
+        from steam_jax.policies.registry import make_policy
+
+        greedy = make_policy("mapf-gpt", checkpoint=args.checkpoint, max_episode_steps=128, dtype=args.dtype)
+        ck = Path(args.checkpoint).name if args.checkpoint else "default"
+        prefix = f"mapf-gpt:{ck}:{args.dtype or 'float32'}:"
+    mode = args.action_mode or greedy.default_action_mode
+    if args.policy != "greedy" or mode != "argmax":
+        prefix += f"{mode}:"
     print(f"# steam_fidelity {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} cpus={os.cpu_count()} "
-          f"jax={jax.__version__} episodes/cell={args.episodes} on_target={args.on_target} "
+          f"jax={jax.__version__} episodes/cell={args.episodes} on_target={args.on_target} policy={args.policy} "
+          f"actions={mode} dtype={args.dtype or 'float32'} "
           f"loadavg={tuple(round(x, 1) for x in os.getloadavg())}", flush=True)
     raw = json.loads(Path(args.out).read_text()) if args.out and Path(args.out).exists() else {}
     for cell in args.cells.split(","):
@@ -86,13 +111,13 @@ def main(argv=None):
         print("|---|---|---|---|---|---|---|---|---|---|")
         # the reference first, so every row can be paired as soon as it is done
         for name in [ref] + [v for v in names if v != ref]:
-            rkey = f"{args.on_target}/{cell}/{args.episodes}/{name}"
+            rkey = f"{prefix}{args.on_target}/{cell}/{args.episodes}/{name}"
             if rkey in raw:  # finished by an earlier (interrupted) run: same episodes, same keys
                 m, wall = {k: np.asarray(v) for k, v in raw[rkey].items()}, float("nan")
             else:
                 cfg = VARIANTS[name]
                 pol = greedy if cfg is None else wrap(greedy, cfg)
-                fn = jax.jit(partial(runner.batch_rollout, env_cfg, pol, action_mode="argmax"))
+                fn = jax.jit(partial(runner.batch_rollout, env_cfg, pol, action_mode=mode))
                 t0 = time.perf_counter()
                 out = fn(pol.params, tasks, keys)
                 jax.block_until_ready(out.metrics)
@@ -109,7 +134,7 @@ def main(argv=None):
                     tmp = args.out + ".tmp"
                     Path(tmp).write_text(json.dumps(raw))
                     os.replace(tmp, args.out)
-            base = np.asarray(raw[f"{args.on_target}/{cell}/{args.episodes}/{ref}"][metric])
+            base = np.asarray(raw[f"{prefix}{args.on_target}/{cell}/{args.episodes}/{ref}"][metric])
             mm, mc = mean_ci(m[metric])
             dm, dc = mean_ci(m[metric] - base)
             sm, sc = mean_ci(m["SoC"]) if "SoC" in m else (float("nan"), float("nan"))
