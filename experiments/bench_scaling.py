@@ -7,7 +7,8 @@ fresh job, so each row's peak memory is its own, and the job reports:
 * ``compile_s``: ``lower + compile`` of the one function that runs all E episodes (max over processes);
 * ``run_s``: one execution of it (min over ``--repeats``); ``gather_s`` (JSON only): the metrics'
   all-gather to every process afterwards;
-* ``eps/s`` = E x settings / run_s and ``agent-steps/s`` = sum of executed steps x N x settings / run_s;
+* ``eps/s`` = E x settings / run_s and ``agent-steps/s`` = executed steps summed over every episode
+  and setting, x N, / run_s;
 * ``rss_MiB``: ``resource.getrusage`` peak resident memory of each process (the max is shown).
 
 Arms: ``greedy``, ``greedy-steam`` (STEAM at its defaults) and ``sweep27`` (greedy+STEAM over
@@ -38,6 +39,7 @@ import datetime
 import json
 import os
 import platform
+import re
 import socket
 import subprocess
 import sys
@@ -127,30 +129,34 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _job(a, arm, size, episodes, procs, devs) -> dict:
+def _job(a, arm, size, agents, episodes, procs, devs) -> dict:
     """Start one job (``procs`` local processes of ``devs`` devices) and merge its processes' lines."""
     env = dict(os.environ)
     env.setdefault("JAX_PLATFORMS", a.platform)
     if devs > 1:
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devs}").strip()
     base = [sys.executable, __file__, "--child", "--arm", arm, "--size", str(size), "--episodes", str(episodes),
-            "--agents", str(a.agents[0]), "--max-steps", str(a.max_steps), "--repeats", str(a.repeats),
+            "--agents", str(agents), "--max-steps", str(a.max_steps), "--repeats", str(a.repeats),
             "--num-processes", str(procs), "--coordinator", f"127.0.0.1:{_free_port()}"]
     ps = [subprocess.Popen([*base, "--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                            env=env, cwd=ROOT) for i in range(procs)]
     outs = [p.communicate(timeout=a.timeout) for p in ps]
-    row = {"arm": arm, "size": size, "agents": a.agents[0], "episodes": episodes, "layout": f"{procs}x{devs}"}
+    row = {"arm": arm, "size": size, "agents": agents, "episodes": episodes, "layout": f"{procs}x{devs}"}
     lines = [json.loads(ln[6:]) for o, _ in outs for ln in o.splitlines() if ln.startswith("BENCH ")]
     if any(p.returncode for p in ps) or len(lines) != procs:
         err = next((e for p, (_, e) in zip(ps, outs) if p.returncode), outs[0][1])
-        row["error"] = f"rc {[p.returncode for p in ps]}: " + (err.strip().splitlines() or ["?"])[-1][:200]
+        lines_e = err.strip().splitlines() or ["?"]
+        # the exception's own line, not jax's closing "frames removed" note that follows it
+        what = next((ln for ln in reversed(lines_e) if re.match(r"^[\w.]+(Error|Exception|Exit)\b", ln)), lines_e[-1])
+        row["error"] = f"rc {[p.returncode for p in ps]}: " + what[:300]
+        row["stderr_tail"] = lines_e[-40:]
         return row
     p0 = next(ln for ln in lines if ln["process"] == 0)
     row.update(compile_s=max(ln["compile_s"] for ln in lines), run_s=p0["run_s"], gather_s=p0["gather_s"], build_s=p0["build_s"],
                rss_MiB=max(ln["rss_MiB"] for ln in lines), rss_each_MiB=[round(ln["rss_MiB"]) for ln in lines],
                settings=p0["settings"], mean_ISR=p0["mean_ISR"], backend=p0["backend"])
     row["eps_per_s"] = episodes * p0["settings"] / p0["run_s"]
-    row["agent_steps_per_s"] = p0["agent_steps"] * p0["settings"] / p0["run_s"]
+    row["agent_steps_per_s"] = p0["agent_steps"] / p0["run_s"]  # "steps" already spans every sweep setting
     return row
 
 
@@ -205,8 +211,8 @@ def main(argv=None) -> int:
         return _child(a)
     arms = [x for x in a.arms.split(",") if x]
     bad = [x for x in arms if x not in ("greedy", "greedy-steam", "sweep27")]
-    if bad or len(a.agents) != 1:
-        raise SystemExit(f"unknown arms {bad} (greedy, greedy-steam, sweep27) or more than one --agents value")
+    if bad:
+        raise SystemExit(f"unknown arms {bad} (greedy, greedy-steam, sweep27)")
     layouts = [tuple(int(v) for v in s.split("x")) for s in a.layouts.split(",")]
     for procs, devs in layouts:
         bad_e = [e for e in a.episodes if e % (procs * devs)]
@@ -219,15 +225,16 @@ def main(argv=None) -> int:
         check_writable(a.out)
     started = datetime.datetime.now(datetime.timezone.utc)
     print(f"# bench_scaling {started:%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} CPUs, "
-          f"load {os.getloadavg()[0]:.1f}; N={a.agents[0]}, {a.max_steps} steps", flush=True)
+          f"load {os.getloadavg()[0]:.1f}; N={','.join(map(str, a.agents))}, {a.max_steps} steps", flush=True)
     rows = []
     for arm in arms:
         for size in a.sizes:
-            for episodes in a.episodes:
-                for procs, devs in layouts:
-                    r = _job(a, arm, size, episodes, procs, devs)
-                    rows.append(r)
-                    print(json.dumps(r), flush=True)
+            for agents in a.agents:
+                for episodes in a.episodes:
+                    for procs, devs in layouts:
+                        r = _job(a, arm, size, agents, episodes, procs, devs)
+                        rows.append(r)
+                        print(json.dumps(r), flush=True)
     print(_table(rows))
     print(f"# load average at the end: {os.getloadavg()[0]:.1f}")
     if a.out:
