@@ -12,6 +12,8 @@ from steam_jax import cli, evaluation, maps, runner, viz
 from steam_jax.env import EnvConfig
 from steam_jax.policies.registry import make_policy
 
+from jaxpr_walk import primitives  # tests/ helper
+
 SMALL = ["--generator", "random", "--size", "8", "--num-maps", "2", "--agents", "3", "--max-steps", "10", "--quiet"]
 
 
@@ -26,18 +28,8 @@ def _float_dots(pol) -> list[tuple[tuple[str, ...], str]]:
     task = evaluation.task_for_spec(evaluation.EpisodeSpec("m", maps.random_map(0, 8, 8, 0.2), 3, 0), cfg)
     closed = jax.make_jaxpr(lambda p, t, k: runner.rollout(cfg, pol, p, t, k))(pol.params, task, jax.random.PRNGKey(0))
 
-    def walk(jaxpr):
-        for eqn in jaxpr.eqns:
-            if eqn.primitive.name == "dot_general":
-                yield tuple(str(v.aval.dtype) for v in eqn.invars), str(eqn.outvars[0].aval.dtype)
-            for value in eqn.params.values():
-                for sub in value if isinstance(value, (tuple, list)) else (value,):
-                    if hasattr(sub, "eqns"):
-                        yield from walk(sub)
-                    elif hasattr(getattr(sub, "jaxpr", None), "eqns"):
-                        yield from walk(sub.jaxpr)
-
-    return [d for d in walk(closed.jaxpr) if d[1].startswith(("float", "bfloat"))]
+    return [(ins, out) for name, ins, out in primitives(closed.jaxpr)
+            if name == "dot_general" and out.startswith(("float", "bfloat"))]
 
 
 def test_policy_computes_at_the_dtype_asked_for(tiny_checkpoint):

@@ -23,6 +23,8 @@ from jax import lax
 
 from steam_jax.policies.primal2 import network as net
 
+from jaxpr_walk import primitives  # tests/ helper
+
 SHARED = Path(os.environ.get("STEAM_JAX_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 OBS_DIR = SHARED / "primal2-reference" / "observations"
 
@@ -84,18 +86,6 @@ def observations():
     return maps, vectors
 
 
-def _primitives(jaxpr):
-    """(primitive name, operand dtypes, result dtype) of every equation, nested jaxprs included."""
-    for eqn in jaxpr.eqns:
-        yield eqn.primitive.name, tuple(str(v.aval.dtype) for v in eqn.invars), str(eqn.outvars[0].aval.dtype)
-        for value in eqn.params.values():
-            for sub in value if isinstance(value, (tuple, list)) else (value,):
-                if hasattr(sub, "eqns"):
-                    yield from _primitives(sub)
-                elif hasattr(getattr(sub, "jaxpr", None), "eqns"):
-                    yield from _primitives(sub.jaxpr)
-
-
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
 def test_traced_forward_and_backward_compute_in_the_dtype(params, dtype):
     b, t = 2, 3
@@ -105,7 +95,7 @@ def test_traced_forward_and_backward_compute_in_the_dtype(params, dtype):
         logits, value, _ = net.network_apply_sequence(p, maps, vec, net.zero_carry(b), dtype=dtype)
         return jnp.sum(logits) + jnp.sum(value)
 
-    prims = list(_primitives(jax.make_jaxpr(jax.grad(loss))(params).jaxpr))
+    prims = list(primitives(jax.make_jaxpr(jax.grad(loss))(params).jaxpr))
     convs = [p for p in prims if p[0] == "conv_general_dilated"]
     dots = [p[1:] for p in prims if p[0] == "dot_general" and p[2].startswith(("float", "bfloat"))]
     if dtype == "float32":
