@@ -692,8 +692,13 @@ def main(argv=None) -> int:
         if job is not None and job.num_processes > 1 and not getattr(e, "collective", False):
             _abandon_job(2)  # an error of this process alone: the others stop on the missed heartbeats
         return 2
-    except BaseException:
+    except BaseException as e:
         if job is not None and job.num_processes > 1:
+            from steam_jax import distributed
+
+            if isinstance(e, distributed.ProcessFailedError):  # another process failed: say which, no traceback
+                print(f"steam-jax: error: {e}", file=sys.stderr)
+                _abandon_job(1)
             import traceback
 
             traceback.print_exc()

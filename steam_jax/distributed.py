@@ -13,8 +13,10 @@ Failure behaviour (docs/distributed.md):
 * joining: if the job has not assembled within ``init_timeout`` s, a watchdog prints which process
   gave up and why (coordinator unreachable, or not every process joined) and exits with status 2;
   jax's own deadline (a little later) would abort with an anonymous DEADLINE_EXCEEDED instead;
-* a process that dies later: jax's coordination service stops every other process within
-  ``heartbeat_timeout`` s with "The following tasks are unhealthy ...: <task I>" (task I is process I);
+* a process that dies later: within ``heartbeat_timeout`` s every other process stops, naming it:
+  either jax's coordination service aborts it ("The following tasks are unhealthy ...: <task I>",
+  task I is process I) or, if it is waiting at one of our barriers, ``ProcessFailedError``
+  ("process(es) [I] of P stopped sending heartbeats"); which comes first is a race inside jax;
 * arguments that differ between processes: ``check_same`` all-gathers a digest before any compute and
   raises ``ValueError`` naming the processes that differ from process 0.
 """
@@ -25,6 +27,7 @@ import hashlib
 import itertools
 import json
 import os
+import re
 import socket
 import sys
 import threading
@@ -253,7 +256,24 @@ def barrier(tag: str = "collective", timeout_s: float | None = None) -> None:
     from jax._src import distributed as _jd
 
     ms = int(1000 * (BARRIER_TIMEOUT_S if timeout_s is None else timeout_s))
-    _jd.global_state.client.wait_at_barrier(f"steam_jax:{tag}:{next(_barriers)}", min(ms, 2**31 - 1))
+    try:
+        _jd.global_state.client.wait_at_barrier(f"steam_jax:{tag}:{next(_barriers)}", min(ms, 2**31 - 1))
+    except Exception as e:  # jax's JaxRuntimeError; its text is all we can go on
+        raise ProcessFailedError(_failed_process_message(str(e), tag, jax.process_index(), jax.process_count())) from e
+
+
+class ProcessFailedError(RuntimeError):
+    """Another process of the job died or hung (no heartbeats), or a barrier timed out."""
+
+
+def _failed_process_message(text: str, tag: str, me: int, count: int) -> str:
+    # The coordination service says "Task 1 heartbeat timeout" (jax 0.10) or names
+    # "/job:jax_worker/replica:0/task:1" (0.7); task I is process I.
+    ids = sorted({int(m) for m in re.findall(r"[Tt]ask:? ?(\d+)", text)} - {me})
+    who = f"process(es) {ids} of {count}" if ids else "another process"
+    why = "stopped sending heartbeats (died or hung)" if "heartbeat" in text else "did not reach the barrier"
+    return (f"process {me} of {count}: {who} {why} while this one waited "
+            f"at '{tag}'; the job is stopped and no results were written ({text.splitlines()[0][:300]})")
 
 
 def to_host(tree):

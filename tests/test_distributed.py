@@ -110,10 +110,30 @@ def test_a_dead_process_stops_the_job_naming_it(tmp_path):
     _, err = p0.communicate(timeout=120)
     assert time.monotonic() - t0 < hb + 30
     assert p0.returncode != 0
-    # jax's coordination service names the silent task (jax 0.7: '/job:jax_worker/replica:0/task:1', 0.10: '1')
-    assert re.search(r"unhealthy \(stopped sending heartbeats\):\s*(/job:jax_worker/replica:0/task:)?1\s", err), err[-3000:]
+    # Process 0 names the silent process one of two ways, whichever jax delivers first: the coordination
+    # service's abort (jax 0.7: '/job:jax_worker/replica:0/task:1', 0.10: '1') or, when process 0 is
+    # waiting at one of our barriers, ProcessFailedError.
+    service = re.search(r"unhealthy \(stopped sending heartbeats\):\s*(/job:jax_worker/replica:0/task:)?1\s", err)
+    ours = "steam-jax: error: process 0 of 2: process(es) [1] of 2 stopped sending heartbeats" in err
+    assert service or ours, err[-3000:]
+    if ours:
+        assert "Traceback" not in err, err[-3000:]
     assert not (tmp_path / "r.json").exists()
     p1.wait()
+
+
+def test_a_failed_barrier_names_the_dead_process():
+    """The coordination service's texts (jax 0.10 and 0.7), as process 0 receives them at a barrier."""
+    j010 = ("INTERNAL: Barrier failed because: task is set to ERROR: UNAVAILABLE: Task 1 heartbeat timeout. "
+            "This indicates that the remote task has failed ...\nBarrier Id: steam_jax:check_same:0::0, Task: 1")
+    msg = distributed._failed_process_message(j010, "check_same", 0, 2)
+    assert msg.startswith("process 0 of 2: process(es) [1] of 2 stopped sending heartbeats (died or hung) "
+                          "while this one waited at 'check_same'; the job is stopped"), msg
+    j07 = "UNAVAILABLE: heartbeat timeout for /job:jax_worker/replica:0/task:2"
+    assert "process(es) [2] of 3 stopped sending heartbeats" in distributed._failed_process_message(j07, "to_host", 0, 3)
+    # a barrier that timed out names no task: say so rather than guess
+    msg = distributed._failed_process_message("DEADLINE_EXCEEDED: Barrier timed out. Id: steam_jax:to_host:3", "to_host", 1, 2)
+    assert msg.startswith("process 1 of 2: another process did not reach the barrier"), msg
 
 
 def test_python_api_over_a_mesh_pads_and_keeps_every_key(tmp_path):
