@@ -1,7 +1,10 @@
 """Cost-to-go fields on dense grids, as pure jittable JAX.
 
 * ``distance_fields``: unit-cost 4-connected BFS from each goal, as a wavefront in ``lax.while_loop``
-  (one dilation of a boolean frontier per layer; iterations = BFS depth + 1).
+  (one dilation of a boolean frontier per layer; iterations = BFS depth + 1). The frontier, the
+  visited set and the distances live bit-packed (32 columns per uint32 word; distances as bit
+  planes), so a layer touches ~1/8 of the bytes a bool/float32 wavefront does: the batched BFS is
+  memory-bound (the whole batch's wavefront is streamed once per layer), see ``bfs_fields``.
 * ``weighted_distance_fields``: Bellman relaxation for per-agent vertex weights ``w(u)`` = cost of
   *entering* cell ``u``: ``J(g) = 0``, ``J(v) = min_u w(u) + J(u)`` over the 4 neighbours ``u`` of ``v``.
   With ``w == 1`` it equals ``distance_fields``. Iterations = largest hop count of a shortest path.
@@ -35,15 +38,6 @@ def _shift(x: Array, d_row: int, d_col: int, fill) -> Array:
     return xp[..., 1 + d_row : 1 + d_row + h, 1 + d_col : 1 + d_col + w]
 
 
-def _dilate4(front: Array) -> Array:
-    return (
-        _shift(front, -1, 0, False)
-        | _shift(front, 1, 0, False)
-        | _shift(front, 0, -1, False)
-        | _shift(front, 0, 1, False)
-    )
-
-
 def _min4(x: Array) -> Array:
     inf = jnp.array(jnp.inf, x.dtype)
     return jnp.minimum(
@@ -59,6 +53,83 @@ def _goal_onehot(shape, goals: Array, free: Array) -> Array:
     return oh & free[None]
 
 
+def pack_cols(x: Array) -> Array:
+    """(..., H, W) bool -> (..., H, ceil(W/32)) uint32; bit j of word q is column 32q + j (pad bits 0)."""
+    w = x.shape[-1]
+    wp = -(-w // 32)
+    x = jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, 32 * wp - w)]).reshape(x.shape[:-1] + (wp, 32))
+    # the bits are disjoint, so the sum is their OR
+    return jnp.sum(x.astype(jnp.uint32) << jnp.arange(32, dtype=jnp.uint32), axis=-1, dtype=jnp.uint32)
+
+
+def unpack_cols(p: Array, w: int) -> Array:
+    """Inverse of ``pack_cols``: (..., H, Wp) uint32 -> (..., H, W) uint32 of 0 / 1."""
+    bits = (p[..., None] >> jnp.arange(32, dtype=jnp.uint32)) & jnp.uint32(1)
+    return bits.reshape(p.shape[:-1] + (32 * p.shape[-1],))[..., :w]
+
+
+def packed_onehot(b: int, h: int, nw: int, cells: Array) -> Array:
+    """(B, H, NW) uint32 with the one bit of ``cells[i]`` (row, col) set in map i."""
+    words = jnp.zeros((b, h, nw), jnp.uint32)
+    bit = jnp.uint32(1) << (cells[:, 1] % 32).astype(jnp.uint32)
+    return words.at[jnp.arange(b), cells[:, 0], cells[:, 1] // 32].set(bit)
+
+
+def dilate4_packed(f: Array) -> Array:
+    """4-neighbour dilation of a packed (..., H, Wp) frontier (cells off the grid are never set by
+    rows; column bits past W can be, and are cleared by the caller's ``& free``)."""
+    z = jnp.zeros_like(f[..., :1, :])
+    vert = jnp.concatenate([f[..., 1:, :], z], -2) | jnp.concatenate([z, f[..., :-1, :]], -2)
+    zw = jnp.zeros_like(f[..., :1])
+    prev = jnp.concatenate([zw, f[..., :-1]], -1)  # word q-1 (its bit 31 is column 32q - 1)
+    nxt = jnp.concatenate([f[..., 1:], zw], -1)  # word q+1 (its bit 0 is column 32q + 32)
+    left_nbr = (f << 1) | (prev >> 31)  # cell c gets a set cell c - 1
+    right_nbr = (f >> 1) | (nxt << 31)  # cell c gets a set cell c + 1
+    return vert | left_nbr | right_nbr
+
+
+def bfs_fields(obstacles: Array, sources: Array, max_depth: int | None = None) -> Array:
+    """Unit-cost 4-connected BFS distance from each source cell (the shared engine).
+
+    Args:
+      obstacles: (H, W) bool.
+      sources: (N, 2) int32 (row, col); a source on an obstacle gives an all-``inf`` field.
+      max_depth: static; ``None`` runs the wavefront to exhaustion (``lax.while_loop``), an int
+        stops after that many layers (``lax.fori_loop``; cells farther away hold ``inf``).
+    Returns:
+      (N, H, W) float32 distances, ``UNREACHABLE`` (+inf) where not reached.
+
+    Layout: the frontier and visited set are (N, H, ceil(W/32)) uint32 words, and the distance of a
+    cell is stored as B bit planes of the same shape (B = bits of the largest possible depth),
+    written when the cell joins the frontier. A layer costs ~10 + 2B word operations per 32 cells,
+    against ~10 byte-wide operations per cell for a bool frontier with a float32 distance array.
+    """
+    h, w = obstacles.shape
+    n = sources.shape[0]
+    deepest = h * w - 1 if max_depth is None else int(max_depth)
+    nbits = max(1, deepest.bit_length())
+    free = pack_cols(~obstacles)[None]  # (1, H, Wp)
+    front = packed_onehot(n, h, free.shape[-1], sources) & free
+    planes = jnp.zeros((nbits,) + front.shape, jnp.uint32)  # distance 0 at the sources: no bits set
+    bit = jnp.arange(nbits, dtype=jnp.uint32).reshape((nbits, 1, 1, 1))
+
+    def layer(k, front, visited, planes):
+        nf = dilate4_packed(front) & free & ~visited
+        ones = jnp.uint32(0) - ((jnp.uint32(k + 1) >> bit) & jnp.uint32(1))  # all-ones where bit b of k+1 is set
+        return nf, visited | nf, planes | (nf[None] & ones)
+
+    if max_depth is None:
+        def body(carry):
+            k, front, visited, planes = carry
+            return (k + 1, *layer(k, front, visited, planes))
+
+        _, _, visited, planes = lax.while_loop(lambda cr: jnp.any(cr[1] != 0), body, (jnp.int32(0), front, front, planes))
+    else:
+        _, visited, planes = lax.fori_loop(0, int(max_depth), lambda k, cr: layer(k, *cr), (front, front, planes))
+    dist = sum(unpack_cols(planes[b], w) << jnp.uint32(b) for b in range(nbits))
+    return jnp.where(unpack_cols(visited, w) != 0, dist.astype(jnp.float32), UNREACHABLE)
+
+
 def distance_fields(obstacles: Array, goals: Array) -> Array:
     """Unit-cost BFS distance from every cell to each goal.
 
@@ -69,22 +140,7 @@ def distance_fields(obstacles: Array, goals: Array) -> Array:
       (N, H, W) float32: number of moves from the cell to the goal; ``UNREACHABLE`` (+inf) for
       obstacles and cells in another connected component.
     """
-    free = ~obstacles
-    front0 = _goal_onehot(obstacles.shape, goals, free)
-    dist0 = jnp.where(front0, 0.0, UNREACHABLE).astype(jnp.float32)
-
-    def cond(carry):
-        _, front, _, _ = carry
-        return jnp.any(front)
-
-    def body(carry):
-        dist, front, visited, k = carry
-        nf = _dilate4(front) & free[None] & ~visited
-        dist = jnp.where(nf, (k + 1).astype(jnp.float32), dist)
-        return dist, nf, visited | nf, k + 1
-
-    dist, _, _, _ = lax.while_loop(cond, body, (dist0, front0, front0, jnp.int32(0)))
-    return dist
+    return bfs_fields(obstacles, goals)
 
 
 def weighted_distance_fields(obstacles: Array, goals: Array, weights: Array) -> Array:

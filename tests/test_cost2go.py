@@ -107,6 +107,47 @@ def test_distance_fields_match_python_bfs(kind, obst):
         np.testing.assert_array_equal(got[i], py_bfs(obst, tuple(g)))
 
 
+# Widths around the 32-column words of the packed wavefront (a word edge inside walls, corridors
+# along one row or column, a map exactly one word wide, several words).
+WIDE = [(1, 1), (1, 40), (40, 1), (3, 31), (5, 32), (4, 33), (6, 64), (7, 65), (9, 70)]
+
+
+@pytest.mark.parametrize("hw", WIDE, ids=lambda hw: f"{hw[0]}x{hw[1]}")
+def test_bfs_matches_python_bfs_across_word_edges(hw):
+    h, w = hw
+    rng = np.random.default_rng(h * 100 + w)
+    obst = rng.random((h, w)) < 0.25
+    if w > 33:  # a wall on the word edge with one gap, so paths must cross words there
+        obst[:, 31:33] = True
+        obst[h // 2, 31:33] = False
+    cells = np.argwhere(np.ones_like(obst))
+    goals = cells[rng.choice(len(cells), size=min(5, len(cells)), replace=False)]
+    got = np.asarray(cost2go.distance_fields_jit(jnp.asarray(obst), jnp.asarray(goals, jnp.int32)))
+    for i, g in enumerate(goals):
+        np.testing.assert_array_equal(got[i], py_bfs(obst, tuple(g)))
+    for depth in (0, 1, 5):  # the bounded wavefront: exactly the cells within `depth`, inf beyond
+        cut = np.asarray(cost2go.bfs_fields(jnp.asarray(obst), jnp.asarray(goals, jnp.int32), depth))
+        for i, g in enumerate(goals):
+            ref = py_bfs(obst, tuple(g))
+            np.testing.assert_array_equal(cut[i], np.where(ref <= depth, ref, np.inf))
+
+
+def test_bfs_depth_uses_every_distance_bit():
+    """A snake corridor whose far end is H*W - 1 = 62 moves away: every bit plane of the stored
+    distance is exercised (62 = 0b111110), then an 84-cell corridor (83 = 0b1010011, 7 planes)."""
+    obst = np.zeros((7, 9), bool)
+    got = np.asarray(cost2go.distance_fields(jnp.asarray(obst), jnp.asarray([[0, 0]])))[0]
+    np.testing.assert_array_equal(got, py_bfs(obst, (0, 0)))
+    snake = np.ones((9, 16), bool)
+    snake[0::2, :] = False
+    snake[1::4, 15] = False
+    snake[3::4, 0] = False
+    got = np.asarray(cost2go.distance_fields(jnp.asarray(snake), jnp.asarray([[0, 0]])))[0]
+    ref = py_bfs(snake, (0, 0))
+    assert ref[np.isfinite(ref)].max() == 5 * 16 + 4 - 1 == 83  # one corridor of 84 cells
+    np.testing.assert_array_equal(got, ref)
+
+
 @pytest.mark.parametrize("kind,obst", SCENES[:4] + SCENES[6:], ids=lambda x: x if isinstance(x, str) else "")
 def test_weighted_fields_match_dijkstra(kind, obst):
     rng = np.random.default_rng(obst.size + 1)

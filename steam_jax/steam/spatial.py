@@ -29,38 +29,10 @@ def _onehot(shape, cells: Array) -> Array:
     return jnp.zeros((b,) + tuple(shape), bool).at[jnp.arange(b), cells[:, 0], cells[:, 1]].set(True)
 
 
-def _pack(mask: Array) -> Array:
-    """(..., H, W) bool -> (..., H, ceil(W / 32)) uint32, column c in bit c % 32 of word c // 32."""
-    w = mask.shape[-1]
-    nw = -(-w // 32)
-    pad = [(0, 0)] * (mask.ndim - 1) + [(0, nw * 32 - w)]
-    m = jnp.pad(mask, pad).reshape(mask.shape[:-1] + (nw, 32)).astype(jnp.uint32)
-    return jnp.sum(m << jnp.arange(32, dtype=jnp.uint32), axis=-1, dtype=jnp.uint32)
-
-
-def _packed_onehot(b: int, h: int, nw: int, cells: Array) -> Array:
-    words = jnp.zeros((b, h, nw), jnp.uint32)
-    bit = jnp.left_shift(jnp.uint32(1), (cells[:, 1] % 32).astype(jnp.uint32))
-    return words.at[jnp.arange(b), cells[:, 0], cells[:, 1] // 32].set(bit)
-
-
 def _packed_bit(words: Array, cells: Array) -> Array:
     b = cells.shape[0]
     w = words[jnp.arange(b), cells[:, 0], cells[:, 1] // 32]
     return (jnp.right_shift(w, (cells[:, 1] % 32).astype(jnp.uint32)) & 1).astype(bool)
-
-
-def _packed_dilate4(f: Array) -> Array:
-    """4-neighbour dilation of bit-packed rows (B, H, NW) (bits past the map width are masked later)."""
-    z_row = jnp.zeros_like(f[:, :1])
-    up = jnp.concatenate([f[:, 1:], z_row], axis=1)  # out[r] = f[r + 1]
-    down = jnp.concatenate([z_row, f[:, :-1]], axis=1)  # out[r] = f[r - 1]
-    z_w = jnp.zeros_like(f[:, :, :1])
-    prev_w = jnp.concatenate([z_w, f[:, :, :-1]], axis=2)  # word k - 1
-    next_w = jnp.concatenate([f[:, :, 1:], z_w], axis=2)  # word k + 1
-    from_left = jnp.left_shift(f, 1) | jnp.right_shift(prev_w, 31)  # out[c] = f[c - 1]
-    from_right = jnp.right_shift(f, 1) | jnp.left_shift(next_w, 31)  # out[c] = f[c + 1]
-    return up | down | from_left | from_right
 
 
 def avoid_distance(obstacles: Array, sources: Array, targets: Array, removed: Array, bound: Array) -> Array:
@@ -80,9 +52,9 @@ def avoid_distance(obstacles: Array, sources: Array, targets: Array, removed: Ar
     h, w = obstacles.shape
     nw = -(-w // 32)
     b = sources.shape[0]
-    free = _pack(~obstacles)[None]  # (1, H, NW)
-    blocked = _packed_onehot(b, h, nw, removed)
-    src = _packed_onehot(b, h, nw, sources) & free & ~blocked
+    free = cost2go.pack_cols(~obstacles)[None]  # (1, H, NW)
+    blocked = cost2go.packed_onehot(b, h, nw, removed)
+    src = cost2go.packed_onehot(b, h, nw, sources) & free & ~blocked
     tgt_blocked = jnp.all(targets == removed, axis=-1)
 
     found0 = _packed_bit(src, targets)
@@ -99,7 +71,7 @@ def avoid_distance(obstacles: Array, sources: Array, targets: Array, removed: Ar
     def body(carry):
         front, visited, found, dist, k = carry
         run = alive(front, found, k)
-        nf = _packed_dilate4(front) & free & ~visited
+        nf = cost2go.dilate4_packed(front) & free & ~visited
         nf = jnp.where(run[:, None, None], nf, jnp.uint32(0))
         hit = _packed_bit(nf, targets)
         dist = jnp.where(hit & ~found, (k + 1).astype(jnp.float32), dist)

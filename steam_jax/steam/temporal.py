@@ -30,19 +30,7 @@ def bounded_distance_fields(obstacles: Array, sources: Array, max_depth: int) ->
     path and the agent moves at most ``update_interval`` cells before the next update, so a BFS of
     depth ``H + update_interval + 1`` gives exactly the values that can be read.
     """
-    free = ~obstacles
-    b = sources.shape[0]
-    front = jnp.zeros((b,) + obstacles.shape, bool).at[jnp.arange(b), sources[:, 0], sources[:, 1]].set(True)
-    front = front & free[None]
-    dist = jnp.where(front, 0.0, jnp.inf).astype(jnp.float32)
-
-    def body(k, c):
-        dist, front, visited = c
-        nf = cost2go._dilate4(front) & free[None] & ~visited
-        return jnp.where(nf, (k + 1).astype(jnp.float32), dist), nf, visited | nf
-
-    dist, _, _ = lax.fori_loop(0, max_depth, body, (dist, front, front))
-    return dist
+    return cost2go.bfs_fields(obstacles, sources, max_depth)
 
 
 def earliest_points(num_agents: int, agents: Array, h: Array, residual: Array, paths: Array):
