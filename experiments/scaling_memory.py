@@ -3,7 +3,8 @@
 For every (arm, map size, agents, layout) with at least two episode counts, the slope of peak RSS
 between the two largest E is expressed in episodes' worth of ``N x H x W`` float32 fields
 (64 x 400 x 4 B = 100 KiB on 20x20 with 64 agents), and the largest E that fits a memory budget is
-extrapolated from it. For a PxD layout the RSS is the largest process's, which holds E / P
+extrapolated from it. A sweep's E counts episode-settings (episodes x settings, each its own
+rollout). For a PxD layout the RSS is the largest process's, which holds E / P
 episodes, so its slope per episode of the job is multiplied by P before it is converted.
 
     python experiments/scaling_memory.py experiments/results/scaling_*.json --budget-gib 24
@@ -21,7 +22,8 @@ def slopes(rows, budget_mib):
     for r in rows:
         if r.get("error"):
             continue
-        groups[(r["arm"], r["size"], r["agents"], r["layout"])][r["episodes"]] = r["rss_MiB"]
+        # a sweep row holds episodes x settings rollouts: count those, so its slope compares with the rest
+        groups[(r["arm"], r["size"], r["agents"], r["layout"])][r["episodes"] * r.get("settings", 1)] = r["rss_MiB"]
     out = []
     for (arm, size, n, layout), by_e in sorted(groups.items()):
         if len(by_e) < 2:
