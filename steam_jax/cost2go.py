@@ -1,7 +1,7 @@
 """Cost-to-go fields on dense grids, as pure jittable JAX.
 
 * ``distance_fields``: unit-cost 4-connected BFS from each goal, as a wavefront in ``lax.while_loop``
-  (one dilation of a boolean frontier per layer; iterations = BFS depth + 1). The frontier, the
+  (one dilation of the frontier per layer; iterations = BFS depth + 1). The frontier, the
   visited set and the distances live bit-packed (32 columns per uint32 word; distances as bit
   planes), so a layer touches ~1/8 of the bytes a bool/float32 wavefront does: the batched BFS is
   memory-bound (the whole batch's wavefront is streamed once per layer), see ``bfs_fields``.

@@ -24,11 +24,6 @@ from steam_jax import cost2go
 from steam_jax.types import Array
 
 
-def _onehot(shape, cells: Array) -> Array:
-    b = cells.shape[0]
-    return jnp.zeros((b,) + tuple(shape), bool).at[jnp.arange(b), cells[:, 0], cells[:, 1]].set(True)
-
-
 def _packed_bit(words: Array, cells: Array) -> Array:
     b = cells.shape[0]
     w = words[jnp.arange(b), cells[:, 0], cells[:, 1] // 32]

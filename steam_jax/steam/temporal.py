@@ -16,7 +16,6 @@ the correction is 0). Waits and moves that do not approach v are untouched.
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jax import lax
 
 from steam_jax import cost2go
 from steam_jax.steam.vertex_cover import min_vertex_cover
