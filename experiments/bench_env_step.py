@@ -4,6 +4,7 @@
     python experiments/bench_env_step.py --alt /tmp/env_old.py     # also time another env.py, interleaved
     python experiments/bench_env_step.py --ablate                  # + rng_only / no_collide / no_chains
     python experiments/bench_env_step.py --collision priority --on-target finish
+    python experiments/bench_env_step.py --host-devices 2              # + the same jit sharded over 2 CPU devices
 
 Every episode has its own pogema task (``GridConfig(seed=i)``: its own map, starts and goals; nothing
 tiled). The JAX side is one jit of ``vmap`` over episodes of a ``lax.scan`` over steps, and the random
@@ -13,6 +14,10 @@ pogema steps the first ``--pogema-tasks`` of the same tasks with uniform random 
 number of steps (both ``env.step``, which also builds observations, and ``move_agents`` alone).
 JAX, the ``--alt`` module and pogema are timed interleaved in each of ``--repeats`` rounds and the
 median is reported, because the machine is shared.
+
+``--host-devices K`` splits the CPU into K XLA host devices (``--xla_force_host_platform_device_count``,
+set before jax is imported) and adds a row with the episode axis sharded over them, the layout
+``steam-jax eval --devices all`` uses; its final states are checked equal to the one-device run.
 
 Agent-steps/s = episodes x steps x agents / seconds.
 """
@@ -29,9 +34,26 @@ import sys
 import time
 import warnings
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+
+def _host_devices_from_argv(argv):
+    """--host-devices K has to reach XLA before jax is imported."""
+    for i, a in enumerate(argv):
+        if a == "--host-devices" and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith("--host-devices="):
+            return a.split("=", 1)[1]
+    return None
+
+
+_HD = _host_devices_from_argv(sys.argv[1:])
+if _HD is not None and _HD.isdigit() and int(_HD) > 1:
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        raise SystemExit("--host-devices: XLA_FLAGS already sets xla_force_host_platform_device_count")
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={_HD}").strip()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 warnings.filterwarnings("ignore")
 
@@ -205,12 +227,19 @@ def main(argv=None):
     p.add_argument("--chunk", type=int, default=1, help="steps per action draw (must divide --steps)")
     p.add_argument("--ablate", action="store_true", help="also time rng_only / no_collide / no_chains")
     p.add_argument("--no-pogema", action="store_true")
+    p.add_argument("--host-devices", type=int, default=1,
+                   help="also time the run sharded over this many XLA CPU devices (episodes must divide)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--draw", default="bits16", choices=("bits16", "randint", "hash"),
                    help="how actions are drawn in the loop (see draw_actions)")
     args = p.parse_args(argv)
     if args.episodes < 1 or args.steps < 1 or args.repeats < 1 or args.pogema_tasks > args.episodes:
         raise ValueError("need episodes, steps, repeats >= 1 and pogema-tasks <= episodes")
+    if args.host_devices < 1 or args.episodes % args.host_devices:
+        raise ValueError(f"--host-devices must be >= 1 and divide --episodes={args.episodes}, got {args.host_devices}")
+    if args.host_devices > 1 and len(jax.devices()) != args.host_devices:
+        raise ValueError(f"--host-devices {args.host_devices}: jax sees {len(jax.devices())} devices "
+                         f"({jax.default_backend()}); it is meant for the CPU backend")
     if args.chunk < 1 or args.steps % args.chunk:
         raise ValueError(f"--chunk must be >= 1 and divide --steps={args.steps}, got {args.chunk}")
 
@@ -219,7 +248,7 @@ def main(argv=None):
           f"({jax.default_backend()}); load {os.getloadavg()}")
     print(f"# {args.episodes} distinct tasks {args.size}x{args.size} d={args.density}, N={args.agents}, "
           f"{args.steps} steps, {args.collision}/{args.on_target}, actions {args.draw} every {args.chunk} "
-          f"step(s), {args.repeats} rounds")
+          f"step(s), {args.repeats} rounds, {len(jax.devices())} XLA device(s)")
     t0 = time.perf_counter()
     pairs = make_tasks(args)
     print(f"# tasks made in {time.perf_counter() - t0:.1f} s")
@@ -244,12 +273,26 @@ def main(argv=None):
                 t0 = time.perf_counter()
                 jax.block_until_ready(f(tasks, keys))
             runners[v] = (f, time.perf_counter() - t0)
+    inputs = {name: (tasks, keys) for name in runners}
+    if args.host_devices > 1:
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        sharding = NamedSharding(Mesh(np.array(jax.devices()), ("episodes",)), PartitionSpec("episodes"))
+        name = f"steam_jax, {args.host_devices} host devices"
+        runners[name] = runners["steam_jax"]
+        inputs[name] = jax.device_put((tasks, keys), sharding)
     compile_s = {}
     for name, f in list(runners.items()):
         if isinstance(f, tuple):
             runners[name], compile_s[name] = f
             continue
-        compile_s[name] = time_call(f, tasks, keys)[0]  # warm-up: compile + first run
+        compile_s[name] = time_call(f, *inputs[name])[0]  # warm-up: compile + first run
+    if args.host_devices > 1:
+        sharded = f"steam_jax, {args.host_devices} host devices"
+        one, many = runners["steam_jax"](tasks, keys), runners[sharded](*inputs[sharded])
+        for x, y in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(many)):
+            if not np.array_equal(np.asarray(x), np.asarray(y)):
+                raise AssertionError("the sharded run's final states differ from the one-device run")
 
     agent_steps = args.episodes * args.steps * n
     wall = {k: [] for k in runners}
@@ -258,7 +301,7 @@ def main(argv=None):
     rng = np.random.default_rng(args.seed)
     for r in range(args.repeats):
         for name, f in runners.items():
-            w, c = time_call(f, tasks, keys)
+            w, c = time_call(f, *inputs[name])
             wall[name].append(w)
             cpu[name].append(c)
         if not args.no_pogema:
