@@ -70,3 +70,16 @@ def test_resume_refuses_other_settings_and_writes_nothing_without_cells(proto, t
     for bad in (["--agents", "x"], ["--agents", "0"], ["--episodes", "0"], ["--sets", "random"]):
         with pytest.raises(SystemExit):
             proto.main(["--policy", "greedy", "--out", str(tmp_path / "r.json"), *bad])
+
+
+def test_a_rerun_resumes_the_finished_cells(proto, tmp_path, capsys):
+    """The stored setting round-trips through JSON (tuples come back as lists) and still matches."""
+    out = tmp_path / "p.json"
+    args = ["--policy", "greedy", "--episodes", "1", "--agents", "4", "--sets", "dense_mazes", "--max-steps", "8",
+            "--shield-cells", "none", "--out", str(out)]
+    proto.main([*args, "--time-budget", "0.5"])  # the first cell starts at once; the budget stops the second
+    first = json.loads(out.read_text())
+    assert [c["algorithm"] for c in first["cells"]] == ["greedy"]
+    proto.main([*args, "--time-budget", "-1"])  # resumes: keeps the cell, starts none
+    assert json.loads(out.read_text()) == first
+    assert "Not run (time budget): dense_mazes-4 greedy+STEAM" in capsys.readouterr().out

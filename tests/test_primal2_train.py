@@ -176,6 +176,41 @@ def test_resumed_training_equals_uninterrupted(dataset, tmp_path):
         tr.train(cfg, d, tmp_path / "full", progress=False, plot=False)
 
 
+def test_init_from_equals_a_fresh_run_from_those_params(dataset, tmp_path):
+    """A warm start (init_from) is a new run from the given params: the same trajectory as a fresh run
+    whose initial params are those (here: param_seed 7), with its own lanes, step 0 and a fresh optimiser."""
+    from steam_jax.policies.primal2.checkpoint import load_checkpoint, save_checkpoint
+    from steam_jax.policies.primal2.network import init_params
+
+    d = dataset[0]
+    src = save_checkpoint(tmp_path / "src.msgpack", jax.device_get(init_params(jax.random.PRNGKey(7))))
+    cfg = tr.Primal2TrainConfig(**{**TRAIN, "lanes": _lanes_for(dataset), "max_steps": 1})
+    zero = tr.train(cfg, d, tmp_path / "zero", init_from=src, stop_step=0, progress=False, plot=False)
+    assert zero["step"] == 0
+    for x, y in zip(jax.tree_util.tree_leaves(load_checkpoint(src)),
+                    jax.tree_util.tree_leaves(load_checkpoint(tmp_path / "zero" / tr.POLICY_FILE))):
+        np.testing.assert_array_equal(x, y)
+    warm = tr.train(cfg, d, tmp_path / "warm", init_from=src, progress=False, plot=False)
+    fresh = tr.train(tr.Primal2TrainConfig(**{**TRAIN, "lanes": cfg.lanes, "max_steps": 1, "param_seed": 7}), d,
+                     tmp_path / "fresh", progress=False, plot=False)
+    assert warm["step"] == fresh["step"] == 1 and warm["samples"] == fresh["samples"] > 0
+    a = tr.load_train_state(tmp_path / "warm" / tr.STATE_FILE)
+    b = tr.load_train_state(tmp_path / "fresh" / tr.STATE_FILE)
+    for x, y in zip(jax.tree_util.tree_leaves(a[1]), jax.tree_util.tree_leaves(b[1])):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert a[6]["init_from"] == str(src)  # recorded, and kept across a resume
+    before = (tmp_path / "warm" / tr.POLICY_FILE).read_bytes()
+    assert tr.train(cfg, d, tmp_path / "warm", resume=True, progress=False, plot=False)["step"] == 1
+    assert (tmp_path / "warm" / tr.POLICY_FILE).read_bytes() == before  # no step taken: nothing rewritten
+    assert tr.load_train_state(tmp_path / "warm" / tr.STATE_FILE)[6]["init_from"] == str(src)
+    with pytest.raises(ValueError, match="init_from starts a new run"):
+        tr.train(cfg, d, tmp_path / "warm", resume=True, init_from=src, progress=False, plot=False)
+    (tmp_path / "junk.msgpack").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="junk.msgpack"):
+        tr.train(cfg, d, tmp_path / "junk_run", init_from=tmp_path / "junk.msgpack", progress=False, plot=False)
+    assert not (tmp_path / "junk_run" / tr.STATE_FILE).exists()
+
+
 def test_finish_replay_masks_agents_after_their_first_arrival(dataset):
     """In 'finish' replay an agent has samples up to and including the step onto its goal (its first
     arrival) and none after; in 'nothing' replay every agent has a sample at every plan step."""

@@ -219,6 +219,7 @@ def main(argv=None):
         "episodes": args.episodes, "env": {"collision_system": "soft", "on_target": "finish", "max_episode_steps": args.max_steps},
         "maze": {**MAZE, "first_seed": MAZE_FIRST_SEED}, "warehouse": "wfi_warehouse", "steam": "SteamConfig() defaults",
     }
+    setting = json.loads(json.dumps(setting))  # as the file stores it (tuples become lists), so a rerun matches
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     cells = load_cells(out, setting)

@@ -92,6 +92,7 @@ def cmd_train(args) -> int:
         check_writable(args.out, directory=True)  # in seconds, before any data is loaded or compiled
         cfg = _train_config(args)
         out = train(cfg, args.data, args.out, val_dir=args.val, resume=args.resume, resume_from=args.resume_from,
+                    init_from=args.init_from,
                     allow_changes=tuple(args.allow_change or ()), stop_step=args.stop_step,
                     time_budget_s=args.time_budget, progress=not args.quiet)
     except ValueError as e:  # includes CheckpointMismatchError
@@ -111,6 +112,8 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="run directory (train_state.msgpack, policy.msgpack, log.jsonl, curve.png)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/train_state.msgpack (same hyper-parameters)")
     p.add_argument("--resume-from", default=None, help="continue from this train_state.msgpack; writes to OUT")
+    p.add_argument("--init-from", default=None,
+                   help="start a new run from this PRIMAL2 policy.msgpack (warm start: its params, a fresh optimiser)")
     p.add_argument("--allow-change", action="append",
                    choices=["max_steps", "lr", "lr_decay", "warmup_steps", "grad_clip", "dtype", "beta1", "beta2", "eps"],
                    help="on resume, let this field differ from the checkpoint (the run is then no longer the original trajectory)")

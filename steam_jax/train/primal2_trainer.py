@@ -672,7 +672,7 @@ def plot_log(log_path, png_path) -> None:
 
 
 def train(cfg: Primal2TrainConfig, data_dir, out_dir, *, val_dir=None, resume: bool = False, resume_from=None,
-          allow_changes=(), stop_step: int | None = None, time_budget_s: float | None = None,
+          init_from=None, allow_changes=(), stop_step: int | None = None, time_budget_s: float | None = None,
           progress: bool = True, plot: bool = True) -> dict:
     """Train (or resume) PRIMAL2 by imitation of the expert plans in ``data_dir``.
 
@@ -682,6 +682,9 @@ def train(cfg: Primal2TrainConfig, data_dir, out_dir, *, val_dir=None, resume: b
       out_dir: run directory: ``train_state.msgpack``, ``policy.msgpack``, ``log.jsonl``, ``curve.png``.
       val_dir: optional held-out dataset for the teacher-forced validation loss.
       resume: continue from ``out_dir/train_state.msgpack``; resume_from: from this train state.
+      init_from: a PRIMAL2 ``policy.msgpack`` to start a *new* run from (warm start: its params, a
+        fresh optimiser, step 0, this ``cfg``, so lanes and schedule may differ from the run that
+        made it). Not with ``resume`` / ``resume_from``.
       allow_changes: config fields that may differ on resume (e.g. ``max_steps``, ``lr``).
       stop_step: stop after this step (default ``max_steps``); time_budget_s: stop after this much wall
         time in this call (a checkpoint is written either way).
@@ -692,17 +695,23 @@ def train(cfg: Primal2TrainConfig, data_dir, out_dir, *, val_dir=None, resume: b
 
     out_dir = Path(out_dir)
     state_path, log_path = out_dir / STATE_FILE, out_dir / LOG_FILE
+    if init_from is not None and (resume or resume_from is not None):
+        raise ValueError("init_from starts a new run; it cannot be combined with resume / resume_from")
     check_run_dir(out_dir, STATE_FILE, resume=resume, resume_from=resume_from)
     data_lib.read_manifest(data_dir)  # clear error before any compute
+    if init_from is not None:
+        from steam_jax.policies.primal2.checkpoint import load_checkpoint
+
+        init_params_ = jax.tree_util.tree_map(jnp.asarray, load_checkpoint(init_from))  # names a bad file
     if resume or resume_from is not None:
         src = Path(resume_from) if resume_from is not None else state_path
         cfg, params, opt_state, step, cursor, dynamic, extra = load_train_state(src, cfg, allow_changes)
         lanes = _Lanes(data_dir, cfg, cursor, dynamic)
     else:
         lanes = _Lanes(data_dir, cfg)
-        params = init_params(jax.random.PRNGKey(cfg.param_seed))
+        params = init_params(jax.random.PRNGKey(cfg.param_seed)) if init_from is None else init_params_
         opt_state = make_optimizer(cfg).init(params)
-        step, extra = 0, {}
+        step, extra = 0, ({} if init_from is None else {"init_from": str(init_from)})
     out_dir.mkdir(parents=True, exist_ok=True)
     if step == 0 and log_path.exists():
         log_path.unlink()
@@ -721,7 +730,8 @@ def train(cfg: Primal2TrainConfig, data_dir, out_dir, *, val_dir=None, resume: b
 
     def bookkeeping():
         return {"samples": samples, **clock(), "last": last, "data_dir": str(data_dir),
-                "val_dir": None if val_dir is None else str(val_dir)}
+                "val_dir": None if val_dir is None else str(val_dir),
+                **({"init_from": extra["init_from"]} if "init_from" in extra else {})}
 
     def checkpoint():
         save_train_state(state_path, cfg, params, opt_state, step=step, lanes=lanes, extra=bookkeeping())
@@ -745,6 +755,7 @@ def train(cfg: Primal2TrainConfig, data_dir, out_dir, *, val_dir=None, resume: b
 
     if step == 0:
         validate()
+    step_at_start = step
     while step < stop:
         if time_budget_s is not None and time.time() - t_start > time_budget_s:
             break
@@ -772,5 +783,6 @@ def train(cfg: Primal2TrainConfig, data_dir, out_dir, *, val_dir=None, resume: b
         if time.time() - t_ckpt > cfg.ckpt_every_s:
             checkpoint()
             t_ckpt = time.time()
-    checkpoint()
+    if step > step_at_start or not state_path.exists():  # a resume that took no step rewrites nothing
+        checkpoint()
     return {"step": step, "samples": samples, **clock(), **last}
