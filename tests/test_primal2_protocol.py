@@ -83,3 +83,25 @@ def test_a_rerun_resumes_the_finished_cells(proto, tmp_path, capsys):
     proto.main([*args, "--time-budget", "-1"])  # resumes: keeps the cell, starts none
     assert json.loads(out.read_text()) == first
     assert "Not run (time budget): dense_mazes-4 greedy+STEAM" in capsys.readouterr().out
+
+
+def test_lifelong_cells_are_paired_and_resume(tmp_path, capsys):
+    """experiments/paper/primal2_lifelong.py on one tiny cell: both arms run the same restart episodes,
+    the paired column is their throughput difference, and a rerun computes nothing."""
+    spec = importlib.util.spec_from_file_location("primal2_lifelong", SCRIPT.parent / "primal2_lifelong.py")
+    life = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(life)
+    out = tmp_path / "l.json"
+    args = ["--policy", "greedy", "--episodes", "1", "--agents-mazes", "4", "--sets", "dense_mazes",
+            "--max-steps", "12", "--out", str(out)]
+    life.main(args)
+    data = json.loads(out.read_text())
+    assert data["setting"]["env"]["on_target"] == "restart"
+    a, b = ({c["algorithm"]: c["records"][0] for c in data["cells"]}[k] for k in ("greedy", "greedy+STEAM"))
+    assert a["env_grid_search"]["map_name"] == b["env_grid_search"]["map_name"] and a["env_grid_search"]["seed"] == 0
+    diff = b["metrics"]["avg_throughput"] - a["metrics"]["avg_throughput"]
+    assert f"{diff:+.3f}±0.000" in capsys.readouterr().out
+    life.main([*args, "--time-budget", "-1"])
+    assert json.loads(out.read_text()) == data
+    with pytest.raises(SystemExit, match="agents-mazes"):
+        life.main([*args[:5], "x", *args[6:]])

@@ -1,0 +1,157 @@
+"""PRIMAL2 lifelong (``on_target='restart'``) throughput, alone and +STEAM (issue 11), resumable per cell.
+
+PRIMAL2 was trained lifelong: an agent that reaches its goal gets the next one. This script measures
+that setting on the protocol's maps (``primal2_protocol.cell_specs``):
+
+* ``dense_mazes``: PRIMAL2 mazes, w = 40, map seeds 1000 + e;
+* ``warehouse``: ``wfi_warehouse``.
+
+The agent counts are ``--agents-mazes`` (32, 64, the one-shot target counts) and
+``--agents-warehouse`` (64, 128). Every cell runs ``--max-steps`` 256 steps with soft collisions and
+argmax actions.
+
+Throughput is pogema's ``avg_throughput``: goal arrivals over steps, summed over agents. Each goal
+sequence is the task's, drawn from the episode seed. Both arms play the same episodes with the same
+keys (``evaluation.evaluate``), so the STEAM column comes with a paired difference. Each finished
+(set, agents, arm) cell is one entry of ``--out``, written atomically; a rerun resumes, and a file
+made with another setting is refused.
+
+    python experiments/paper/primal2_lifelong.py --episodes 8
+    python experiments/paper/primal2_lifelong.py --policy greedy --episodes 1 --agents-mazes 4 --sets dense_mazes --out /tmp/l.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent))
+
+import primal2_protocol as P  # noqa: E402
+from model_card_eval import sha256  # noqa: E402
+
+from steam_jax import evaluation  # noqa: E402
+from steam_jax.env import EnvConfig  # noqa: E402
+from steam_jax.steam import SteamConfig  # noqa: E402
+
+ARMS = [("", False), ("+STEAM", True)]
+KEYS = ("avg_throughput", "primal2_reward", "runtime_per_step")
+
+
+def _ints(text: str, flag: str):
+    try:
+        out = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise SystemExit(f"{flag} expects comma-separated integers, got {text!r}") from None
+    if not out or any(n < 1 for n in out):
+        raise SystemExit(f"{flag} must be positive, got {text!r}")
+    return out
+
+
+def table(cells, sets, policy: str) -> str:
+    lines = []
+    for s in sets:
+        counts = sorted({c["num_agents"] for c in cells if c["set"] == s})
+        if not counts:
+            continue
+        lines += [f"### {s} (lifelong, restart)", "",
+                  "| agents | episodes | throughput alone | throughput +STEAM | +STEAM - alone (paired) | "
+                  "reward alone | reward +STEAM | runtime/step ms alone / +STEAM |", "|---|---|---|---|---|---|---|---|"]
+        for n in counts:
+            by = {c["algorithm"]: c["records"] for c in cells if c["set"] == s and c["num_agents"] == n}
+            a, b = by.get(policy), by.get(policy + "+STEAM")
+            if a is None:
+                continue
+            sa = evaluation.summarize(a, keys=KEYS)[0]
+            fmt = lambda mc, d=3: f"{mc[0]:.{d}f}±{mc[1]:.{d}f}"  # noqa: E731
+            if b is not None:
+                sb = evaluation.summarize(b, keys=KEYS)[0]
+                pa = {(r["env_grid_search"]["map_name"], r["env_grid_search"]["seed"]): r["metrics"] for r in a}
+                diffs = [r["metrics"]["avg_throughput"] - pa[(r["env_grid_search"]["map_name"],
+                                                               r["env_grid_search"]["seed"])]["avg_throughput"]
+                         for r in b if (r["env_grid_search"]["map_name"], r["env_grid_search"]["seed"]) in pa]
+                d = evaluation.mean_ci(diffs)
+                lines.append(f"| {n} | {len(a)} | {fmt(sa['avg_throughput'])} | {fmt(sb['avg_throughput'])} | "
+                             f"{d[0]:+.3f}±{d[1]:.3f} | {fmt(sa['primal2_reward'], 1)} | {fmt(sb['primal2_reward'], 1)} | "
+                             f"{sa['runtime_per_step'][0]:.2f} / {sb['runtime_per_step'][0]:.2f} |")
+            else:
+                lines.append(f"| {n} | {len(a)} | {fmt(sa['avg_throughput'])} | – | – | {fmt(sa['primal2_reward'], 1)} "
+                             f"| – | {sa['runtime_per_step'][0]:.2f} / – |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", default="primal2", help="registry name (default primal2)")
+    ap.add_argument("--checkpoint", default=None, help="default: the policy's own default checkpoint")
+    ap.add_argument("--episodes", type=int, default=8, help="episodes per cell")
+    ap.add_argument("--sets", default="dense_mazes,warehouse")
+    ap.add_argument("--agents-mazes", default="32,64")
+    ap.add_argument("--agents-warehouse", default="64,128")
+    ap.add_argument("--max-steps", type=int, default=P.MAX_STEPS)
+    ap.add_argument("--chunk-size", type=int, default=8)
+    ap.add_argument("--time-budget", type=float, default=float("inf"), help="seconds; no new cell starts after this")
+    ap.add_argument("--out", default=str(HERE / "results" / "primal2_lifelong.json"))
+    ap.add_argument("--md", default=None, help="also write the table to this markdown file")
+    args = ap.parse_args(argv)
+    sets = [s for s in args.sets.split(",") if s]
+    for s in sets:
+        if s not in P.AGENTS:
+            raise SystemExit(f"unknown set {s!r}; choose from {sorted(P.AGENTS)}")
+    if args.episodes < 1 or args.max_steps < 1 or args.chunk_size < 1:
+        raise SystemExit("--episodes, --max-steps and --chunk-size must be >= 1")
+    agents = {"dense_mazes": _ints(args.agents_mazes, "--agents-mazes"),
+              "warehouse": _ints(args.agents_warehouse, "--agents-warehouse")}
+    ckpt = P._checkpoint_for(args.policy, args.checkpoint)
+    cfg = EnvConfig("soft", "restart", args.max_steps, 5)
+    setting = json.loads(json.dumps({
+        "policy": args.policy, "checkpoint": Path(ckpt).name if ckpt else None, "sha256": sha256(ckpt) if ckpt else None,
+        "episodes": args.episodes, "env": {"collision_system": "soft", "on_target": "restart", "max_episode_steps": args.max_steps},
+        "maze": {**P.MAZE, "first_seed": P.MAZE_FIRST_SEED}, "warehouse": "wfi_warehouse", "steam": "SteamConfig() defaults"}))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cells = P.load_cells(out, setting)
+    done = {(c["set"], c["num_agents"], c["algorithm"]) for c in cells}
+    t_start, missing = time.time(), []
+    for s in sets:
+        for n in agents[s]:
+            for suffix, steam_on in ARMS:
+                alias = args.policy + suffix
+                if (s, n, alias) in done:
+                    continue
+                if time.time() - t_start > args.time_budget:
+                    missing.append(f"{s}-{n} {alias}")
+                    continue
+                pol, filters = evaluation.build_arm(args.policy, ckpt, SteamConfig() if steam_on else None, None, 0,
+                                                    args.max_steps, "soft")
+                t0 = time.time()
+                res = evaluation.evaluate(cfg, pol, pol.params, P.cell_specs(s, n, args.episodes), algorithm=alias,
+                                          chunk_size=min(args.chunk_size, args.episodes), filters=filters,
+                                          progress=False)
+                cells.append({"set": s, "num_agents": n, "algorithm": alias, "wall_s": round(time.time() - t0, 1),
+                              "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                              "records": res})
+                evaluation.write_json_atomic(str(out), {"setting": setting, "cells": cells})
+                row = evaluation.summarize(res, keys=KEYS)[0]
+                print(f"[{s}-{n}] {alias}: throughput {row['avg_throughput'][0]:.3f}±{row['avg_throughput'][1]:.3f} "
+                      f"({time.time() - t0:.0f} s)", flush=True)
+    text = (f"PRIMAL2 lifelong throughput, policy `{args.policy}`"
+            + (f" (checkpoint `{setting['checkpoint']}`, sha256 {setting['sha256'][:12]}…)" if ckpt else "")
+            + f", {args.episodes} episodes per cell, restart, soft collisions, {args.max_steps} steps, same "
+            "episodes and keys in both arms; ± = 95% CI.\n\n" + table(cells, sets, args.policy))
+    if missing:
+        text += "\nNot run (time budget): " + ", ".join(missing) + "\n"
+    print("\n" + text)
+    if args.md:
+        Path(args.md).write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
