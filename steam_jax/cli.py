@@ -567,6 +567,7 @@ def build_parser() -> argparse.ArgumentParser:
     from steam_jax.train import primal2_cli
 
     primal2_cli.add_data_parser(sub)
+    primal2_cli.add_recovery_parser(sub)
     primal2_cli.add_train_parser(sub)
 
     c = sub.add_parser("convert", help="convert an official MAPF-GPT .pt (or, with --from primal2, a PRIMAL2 "

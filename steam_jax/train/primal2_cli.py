@@ -73,6 +73,51 @@ def add_data_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+def cmd_recovery(args) -> int:
+    import dataclasses
+
+    from steam_jax._io import check_writable
+    from steam_jax.train.primal2_data import Primal2DataConfig, read_manifest
+    from steam_jax.train.primal2_recovery import RecoveryConfig, generate_recovery_dataset
+
+    try:
+        check_writable(args.out, directory=True)
+        base = Primal2DataConfig.from_dict(read_manifest(args.base)["config"])
+        data = dataclasses.replace(base, map_seed_offset=args.map_seed_offset,
+                                   episodes_per_shard=args.episodes_per_shard)
+        rcfg = RecoveryConfig(data=data, max_steps=args.max_steps, window=args.window, min_gain=args.min_gain,
+                              dtype=args.dtype, chunk=args.chunk)
+        m = generate_recovery_dataset(args.out, args.checkpoint, args.base, rcfg, shards=args.shards,
+                                      progress=not args.quiet)
+    except ValueError as e:
+        print(f"steam-jax: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: m[k] for k in ("num_samples", "num_recovery_samples", "num_episodes")}
+                     | {"shards": len(m["shards"])}))
+    return 0
+
+
+def add_recovery_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("data-primal2-recovery", help="on-policy PRIMAL2 data: expert plans from the "
+                              "policy's own failure states, added to a base dataset (a union directory that "
+                              "train-primal2 --data takes; rerun to resume)")
+    p.add_argument("--checkpoint", required=True, help="the PRIMAL2 policy.msgpack whose failures are collected")
+    p.add_argument("--base", required=True, help="the data-primal2 dataset the union starts from (its generator "
+                   "config is used for the instances)")
+    p.add_argument("--out", required=True, help="union dataset directory (base shards symlinked + recovery shards)")
+    p.add_argument("--shards", type=int, required=True, help="recovery shards 0 .. K-1 to hold")
+    p.add_argument("--episodes-per-shard", type=int, default=16, help="rollouts per shard")
+    p.add_argument("--map-seed-offset", type=int, default=100, help="instances' seeds (not the base's)")
+    p.add_argument("--max-steps", type=int, default=256)
+    p.add_argument("--window", type=int, default=32, help="failure window (steps)")
+    p.add_argument("--min-gain", type=int, default=4)
+    p.add_argument("--dtype", choices=["float32", "bfloat16"], default="bfloat16")
+    p.add_argument("--chunk", type=int, default=16, help="episodes per jitted rollout call")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_recovery)
+    return p
+
+
 def _train_config(args):
     from steam_jax.train.primal2_trainer import Primal2TrainConfig
 

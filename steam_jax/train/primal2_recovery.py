@@ -1,0 +1,233 @@
+"""On-policy recovery data for PRIMAL2: expert plans that start from the policy's own failure states.
+
+Imitating one-shot expert plans leaves PRIMAL2 with no examples of getting out of the jams it makes
+itself. Measured on the step-549 run checkpoint, on 8 held-out 40x40 mazes: one agent alone reaches
+its goal in 7 of 8 episodes, but with 4 agents only 1 of 8 episodes is solved (ISR 0.56).
+The agents meet in corridors and neither backs off. This is the DAgger / MAPF-GPT-DDG remedy
+(``steam_jax.train.ddg`` does it for MAPF-GPT) in the PRIMAL2 data format. One recovery shard is:
+
+1. **instances**: episodes ``j`` of a ``Primal2DataConfig`` (its generator, sizes and densities; use a
+   ``map_seed_offset`` apart from the base data's);
+2. **rollout**: the policy (argmax, soft collisions, ``finish``, ``max_steps``), batched per agent
+   count, trajectories recorded (``ddg.policy_rollout_fn`` / ``ddg.run_episodes``);
+3. **failure point**: ``ddg.detect_failures``, the start ``t`` of the first window of ``window`` steps
+   with a deadlocked pair or a stalled agent, or, in an unsolved episode with neither, the step of the
+   lowest summed cost-to-go. A solved episode's failure is kept only if the policy needed at least
+   ``min_gain`` more steps from ``t`` than the expert does (DDG's test). Under ``finish`` an arrived agent
+   keeps reporting its goal cell, and an active agent may stand there; then ``t`` moves back to the
+   latest step where every agent's cell is distinct;
+4. **expert**: ``primal2_data.solve_episode`` from the joint state at ``t`` (LaCAM + LNS, validated and
+   replayed in the JAX env). Arrived agents start on their goals, so N is unchanged and the episode fits
+   the trainer's lanes. LaCAM keeps them on their goals, and the ``finish`` replay lets them vanish,
+   which keeps the plan valid;
+5. **episode**: ``{obstacles, starts = positions[t], goals, actions = the plan}``. This is plain expert
+   data, started in a state the policy reached, so no ``labels`` are needed. The LSTM starts from a
+   zero carry, as every training episode does.
+
+``generate_recovery_dataset`` writes ``recovery_NNNNN.npz`` shards (the ``primal2_data`` shard format)
+into a *union* dataset directory. Its manifest lists the base dataset's shards first (symlinked, with
+their names unchanged, so a run that trained on the base data resumes on the union with the same
+cursor), then the recovery shards. The trainer picks new shards up at each lane group's next epoch.
+Rerunning continues: finished shards are kept, and the manifest is rewritten after every shard.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from steam_jax._io import atomic_write_json
+from steam_jax.train import primal2_data as pdata
+
+RECOVERY_PREFIX = "recovery_"
+
+
+@dataclasses.dataclass(frozen=True)
+class RecoveryConfig:
+    """How recovery shards are made (stored in the union manifest; a rerun must match it).
+
+    Attributes:
+      data: the instance generator (``Primal2DataConfig``; its ``agents`` must include the trainer's
+        lane counts, its ``pad_to`` must equal the base data's).
+      max_steps: rollout length. window: failure window (steps). The default, 32, is longer than
+        DDG's 8: with 8, a PRIMAL2 rollout on a crowded map "stalls" at step 0 (some agent waits 8
+        steps at the start, as expert plans do too), and the recovery episode is then just the
+        original instance (measured: 3 of 4 episodes at t = 0). min_gain: see module docstring.
+      dtype: network compute of the rollout ('float32' or 'bfloat16'). chunk: episodes per jitted call.
+    """
+
+    data: pdata.Primal2DataConfig
+    max_steps: int = 256
+    window: int = 32
+    min_gain: int = 4
+    dtype: str = "bfloat16"
+    chunk: int = 16
+
+    def __post_init__(self):
+        if self.max_steps < 2 or not 1 <= self.window < self.max_steps:
+            raise ValueError(f"RecoveryConfig: need max_steps >= 2 and 1 <= window < max_steps, got "
+                             f"{self.max_steps}, {self.window}")
+        if self.min_gain < 0 or self.chunk < 1 or self.dtype not in ("float32", "bfloat16"):
+            raise ValueError("RecoveryConfig: min_gain >= 0, chunk >= 1, dtype float32|bfloat16")
+
+    def to_dict(self) -> dict:
+        return {"data": self.data.to_dict(), "max_steps": self.max_steps, "window": self.window,
+                "min_gain": self.min_gain, "dtype": self.dtype, "chunk": self.chunk}
+
+
+def _distinct_step(positions, t: int) -> int:
+    """The latest step <= t at which no two agents report the same cell (t = 0 always qualifies)."""
+    for s in range(t, -1, -1):
+        p = positions[s]
+        if len({(int(r), int(c)) for r, c in p}) == len(p):
+            return s
+    return 0
+
+
+def collect_shard(params, rcfg: RecoveryConfig, index: int) -> tuple[list[dict], dict]:
+    """Episodes of recovery shard ``index`` (instances ``index * episodes_per_shard ...`` of ``rcfg.data``)
+    and the shard's stats (one record per instance: failure kind, step, expert outcome)."""
+    import jax
+
+    from steam_jax import tasks as tasks_lib
+    from steam_jax.env import EnvConfig
+    from steam_jax.experts import InvalidPlanError, NoSolutionError
+    from steam_jax.maps import pad_obstacles
+    from steam_jax.policies.primal2 import make_primal2_policy
+    from steam_jax.train import ddg
+
+    cfg = rcfg.data
+    t_start = time.time()
+    insts = []
+    for j in range(index * cfg.episodes_per_shard, (index + 1) * cfg.episodes_per_shard):
+        meta, obst, starts, goals = pdata.episode_instance(cfg, j)
+        if obst is not None:
+            insts.append((meta, obst, starts, goals))
+    stats = {"shard": index, "instances": len(insts), "episodes": 0, "samples": 0, "unsolved": 0, "invalid": 0,
+             "skipped": cfg.episodes_per_shard - len(insts), "records": []}
+    if insts:
+        policy = make_primal2_policy(params, dtype=rcfg.dtype)
+        fn = ddg.policy_rollout_fn(EnvConfig("soft", "finish", rcfg.max_steps), policy, "argmax", 1.0, True)
+        shape = (cfg.pad_to, cfg.pad_to)
+        task_list = [tasks_lib.make_task(o, s, g) for _, o, s, g in insts]
+        keys = [jax.random.fold_in(jax.random.PRNGKey(index), k) for k in range(len(insts))]  # argmax: unused
+        roll = ddg.run_episodes(fn, policy.params, task_list, keys, chunk=rcfg.chunk, shape=shape)
+        det = ddg._detect_by_agents(np.stack([pad_obstacles(o, shape) for _, o, _, _ in insts]), roll["positions"],
+                                    [g for *_, g in insts], roll["steps"], window=rcfg.window)
+    episodes = []
+    for i, (meta, obst, _, goals) in enumerate(insts):
+        kind = ddg.KINDS[int(det["kind"][i])]
+        rec = {"episode": meta["episode"], "num_agents": int(goals.shape[0]), "policy_steps": int(roll["steps"][i]),
+               "policy_solved": bool(det["solved"][i]), "policy_ISR": float(roll["ISR"][i]), "failure": kind}
+        stats["records"].append(rec)
+        if kind == "none":
+            continue
+        t = _distinct_step(roll["positions"][i], int(det["t"][i]))
+        rec["t"] = t
+        starts = np.asarray(roll["positions"][i][t], np.int32)
+        try:
+            actions, info = pdata.solve_episode(cfg, obst, starts, goals)
+        except NoSolutionError:
+            stats["unsolved"] += 1
+            rec["expert"] = "unsolved"
+            continue
+        except InvalidPlanError:
+            stats["invalid"] += 1
+            rec["expert"] = "invalid"
+            continue
+        rec.update(expert="solved", expert_makespan=info["makespan"])
+        if rec["policy_solved"] and (rec["policy_steps"] - t) - info["makespan"] < rcfg.min_gain:
+            rec["kept"] = False
+            continue
+        rec["kept"] = True
+        episodes.append({"obstacles": obst, "starts": starts, "goals": goals, "actions": actions})
+        stats["episodes"] += 1
+        stats["samples"] += int(actions.size)
+    stats["seconds"] = round(time.time() - t_start, 2)
+    # read_shard_stats / load_episodes expect the base format's keys
+    stats["episode_meta"] = [r for r in stats["records"] if r.get("kept")]
+    return episodes, stats
+
+
+def recovery_path(out_dir, index: int) -> Path:
+    return Path(out_dir) / f"{RECOVERY_PREFIX}{index:05d}.npz"
+
+
+def _sha256(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _write_union_manifest(out_dir: Path, base_dir: Path, setting: dict, rec_stats: dict) -> dict:
+    base = pdata.read_manifest(base_dir)
+    for s in base["shards"]:  # the base shards under their own names (a base run's cursor stays valid)
+        link = out_dir / s["file"]
+        if not link.exists():
+            os.symlink((base_dir / s["file"]).resolve(), link)
+    rec = [rec_stats[i] for i in sorted(rec_stats)]
+    manifest = {
+        "format": pdata.FORMAT, "version": pdata.VERSION, "config": base["config"], "recovery": setting,
+        "num_samples": int(base["num_samples"] + sum(s["samples"] for s in rec)),
+        "num_episodes": int(base["num_episodes"] + sum(s["episodes"] for s in rec)),
+        "num_skipped": int(base["num_skipped"] + sum(s["skipped"] for s in rec)),
+        "num_unsolved": int(base["num_unsolved"] + sum(s["unsolved"] for s in rec)),
+        "num_invalid": int(base["num_invalid"] + sum(s["invalid"] for s in rec)),
+        "num_recovery_samples": int(sum(s["samples"] for s in rec)),
+        "shards": list(base["shards"]) + [
+            {"file": recovery_path(out_dir, s["shard"]).name, "shard": s["shard"], "episodes": s["episodes"],
+             "samples": s["samples"], "recovery": True} for s in rec],
+    }
+    atomic_write_json(out_dir / pdata.MANIFEST, manifest)
+    return manifest
+
+
+def generate_recovery_dataset(out_dir, checkpoint, base_dir, rcfg: RecoveryConfig, *, shards: int,
+                              progress: bool = True) -> dict:
+    """Write recovery shards ``0 .. shards - 1`` into the union dataset ``out_dir`` (see the module
+    docstring). Resumable; a directory made with another setting (checkpoint, config, base) is refused.
+    Returns the manifest."""
+    from steam_jax.policies.primal2.checkpoint import load_checkpoint
+
+    out_dir, base_dir = Path(out_dir), Path(base_dir)
+    if shards < 1:
+        raise ValueError("shards must be >= 1")
+    base = pdata.read_manifest(base_dir)  # clear errors before any compute
+    if base["config"]["pad_to"] != rcfg.data.pad_to:
+        raise ValueError(f"the recovery instances are padded to {rcfg.data.pad_to} but {base_dir} to "
+                         f"{base['config']['pad_to']}; every shard of one dataset must share pad_to")
+    if base["config"]["map_seed_offset"] == rcfg.data.map_seed_offset:
+        raise ValueError(f"map_seed_offset {rcfg.data.map_seed_offset} is the base dataset's: recovery "
+                         "instances must be other maps")
+    params = load_checkpoint(checkpoint)
+    setting = json.loads(json.dumps({"checkpoint": str(checkpoint), "sha256": _sha256(checkpoint),
+                                     "base": str(base_dir.resolve()), "config": rcfg.to_dict()}))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    man_path = out_dir / pdata.MANIFEST
+    if man_path.is_file():
+        old = json.loads(man_path.read_text()).get("recovery")
+        if old != setting:
+            diff = sorted(k for k in set(setting) | set(old or {}) if (old or {}).get(k) != setting.get(k))
+            raise ValueError(f"{out_dir} holds recovery data made with another setting (differs in {diff}); "
+                             "use another --out")
+    rec_stats = {}
+    for i in range(shards):
+        path = recovery_path(out_dir, i)
+        if path.is_file():
+            rec_stats[i] = pdata.read_shard_stats(path)
+            continue
+        episodes, st = collect_shard(params, rcfg, i)
+        pdata.write_shard(path, episodes, rcfg.data.pad_to, st)
+        rec_stats[i] = st
+        _write_union_manifest(out_dir, base_dir, setting, rec_stats)
+        if progress:
+            kinds = {}
+            for r in st["records"]:
+                kinds[r["failure"]] = kinds.get(r["failure"], 0) + 1
+            print(f"recovery shard {i}: {st['episodes']} episodes, {st['samples']} agent-steps from "
+                  f"{st['instances']} rollouts ({kinds}); {st['seconds']:.0f} s", flush=True)
+    return _write_union_manifest(out_dir, base_dir, setting, rec_stats)
