@@ -44,11 +44,10 @@ rollout of the same policy ``--policy primal2`` runs; optionally the teacher-for
 dataset. ``log.jsonl`` rows carry samples, wall seconds and process CPU seconds, so the learning curve
 is success vs samples and vs CPU-hours (``curve.png``).
 
-**On-policy data (DAgger-style), to add later.** A shard may carry ``labels`` beside ``actions``: the
-replay follows ``actions`` (the policy's own moves, which may be blocked: the env decides positions)
-and the loss uses ``labels`` (the expert's action in each visited state). Producing such shards
-(roll out the current policy with ``runner.batch_rollout(record=True)``, relabel visited states with
-``experts.solve`` from the current positions) needs no change here.
+**On-policy data.** ``steam_jax.train.primal2_recovery`` adds expert episodes that start from the
+policy's own failure states, as ordinary shards of a union dataset (no trainer change). A shard may
+also carry ``labels`` beside ``actions``: the replay then follows ``actions`` (e.g. the policy's own
+moves) and the loss uses ``labels`` (the expert's action in each visited state).
 """
 
 from __future__ import annotations
