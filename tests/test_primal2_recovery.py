@@ -77,6 +77,11 @@ def test_union_manifest_keeps_the_base_shards_and_resumes(made):
     before = (root / "union" / "recovery_00000.npz").read_bytes()
     again = rc.generate_recovery_dataset(root / "union", ckpt, root / "base", rcfg, shards=1, progress=False)
     assert again == m and (root / "union" / "recovery_00000.npz").read_bytes() == before
+    heavy = rc.generate_recovery_dataset(root / "union", ckpt, root / "base", rcfg, shards=1, weight=3,
+                                         progress=False)  # reweighting rewrites only the manifest
+    assert [s["file"] for s in heavy["shards"]] == names[:-1] + ["recovery_00000.npz"] * 3
+    assert len(pd.load_episodes(root / "union")) == base["num_episodes"] + 3 * m["shards"][-1]["episodes"]
+    assert (root / "union" / "recovery_00000.npz").read_bytes() == before
     with pytest.raises(ValueError, match="another setting.*config"):
         rc.generate_recovery_dataset(root / "union", ckpt, root / "base", dataclasses.replace(rcfg, window=3),
                                      shards=1, progress=False)

@@ -88,7 +88,7 @@ def cmd_recovery(args) -> int:
         rcfg = RecoveryConfig(data=data, max_steps=args.max_steps, window=args.window, min_gain=args.min_gain,
                               dtype=args.dtype, chunk=args.chunk)
         m = generate_recovery_dataset(args.out, args.checkpoint, args.base, rcfg, shards=args.shards,
-                                      progress=not args.quiet)
+                                      weight=args.weight, progress=not args.quiet)
     except ValueError as e:
         print(f"steam-jax: error: {e}", file=sys.stderr)
         return 2
@@ -107,6 +107,8 @@ def add_recovery_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="union dataset directory (base shards symlinked + recovery shards)")
     p.add_argument("--shards", type=int, required=True, help="recovery shards 0 .. K-1 to hold")
     p.add_argument("--episodes-per-shard", type=int, default=16, help="rollouts per shard")
+    p.add_argument("--weight", type=int, default=1,
+                   help="list each recovery shard this many times in the union manifest (visits per epoch)")
     p.add_argument("--map-seed-offset", type=int, default=100, help="instances' seeds (not the base's)")
     p.add_argument("--max-steps", type=int, default=256)
     p.add_argument("--window", type=int, default=32, help="failure window (steps)")

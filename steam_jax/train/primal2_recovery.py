@@ -163,7 +163,7 @@ def _sha256(path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def _write_union_manifest(out_dir: Path, base_dir: Path, setting: dict, rec_stats: dict) -> dict:
+def _write_union_manifest(out_dir: Path, base_dir: Path, setting: dict, rec_stats: dict, weight: int = 1) -> dict:
     base = pdata.read_manifest(base_dir)
     for s in base["shards"]:  # the base shards under their own names (a base run's cursor stays valid)
         link = out_dir / s["file"]
@@ -178,24 +178,27 @@ def _write_union_manifest(out_dir: Path, base_dir: Path, setting: dict, rec_stat
         "num_unsolved": int(base["num_unsolved"] + sum(s["unsolved"] for s in rec)),
         "num_invalid": int(base["num_invalid"] + sum(s["invalid"] for s in rec)),
         "num_recovery_samples": int(sum(s["samples"] for s in rec)),
+        "recovery_weight": int(weight),
+        # a recovery shard listed `weight` times is visited that many times per epoch (the mix knob)
         "shards": list(base["shards"]) + [
             {"file": recovery_path(out_dir, s["shard"]).name, "shard": s["shard"], "episodes": s["episodes"],
-             "samples": s["samples"], "recovery": True} for s in rec],
+             "samples": s["samples"], "recovery": True} for s in rec] * int(weight),
     }
     atomic_write_json(out_dir / pdata.MANIFEST, manifest)
     return manifest
 
 
 def generate_recovery_dataset(out_dir, checkpoint, base_dir, rcfg: RecoveryConfig, *, shards: int,
-                              progress: bool = True) -> dict:
+                              weight: int = 1, progress: bool = True) -> dict:
     """Write recovery shards ``0 .. shards - 1`` into the union dataset ``out_dir`` (see the module
     docstring). Resumable; a directory made with another setting (checkpoint, config, base) is refused.
-    Returns the manifest."""
+    ``weight``: the manifest lists every recovery shard this many times, so the trainer visits its
+    episodes that often per epoch (it changes no shard; a rerun may change it). Returns the manifest."""
     from steam_jax.policies.primal2.checkpoint import load_checkpoint
 
     out_dir, base_dir = Path(out_dir), Path(base_dir)
-    if shards < 1:
-        raise ValueError("shards must be >= 1")
+    if shards < 1 or weight < 1:
+        raise ValueError("shards and weight must be >= 1")
     base = pdata.read_manifest(base_dir)  # clear errors before any compute
     if base["config"]["pad_to"] != rcfg.data.pad_to:
         raise ValueError(f"the recovery instances are padded to {rcfg.data.pad_to} but {base_dir} to "
@@ -223,11 +226,11 @@ def generate_recovery_dataset(out_dir, checkpoint, base_dir, rcfg: RecoveryConfi
         episodes, st = collect_shard(params, rcfg, i)
         pdata.write_shard(path, episodes, rcfg.data.pad_to, st)
         rec_stats[i] = st
-        _write_union_manifest(out_dir, base_dir, setting, rec_stats)
+        _write_union_manifest(out_dir, base_dir, setting, rec_stats, weight)
         if progress:
             kinds = {}
             for r in st["records"]:
                 kinds[r["failure"]] = kinds.get(r["failure"], 0) + 1
             print(f"recovery shard {i}: {st['episodes']} episodes, {st['samples']} agent-steps from "
                   f"{st['instances']} rollouts ({kinds}); {st['seconds']:.0f} s", flush=True)
-    return _write_union_manifest(out_dir, base_dir, setting, rec_stats)
+    return _write_union_manifest(out_dir, base_dir, setting, rec_stats, weight)
