@@ -56,6 +56,8 @@ def test_recovery_episodes_start_at_the_policys_failure_state(made):
         out = runner.batch_rollout(env_cfg, policy, policy.params, task, jax.random.PRNGKey(0)[None],
                                    action_mode="argmax", record=True)
         np.testing.assert_array_equal(np.asarray(out.positions)[0, rec["t"]], ep["starts"])
+        if rec["failure"] != "unsolved":  # anchor 'end': the window's end, or earlier only if cells collide
+            assert rec["t"] <= min(rec["window_start"] + rcfg.window, rec["policy_steps"])
         assert len({tuple(p) for p in ep["starts"].tolist()}) == len(ep["starts"])  # distinct cells
         # the stored expert plan, replayed from there in the env, moves as planned onto the goals
         t = jax.tree_util.tree_map(jnp.asarray, tasks_lib.make_task(obst, ep["starts"], goals))

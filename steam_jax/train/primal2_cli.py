@@ -86,7 +86,7 @@ def cmd_recovery(args) -> int:
         data = dataclasses.replace(base, map_seed_offset=args.map_seed_offset,
                                    episodes_per_shard=args.episodes_per_shard)
         rcfg = RecoveryConfig(data=data, max_steps=args.max_steps, window=args.window, min_gain=args.min_gain,
-                              dtype=args.dtype, chunk=args.chunk)
+                              dtype=args.dtype, chunk=args.chunk, anchor=args.anchor)
         m = generate_recovery_dataset(args.out, args.checkpoint, args.base, rcfg, shards=args.shards,
                                       weight=args.weight, progress=not args.quiet)
     except ValueError as e:
@@ -113,6 +113,8 @@ def add_recovery_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=256)
     p.add_argument("--window", type=int, default=32, help="failure window (steps)")
     p.add_argument("--min-gain", type=int, default=4)
+    p.add_argument("--anchor", choices=["end", "start"], default="end",
+                   help="start the recovery episode at the failure window's end (the jam) or its start")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default="bfloat16")
     p.add_argument("--chunk", type=int, default=16, help="episodes per jitted rollout call")
     p.add_argument("--quiet", action="store_true")

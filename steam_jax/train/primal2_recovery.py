@@ -10,9 +10,10 @@ The agents meet in corridors and neither backs off. This is the DAgger / MAPF-GP
    ``map_seed_offset`` apart from the base data's);
 2. **rollout**: the policy (argmax, soft collisions, ``finish``, ``max_steps``), batched per agent
    count, trajectories recorded (``ddg.policy_rollout_fn`` / ``ddg.run_episodes``);
-3. **failure point**: ``ddg.detect_failures``, the start ``t`` of the first window of ``window`` steps
-   with a deadlocked pair or a stalled agent, or, in an unsolved episode with neither, the step of the
-   lowest summed cost-to-go. A solved episode's failure is kept only if the policy needed at least
+3. **failure point**: ``ddg.detect_failures`` finds the first window of ``window`` steps with a
+   deadlocked pair or a stalled agent; ``t`` is its end (``anchor='end'``, the jam itself) or its
+   start (``'start'``). In an unsolved episode with neither, ``t`` is the step of the lowest summed
+   cost-to-go. A solved episode's failure is kept only if the policy needed at least
    ``min_gain`` more steps from ``t`` than the expert does (DDG's test). Under ``finish`` an arrived agent
    keeps reporting its goal cell, and an active agent may stand there; then ``t`` moves back to the
    latest step where every agent's cell is distinct;
@@ -60,6 +61,12 @@ class RecoveryConfig:
         steps at the start, as expert plans do too), and the recovery episode is then just the
         original instance (measured: 3 of 4 episodes at t = 0). min_gain: see module docstring.
       dtype: network compute of the rollout ('float32' or 'bfloat16'). chunk: episodes per jitted call.
+      anchor: where the recovery episode starts. 'end' (default) is the failure window's end
+        ``t + window``, capped at the episode's last step: the jam the policy made, so the expert shows
+        the way out of it. 'start' is the window's start (DDG's choice: the state from which the
+        policy made no progress). PRIMAL2's stalls often begin at step 0: in 17 of 32 probe
+        rollouts of the step-599 checkpoint the first stalled window started at t = 0. The window's
+        start is then the original instance, and its plan is ordinary expert data.
     """
 
     data: pdata.Primal2DataConfig
@@ -68,6 +75,7 @@ class RecoveryConfig:
     min_gain: int = 4
     dtype: str = "bfloat16"
     chunk: int = 16
+    anchor: str = "end"
 
     def __post_init__(self):
         if self.max_steps < 2 or not 1 <= self.window < self.max_steps:
@@ -75,10 +83,12 @@ class RecoveryConfig:
                              f"{self.max_steps}, {self.window}")
         if self.min_gain < 0 or self.chunk < 1 or self.dtype not in ("float32", "bfloat16"):
             raise ValueError("RecoveryConfig: min_gain >= 0, chunk >= 1, dtype float32|bfloat16")
+        if self.anchor not in ("start", "end"):
+            raise ValueError(f"RecoveryConfig: anchor must be 'start' or 'end', got {self.anchor!r}")
 
     def to_dict(self) -> dict:
         return {"data": self.data.to_dict(), "max_steps": self.max_steps, "window": self.window,
-                "min_gain": self.min_gain, "dtype": self.dtype, "chunk": self.chunk}
+                "min_gain": self.min_gain, "dtype": self.dtype, "chunk": self.chunk, "anchor": self.anchor}
 
 
 def _distinct_step(positions, t: int) -> int:
@@ -128,7 +138,10 @@ def collect_shard(params, rcfg: RecoveryConfig, index: int) -> tuple[list[dict],
         stats["records"].append(rec)
         if kind == "none":
             continue
-        t = _distinct_step(roll["positions"][i], int(det["t"][i]))
+        t = rec["window_start"] = int(det["t"][i])
+        if rcfg.anchor == "end" and kind != "unsolved":  # 'unsolved' has no window: its best step
+            t = min(t + rcfg.window, int(roll["steps"][i]))
+        t = _distinct_step(roll["positions"][i], t)
         rec["t"] = t
         starts = np.asarray(roll["positions"][i][t], np.int32)
         try:
