@@ -30,15 +30,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "experiments"))
+
+from _device_session import data_beside, num_samples  # noqa: E402
 
 CELLS = [("random", 16), ("random", 32), ("mazes", 16), ("mazes", 32), ("warehouse", 64)]
 TINY_CELLS = [("random", 4), ("mazes", 4)]
@@ -79,15 +79,10 @@ def _data_config(a, val: bool):
 
 
 def _data_cmd(a, cfg, out):
-    return [sys.executable, "-m", "steam_jax.cli", "data", "--out", str(out), "--budget", str(a.data_budget),
+    return ["data", "--out", str(out), "--budget", str(a.data_budget),
             "--workers", str(a.workers - 1), "--maps-per-shard", str(cfg.maps_per_shard),
             "--agents", *map(str, cfg.agents), "--map-seed-offset", str(cfg.map_seed_offset),
             "--time-limit", str(cfg.time_limit), "--quiet"]
-
-
-def _num_samples(d) -> int:
-    p = Path(d) / "manifest.json"
-    return json.loads(p.read_text())["num_samples"] if p.is_file() else 0
 
 
 def _train_config(a):
@@ -179,16 +174,8 @@ def main(argv=None) -> int:
     timings["val_data_s"] = round(time.time() - t0, 1)
 
     t0 = time.time()
-    log = open(out / "data_train.log", "ab")
-    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    proc = subprocess.Popen(_data_cmd(a, _data_config(a, False), train_dir), stdout=log, stderr=subprocess.STDOUT,
-                            cwd=str(REPO), env=env, start_new_session=True)  # its own group: stopped as one
-    try:
-        while _num_samples(train_dir) < a.min_samples and proc.poll() is None:
-            time.sleep(2.0)
-        if _num_samples(train_dir) < min(a.min_samples, a.batch_size):
-            raise SystemExit(f"data generation stopped (rc {proc.poll()}) with {_num_samples(train_dir)} samples; "
-                             f"see {out / 'data_train.log'}")
+    with data_beside(_data_cmd(a, _data_config(a, False), train_dir), train_dir, out / "data_train.log",
+                     min_samples=a.min_samples, at_least=min(a.min_samples, a.batch_size)):
         timings["data_wait_s"] = round(time.time() - t0, 1)
         cfg = _train_config(a)
         t0 = time.time()
@@ -196,11 +183,6 @@ def main(argv=None) -> int:
         summary = trainer.train(cfg, train_dir, run_dir, val_dir=val_dir, resume=resume,
                                 time_budget_s=a.train_minutes * 60, progress=True, plot=True)
         timings["train_s"] = round(time.time() - t0, 1)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)  # the data process we started, and its workers
-            proc.wait(timeout=60)
-        log.close()
     rows = [json.loads(x) for x in (run_dir / "log.jsonl").read_text().splitlines() if x.strip()]
     step_s = [r["step_s"] for r in rows if r.get("kind") == "train"][1:]  # the first row includes compilation
     policy = run_dir / trainer.POLICY_FILE
@@ -225,8 +207,8 @@ def main(argv=None) -> int:
     timings["total_s"] = round(time.time() - t_all, 1)
     import jax
 
-    result = {"device": str(jax.devices()[0]), "train_samples_available": _num_samples(train_dir),
-              "val_samples": _num_samples(val_dir), "train": summary, "train_config": cfg.to_dict(),
+    result = {"device": str(jax.devices()[0]), "train_samples_available": num_samples(train_dir),
+              "val_samples": num_samples(val_dir), "train": summary, "train_config": cfg.to_dict(),
               "s_per_step_median": float(sorted(step_s)[len(step_s) // 2]) if step_s else None,
               "policy": str(policy), "exported": exported, "eval_source": source,
               "eval": {k: v for k, v in grid.items() if not k.startswith("_")}, "timings": timings}

@@ -37,16 +37,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "experiments"))
+
+from _device_session import data_beside, num_samples  # noqa: E402
 
 DEFAULT_INIT = REPO / "checkpoints" / "primal2-cpu.msgpack"
 # GPU lanes: 4 groups, 1,024 agent sequences x 16 steps = 16k samples per optimiser step (CPU: 1k).
@@ -102,7 +102,7 @@ def _data_config(a, val: bool):
 
 
 def _data_cmd(a, cfg, out):
-    return [sys.executable, "-m", "steam_jax.cli", "data-primal2", "--out", str(out), "--budget", str(a.data_budget),
+    return ["data-primal2", "--out", str(out), "--budget", str(a.data_budget),
             "--workers", str(a.workers - 1), "--episodes-per-shard", str(cfg.episodes_per_shard),
             "--world-min", str(cfg.world_min), "--world-max", str(cfg.world_max),
             "--density-min", str(cfg.density_min), "--density-max", str(cfg.density_max),
@@ -111,11 +111,6 @@ def _data_cmd(a, cfg, out):
             "--max-agent-fraction", str(cfg.max_agent_fraction), "--map-seed-offset", str(cfg.map_seed_offset),
             "--time-limit", str(cfg.time_limit), "--refine-iters", str(cfg.refine_iters),
             "--expert-seed", str(cfg.expert_seed), "--pad-to", str(cfg.pad_to), "--quiet"]
-
-
-def _num_samples(d) -> int:
-    p = Path(d) / "manifest.json"
-    return json.loads(p.read_text())["num_samples"] if p.is_file() else 0
 
 
 def _train_config(a):
@@ -162,16 +157,8 @@ def main(argv=None) -> int:
     timings["val_data_s"] = round(time.time() - t0, 1)
 
     t0 = time.time()
-    log = open(out / "data_train.log", "ab")
-    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    proc = subprocess.Popen(_data_cmd(a, _data_config(a, False), train_dir), stdout=log, stderr=subprocess.STDOUT,
-                            cwd=str(REPO), env=env, start_new_session=True)  # its own group: stopped as one
-    try:
-        while _num_samples(train_dir) < a.min_samples and proc.poll() is None:
-            time.sleep(2.0)
-        if _num_samples(train_dir) < a.min_samples:
-            raise SystemExit(f"data generation stopped (rc {proc.poll()}) with {_num_samples(train_dir)} samples; "
-                             f"see {out / 'data_train.log'}")
+    with data_beside(_data_cmd(a, _data_config(a, False), train_dir), train_dir, out / "data_train.log",
+                     min_samples=a.min_samples):
         timings["data_wait_s"] = round(time.time() - t0, 1)
         cfg = _train_config(a)
         t0 = time.time()
@@ -180,11 +167,6 @@ def main(argv=None) -> int:
                            init_from=None if resume else a.init_from, time_budget_s=a.train_minutes * 60,
                            progress=True, plot=True)
         timings["train_s"] = round(time.time() - t0, 1)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)  # the data process we started, and its workers
-            proc.wait(timeout=60)
-        log.close()
     rows = [json.loads(x) for x in (run_dir / tr.LOG_FILE).read_text().splitlines() if x.strip()]
     step_s = [r["step_s"] for r in rows if r.get("kind") == "train"][1:]  # the first row includes compilation
     policy = run_dir / tr.POLICY_FILE
@@ -214,8 +196,8 @@ def main(argv=None) -> int:
             "ISR": list(evaluation.mean_ci([r["metrics"]["ISR"] for r in recs])), "wall_s": c["wall_s"]}
     import jax
 
-    result = {"device": str(jax.devices()[0]), "train_samples_available": _num_samples(train_dir),
-              "val_samples": _num_samples(val_dir), "init_data": seeded, "init_from": a.init_from, "resumed": resume,
+    result = {"device": str(jax.devices()[0]), "train_samples_available": num_samples(train_dir),
+              "val_samples": num_samples(val_dir), "init_data": seeded, "init_from": a.init_from, "resumed": resume,
               "train": summary, "train_config": cfg.to_dict(),
               "s_per_step_median": float(sorted(step_s)[len(step_s) // 2]) if step_s else None,
               "policy": str(policy), "eval": cells, "timings": timings}

@@ -23,8 +23,6 @@ made with another setting is refused.
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import sys
 import time
 from pathlib import Path
@@ -34,24 +32,12 @@ sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
 import primal2_protocol as P  # noqa: E402
-from model_card_eval import sha256  # noqa: E402
 
 from steam_jax import evaluation  # noqa: E402
 from steam_jax.env import EnvConfig  # noqa: E402
-from steam_jax.steam import SteamConfig  # noqa: E402
 
 ARMS = [("", False), ("+STEAM", True)]
 KEYS = ("avg_throughput", "primal2_reward", "runtime_per_step")
-
-
-def _ints(text: str, flag: str):
-    try:
-        out = tuple(int(x) for x in text.split(","))
-    except ValueError:
-        raise SystemExit(f"{flag} expects comma-separated integers, got {text!r}") from None
-    if not out or any(n < 1 for n in out):
-        raise SystemExit(f"{flag} must be positive, got {text!r}")
-    return out
 
 
 def table(cells, sets, policy: str) -> str:
@@ -89,32 +75,16 @@ def table(cells, sets, policy: str) -> str:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--policy", default="primal2", help="registry name (default primal2)")
-    ap.add_argument("--checkpoint", default=None, help="default: the policy's own default checkpoint")
-    ap.add_argument("--episodes", type=int, default=8, help="episodes per cell")
-    ap.add_argument("--sets", default="dense_mazes,warehouse")
+    P.add_common_args(ap, chunk_size=8, out=str(HERE / "results" / "primal2_lifelong.json"))
     ap.add_argument("--agents-mazes", default="32,64")
     ap.add_argument("--agents-warehouse", default="64,128")
-    ap.add_argument("--max-steps", type=int, default=P.MAX_STEPS)
-    ap.add_argument("--chunk-size", type=int, default=8)
-    ap.add_argument("--time-budget", type=float, default=float("inf"), help="seconds; no new cell starts after this")
-    ap.add_argument("--out", default=str(HERE / "results" / "primal2_lifelong.json"))
-    ap.add_argument("--md", default=None, help="also write the table to this markdown file")
     args = ap.parse_args(argv)
-    sets = [s for s in args.sets.split(",") if s]
-    for s in sets:
-        if s not in P.AGENTS:
-            raise SystemExit(f"unknown set {s!r}; choose from {sorted(P.AGENTS)}")
-    if args.episodes < 1 or args.max_steps < 1 or args.chunk_size < 1:
-        raise SystemExit("--episodes, --max-steps and --chunk-size must be >= 1")
-    agents = {"dense_mazes": _ints(args.agents_mazes, "--agents-mazes"),
-              "warehouse": _ints(args.agents_warehouse, "--agents-warehouse")}
+    sets = P.check_common_args(args)
+    agents = {"dense_mazes": P.parse_counts(args.agents_mazes, "--agents-mazes"),
+              "warehouse": P.parse_counts(args.agents_warehouse, "--agents-warehouse")}
     ckpt = P._checkpoint_for(args.policy, args.checkpoint)
     cfg = EnvConfig("soft", "restart", args.max_steps, 5)
-    setting = json.loads(json.dumps({
-        "policy": args.policy, "checkpoint": Path(ckpt).name if ckpt else None, "sha256": sha256(ckpt) if ckpt else None,
-        "episodes": args.episodes, "env": {"collision_system": "soft", "on_target": "restart", "max_episode_steps": args.max_steps},
-        "maze": {**P.MAZE, "first_seed": P.MAZE_FIRST_SEED}, "warehouse": "wfi_warehouse", "steam": "SteamConfig() defaults"}))
+    setting = P.run_setting(args, ckpt, "restart")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     cells = P.load_cells(out, setting)
@@ -129,28 +99,17 @@ def main(argv=None):
                 if time.time() - t_start > args.time_budget:
                     missing.append(f"{s}-{n} {alias}")
                     continue
-                pol, filters = evaluation.build_arm(args.policy, ckpt, SteamConfig() if steam_on else None, None, 0,
-                                                    args.max_steps, "soft")
-                t0 = time.time()
-                res = evaluation.evaluate(cfg, pol, pol.params, P.cell_specs(s, n, args.episodes), algorithm=alias,
-                                          chunk_size=min(args.chunk_size, args.episodes), filters=filters,
-                                          progress=False)
-                cells.append({"set": s, "num_agents": n, "algorithm": alias, "wall_s": round(time.time() - t0, 1),
-                              "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                              "records": res})
+                cell = P.run_cell(cfg, args, ckpt, s, n, alias, steam_on, None)
+                cells.append(cell)
                 evaluation.write_json_atomic(str(out), {"setting": setting, "cells": cells})
-                row = evaluation.summarize(res, keys=KEYS)[0]
+                row = evaluation.summarize(cell["records"], keys=KEYS)[0]
                 print(f"[{s}-{n}] {alias}: throughput {row['avg_throughput'][0]:.3f}±{row['avg_throughput'][1]:.3f} "
-                      f"({time.time() - t0:.0f} s)", flush=True)
+                      f"({cell['wall_s']:.0f} s)", flush=True)
     text = (f"PRIMAL2 lifelong throughput, policy `{args.policy}`"
             + (f" (checkpoint `{setting['checkpoint']}`, sha256 {setting['sha256'][:12]}…)" if ckpt else "")
             + f", {args.episodes} episodes per cell, restart, soft collisions, {args.max_steps} steps, same "
             "episodes and keys in both arms; ± = 95% CI.\n\n" + table(cells, sets, args.policy))
-    if missing:
-        text += "\nNot run (time budget): " + ", ".join(missing) + "\n"
-    print("\n" + text)
-    if args.md:
-        Path(args.md).write_text(text + "\n")
+    P.report(text, missing, args.md)
 
 
 if __name__ == "__main__":

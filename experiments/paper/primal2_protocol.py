@@ -183,43 +183,82 @@ def tables(cells, sets, policy: str) -> str:
     return "\n".join(md)
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def report(text: str, missing: list, md: str | None) -> None:
+    """Print the tables (and the cells the time budget left out); also write them to ``md``."""
+    if missing:
+        text += "\nNot run (time budget): " + ", ".join(missing) + "\n"
+    print("\n" + text)
+    if md:
+        Path(md).write_text(text + "\n")
+
+
+def add_common_args(ap, *, chunk_size: int, out: str) -> None:
+    """The flags this script shares with primal2_lifelong.py."""
     ap.add_argument("--policy", default="primal2", help="registry name (default primal2)")
     ap.add_argument("--checkpoint", default=None, help="default: the policy's own default checkpoint")
     ap.add_argument("--episodes", type=int, default=8, help="episodes per cell")
     ap.add_argument("--sets", default="dense_mazes,warehouse")
-    ap.add_argument("--agents", default=None, help="comma-separated agent counts for every set (smoke tests)")
     ap.add_argument("--max-steps", type=int, default=MAX_STEPS)
-    ap.add_argument("--shield-cells", default="densest2", choices=["densest2", "all", "none"],
-                    help="cells that also get the CS-PIBT arms")
-    ap.add_argument("--chunk-size", type=int, default=16)
+    ap.add_argument("--chunk-size", type=int, default=chunk_size)
     ap.add_argument("--time-budget", type=float, default=float("inf"), help="seconds; no new cell starts after this")
-    ap.add_argument("--out", default=str(HERE / "results" / "primal2_protocol.json"))
+    ap.add_argument("--out", default=out)
     ap.add_argument("--md", default=None, help="also write the tables to this markdown file")
-    args = ap.parse_args(argv)
+
+
+def check_common_args(args) -> list:
+    """-> the sets; SystemExit naming a bad value."""
     sets = [s for s in args.sets.split(",") if s]
     for s in sets:
         if s not in AGENTS:
             raise SystemExit(f"unknown set {s!r}; choose from {sorted(AGENTS)}")
     if args.episodes < 1 or args.max_steps < 1 or args.chunk_size < 1:
         raise SystemExit("--episodes, --max-steps and --chunk-size must be >= 1")
-    agents = None
-    if args.agents:
-        try:
-            agents = tuple(int(x) for x in args.agents.split(","))
-        except ValueError:
-            raise SystemExit(f"--agents expects comma-separated integers, got {args.agents!r}") from None
-        if any(n < 1 for n in agents):
-            raise SystemExit(f"--agents must be positive, got {args.agents!r}")
+    return sets
+
+
+def parse_counts(text: str, flag: str) -> tuple:
+    try:
+        out = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise SystemExit(f"{flag} expects comma-separated integers, got {text!r}") from None
+    if not out or any(n < 1 for n in out):
+        raise SystemExit(f"{flag} must be positive, got {text!r}")
+    return out
+
+
+def run_setting(args, ckpt, on_target: str) -> dict:
+    """The setting a results file is tied to, as the file stores it (tuples become lists), so a rerun
+    matches its own file."""
+    return json.loads(json.dumps({
+        "policy": args.policy, "checkpoint": Path(ckpt).name if ckpt else None, "sha256": sha256(ckpt) if ckpt else None,
+        "episodes": args.episodes, "env": {"collision_system": "soft", "on_target": on_target, "max_episode_steps": args.max_steps},
+        "maze": {**MAZE, "first_seed": MAZE_FIRST_SEED}, "warehouse": "wfi_warehouse", "steam": "SteamConfig() defaults",
+    }))
+
+
+def run_cell(cfg, args, ckpt, set_name: str, n: int, alias: str, steam_on: bool, shield) -> dict:
+    """One (set, agents, arm) cell: every arm of a set plays the same episodes with the same keys."""
+    pol, filters = evaluation.build_arm(args.policy, ckpt, SteamConfig() if steam_on else None, shield, 0,
+                                        args.max_steps, "soft")
+    t0 = time.time()
+    res = evaluation.evaluate(cfg, pol, pol.params, cell_specs(set_name, n, args.episodes), algorithm=alias,
+                              chunk_size=min(args.chunk_size, args.episodes), filters=filters, progress=False)
+    return {"set": set_name, "num_agents": n, "algorithm": alias, "wall_s": round(time.time() - t0, 1),
+            "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), "records": res}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_common_args(ap, chunk_size=16, out=str(HERE / "results" / "primal2_protocol.json"))
+    ap.add_argument("--agents", default=None, help="comma-separated agent counts for every set (smoke tests)")
+    ap.add_argument("--shield-cells", default="densest2", choices=["densest2", "all", "none"],
+                    help="cells that also get the CS-PIBT arms")
+    args = ap.parse_args(argv)
+    sets = check_common_args(args)
+    agents = parse_counts(args.agents, "--agents") if args.agents else None
     ckpt = _checkpoint_for(args.policy, args.checkpoint)
     cfg = EnvConfig("soft", "finish", args.max_steps, 5)
-    setting = {
-        "policy": args.policy, "checkpoint": Path(ckpt).name if ckpt else None, "sha256": sha256(ckpt) if ckpt else None,
-        "episodes": args.episodes, "env": {"collision_system": "soft", "on_target": "finish", "max_episode_steps": args.max_steps},
-        "maze": {**MAZE, "first_seed": MAZE_FIRST_SEED}, "warehouse": "wfi_warehouse", "steam": "SteamConfig() defaults",
-    }
-    setting = json.loads(json.dumps(setting))  # as the file stores it (tuples become lists), so a rerun matches
+    setting = run_setting(args, ckpt, "finish")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     cells = load_cells(out, setting)
@@ -233,30 +272,20 @@ def main(argv=None):
         if time.time() - t_start > args.time_budget:
             missing.append(f"{set_name}-{n} {alias}")
             continue
-        pol, filters = evaluation.build_arm(args.policy, ckpt, SteamConfig() if steam_on else None, shield, 0,
-                                            args.max_steps, "soft")
-        t0 = time.time()
-        res = evaluation.evaluate(cfg, pol, pol.params, cell_specs(set_name, n, args.episodes), algorithm=alias,
-                                  chunk_size=min(args.chunk_size, args.episodes), filters=filters, progress=False)
-        res = [finish_metrics(r) for r in res]
-        cells.append({"set": set_name, "num_agents": n, "algorithm": alias, "wall_s": round(time.time() - t0, 1),
-                      "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                      "records": res})
+        cell = run_cell(cfg, args, ckpt, set_name, n, alias, steam_on, shield)
+        cell["records"] = [finish_metrics(r) for r in cell["records"]]
+        cells.append(cell)
         evaluation.write_json_atomic(str(out), {"setting": setting, "cells": cells})
-        row = evaluation.summarize(res, keys=("CSR", "makespan", "primal2_reward_stale"))[0]
+        row = evaluation.summarize(cell["records"], keys=("CSR", "makespan", "primal2_reward_stale"))[0]
         print(f"[{set_name}-{n}] {alias}: success {row['CSR'][0]:.3f} makespan {row['makespan'][0]:.1f} "
-              f"reward(stale) {row['primal2_reward_stale'][0]:.1f} ({time.time() - t0:.0f} s)", flush=True)
+              f"reward(stale) {row['primal2_reward_stale'][0]:.1f} ({cell['wall_s']:.0f} s)", flush=True)
 
     text = (f"PRIMAL2 protocol, policy `{args.policy}`"
             + (f" (checkpoint `{setting['checkpoint']}`, sha256 {setting['sha256'][:12]}…)" if ckpt else "")
             + f", {args.episodes} episodes per cell, finish, soft collisions, {args.max_steps} steps; ± = 95% CI. "
             "Paper columns: the STEAM paper's Table I (128 episodes, its own PRIMAL2 run; runtime on its machine).\n\n"
             + tables(cells, sets, args.policy))
-    if missing:
-        text += "\nNot run (time budget): " + ", ".join(missing) + "\n"
-    print("\n" + text)
-    if args.md:
-        Path(args.md).write_text(text + "\n")
+    report(text, missing, args.md)
 
 
 if __name__ == "__main__":
