@@ -65,10 +65,10 @@ def table(cells, sets, policy: str) -> str:
                 d = evaluation.mean_ci(diffs)
                 lines.append(f"| {n} | {len(a)} | {fmt(sa['avg_throughput'])} | {fmt(sb['avg_throughput'])} | "
                              f"{d[0]:+.3f}±{d[1]:.3f} | {fmt(sa['primal2_reward'], 1)} | {fmt(sb['primal2_reward'], 1)} | "
-                             f"{sa['runtime_per_step'][0]:.2f} / {sb['runtime_per_step'][0]:.2f} |")
+                             f"{1e3 * sa['runtime_per_step'][0]:.1f} / {1e3 * sb['runtime_per_step'][0]:.1f} |")
             else:
                 lines.append(f"| {n} | {len(a)} | {fmt(sa['avg_throughput'])} | – | – | {fmt(sa['primal2_reward'], 1)} "
-                             f"| – | {sa['runtime_per_step'][0]:.2f} / – |")
+                             f"| – | {1e3 * sa['runtime_per_step'][0]:.1f} / – |")
         lines.append("")
     return "\n".join(lines)
 
