@@ -35,7 +35,6 @@ Rerunning continues: finished shards are kept, and the manifest is rewritten aft
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import time
@@ -44,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from steam_jax._io import atomic_write_json
+from steam_jax.resumable import file_digest
 from steam_jax.train import primal2_data as pdata
 
 RECOVERY_PREFIX = "recovery_"
@@ -163,17 +163,13 @@ def collect_shard(params, rcfg: RecoveryConfig, index: int) -> tuple[list[dict],
         stats["episodes"] += 1
         stats["samples"] += int(actions.size)
     stats["seconds"] = round(time.time() - t_start, 2)
-    # read_shard_stats / load_episodes expect the base format's keys
+    # as in base shards: episode_meta[e] describes the shard's episode e
     stats["episode_meta"] = [r for r in stats["records"] if r.get("kept")]
     return episodes, stats
 
 
 def recovery_path(out_dir, index: int) -> Path:
     return Path(out_dir) / f"{RECOVERY_PREFIX}{index:05d}.npz"
-
-
-def _sha256(path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def _write_union_manifest(out_dir: Path, base_dir: Path, setting: dict, rec_stats: dict, weight: int = 1) -> dict:
@@ -220,7 +216,7 @@ def generate_recovery_dataset(out_dir, checkpoint, base_dir, rcfg: RecoveryConfi
         raise ValueError(f"map_seed_offset {rcfg.data.map_seed_offset} is the base dataset's: recovery "
                          "instances must be other maps")
     params = load_checkpoint(checkpoint)
-    setting = json.loads(json.dumps({"checkpoint": str(checkpoint), "sha256": _sha256(checkpoint),
+    setting = json.loads(json.dumps({"checkpoint": str(checkpoint), "sha256": file_digest(checkpoint),
                                      "base": str(base_dir.resolve()), "config": rcfg.to_dict()}))
     out_dir.mkdir(parents=True, exist_ok=True)
     man_path = out_dir / pdata.MANIFEST
