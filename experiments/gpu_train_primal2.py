@@ -177,9 +177,9 @@ def main(argv=None) -> int:
 
     eval_json = out / "eval.json"
     if eval_json.is_file():  # cells of another policy (training went on after them): keep them aside
-        from model_card_eval import sha256
+        from steam_jax.resumable import file_digest
 
-        if json.loads(eval_json.read_text()).get("setting", {}).get("sha256") != sha256(policy):
+        if json.loads(eval_json.read_text()).get("setting", {}).get("sha256") != file_digest(policy):
             eval_json.replace(out / f"eval.{int(time.time())}.json")
     primal2_protocol.main(["--checkpoint", str(policy), "--sets", "dense_mazes", "--agents", a.eval_agents,
                            "--episodes", str(a.eval_episodes), "--shield-cells", "none", "--out", str(eval_json),

@@ -24,12 +24,11 @@ tables then list only finished cells and the script names the missing ones.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import time
 from pathlib import Path
 
-from steam_jax import evaluation, maps
+from steam_jax import evaluation, maps, resumable
 from steam_jax.env import EnvConfig
 from steam_jax.policies.mapf_gpt.checkpoint import default_checkpoint
 from steam_jax.steam import SteamConfig
@@ -92,19 +91,9 @@ def parse_cells(text: str | None):
 
 def paired_diff(records, set_name: str, n: int, arm: str, ref: str):
     """Mean and 95% CI of ``arm - ref`` CSR / ISR over the episodes both played (same map and seed)."""
-    by = {}
-    for r in records:
-        g = r["env_grid_search"]
-        if g["set"] == set_name and g["num_agents"] == n and r["algorithm"] in (arm, ref):
-            by.setdefault((g["map_name"], g["seed"]), {})[r["algorithm"]] = r["metrics"]
-    pairs = [v for v in by.values() if arm in v and ref in v]
-    if not pairs:
-        return None
-    return {k: evaluation.mean_ci([p[arm][k] - p[ref][k] for p in pairs]) for k in ("CSR", "ISR")} | {"n": len(pairs)}
-
-
-def sha256(path: str) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    cell = [r for r in records if r["env_grid_search"]["set"] == set_name and r["env_grid_search"]["num_agents"] == n]
+    return evaluation.paired_differences([r for r in cell if r["algorithm"] == arm],
+                                         [r for r in cell if r["algorithm"] == ref], ("CSR", "ISR"))
 
 
 def load_records(out: Path, setting: dict) -> list:
@@ -161,7 +150,7 @@ def main(argv=None):
         if s not in AGENTS:
             raise SystemExit(f"unknown set {s!r}; choose from {sorted(AGENTS)}")
     ckpt = args.checkpoint or default_checkpoint()
-    setting = {"checkpoint": Path(ckpt).name, "sha256": sha256(ckpt), "episodes": args.episodes, "action_mode": args.action_mode}
+    setting = {"checkpoint": Path(ckpt).name, "sha256": resumable.file_digest(ckpt), "episodes": args.episodes, "action_mode": args.action_mode}
     if args.dtype != "float32":  # float32 files written before the flag existed stay resumable
         setting["dtype"] = args.dtype
     out = Path(args.out)

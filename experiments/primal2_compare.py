@@ -22,9 +22,8 @@ sys.path.insert(0, str(HERE / "paper"))
 sys.path.insert(0, str(HERE))
 
 import primal2_protocol as P  # noqa: E402
-from model_card_eval import sha256  # noqa: E402
 
-from steam_jax import evaluation  # noqa: E402
+from steam_jax import evaluation, resumable  # noqa: E402
 from steam_jax.env import EnvConfig  # noqa: E402
 
 
@@ -58,29 +57,29 @@ def main(argv=None) -> int:
             t0 = time.time()
             recs = evaluation.evaluate(cfg, pol, pol.params, P.cell_specs("dense_mazes", n, e), algorithm="primal2",
                                        chunk_size=e, progress=False)
-            res[(ck, n)] = [{k: r["metrics"][k] for k in ("CSR", "ISR")} for r in recs]
-            print(f"{ck} N={n}: CSR {evaluation.mean_ci([m['CSR'] for m in res[(ck, n)]])[0]:.3f} "
-                  f"ISR {evaluation.mean_ci([m['ISR'] for m in res[(ck, n)]])[0]:.3f} ({time.time() - t0:.0f} s)",
-                  flush=True)
+            res[(ck, n)] = recs
+            s = evaluation.summarize(recs, keys=("CSR", "ISR"))[0]
+            print(f"{ck} N={n}: CSR {s['CSR'][0]:.3f} ISR {s['ISR'][0]:.3f} ({time.time() - t0:.0f} s)", flush=True)
     ref = args.checkpoints[0]
     lines = ["| checkpoint | agents | episodes | CSR | ISR | CSR - first (paired) | ISR - first (paired) |",
              "|---|---|---|---|---|---|---|"]
     for ck in args.checkpoints:
         for n, e in cells:
-            m = res[(ck, n)]
-            csr, isr = (evaluation.mean_ci([x[k] for x in m]) for k in ("CSR", "ISR"))
+            s = evaluation.summarize(res[(ck, n)], keys=("CSR", "ISR"))[0]
+            csr, isr = s["CSR"], s["ISR"]
             if ck == ref:
                 d = "–", "–"
             else:
-                d = tuple("{:+.3f}±{:.3f}".format(*evaluation.mean_ci([a[k] - b[k] for a, b in zip(m, res[(ref, n)])]))
-                          for k in ("CSR", "ISR"))
+                p = evaluation.paired_differences(res[(ck, n)], res[(ref, n)], ("CSR", "ISR"))
+                d = tuple("{:+.3f}±{:.3f}".format(*p[k]) for k in ("CSR", "ISR"))
             lines.append(f"| `{Path(ck).parent.name}/{Path(ck).name}` | {n} | {e} | {csr[0]:.3f}±{csr[1]:.3f} | "
                          f"{isr[0]:.3f}±{isr[1]:.3f} | {d[0]} | {d[1]} |")
     print("\n".join(lines))
     if args.out:
         evaluation.write_json_atomic(args.out, {
-            "checkpoints": [{"path": c, "sha256": sha256(c)} for c in args.checkpoints],
-            "cells": [{"checkpoint": c, "num_agents": n, "episodes": res[(c, n)]} for c in args.checkpoints
+            "checkpoints": [{"path": c, "sha256": resumable.file_digest(c)} for c in args.checkpoints],
+            "cells": [{"checkpoint": c, "num_agents": n,
+                       "episodes": [{k: r["metrics"][k] for k in ("CSR", "ISR")} for r in res[(c, n)]]} for c in args.checkpoints
                       for n, _ in cells]})
     return 0
 

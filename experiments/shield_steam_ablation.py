@@ -23,12 +23,12 @@ import dataclasses
 import time
 from pathlib import Path
 
-from steam_jax import evaluation
+from steam_jax import evaluation, resumable
 from steam_jax.env import EnvConfig
 from steam_jax.policies.mapf_gpt.checkpoint import default_checkpoint
 from steam_jax.steam import SteamConfig
 
-from model_card_eval import KEYS, cell_specs, load_records, sha256
+from model_card_eval import KEYS, cell_specs, load_records
 
 HERE = Path(__file__).resolve().parent
 # The 2026-12-15 arms ran STEAM's defaults of then: H = 16 and the 'enter' corrected field (pinned
@@ -51,15 +51,14 @@ ARMS = [  # (alias, STEAM config or None); the shield is on in every arm
 
 def paired_table(records) -> str:
     """ISR of each arm minus model+CS-PIBT's on the same episode (same map, same key), mean ± 95% CI."""
-    isr = {(r["env_grid_search"]["num_agents"], r["algorithm"], (r["env_grid_search"]["map_name"], r["env_grid_search"]["seed"])): r["metrics"]["ISR"]
-           for r in records}
     lines = ["| num_agents | arm | episodes | ISR − model+CS-PIBT (paired) |", "|---|---|---|---|"]
-    for n in sorted({k[0] for k in isr}):
+    for n in sorted({r["env_grid_search"]["num_agents"] for r in records}):
+        cell = [r for r in records if r["env_grid_search"]["num_agents"] == n]
+        ref = [r for r in cell if r["algorithm"] == ARMS[0][0]]
         for alias, _ in ARMS[1:]:
-            d = [v - isr[(n, ARMS[0][0], m)] for (nn, a, m), v in isr.items() if nn == n and a == alias and (n, ARMS[0][0], m) in isr]
+            d = evaluation.paired_differences([r for r in cell if r["algorithm"] == alias], ref, ("ISR",))
             if d:
-                mean, ci = evaluation.mean_ci(d)
-                lines.append(f"| {n} | {alias} | {len(d)} | {mean:+.3f} ± {ci:.3f} |")
+                lines.append(f"| {n} | {alias} | {d['n']} | {d['ISR'][0]:+.3f} ± {d['ISR'][1]:.3f} |")
     return "\n".join(lines)
 
 
@@ -78,7 +77,7 @@ def main(argv=None):
     unknown = set(args.arms.split(",")) - {a[0] for a in ARMS} if args.arms != "all" else set()
     if unknown or not arms or arms[0][0] != ARMS[0][0]:
         raise SystemExit(f"--arms: unknown {sorted(unknown)} or missing the reference arm {ARMS[0][0]!r}; choose from {[a[0] for a in ARMS]}")
-    setting = {"checkpoint": Path(ckpt).name, "sha256": sha256(ckpt), "episodes": args.episodes, "action_mode": "sample", "set": args.set}
+    setting = {"checkpoint": Path(ckpt).name, "sha256": resumable.file_digest(ckpt), "episodes": args.episodes, "action_mode": "sample", "set": args.set}
     suffix = "" if args.set == "mazes" else f"_{args.set}"
     out = Path(args.out or HERE / "results" / f"shield_steam_ablation{suffix}.json")
     records = load_records(out, setting)

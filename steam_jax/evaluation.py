@@ -299,6 +299,33 @@ def mean_ci(values: Sequence[float]) -> tuple[float, float]:
     return float(v.mean()), float(1.96 * v.std(ddof=1) / math.sqrt(v.size))
 
 
+EPISODE_KEY = ("map_name", "num_agents", "seed")
+
+
+def paired_differences(arm: Sequence[dict], ref: Sequence[dict], keys: Sequence[str],
+                       match: Sequence[str] = EPISODE_KEY) -> dict | None:
+    """``arm - ref`` per metric over the episodes both played, paired by ``env_grid_search[match]``
+    (an episode's map, agent count and seed fix its task and key in ``evaluate``).
+
+    -> ``{"n": pairs, key: (mean, 95% CI half-width)}``, or None when no episode is shared. An episode
+    that appears twice in one arm makes the pairing ambiguous: ValueError naming it."""
+    def index(records, name):
+        out = {}
+        for r in records:
+            k = tuple(r["env_grid_search"][m] for m in match)
+            if k in out:
+                raise ValueError(f"episode {dict(zip(match, k))} appears twice in the {name} records; "
+                                 "filter them to one arm and one cell before pairing")
+            out[k] = r["metrics"]
+        return out
+
+    a, b = index(arm, "arm"), index(ref, "ref")
+    shared = [k for k in a if k in b]
+    if not shared:
+        return None
+    return {"n": len(shared), **{key: mean_ci([a[k][key] - b[k][key] for k in shared]) for key in keys}}
+
+
 def summarize(results: Sequence[dict], keys: Sequence[str] = METRIC_KEYS, by: Sequence[str] = ("num_agents",)):
     """Group records by algorithm and ``by`` fields -> list of rows {algorithm, <by>..., episodes, key: (mean, ci)}."""
     groups: dict[tuple, list[dict]] = {}

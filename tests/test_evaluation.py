@@ -70,6 +70,24 @@ def test_mean_ci_hand_computed():
     assert evaluation.mean_ci([5.0]) == (5.0, 0.0)
 
 
+def _rec(map_name, n, seed, **metrics):
+    return {"metrics": metrics, "env_grid_search": {"map_name": map_name, "num_agents": n, "seed": seed}}
+
+
+def test_paired_differences_pair_by_episode_not_by_order():
+    ref = [_rec("a", 4, 0, ISR=0.5, CSR=0.0), _rec("b", 4, 0, ISR=0.25, CSR=0.0), _rec("c", 4, 0, ISR=1.0, CSR=1.0)]
+    # arm in another order, one episode the reference lacks, and one at another agent count
+    arm = [_rec("b", 4, 0, ISR=0.75, CSR=1.0), _rec("a", 4, 0, ISR=1.0, CSR=1.0), _rec("d", 4, 0, ISR=0.0, CSR=0.0),
+           _rec("c", 8, 0, ISR=0.0, CSR=0.0)]
+    d = evaluation.paired_differences(arm, ref, ("ISR", "CSR"))
+    assert d["n"] == 2  # a and b only
+    assert d["ISR"] == evaluation.mean_ci([0.5, 0.5]) == (0.5, 0.0)
+    assert d["CSR"] == (1.0, 0.0)
+    assert evaluation.paired_differences(arm[2:], ref, ("ISR",)) is None
+    with pytest.raises(ValueError, match="appears twice in the ref records"):
+        evaluation.paired_differences(arm, ref + ref[:1], ("ISR",))
+
+
 def test_multi_device_results_identical_to_one_device(tmp_path):
     """Run in a subprocess: the host-device-count flag must be set before jax starts."""
     script = textwrap.dedent(

@@ -52,6 +52,21 @@ def test_cells_share_episodes_across_arms_and_agent_counts(proto):
     assert [s.seed for s in w] == [0, 1] and w[0].map_str == maps.benchmark_maps("warehouse")["wfi_warehouse"]
 
 
+def test_paired_table_pairs_each_arm_with_its_reference(proto):
+    def rec(alg, map_name, csr, isr, soc):
+        return {"algorithm": alg, "env_grid_search": {"map_name": map_name, "num_agents": 4, "seed": 0},
+                "metrics": {"CSR": csr, "ISR": isr, "makespan": 10.0, "SoC": soc, "primal2_reward_stale": 0.0}}
+    recs = [rec("p", "m0", 0.0, 0.5, 40.0), rec("p", "m1", 1.0, 1.0, 20.0),
+            rec("p+STEAM", "m1", 1.0, 1.0, 18.0), rec("p+STEAM", "m0", 1.0, 1.0, 30.0),
+            rec("p+CS-PIBT", "m0", 0.0, 0.25, 44.0)]
+    text = proto.paired_table(recs, "dense_mazes", "p")
+    # STEAM - alone over m0 and m1: CSR +1 / 0, ISR +0.5 / 0, SoC -10 / -2
+    ci = lambda a, b: proto.evaluation.mean_ci([a, b])[1]  # noqa: E731
+    assert f"| 4 | p+STEAM - p | 2 | +0.500±{ci(1, 0):.3f} | +0.250±{ci(0.5, 0):.3f} | +0.0±0.0 | -6.0±{ci(-10, -2):.1f} |" in text
+    assert "| 4 | p+CS-PIBT - p | 1 | +0.000±0.000 | -0.250±0.000 |" in text  # only m0 is shared
+    assert "p+CS-PIBT+STEAM" not in text  # no such arm ran
+
+
 def test_finish_metrics(proto):
     rec = {"metrics": {"steps": 37.0, "ep_length": 20.5, "CSR": 0.0}, "env_grid_search": {"num_agents": 4}}
     m = proto.finish_metrics(rec)["metrics"]

@@ -29,7 +29,6 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-sys.path.insert(0, str(HERE.parent))
 
 import primal2_protocol as P  # noqa: E402
 
@@ -58,11 +57,7 @@ def table(cells, sets, policy: str) -> str:
             fmt = lambda mc, d=3: f"{mc[0]:.{d}f}±{mc[1]:.{d}f}"  # noqa: E731
             if b is not None:
                 sb = evaluation.summarize(b, keys=KEYS)[0]
-                pa = {(r["env_grid_search"]["map_name"], r["env_grid_search"]["seed"]): r["metrics"] for r in a}
-                diffs = [r["metrics"]["avg_throughput"] - pa[(r["env_grid_search"]["map_name"],
-                                                               r["env_grid_search"]["seed"])]["avg_throughput"]
-                         for r in b if (r["env_grid_search"]["map_name"], r["env_grid_search"]["seed"]) in pa]
-                d = evaluation.mean_ci(diffs)
+                d = evaluation.paired_differences(b, a, ("avg_throughput",))["avg_throughput"]
                 lines.append(f"| {n} | {len(a)} | {fmt(sa['avg_throughput'])} | {fmt(sb['avg_throughput'])} | "
                              f"{d[0]:+.3f}±{d[1]:.3f} | {fmt(sa['primal2_reward'], 1)} | {fmt(sb['primal2_reward'], 1)} | "
                              f"{1e3 * sa['runtime_per_step'][0]:.1f} / {1e3 * sb['runtime_per_step'][0]:.1f} |")

@@ -36,18 +36,12 @@ import argparse
 import datetime
 import importlib
 import json
-import sys
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))  # experiments/: reuse model_card_eval's helpers
-
-from model_card_eval import sha256  # noqa: E402
-
-from steam_jax import evaluation, maps  # noqa: E402
-from steam_jax.env import EnvConfig  # noqa: E402
-from steam_jax.steam import SteamConfig  # noqa: E402
+from steam_jax import evaluation, maps, resumable
+from steam_jax.env import EnvConfig
+from steam_jax.steam import SteamConfig
 
 AGENTS = {"dense_mazes": (32, 64, 128, 146, 160), "warehouse": (128, 160, 172, 184, 192)}
 MAZE = dict(env_size=40, wall_components=(1, 21), obstacle_density=(0.3, 0.8))
@@ -179,8 +173,30 @@ def tables(cells, sets, policy: str) -> str:
             ours = [evaluation._fmt(k, r[k]) for k in KEYS]
             paper = [_paper_cell(s, r["num_agents"], suffix, k) for k in ("CSR", "makespan", "runtime", "reward")]
             md.append("| " + " | ".join([str(r["num_agents"]), r["algorithm"], str(r["episodes"]), *ours, *paper]) + " |")
-        md.append("")
+        md += ["", paired_table(recs, s, policy), ""]
     return "\n".join(md)
+
+
+#: (arm, reference) suffix pairs of the paired table: STEAM's effect alone and under the shield, the shield's
+PAIRS = (("+STEAM", ""), ("+CS-PIBT+STEAM", "+CS-PIBT"), ("+CS-PIBT", ""))
+PAIRED_KEYS = ("CSR", "ISR", "makespan", "SoC", "primal2_reward_stale")
+
+
+def paired_table(recs, set_name: str, policy: str) -> str:
+    """Arm - reference per agent count over the same episodes (every arm of a row plays the same keys)."""
+    head = ["agents", "arm - reference", "episodes", "success", "ISR", "makespan", "SoC", "reward (stale)"]
+    lines = [f"Paired differences ({set_name}, mean ± 95% CI over episodes):", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for n in sorted({r["env_grid_search"]["num_agents"] for r in recs}):
+        cell = [r for r in recs if r["env_grid_search"]["num_agents"] == n]
+        for arm, ref in PAIRS:
+            d = evaluation.paired_differences([r for r in cell if r["algorithm"] == policy + arm],
+                                              [r for r in cell if r["algorithm"] == policy + ref], PAIRED_KEYS)
+            if d:
+                vals = [f"{d[k][0]:+.3f}±{d[k][1]:.3f}" if k in ("CSR", "ISR") else f"{d[k][0]:+.1f}±{d[k][1]:.1f}"
+                        for k in PAIRED_KEYS]
+                lines.append(f"| {n} | {policy}{arm} - {policy}{ref} | {d['n']} | " + " | ".join(vals) + " |")
+    return "\n".join(lines)
 
 
 def report(text: str, missing: list, md: str | None) -> None:
@@ -230,7 +246,7 @@ def run_setting(args, ckpt, on_target: str) -> dict:
     """The setting a results file is tied to, as the file stores it (tuples become lists), so a rerun
     matches its own file."""
     return json.loads(json.dumps({
-        "policy": args.policy, "checkpoint": Path(ckpt).name if ckpt else None, "sha256": sha256(ckpt) if ckpt else None,
+        "policy": args.policy, "checkpoint": Path(ckpt).name if ckpt else None, "sha256": resumable.file_digest(ckpt) if ckpt else None,
         "episodes": args.episodes, "env": {"collision_system": "soft", "on_target": on_target, "max_episode_steps": args.max_steps},
         "maze": {**MAZE, "first_seed": MAZE_FIRST_SEED}, "warehouse": "wfi_warehouse", "steam": "SteamConfig() defaults",
     }))
@@ -249,7 +265,7 @@ def run_cell(cfg, args, ckpt, set_name: str, n: int, alias: str, steam_on: bool,
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_args(ap, chunk_size=16, out=str(HERE / "results" / "primal2_protocol.json"))
+    add_common_args(ap, chunk_size=16, out=str(Path(__file__).resolve().parent / "results" / "primal2_protocol.json"))
     ap.add_argument("--agents", default=None, help="comma-separated agent counts for every set (smoke tests)")
     ap.add_argument("--shield-cells", default="densest2", choices=["densest2", "all", "none"],
                     help="cells that also get the CS-PIBT arms")
