@@ -1,6 +1,8 @@
 """Rebuild experiments/RESULTS.md from the per-topic result files (each written by its benchmark).
 
     python experiments/assemble_results.py
+
+The part files under ``results/`` are the source: edit them, never RESULTS.md, and rerun this.
 """
 
 from pathlib import Path
@@ -20,15 +22,19 @@ PARTS = [
     ("STEAM vs CS-PIBT (issue 7)", "results/shield_comparison.md"),
     ("Shield speed (issue 7)", "results/shields.md"),
     ("STEAM fidelity (issue 12)", "results/steam_fidelity.md"),
+    ("MAPF-GPT active fine-tuning (issue 14)", "results/ddg.md"),
+    ("CPU stack (issue 15)", "results/cpu_stack.md"),
+    ("PRIMAL2 (issue 11)", "results/primal2.md"),
 ]
 
 
-def main():
+def assemble() -> str:
+    """The text of RESULTS.md from the parts (a missing part is an error, never silently skipped)."""
     out = []
     for title, rel in PARTS:
         p = HERE / rel
         if not p.exists():
-            continue
+            raise SystemExit(f"missing result part {p}")
         text = p.read_text().strip()
         if title:
             # demote the part's own headings one level under the section title
@@ -36,7 +42,11 @@ def main():
             out.append(f"# {title}\n\n_Source: `experiments/{rel}`._\n\n{text}")
         else:
             out.append(text)
-    (HERE / "RESULTS.md").write_text("\n\n".join(out) + "\n")
+    return "\n\n".join(out) + "\n"
+
+
+def main():
+    (HERE / "RESULTS.md").write_text(assemble())
     print(f"wrote {HERE / 'RESULTS.md'}")
 
 
