@@ -261,3 +261,48 @@ def test_cli_finetune_resumes_with_the_stored_config(setup, capsys):
     assert "window: run 4 vs requested 5" in capsys.readouterr().err
     assert main(["finetune", "--out", str(d / "new"), "--rounds", "1", "--quiet"]) == 2
     assert "exactly one" in capsys.readouterr().err
+
+
+def test_evaluate_held_out_repeats_the_rounds_eval_and_takes_a_dtype(setup, monkeypatch):
+    """The public held-out evaluation (used by experiments/gpt_learning_curve.py to pair checkpoints
+    with the DDG rounds) gives round 0's numbers episode for episode, and hands ``dtype`` to the policy."""
+    from steam_jax.policies.mapf_gpt import load_checkpoint
+
+    d, _, _ = setup
+    cfg, params = load_checkpoint(d / "init.msgpack")
+    again = ddg.evaluate_held_out(CFG, cfg, jax.tree_util.tree_map(jax.numpy.asarray, params))
+    logged = json.loads((d / "straight" / "round_000" / "eval.json").read_text())
+    assert again["per_episode"] == logged["per_episode"] and again["CSR"] == logged["CSR"]
+
+    seen = []
+    real = ddg._rollout_fn  # cached per (config, dtype): delegate, so the f32 rollout is not rebuilt
+
+    def spy(*a):
+        seen.append(a[5])
+        return real(*a)
+
+    monkeypatch.setattr(ddg, "_rollout_fn", spy)
+    p = jax.tree_util.tree_map(jax.numpy.asarray, params)
+    bf = ddg.evaluate_held_out(CFG, cfg, p, dtype="bfloat16")
+    assert [(e["map"], e["agents"]) for e in bf["per_episode"]] == [(e["map"], e["agents"]) for e in logged["per_episode"]]
+    # None: the config's rollout_dtype, which the rounds' evaluation and collection use
+    ddg.evaluate_held_out(dataclasses.replace(CFG, rollout_dtype="bfloat16"), cfg, p)
+    ddg.evaluate_held_out(CFG, cfg, p)
+    assert seen == ["bfloat16", "bfloat16", "float32"]
+
+
+def test_rollout_dtype_is_checked_and_a_run_stored_before_it_resumes_as_float32(setup, tmp_path):
+    d, kw, _ = setup
+    with pytest.raises(ValueError, match="rollout_dtype"):
+        ddg.DDGConfig(rollout_dtype="float16")
+    # a run whose ddg.json predates the field: same config resumes (nothing to do), bfloat16 is refused
+    import shutil
+    old = tmp_path / "old_run"
+    shutil.copytree(d / "straight", old)
+    meta = json.loads((old / "ddg.json").read_text())
+    del meta["ddg_config"]["rollout_dtype"]
+    (old / "ddg.json").write_text(json.dumps(meta))
+    out = ddg.run_ddg(CFG, old, rounds=2, **kw)
+    assert out["completed_round"] == 2
+    with pytest.raises(ValueError, match="rollout_dtype: run 'float32' vs requested 'bfloat16'"):
+        ddg.run_ddg(dataclasses.replace(CFG, rollout_dtype="bfloat16"), old, rounds=2, **kw)

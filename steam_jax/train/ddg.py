@@ -100,6 +100,9 @@ class DDGConfig:
       eval_map_seed_offset: held-out map ``j`` uses seed ``eval_map_seed_offset + j``.
       eval_seed: PRNG seed of the evaluation (same keys every round).
       eval_chunk: episodes per jitted evaluation call.
+      rollout_dtype: matmul compute of the policy in the rollouts and the evaluation ('float32', or
+        'bfloat16': about 5x cheaper on an AMX CPU, docs/cpu_stack.md). Runs stored before the field
+        existed ran float32 and resume as such.
       pad_to: maps are padded to ``pad_to x pad_to`` (one compiled shape; tokens unchanged).
     """
 
@@ -127,6 +130,7 @@ class DDGConfig:
     eval_map_seed_offset: int = 3_000_000
     eval_seed: int = 0
     eval_chunk: int = 16
+    rollout_dtype: str = "float32"
     pad_to: int = 21
 
     def __post_init__(self):
@@ -143,6 +147,8 @@ class DDGConfig:
             raise ValueError(f"DDGConfig.window={self.window} must be < max_episode_steps={self.max_episode_steps}")
         if self.action_mode not in ("argmax", "sample"):
             raise ValueError(f"DDGConfig.action_mode must be 'argmax' or 'sample', got {self.action_mode!r}")
+        if self.rollout_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"DDGConfig.rollout_dtype must be 'float32' or 'bfloat16', got {self.rollout_dtype!r}")
         if not self.temperature > 0:
             raise ValueError("DDGConfig.temperature must be > 0")
         if not 0.0 <= self.maze_fraction <= 1.0:
@@ -269,12 +275,14 @@ def _detect_by_agents(obstacles, positions: list, goals: list, steps, *, window:
 
 
 @functools.lru_cache(maxsize=8)
-def _rollout_fn(env_config, gpt_config, action_mode: str, temperature: float, record: bool):
+def _rollout_fn(env_config, gpt_config, action_mode: str, temperature: float, record: bool,
+                dtype: str = "float32"):
     """Jitted ``(params, tasks, keys) -> RolloutOutput`` for MAPF-GPT of ``gpt_config`` (params traced,
     so one compilation serves every round)."""
     from steam_jax.policies.mapf_gpt import init_params, make_mapf_gpt_policy
 
-    policy = make_mapf_gpt_policy(gpt_config, init_params(gpt_config, jax.random.PRNGKey(0)))  # template params
+    policy = make_mapf_gpt_policy(gpt_config, init_params(gpt_config, jax.random.PRNGKey(0)),  # template params
+                                  dtype=dtype)
     return policy_rollout_fn(env_config, policy, action_mode, temperature, record)
 
 
@@ -545,7 +553,8 @@ def _init_run(run: _Run, cfg: DDGConfig, *, init_train_state, init_checkpoint, t
         meta = _read_json(run.meta_path)
         if meta.get("format") != RUN_FORMAT:
             raise ValueError(f"{run.meta_path} is not a steam_jax DDG run")
-        diff = config_diff(meta["ddg_config"], cfg.to_dict(), _RESUME_FREE, label="run")
+        stored = {"rollout_dtype": "float32", **meta["ddg_config"]}  # runs from before the field ran float32
+        diff = config_diff(stored, cfg.to_dict(), _RESUME_FREE, label="run")
         if diff:
             raise ValueError(f"{run.dir} holds a DDG run with another config: " + "; ".join(diff))
         for what, given in (("init", init_train_state or init_checkpoint), ("old_data", old_data)):
@@ -591,7 +600,12 @@ def _init_run(run: _Run, cfg: DDGConfig, *, init_train_state, init_checkpoint, t
     return ft, old
 
 
-def _evaluate(cfg: DDGConfig, gpt_cfg, params) -> dict:
+def evaluate_held_out(cfg: DDGConfig, gpt_cfg, params, *, dtype: str | None = None) -> dict:
+    """Closed-loop CSR / ISR of MAPF-GPT ``params`` on the run's held-out episodes: maps from
+    ``eval_map_seed_offset`` on, ``eval_episodes`` per agent count in ``eval_agents``, one fixed key per
+    episode (the same every call, so calls pair episode by episode). ``dtype``: the policy's matmul
+    compute; None = ``cfg.rollout_dtype``, as the rounds evaluate. -> means with 95 % CIs, per agent count,
+    and ``per_episode`` records."""
     from steam_jax.env import EnvConfig
     from steam_jax.evaluation import mean_ci
 
@@ -600,7 +614,8 @@ def _evaluate(cfg: DDGConfig, gpt_cfg, params) -> dict:
     inst = _instances(cfg, cfg.eval_map_seed_offset, pairs)
     base = jax.random.PRNGKey(cfg.eval_seed)
     keys = [jax.random.fold_in(base, k) for k in range(len(pairs))]
-    fn = _rollout_fn(env_cfg, gpt_cfg, cfg.action_mode, float(cfg.temperature), False)
+    fn = _rollout_fn(env_cfg, gpt_cfg, cfg.action_mode, float(cfg.temperature), False,
+                     cfg.rollout_dtype if dtype is None else dtype)
     out = run_episodes(fn, params, _tasks(inst), keys, chunk=cfg.eval_chunk, shape=(cfg.pad_to, cfg.pad_to))
     res = {"CSR": list(mean_ci(out["CSR"])), "ISR": list(mean_ci(out["ISR"])), "episodes": len(pairs),
            "by_agents": {}}
@@ -621,7 +636,7 @@ def _collect_round(cfg: DDGConfig, run: _Run, r: int, gpt_cfg, params, progress:
     inst = _instances(cfg, cfg.map_seed_offset, pairs)
     base = jax.random.fold_in(jax.random.PRNGKey(cfg.rollout_seed), r)
     keys = [jax.random.fold_in(base, e) for e in range(len(pairs))]
-    fn = _rollout_fn(env_cfg, gpt_cfg, cfg.action_mode, float(cfg.temperature), True)
+    fn = _rollout_fn(env_cfg, gpt_cfg, cfg.action_mode, float(cfg.temperature), True, cfg.rollout_dtype)
     roll = run_episodes(fn, params, _tasks(inst), keys, chunk=cfg.rollout_chunk, shape=(cfg.pad_to, cfg.pad_to))
     tokens, labels, records = collect_failures(cfg, inst, roll, progress=progress)
     perm = np.random.default_rng([cfg.mix_seed, r, 1]).permutation(len(labels))
@@ -831,7 +846,7 @@ def run_ddg(cfg: DDGConfig, run_dir, *, rounds: int, init_train_state=None, init
                 print(f"round {r}: eval", flush=True)
             c0, w0 = _cpu_s(), time.time()
             _, params = load_checkpoint(run.current(r)[1])
-            res = _evaluate(cfg, gpt_cfg, jax.tree_util.tree_map(jnp.asarray, params))
+            res = evaluate_held_out(cfg, gpt_cfg, jax.tree_util.tree_map(jnp.asarray, params))
             atomic_write_json(rd / "eval.json", {**res, "round": r, "cpu_s": _cpu_s() - c0, "wall_s": time.time() - w0})
         summary = _finish_round(run, r, plot)
         if progress:

@@ -30,6 +30,7 @@ _HELP = {
     "eval_episodes": "held-out maps per agent count",
     "eval_agents": "agent counts of the held-out evaluation",
     "eval_map_seed_offset": "held-out map j uses generator seed OFFSET + j",
+    "rollout_dtype": "policy compute in rollouts and evaluation (bfloat16: ~5x cheaper on an AMX CPU)",
 }
 
 
@@ -105,6 +106,8 @@ def add_finetune_parser(subparsers) -> argparse.ArgumentParser:
             kw.update(type=int, nargs="+")
         elif f.name == "action_mode":
             kw.update(choices=["argmax", "sample"])
+        elif f.name == "rollout_dtype":
+            kw.update(choices=["float32", "bfloat16"])
         else:
             kw["type"] = type(f.default)
         g.add_argument(flag, dest=f.name, **kw)

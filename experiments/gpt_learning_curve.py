@@ -1,0 +1,168 @@
+"""Closed-loop learning curve of MAPF-GPT checkpoints on held-out maps (issue 14).
+
+Every checkpoint plays the *same* held-out episodes with the same keys as the DDG fine-tuning
+rounds (``DDGConfig.evaluate_held_out``: maps from seed 3,000,000 on, never in any training set nor
+the benchmark; 16 maps x {16, 32} agents, 90 % mazes, sampled actions at T=1, 128 steps, soft
+collisions), so rows pair with each other and with the DDG curve (``RUN/curve.jsonl``). The
+benchmark maps are not used: this curve is what a checkpoint is *chosen* on, and the benchmark is
+what it is then reported on.
+
+    python experiments/gpt_learning_curve.py --out experiments/results/gpt_learning_curve.json \
+        --checkpoint 'shipped=checkpoints/mapf-gpt-3l128-cpu.msgpack' \
+        --checkpoint 'p3-06000=/work/runs/gpt3l128-p3/snapshots/step_06000.msgpack' ...
+
+``--checkpoint NAME=PATH[@SAMPLES]``: SAMPLES (training samples seen) is read from the file's
+metadata or the name's step (``...-STEP``, x batch 64) when not given. Each finished checkpoint is
+written at once (atomically) and skipped when the script is rerun with the same file (sha256); a
+file made with another held-out config is refused. Prints the curve and each row's paired difference
+against ``--reference`` (default: the first checkpoint).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from steam_jax import resumable
+from steam_jax._io import atomic_write_json
+from steam_jax.evaluation import mean_ci
+from steam_jax.policies.mapf_gpt.checkpoint import load_checkpoint
+from steam_jax.train.ddg import DDGConfig, evaluate_held_out
+
+FORMAT = "steam_jax.gpt_learning_curve"
+# The held-out set of the DDG run in experiments/results/ddg.md (its --eval-episodes 16).
+HELD_OUT = DDGConfig(eval_episodes=16)
+EVAL_FIELDS = ("eval_episodes", "eval_agents", "eval_map_seed_offset", "eval_seed", "maze_fraction",
+               "max_episode_steps", "action_mode", "temperature", "pad_to")
+
+
+def parse_checkpoint(text: str, batch: int = 64) -> tuple[str, Path, int | None]:
+    if "=" not in text:
+        raise ValueError(f"--checkpoint {text!r}: expected NAME=PATH[@SAMPLES]")
+    name, rest = text.split("=", 1)
+    samples = None
+    if "@" in rest:
+        rest, s = rest.rsplit("@", 1)
+        samples = int(s)
+    path = Path(rest)
+    if not path.is_file():
+        raise FileNotFoundError(f"--checkpoint {name}: no file {path}")
+    if samples is None:
+        m = re.search(r"(\d+)$", name)
+        samples = int(m.group(1)) * batch if m else None
+    return name, path, samples
+
+
+def held_out_fields(cfg: DDGConfig) -> dict:
+    d = cfg.to_dict()
+    return {k: d[k] for k in EVAL_FIELDS}
+
+
+def paired(a: list[dict], b: list[dict], key: str):
+    ib = {(r["map"], r["agents"]): r[key] for r in b}
+    diffs = [r[key] - ib[(r["map"], r["agents"])] for r in a if (r["map"], r["agents"]) in ib]
+    return mean_ci(diffs), len(diffs)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", action="append", required=True, help="NAME=PATH[@SAMPLES]; repeat")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--reference", default=None, help="checkpoint NAME the paired column subtracts")
+    ap.add_argument("--dtype", default="bfloat16", choices=("bfloat16", "float32"))
+    ap.add_argument("--time-budget", type=float, default=None, help="seconds; no new checkpoint after that")
+    ap.add_argument("--plot", default=None, help="also plot held-out CSR / ISR against samples to this PNG")
+    args = ap.parse_args(argv)
+
+    ckpts = [parse_checkpoint(c) for c in args.checkpoint]  # every file checked before any compute
+    names = [c[0] for c in ckpts]
+    if len(set(names)) != len(names):
+        raise ValueError(f"--checkpoint names repeat: {names}")
+    ref = args.reference or names[0]
+    if ref not in names:
+        raise ValueError(f"--reference {ref!r} is not one of {names}")
+    out = Path(args.out)
+    doc = {"format": FORMAT, "held_out": held_out_fields(HELD_OUT), "dtype": args.dtype, "rows": {}}
+    if out.exists():
+        old = json.loads(out.read_text())
+        if old.get("format") != FORMAT or old.get("held_out") != doc["held_out"] or old.get("dtype") != args.dtype:
+            raise ValueError(f"{out} was made with another held-out config or dtype; use another --out")
+        doc = old
+    t0 = time.time()
+    for name, path, samples in ckpts:
+        digest = resumable.file_digest(path)
+        row = doc["rows"].get(name)
+        if row is not None and row["sha256"] == digest:
+            continue
+        if args.time_budget is not None and time.time() - t0 > args.time_budget:
+            print(f"time budget reached before {name}")
+            break
+        cfg, params = load_checkpoint(path)
+        t = time.time()
+        res = evaluate_held_out(HELD_OUT, cfg, jax.tree_util.tree_map(jnp.asarray, params), dtype=args.dtype)
+        res.update(sha256=digest, path=str(path), samples=samples, eval_wall_s=round(time.time() - t, 1),
+                   date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
+        doc["rows"][name] = res
+        atomic_write_json(out, doc)
+        print(f"{name}: CSR {res['CSR'][0]:.3f}±{res['CSR'][1]:.3f} ISR {res['ISR'][0]:.3f}±{res['ISR'][1]:.3f} "
+              f"({res['eval_wall_s']} s)", flush=True)
+    done = [n for n in names if n in doc["rows"]]
+    print(render(doc, done, ref))
+    if args.plot:
+        plot(doc, done, args.plot)
+    return 0
+
+
+def plot(doc: dict, names: list[str], path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = sorted((doc["rows"][n] for n in names if doc["rows"][n].get("samples")), key=lambda r: r["samples"])
+    x = [r["samples"] for r in rows]
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
+    for a, key in zip(ax, ("CSR", "ISR")):
+        for sub, style in (("16", "o-"), ("32", "s--")):
+            a.plot(x, [r["by_agents"][sub][key][0] for r in rows], style, label=f"{sub} agents")
+        a.errorbar(x, [r[key][0] for r in rows], yerr=[r[key][1] for r in rows], fmt="k.-", capsize=3, label="all (95% CI)")
+        a.set_xscale("log")
+        a.set_xlabel("training samples seen")
+        a.set_ylabel(f"held-out {key}")
+        a.grid(alpha=0.3)
+    ax[0].legend(fontsize=8)
+    fig.suptitle("MAPF-GPT 3l128 closed loop on held-out maps (sampled, 128 steps)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def render(doc: dict, names: list[str], ref: str) -> str:
+    rows = doc["rows"]
+    lines = ["| checkpoint | samples | CSR | ISR | 16 agents CSR / ISR | 32 agents CSR / ISR | "
+             f"CSR − {ref} | ISR − {ref} |", "|---|---|---|---|---|---|---|---|"]
+    for n in names:
+        r = rows[n]
+        by = r["by_agents"]
+        cells = [f"{by[a]['CSR'][0]:.3f} / {by[a]['ISR'][0]:.3f}" for a in ("16", "32")]
+        if n == ref or ref not in rows:
+            d = ["-", "-"]
+        else:
+            d = []
+            for k in ("CSR", "ISR"):
+                (m, ci), _ = paired(r["per_episode"], rows[ref]["per_episode"], k)
+                d.append(f"{m:+.3f} ± {ci:.3f}")
+        s = f"{r['samples']:,}" if r.get("samples") else "?"
+        lines.append(f"| {n} | {s} | {r['CSR'][0]:.3f} ± {r['CSR'][1]:.3f} | {r['ISR'][0]:.3f} ± {r['ISR'][1]:.3f} | "
+                     f"{cells[0]} | {cells[1]} | {d[0]} | {d[1]} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,68 @@
+"""experiments/gpt_learning_curve.py: argument checks, resume rules and the paired column (no rollouts)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "gpt_learning_curve.py"
+
+
+@pytest.fixture(scope="module")
+def curve():
+    spec = importlib.util.spec_from_file_location("gpt_learning_curve", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["gpt_learning_curve"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_checkpoint_argument_names_samples_and_refuses_missing_files(curve, tmp_path):
+    f = tmp_path / "step_06000.msgpack"
+    f.write_bytes(b"x")
+    assert curve.parse_checkpoint(f"p3-06000={f}") == ("p3-06000", f, 6000 * 64)
+    assert curve.parse_checkpoint(f"best={f}@12345") == ("best", f, 12345)
+    assert curve.parse_checkpoint(f"best={f}")[2] is None
+    with pytest.raises(ValueError, match="NAME=PATH"):
+        curve.parse_checkpoint(str(f))
+    with pytest.raises(FileNotFoundError, match="no file"):
+        curve.parse_checkpoint(f"x={tmp_path / 'missing.msgpack'}")
+
+
+def test_a_file_made_with_another_held_out_set_is_refused_before_any_rollout(curve, tmp_path):
+    f = tmp_path / "a.msgpack"
+    f.write_bytes(b"x")
+    out = tmp_path / "curve.json"
+    fields = curve.held_out_fields(curve.HELD_OUT)
+    out.write_text(json.dumps({"format": curve.FORMAT, "held_out": {**fields, "eval_episodes": 32},
+                               "dtype": "bfloat16", "rows": {}}))
+    with pytest.raises(ValueError, match="another held-out config"):
+        curve.main(["--checkpoint", f"a={f}", "--out", str(out)])
+    with pytest.raises(ValueError, match="repeat"):
+        curve.main(["--checkpoint", f"a={f}", "--checkpoint", f"a={f}", "--out", str(tmp_path / "o.json")])
+    with pytest.raises(ValueError, match="--reference"):
+        curve.main(["--checkpoint", f"a={f}", "--reference", "b", "--out", str(tmp_path / "o.json")])
+
+
+def test_paired_column_is_the_mean_per_episode_difference(curve):
+    def row(csr, isr):
+        eps = [{"map": f"m{i}", "agents": a, "CSR": c, "ISR": s}
+               for i, (a, c, s) in enumerate(zip((16, 16, 32, 32), csr, isr))]
+        by = {a: {"CSR": [float(np.mean([e["CSR"] for e in eps if e["agents"] == int(a)])), 0.0],
+                  "ISR": [float(np.mean([e["ISR"] for e in eps if e["agents"] == int(a)])), 0.0]}
+              for a in ("16", "32")}
+        return {"CSR": [float(np.mean(csr)), 0.0], "ISR": [float(np.mean(isr)), 0.0], "by_agents": by,
+                "per_episode": eps, "samples": 64}
+    doc = {"rows": {"ref": row([0, 1, 0, 0], [0.5, 1, 0.25, 0.5]),
+                    "new": row([1, 1, 0, 1], [1, 1, 0.5, 1])}}
+    # the episodes are listed in another order in one row: pairing is by (map, agents)
+    doc["rows"]["new"]["per_episode"].reverse()
+    (m, _), n = curve.paired(doc["rows"]["new"]["per_episode"], doc["rows"]["ref"]["per_episode"], "ISR")
+    assert n == 4 and m == pytest.approx((0.5 + 0 + 0.25 + 0.5) / 4)
+    table = curve.render(doc, ["ref", "new"], "ref")
+    assert "| new | 64 | 0.750" in table and "+0.500 ±" in table and "+0.312 ±" in table
