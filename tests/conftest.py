@@ -16,6 +16,19 @@ SHARED = Path(os.environ.get("STEAM_JAX_SHARED", REPO.parent / "shared"))
 BENCHMARK_MAPS = SHARED / "benchmark-maps"
 
 
+def load_experiment(rel: str, name: str):
+    """Import a script under experiments/ (not a package) as module ``name``, registered in
+    ``sys.modules`` so dataclasses and pickling inside it resolve."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location(name, REPO / "experiments" / rel)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
 @pytest.fixture(scope="session")
 def benchmark_dir() -> Path:
     if not BENCHMARK_MAPS.is_dir():

@@ -2,24 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "gpt_learning_curve.py"
+from conftest import load_experiment
 
 
 @pytest.fixture(scope="module")
 def curve():
-    spec = importlib.util.spec_from_file_location("gpt_learning_curve", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["gpt_learning_curve"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_experiment("gpt_learning_curve.py", "gpt_learning_curve")
 
 
 def test_checkpoint_argument_names_samples_and_refuses_missing_files(curve, tmp_path):

@@ -2,25 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
+from conftest import load_experiment
 
 from steam_jax import maps
-
-SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "paper" / "primal2_protocol.py"
 
 
 @pytest.fixture(scope="module")
 def proto():
-    spec = importlib.util.spec_from_file_location("primal2_protocol", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["primal2_protocol"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_experiment("paper/primal2_protocol.py", "primal2_protocol")
 
 
 def test_paper_table_is_complete_and_matches_the_protocol(proto):
@@ -103,9 +95,7 @@ def test_a_rerun_resumes_the_finished_cells(proto, tmp_path, capsys):
 def test_lifelong_cells_are_paired_and_resume(tmp_path, capsys):
     """experiments/paper/primal2_lifelong.py on one tiny cell: both arms run the same restart episodes,
     the paired column is their throughput difference, and a rerun computes nothing."""
-    spec = importlib.util.spec_from_file_location("primal2_lifelong", SCRIPT.parent / "primal2_lifelong.py")
-    life = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(life)
+    life = load_experiment("paper/primal2_lifelong.py", "primal2_lifelong")
     out = tmp_path / "l.json"
     args = ["--policy", "greedy", "--episodes", "1", "--agents-mazes", "4", "--sets", "dense_mazes",
             "--max-steps", "12", "--out", str(out)]
