@@ -1,7 +1,7 @@
 """Closed-loop learning curve of MAPF-GPT checkpoints on held-out maps (issue 14).
 
 Every checkpoint plays the *same* held-out episodes with the same keys as the DDG fine-tuning
-rounds (``DDGConfig.evaluate_held_out``: maps from seed 3,000,000 on, never in any training set nor
+rounds (``steam_jax.train.ddg.evaluate_held_out``: maps from seed 3,000,000 on, never in any training set nor
 the benchmark; 16 maps x {16, 32} agents, 90 % mazes, sampled actions at T=1, 128 steps, soft
 collisions), so rows pair with each other and with the DDG curve (``RUN/curve.jsonl``). The
 benchmark maps are not used: this curve is what a checkpoint is *chosen* on, and the benchmark is
@@ -11,8 +11,8 @@ what it is then reported on.
         --checkpoint 'shipped=checkpoints/mapf-gpt-3l128-cpu.msgpack' \
         --checkpoint 'p3-06000=/work/runs/gpt3l128-p3/snapshots/step_06000.msgpack' ...
 
-``--checkpoint NAME=PATH[@SAMPLES]``: SAMPLES (training samples seen) is read from the file's
-metadata or the name's step (``...-STEP``, x batch 64) when not given. Each finished checkpoint is
+``--checkpoint NAME=PATH[@SAMPLES]``: SAMPLES (training samples seen) is taken from the name's
+trailing step (``...-STEP``, x batch 64) when not given, else left unknown. Each finished checkpoint is
 written at once (atomically) and skipped when the script is rerun with the same file (sha256); a
 file made with another held-out config is refused. Prints the curve and each row's paired difference
 against ``--reference`` (default: the first checkpoint).
@@ -32,7 +32,7 @@ import numpy as np
 
 from steam_jax import resumable
 from steam_jax._io import atomic_write_json
-from steam_jax.evaluation import mean_ci
+from steam_jax.evaluation import paired_differences
 from steam_jax.policies.mapf_gpt.checkpoint import load_checkpoint
 from steam_jax.train.ddg import DDGConfig, evaluate_held_out
 
@@ -66,9 +66,11 @@ def held_out_fields(cfg: DDGConfig) -> dict:
 
 
 def paired(a: list[dict], b: list[dict], key: str):
-    ib = {(r["map"], r["agents"]): r[key] for r in b}
-    diffs = [r[key] - ib[(r["map"], r["agents"])] for r in a if (r["map"], r["agents"]) in ib]
-    return mean_ci(diffs), len(diffs)
+    """``a - b`` of ``key`` over the held-out episodes both played, paired by (map, agents) with
+    ``evaluation.paired_differences`` -> ((mean, 95% CI), pairs)."""
+    wrap = lambda eps: [{"env_grid_search": e, "metrics": e} for e in eps]  # noqa: E731
+    d = paired_differences(wrap(a), wrap(b), (key,), match=("map", "agents"))
+    return (d[key], d["n"]) if d else ((float("nan"), float("nan")), 0)
 
 
 def main(argv=None) -> int:
