@@ -59,20 +59,24 @@ def cell_specs(set_name: str, agents: int, episodes: int):
     return evaluation.make_specs({k: m[k] for k in list(m)[:episodes]}, [agents], [0])
 
 
-def plan(sets, cells=None, arms=None):
+def plan(sets, cells=None, arms=None, shield_cells="dense"):
     """Work in the order that makes a partial run most useful: the model-card arms on every cell
-    first, the shield arms after. ``cells`` ({"mazes-32", ...}) / ``arms`` (aliases) restrict it."""
+    first, then the shield arms on the dense cells (SHIELD_CELLS), then (``shield_cells="all"``) the
+    shield arms on the rest of the grid. ``cells`` ({"mazes-32", ...}) / ``arms`` (aliases) restrict
+    it; named cells get every arm."""
+    if shield_cells not in ("dense", "all"):
+        raise ValueError(f"shield_cells must be 'dense' or 'all', not {shield_cells!r}")
+    dense = lambda s, n: n in SHIELD_CELLS.get(s, ())  # noqa: E731
+    groups = [(ARMS[:3], lambda s, n: True), (ARMS[3:], dense)]
+    if shield_cells == "all" or cells is not None:
+        groups.append((ARMS[3:], lambda s, n: not dense(s, n)))
     jobs = []
-    for group in (ARMS[:3], ARMS[3:]):
+    for group, where in groups:
         for s in sets:
             for n in AGENTS[s]:
-                if cells is not None and f"{s}-{n}" not in cells:
+                if (cells is not None and f"{s}-{n}" not in cells) or not where(s, n):
                     continue
-                for arm in group:
-                    if arms is not None and arm[0] not in arms:
-                        continue
-                    if arm[3] is None or n in SHIELD_CELLS.get(s, ()) or cells is not None:
-                        jobs.append((s, n, arm))
+                jobs += [(s, n, arm) for arm in group if arms is None or arm[0] in arms]
     return jobs
 
 
@@ -106,6 +110,27 @@ def load_records(out: Path, setting: dict) -> list:
     return data["records"]
 
 
+def reuse_records(paths, setting: dict, have: set) -> list:
+    """Cells finished by another run of the same checkpoint, action mode and dtype with at least as
+    many episodes (e.g. issue 14's 32-episode target cells) that ``have`` lacks: their records as
+    they are. Episode k's task and key do not depend on the cell's episode count, so the first E
+    episodes of a longer run are exactly this run's; the tables show each row's own count."""
+    out = []
+    for path in paths:
+        data = json.loads(Path(path).read_text())
+        other = dict(data["setting"])
+        if {k: v for k, v in other.items() if k != "episodes"} != {k: v for k, v in setting.items() if k != "episodes"}:
+            raise SystemExit(f"--reuse {path} was made with {other}, not {setting} (episodes aside)")
+        if other["episodes"] < setting["episodes"]:
+            raise SystemExit(f"--reuse {path} has {other['episodes']} episodes per cell, fewer than --episodes "
+                             f"{setting['episodes']}")
+        cell = lambda r: (r["env_grid_search"]["set"], r["env_grid_search"]["num_agents"], r["algorithm"])  # noqa: E731
+        new = [r for r in data["records"] if cell(r) not in have]
+        have = have | {cell(r) for r in new}
+        out += new
+    return out
+
+
 def model_card_table(records, set_name: str) -> str:
     rows = {(r["algorithm"], r["num_agents"]): r for r in evaluation.summarize([x for x in records if x["env_grid_search"]["set"] == set_name], keys=KEYS)}
     head = ("| agents | episodes | greedy CSR | greedy ISR | model CSR | model ISR | model SoC "
@@ -136,6 +161,10 @@ def main(argv=None):
     ap.add_argument("--md", default=None, help="also write the tables to this markdown file")
     ap.add_argument("--cells", default=None, help="only these cells, e.g. random-16,mazes-32 (overrides --sets)")
     ap.add_argument("--arms", default=None, help=f"only these arms, from {[a[0] for a in ARMS]}")
+    ap.add_argument("--shield-cells", default="dense", choices=["dense", "all"],
+                    help="CS-PIBT arms on the dense cells only (mazes 32-64, warehouse 96-192) or on every cell")
+    ap.add_argument("--reuse", action="append", default=[],
+                    help="take the cells this run lacks from FILE (same checkpoint, action mode and dtype, >= episodes)")
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="MAPF-GPT compute dtype")
     args = ap.parse_args(argv)
     cells, cell_sets = parse_cells(args.cells)
@@ -156,9 +185,15 @@ def main(argv=None):
     out = Path(args.out)
     records = load_records(out, setting)
     done = {(r["env_grid_search"]["set"], r["env_grid_search"]["num_agents"], r["algorithm"]) for r in records}
+    imported = reuse_records(args.reuse, setting, done)
+    if imported:
+        records += imported
+        done |= {(r["env_grid_search"]["set"], r["env_grid_search"]["num_agents"], r["algorithm"]) for r in imported}
+        evaluation.write_json_atomic(str(out), {"setting": setting, "records": records})
+        print(f"imported {len(imported)} records from {args.reuse}", flush=True)
     cfg = EnvConfig("soft", "nothing", 128, 5)
     t_start = time.time()
-    jobs = plan(sets, cells, arms)
+    jobs = plan(sets, cells, arms, args.shield_cells)
     missing = []
     for set_name, n, (alias, policy, steam_on, shield) in jobs:
         if (set_name, n, alias) in done:
@@ -178,11 +213,14 @@ def main(argv=None):
         rows = evaluation.summarize(res, keys=("CSR", "ISR"))
         print(f"[{set_name}-{n}] {alias}: CSR {rows[0]['CSR'][0]:.3f} ISR {rows[0]['ISR'][0]:.3f} ({time.time() - t0:.0f} s)", flush=True)
 
-    md = [f"Checkpoint `{setting['checkpoint']}` (sha256 {setting['sha256'][:12]}…), {args.episodes} episodes per cell, "
+    md = [f"Checkpoint `{setting['checkpoint']}` (sha256 {setting['sha256'][:12]}…), {args.episodes} episodes per cell "
+          "(more where a row's episodes column says so), "
           f"{args.action_mode} actions, {args.dtype} compute; ± = 95% CI over episodes.\n"]
     for s in sets:
         md += [f"### {s}\n", model_card_table(records, s), ""]
-    shield_recs = [r for r in records if r["env_grid_search"]["num_agents"] in SHIELD_CELLS.get(r["env_grid_search"]["set"], ())
+    # A shield table for every cell that has shield records (the dense cells, or the whole grid).
+    shielded = {(r["env_grid_search"]["set"], r["env_grid_search"]["num_agents"]) for r in records if "CS-PIBT" in r["algorithm"]}
+    shield_recs = [r for r in records if (r["env_grid_search"]["set"], r["env_grid_search"]["num_agents"]) in shielded
                    and r["algorithm"] != "greedy"]
     for s in sets:
         sub = [r for r in shield_recs if r["env_grid_search"]["set"] == s]

@@ -127,9 +127,9 @@ def cmd_eval_config(args) -> int:
                                            "flag form of eval (or sweep), see docs/distributed.md")
     if args.out:
         raise ValueError("with --config, results go to --out-dir (one <alias>.json per algorithm), not --out")
-    if getattr(args, "dtype", None) is not None:  # not silently dropped: configs have no dtype key yet
-        raise ValueError("--dtype applies to a single-policy eval; a --config run computes in float32 "
-                         "(the YAML algorithms have no dtype key yet)")
+    if getattr(args, "dtype", None) is not None:  # not silently dropped: a config sets it per algorithm
+        raise ValueError("--dtype applies to a single-policy eval; with --config give each network policy's "
+                         "compute dtype in the YAML (algorithms.<alias>.dtype: bfloat16)")
     if args.resume and not args.out_dir:
         raise ValueError("--resume needs --out-dir (the interrupted run's directory)")
     _check_out(args.out_dir, directory=True, what="--out-dir")
@@ -144,12 +144,16 @@ def cmd_eval_config(args) -> int:
             from steam_jax.steam import SteamConfig
 
             steam_cfg = SteamConfig(**a.steam)
-        arms.append((a, *_build_arm(a.policy, a.checkpoint, steam_cfg, a.shield, a.stall_escape, env_config.max_episode_steps, env_config.collision_system)))
+        arms.append((a, *_build_arm(a.policy, a.checkpoint, steam_cfg, a.shield, a.stall_escape, env_config.max_episode_steps,
+                                    env_config.collision_system, dtype=a.dtype)))
     out_dir = args.out_dir
     if out_dir:
         ckpts = tuple(repr(_checkpoint_record(a.policy, a.checkpoint)) for a in cfg.algorithms)
-        fp = hashlib.sha256(repr((cfg.env, cfg.maps_source, cfg.num_agents, cfg.seeds, cfg.map_patterns, cfg.algorithms,
-                                  ckpts)).encode()).hexdigest()
+        key = (cfg.env, cfg.maps_source, cfg.num_agents, cfg.seeds, cfg.map_patterns, cfg.algorithms, ckpts)
+        extra = tuple(a.fingerprint_extra() for a in cfg.algorithms)
+        if any(extra):  # only then, so a directory made before the dtype key keeps its fingerprint
+            key += (extra,)
+        fp = hashlib.sha256(repr(key).encode()).hexdigest()
         marker = os.path.join(out_dir, "config_fingerprint.json")
         if os.path.exists(marker):
             with open(marker) as f:

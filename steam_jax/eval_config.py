@@ -40,7 +40,9 @@ import yaml
 
 ENV_KEYS = {"on_target", "collision_system", "max_episode_steps", "obs_radius", "seed", "num_agents", "map_name"}
 ENV_IGNORED = {"name", "with_animation", "observation_type"}  # toolbox-only; observation is always MAPF
-ALGO_KEYS = {"name", "checkpoint", "path_to_weights", "steam", "shield", "stall_escape", "action_mode", "temperature", "seed", "chunk_size"}
+ALGO_KEYS = {"name", "checkpoint", "path_to_weights", "steam", "shield", "stall_escape", "action_mode", "temperature", "seed", "chunk_size",
+             "dtype"}
+NETWORK_POLICIES = ("mapf-gpt", "primal2")  # the policies with a network, hence a compute dtype
 ALGO_IGNORED = {"parallel_backend", "num_process", "device"}
 STEAM_KEYS = {"alpha", "gamma_time", "gamma_dist", "update_interval", "spatial", "temporal", "emergent"}
 ALGO_NAMES = {"greedy": "greedy", "mapf-gpt": "mapf-gpt", "MAPF-GPT": "mapf-gpt", "lacam": "lacam", "primal2": "primal2",
@@ -62,6 +64,12 @@ class AlgorithmSpec:
     # Episodes per jitted call (None: --chunk-size). Results do not depend on it (episode keys are
     # fold_in(seed, k) whatever the chunking), so it is left out of repr/eq: the --out-dir fingerprint.
     chunk_size: int | None = field(default=None, repr=False, compare=False)
+    # The network's compute dtype (None: float32). Kept out of repr so an --out-dir made before the key
+    # existed keeps its fingerprint; ``fingerprint_extra`` adds it there when set.
+    dtype: str | None = field(default=None, repr=False)
+
+    def fingerprint_extra(self) -> tuple:
+        return () if self.dtype is None else (("dtype", self.dtype),)
 
 
 @dataclass(frozen=True)
@@ -155,6 +163,13 @@ def parse_config(data: dict, base_dir: str | Path = ".") -> EvalConfig:
         if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
             raise ValueError(f"algorithms.{alias}.chunk_size (episodes per jitted call) must be an integer >= 1, "
                              f"got {chunk!r}")
+        dtype = a.get("dtype")
+        if dtype not in (None, "float32", "bfloat16"):
+            raise ValueError(f"algorithms.{alias}.dtype must be 'float32' or 'bfloat16' (the network's compute dtype), "
+                             f"got {dtype!r}")
+        if dtype is not None and ALGO_NAMES[name] not in NETWORK_POLICIES:
+            raise ValueError(f"algorithms.{alias}.dtype: policy {ALGO_NAMES[name]!r} has no network, hence no compute "
+                             f"dtype; drop the key (dtype applies to {list(NETWORK_POLICIES)})")
         ckpt = a.get("checkpoint", a.get("path_to_weights"))
         if ckpt is not None:
             ckpt = str((Path(base_dir) / ckpt).resolve())
@@ -170,6 +185,7 @@ def parse_config(data: dict, base_dir: str | Path = ".") -> EvalConfig:
                 temperature=float(a.get("temperature", 1.0)),
                 seed=int(a.get("seed", 0)),
                 chunk_size=chunk,
+                dtype=dtype,
             )
         )
     if not algos:

@@ -72,5 +72,32 @@ def test_dtype_refused_for_policies_without_a_network(tmp_path, capsys, monkeypa
     cfg.write_text("maps: {generator: random, size: 8, count: 1}\nenvironment: {num_agents: 2}\n"
                    "algorithms: {g: {name: greedy}}\n")
     assert cli.main(["eval", "--config", str(cfg), "--dtype", "bfloat16"]) == 2
-    assert "--dtype applies to a single-policy eval" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--dtype applies to a single-policy eval" in err and "algorithms.<alias>.dtype" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.yaml"]  # nothing written
+
+
+def test_config_dtype_key_per_algorithm(tiny_checkpoint, tmp_path, capsys):
+    """``algorithms.<alias>.dtype`` in a YAML config: that arm computes (and records) bf16, the arm without
+    the key float32; the key is part of the --out-dir fingerprint; bad values and a dtype on a policy
+    without a network are refused when the config is read (nothing written)."""
+    base = ("maps: {generator: random, size: 8, count: 2}\nenvironment: {num_agents: 3, max_episode_steps: 10}\n"
+            f"algorithms:\n  f32: {{name: mapf-gpt, checkpoint: {tiny_checkpoint}, action_mode: argmax}}\n")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(base + f"  b16: {{name: mapf-gpt, checkpoint: {tiny_checkpoint}, action_mode: argmax, dtype: bfloat16}}\n")
+    out = tmp_path / "out"
+    assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--quiet"]) == 0
+    recs = {a: json.loads((out / f"{a}.json").read_text()) for a in ("f32", "b16")}
+    assert [r["dtype"] for r in recs["f32"]] == ["float32"] * 2
+    assert [r["dtype"] for r in recs["b16"]] == ["bfloat16"] * 2
+    # the same directory with the bf16 arm turned float32 is another config
+    cfg.write_text(base + f"  b16: {{name: mapf-gpt, checkpoint: {tiny_checkpoint}, action_mode: argmax}}\n")
+    assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--resume", "--quiet"]) == 2
+    assert "holds results of another config" in capsys.readouterr().err
+    for bad, msg in (("{name: mapf-gpt, dtype: float16}", "must be 'float32' or 'bfloat16'"),
+                     ("{name: greedy, dtype: bfloat16}", "policy 'greedy' has no network")):
+        cfg.write_text(base.replace(f"  f32: {{name: mapf-gpt, checkpoint: {tiny_checkpoint}, action_mode: argmax}}\n",
+                                    f"  x: {bad}\n"))
+        assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(tmp_path / "o2"), "--quiet"]) == 2
+        assert msg in capsys.readouterr().err
+    assert not (tmp_path / "o2").exists()

@@ -7,6 +7,7 @@ spec), saved in the official checkpoint layout, converted, and compared with the
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -175,3 +176,19 @@ def test_default_checkpoint_env_var(tmp_path, tiny_params, monkeypatch):
     monkeypatch.setenv(CHECKPOINT_ENV, str(tmp_path / "missing.msgpack"))
     with pytest.raises(FileNotFoundError, match="does not exist"):
         default_checkpoint()
+
+
+def test_shipped_default_is_v2_and_an_official_2m_wins(tmp_path, monkeypatch):
+    """In a checkout the default is the shipped v2 (the stronger checkpoint, chosen on held-out maps);
+    a converted official 2M placed in checkpoints/ wins over it; v1 is the fallback when v2 is absent."""
+    from steam_jax.policies.mapf_gpt import checkpoint as ck
+
+    monkeypatch.delenv(ck.CHECKPOINT_ENV, raising=False)
+    assert Path(ck.default_checkpoint()).name == "mapf-gpt-3l128-cpu-v2.msgpack"
+    monkeypatch.setattr(ck, "_REPO_CHECKPOINTS", tmp_path)
+    (tmp_path / "mapf-gpt-3l128-cpu.msgpack").write_bytes(b"")
+    assert Path(ck.default_checkpoint()).name == "mapf-gpt-3l128-cpu.msgpack"
+    (tmp_path / "mapf-gpt-3l128-cpu-v2.msgpack").write_bytes(b"")
+    assert Path(ck.default_checkpoint()).name == "mapf-gpt-3l128-cpu-v2.msgpack"
+    (tmp_path / "mapf-gpt-2M.msgpack").write_bytes(b"")
+    assert Path(ck.default_checkpoint()).name == "mapf-gpt-2M.msgpack"

@@ -8,10 +8,16 @@ steps) on the same episodes, then write
 * results/<set>.png            success rate / makespan / SoC vs agents (paper Fig. 3 style);
 * results/paper_tables.md      Table-I-style comparison (mean ± 95% CI) and the agent-density table.
 
-A set whose results file exists for the same (policy, episodes) is skipped, so an interrupted run
-resumes. Every number comes from this run; the paper's own numbers are quoted in RESULTS.md.
+A set whose results file exists for the same (policy, episodes, checkpoint, dtype) is reused; inside a
+set each finished arm is kept in ``<set>.partial.json`` (never mistaken for a result) until the set is
+complete, so an interrupted run resumes at the arm it stopped in. The tables add the paired ``STEAM - w/o``
+difference (same map, agents and seed, hence the same task and PRNG key). Every number comes from this
+run; the paper's own numbers are quoted in RESULTS.md.
 
     python experiments/paper/run_paper.py --policy greedy --episodes 32
+    # the learned-policy counterpart (issue 14): MAPF-GPT v2, sampled, bf16, the paper's denser cells
+    python experiments/paper/run_paper.py --policy mapf-gpt --checkpoint checkpoints/mapf-gpt-3l128-cpu-v2.msgpack \
+        --dtype bfloat16 --sets random,mazes --episodes 32 --out-dir experiments/paper/results_mapf_gpt_v2
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ from pathlib import Path
 
 import yaml
 
-from steam_jax import eval_config, evaluation, viz
+from steam_jax import eval_config, evaluation, resumable, viz
 from steam_jax.env import EnvConfig
 from steam_jax.steam import SteamConfig
 
@@ -33,13 +39,28 @@ HERE = Path(__file__).resolve().parent
 SETS = ("random", "mazes", "warehouse", "dense_mazes")
 
 
-def load(set_name: str, policy: str, checkpoint: str | None):
+def load(set_name: str, policy: str, checkpoint: str | None, dtype: str | None = None):
     text = (HERE / "configs" / f"{set_name}.yaml").read_text().replace("POLICY", policy)
     data = yaml.safe_load(text)
-    if checkpoint:
-        for a in data["algorithms"].values():
+    for a in data["algorithms"].values():
+        if checkpoint:
             a["checkpoint"] = checkpoint
+        if dtype:
+            a["dtype"] = dtype  # refused by parse_config for a policy without a network
     return eval_config.parse_config(data, HERE)
+
+
+def paired_table(results, base, steam):
+    """Paired ``steam - base`` per agent count (episodes matched by map, agents and seed)."""
+    keys = ("CSR", "ISR", "SoC", "makespan")
+    lines = ["| agents | pairs | " + " | ".join(f"{k} STEAM - w/o" for k in keys) + " |", "|" + "---|" * (2 + len(keys))]
+    for n in sorted({r["env_grid_search"]["num_agents"] for r in results}):
+        cell = [r for r in results if r["env_grid_search"]["num_agents"] == n]
+        d = evaluation.paired_differences([r for r in cell if r["algorithm"] == steam],
+                                          [r for r in cell if r["algorithm"] == base], keys)
+        if d:
+            lines.append(f"| {n} | {d['n']} | " + " | ".join(f"{d[k][0]:+.3f} ± {d[k][1]:.3f}" for k in keys) + " |")
+    return "\n".join(lines)
 
 
 def first_per_cell(specs, n):
@@ -75,20 +96,31 @@ def main(argv=None):
     ap.add_argument("--dense-episodes", type=int, default=None, help="episodes per cell for dense_mazes (default: --episodes)")
     ap.add_argument("--chunk-size", type=int, default=32)
     ap.add_argument("--out-dir", default=str(HERE / "results"))
+    ap.add_argument("--dtype", default=None, choices=["float32", "bfloat16"], help="network compute dtype (mapf-gpt)")
     args = ap.parse_args(argv)
-    os.makedirs(args.out_dir, exist_ok=True)
-    md = [f"# STEAM paper protocol: {args.policy}\n"]
-    density = ["| set | agents | agent density (w/o) | agent density (w/STEAM) |", "|---|---|---|---|"]
-    for set_name in args.sets.split(","):
+    sets = args.sets.split(",")
+    for set_name in sets:  # every bad argument is an error before any compute
         if set_name not in SETS:
             raise SystemExit(f"unknown set {set_name!r}; expected {SETS}")
-        cfg = load(set_name, args.policy, args.checkpoint)
+        try:
+            load(set_name, args.policy, args.checkpoint, args.dtype)
+        except ValueError as e:
+            raise SystemExit(f"{set_name}: {e}") from e
+    os.makedirs(args.out_dir, exist_ok=True)
+    md = [f"# STEAM paper protocol: {args.policy}" + (f" ({Path(args.checkpoint).name}, {args.dtype or 'float32'} compute)" if args.checkpoint else "") + "\n"]
+    density = ["| set | agents | agent density (w/o) | agent density (w/STEAM) |", "|---|---|---|---|"]
+    for set_name in sets:
+        cfg = load(set_name, args.policy, args.checkpoint, args.dtype)
         env_config = EnvConfig(**cfg.env)
         maps_ = eval_config.select_maps(eval_config.resolve_maps(cfg.maps_source), cfg.map_patterns)
         episodes = args.dense_episodes if (set_name == "dense_mazes" and args.dense_episodes) else args.episodes
         specs = first_per_cell(evaluation.make_specs(maps_, cfg.num_agents, cfg.seeds), episodes)
         path = Path(args.out_dir) / f"{set_name}.json"
         tag = {"policy": args.policy, "episodes": episodes, "checkpoint": args.checkpoint}
+        if args.checkpoint:  # a checkpoint replaced under the same name is another run
+            tag["sha256"] = resumable.file_digest(args.checkpoint)
+        if args.dtype not in (None, "float32"):  # greedy / float32 files made before the flag stay reusable
+            tag["dtype"] = args.dtype
         results = None
         if path.exists():
             old = json.loads(path.read_text())
@@ -96,12 +128,22 @@ def main(argv=None):
                 results = old["results"]
                 print(f"[{set_name}] reusing {path}", file=sys.stderr)
         if results is None:
-            t0 = time.time()
-            results = []
+            partial = path.with_suffix(".partial.json")
+            done = {"tag": tag, "wall_seconds": 0.0, "results": []}
+            if partial.exists() and json.loads(partial.read_text()).get("tag") == tag:
+                done = json.loads(partial.read_text())
+            results = done["results"]
             for a in cfg.algorithms:
-                pol, filters = evaluation.build_arm(a.policy, a.checkpoint, SteamConfig(**a.steam) if a.steam is not None else None, a.shield, a.stall_escape, env_config.max_episode_steps, env_config.collision_system)
+                if any(r["algorithm"] == a.alias for r in results):
+                    print(f"[{set_name}] {a.alias}: reusing {partial}", file=sys.stderr)
+                    continue
+                t0 = time.time()
+                pol, filters = evaluation.build_arm(a.policy, a.checkpoint, SteamConfig(**a.steam) if a.steam is not None else None, a.shield, a.stall_escape, env_config.max_episode_steps, env_config.collision_system, dtype=a.dtype)
                 results += evaluation.evaluate(env_config, pol, pol.params, specs, algorithm=a.alias, chunk_size=args.chunk_size if a.chunk_size is None else a.chunk_size, filters=filters, action_mode=a.action_mode, temperature=a.temperature, seed=a.seed, progress=True)
-            evaluation.write_json_atomic(str(path), {"tag": tag, "wall_seconds": time.time() - t0, "results": results})
+                done["wall_seconds"] += time.time() - t0
+                evaluation.write_json_atomic(str(partial), done)
+            evaluation.write_json_atomic(str(path), done)
+            partial.unlink()
         rows = evaluation.summarize(results, keys=("CSR", "ISR", "makespan", "SoC", "runtime_per_step", "agent_density"))
         by_alias = {}
         for r in rows:
@@ -109,6 +151,7 @@ def main(argv=None):
         base, steam_alias = args.policy, args.policy + "-STEAM"
         md.append(f"## {set_name} ({env_config.max_episode_steps} steps, {episodes} episodes per row)\n")
         md.append(table(by_alias, base, steam_alias) + "\n")
+        md.append("Paired, same episodes and keys (mean ± 95% CI):\n\n" + paired_table(results, base, steam_alias) + "\n")
         viz.plot_vs_agents(rows, str(Path(args.out_dir) / f"{set_name}.png"), metrics=("CSR", "ISR", "makespan", "SoC"),
                            title=f"{set_name}: {args.policy} vs {args.policy}-STEAM ({episodes} episodes per point)")
         for rb, rs in zip(by_alias[base], by_alias[steam_alias]):

@@ -1,0 +1,50 @@
+"""experiments/model_card_eval.py bookkeeping (no rollouts): the order of the plan, the shield-cell
+choice, and importing cells from a run with more episodes (issue 14's 32-episode target cells)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from conftest import load_experiment
+
+
+@pytest.fixture(scope="module")
+def card():
+    return load_experiment("model_card_eval.py", "model_card_eval")
+
+
+def test_plan_puts_the_model_arms_first_then_dense_then_all_shield_cells(card):
+    sets = ["random", "mazes", "warehouse"]
+    dense = card.plan(sets)
+    full = card.plan(sets, shield_cells="all")
+    n_cells = sum(len(v) for v in card.AGENTS.values())  # 18
+    assert len(dense) == 3 * n_cells + 2 * 6 and len(full) == 5 * n_cells
+    assert full[:len(dense)] == dense  # "all" only appends the sparse cells' shield arms
+    assert {a[0] for _, _, a in dense[:3 * n_cells]} == {"greedy", "model", "model+STEAM"}
+    assert {(s, n) for s, n, _ in dense[3 * n_cells:]} == {(s, n) for s, ns in card.SHIELD_CELLS.items() for n in ns}
+    assert {(s, n) for s, n, a in full[len(dense):]}.isdisjoint({(s, n) for s, n, _ in dense[3 * n_cells:]})
+    assert [a[0] for _, _, a in card.plan(["random"], {"random-16"})] == [a[0] for a in card.ARMS]
+    with pytest.raises(ValueError, match="shield_cells"):
+        card.plan(sets, shield_cells="some")
+
+
+def _rec(set_name, n, arm, map_name):
+    return {"env_grid_search": {"set": set_name, "num_agents": n, "map_name": map_name, "seed": 0},
+            "algorithm": arm, "metrics": {"CSR": 1.0}}
+
+
+def test_reuse_imports_only_missing_cells_of_a_matching_longer_run(card, tmp_path):
+    setting = {"checkpoint": "c.msgpack", "sha256": "ab", "episodes": 16, "action_mode": "sample", "dtype": "bfloat16"}
+    src = tmp_path / "targets.json"
+    recs = [_rec("random", 16, "model", f"m{i}") for i in range(32)] + [_rec("random", 8, "model", "m0")]
+    src.write_text(json.dumps({"setting": {**setting, "episodes": 32}, "records": recs}))
+    got = card.reuse_records([src], setting, {("random", 8, "model")})
+    assert len(got) == 32 and {r["env_grid_search"]["num_agents"] for r in got} == {16}
+    for other, msg in ((dict(setting, episodes=8), "fewer than --episodes"),
+                       (dict(setting, sha256="cd"), "was made with"),
+                       ({k: v for k, v in setting.items() if k != "dtype"}, "was made with")):
+        src.write_text(json.dumps({"setting": other, "records": recs}))
+        with pytest.raises(SystemExit, match=msg):
+            card.reuse_records([src], setting, set())

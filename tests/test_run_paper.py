@@ -1,0 +1,65 @@
+"""experiments/paper/run_paper.py: per-arm resume (a killed set restarts at the arm it stopped in and
+never leaves a results file that looks complete), the dtype plumbing and the paired STEAM table.
+Rollouts are replaced by a recording stand-in: this checks the script's bookkeeping, not the policy."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from conftest import load_experiment
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return load_experiment("paper/run_paper.py", "run_paper")
+
+
+def _fake_evaluate(calls, kill_on=None):
+    def evaluate(env_config, pol, params, specs, *, algorithm, **kw):
+        if algorithm == kill_on:
+            raise KeyboardInterrupt("killed")
+        calls.append(algorithm)
+        steam = algorithm.endswith("-STEAM")
+        return [{"algorithm": algorithm, "env_grid_search": {"map_name": s.map_name, "num_agents": s.num_agents, "seed": s.seed},
+                 "metrics": {"CSR": float(steam), "ISR": 0.5 + 0.25 * steam, "SoC": 100.0 - 10 * steam, "makespan": 50.0,
+                             "runtime_per_step": 0.0, "agent_density": 0.1}} for s in specs]
+    return evaluate
+
+
+def test_killed_set_resumes_at_its_arm_and_tables_pair_episodes(paper, tmp_path, monkeypatch):
+    monkeypatch.setattr(paper.viz, "plot_vs_agents", lambda *a, **k: None)
+    argv = ["--policy", "greedy", "--sets", "random", "--episodes", "2", "--out-dir", str(tmp_path)]
+    calls = []
+    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate(calls, kill_on="greedy-STEAM"))
+    with pytest.raises(KeyboardInterrupt):
+        paper.main(argv)
+    assert calls == ["greedy"]
+    assert not (tmp_path / "random.json").exists()  # nothing that looks complete
+    assert [r["algorithm"] for r in json.loads((tmp_path / "random.partial.json").read_text())["results"]] == ["greedy"] * 4
+
+    calls.clear()
+    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate(calls))
+    paper.main(argv)
+    assert calls == ["greedy-STEAM"]  # the finished arm is reused, not rerun
+    assert not (tmp_path / "random.partial.json").exists()
+    data = json.loads((tmp_path / "random.json").read_text())
+    assert sorted({r["algorithm"] for r in data["results"]}) == ["greedy", "greedy-STEAM"]
+    md = (tmp_path / "paper_tables.md").read_text()
+    # 2 episodes per agent count (64, 96), paired: CSR +1, ISR +0.25, SoC -10 on every episode
+    assert "| 64 | 2 | +1.000 ± 0.000 | +0.250 ± 0.000 | -10.000 ± 0.000 | +0.000 ± 0.000 |" in md
+    assert "| 96 | 2 |" in md
+
+    calls.clear()
+    paper.main(argv)  # complete set: reused whole
+    assert calls == []
+
+
+def test_dtype_is_refused_for_greedy_before_compute(paper, tmp_path, monkeypatch):
+    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate([], kill_on="greedy"))
+    with pytest.raises(SystemExit, match="has no network"):
+        paper.main(["--policy", "greedy", "--dtype", "bfloat16", "--sets", "random", "--out-dir", str(tmp_path)])
+    with pytest.raises(SystemExit, match="unknown set"):
+        paper.main(["--policy", "greedy", "--sets", "random,nope", "--out-dir", str(tmp_path)])
+    assert list(tmp_path.iterdir()) == []
