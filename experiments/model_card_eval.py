@@ -18,7 +18,17 @@ tables then list only finished cells and the script names the missing ones.
 
 ``--cells`` / ``--arms`` restrict the plan (names as in the tables: ``set-agents``; arm aliases). The
 ``+STEAM - model`` column is the mean per-episode difference over the episodes both arms played
-(same map, task seed and PRNG key), with its 95% CI.
+(same map, task seed and PRNG key), with its 95% CI. ``--shield-cells all`` adds the CS-PIBT arms on
+every cell (after the dense ones); ``--reuse FILE`` takes the cells this run lacks from a run of the
+same setting with more episodes (episode k's task and key do not depend on the count);
+``--compare FILE`` adds an earlier checkpoint's model CSR as a column; ``--time-budget 0`` only
+renders the tables of what is there.
+
+    # v2's grid (issue 14): 16 episodes per cell, the 32-episode target cells reused, v1 beside it
+    python experiments/model_card_eval.py --checkpoint checkpoints/mapf-gpt-3l128-cpu-v2.msgpack \
+        --episodes 16 --dtype bfloat16 --shield-cells all --reuse experiments/results/model_card_targets_v2.json \
+        --compare experiments/results/model_card.json --compare experiments/results/model_card_targets.json \
+        --out experiments/results/model_card_v2.json --md experiments/results/model_card_v2.md
 """
 
 from __future__ import annotations
@@ -131,12 +141,29 @@ def reuse_records(paths, setting: dict, have: set) -> list:
     return out
 
 
-def model_card_table(records, set_name: str) -> str:
+def earlier_rows(paths) -> dict:
+    """(set, agents) -> (label, summary row) of the earlier checkpoint's model arm, from ``--compare``
+    files (model_card_eval outputs); per cell the file with the most episodes wins."""
+    out = {}
+    for path in paths:
+        data = json.loads(Path(path).read_text())
+        label = data["setting"]["checkpoint"].removesuffix(".msgpack")
+        for s in AGENTS:
+            recs = [r for r in data["records"] if r["env_grid_search"]["set"] == s and r["algorithm"] == "model"]
+            for row in evaluation.summarize(recs, keys=("CSR", "ISR")):
+                key = (s, row["num_agents"])
+                if key not in out or row["episodes"] > out[key][1]["episodes"]:
+                    out[key] = (label, row)
+    return out
+
+
+def model_card_table(records, set_name: str, earlier: dict | None = None) -> str:
     rows = {(r["algorithm"], r["num_agents"]): r for r in evaluation.summarize([x for x in records if x["env_grid_search"]["set"] == set_name], keys=KEYS)}
-    head = ("| agents | episodes | greedy CSR | greedy ISR | model CSR | model ISR | model SoC "
+    earlier = earlier or {}
+    head = ("| agents | episodes (model) | greedy CSR | greedy ISR | model CSR | model ISR | model SoC "
             "| +STEAM CSR | +STEAM ISR | +STEAM SoC | +STEAM - model CSR (paired) | +STEAM - model ISR (paired) "
-            "| official 2M CSR |")
-    lines = [head, "|" + "---|" * 13]
+            + ("| earlier checkpoint CSR (episodes) " if earlier else "") + "| official 2M CSR |")
+    lines = [head, "|" + "---|" * (14 if earlier else 13)]
     for i, n in enumerate(AGENTS[set_name]):
         g, b, s = (rows.get((a, n)) for a in ("greedy", "model", "model+STEAM"))
         if b is None:
@@ -144,9 +171,11 @@ def model_card_table(records, set_name: str) -> str:
         f = lambda r, k: evaluation._fmt(k, r[k]) if r is not None else "–"  # noqa: E731
         d = paired_diff(records, set_name, n, "model+STEAM", "model")
         fd = lambda k: f"{d[k][0]:+.3f} ± {d[k][1]:.3f}" if d else "–"  # noqa: E731
+        fe = lambda e: f"{e[0]}: {f(e[1], 'CSR')} ({e[1]['episodes']})" if e else "–"  # noqa: E731
         lines.append(f"| {n} | {b['episodes']} | {f(g, 'CSR')} | {f(g, 'ISR')} | {f(b, 'CSR')} | {f(b, 'ISR')} | {f(b, 'SoC')} "
                      f"| {f(s, 'CSR')} | {f(s, 'ISR')} | {f(s, 'SoC')} | {fd('CSR')} | {fd('ISR')} "
-                     f"| {OFFICIAL_2M_CSR[set_name][i]:.3f} |")
+                     + (f"| {fe(earlier.get((set_name, n)))} " if earlier else "")
+                     + f"| {OFFICIAL_2M_CSR[set_name][i]:.3f} |")
     return "\n".join(lines)
 
 
@@ -165,6 +194,8 @@ def main(argv=None):
                     help="CS-PIBT arms on the dense cells only (mazes 32-64, warehouse 96-192) or on every cell")
     ap.add_argument("--reuse", action="append", default=[],
                     help="take the cells this run lacks from FILE (same checkpoint, action mode and dtype, >= episodes)")
+    ap.add_argument("--compare", action="append", default=[],
+                    help="an earlier checkpoint's model_card_eval output: its model CSR becomes a column")
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="MAPF-GPT compute dtype")
     args = ap.parse_args(argv)
     cells, cell_sets = parse_cells(args.cells)
@@ -217,7 +248,7 @@ def main(argv=None):
           "(more where a row's episodes column says so), "
           f"{args.action_mode} actions, {args.dtype} compute; ± = 95% CI over episodes.\n"]
     for s in sets:
-        md += [f"### {s}\n", model_card_table(records, s), ""]
+        md += [f"### {s}\n", model_card_table(records, s, earlier_rows(args.compare)), ""]
     # A shield table for every cell that has shield records (the dense cells, or the whole grid).
     shielded = {(r["env_grid_search"]["set"], r["env_grid_search"]["num_agents"]) for r in records if "CS-PIBT" in r["algorithm"]}
     shield_recs = [r for r in records if (r["env_grid_search"]["set"], r["env_grid_search"]["num_agents"]) in shielded
@@ -229,7 +260,7 @@ def main(argv=None):
             rows = sorted(evaluation.summarize(sub, keys=KEYS), key=lambda r: (r["num_agents"], order[r["algorithm"]]))
             md += [f"### {s}: STEAM vs CS-PIBT\n", evaluation.format_table(rows, keys=KEYS), ""]
     if missing:
-        md.append("Not run (time budget): " + ", ".join(missing))
+        md.append("Not run yet (time budget): " + ", ".join(missing))
     text = "\n".join(md)
     print("\n" + text)
     if args.md:

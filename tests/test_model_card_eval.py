@@ -48,3 +48,19 @@ def test_reuse_imports_only_missing_cells_of_a_matching_longer_run(card, tmp_pat
         src.write_text(json.dumps({"setting": other, "records": recs}))
         with pytest.raises(SystemExit, match=msg):
             card.reuse_records([src], setting, set())
+
+
+def test_earlier_checkpoint_column_takes_the_longest_run_per_cell(card, tmp_path):
+    def write(name, n_eps, csr):
+        recs = [dict(_rec("random", 16, "model", f"m{i}"), metrics={"CSR": csr, "ISR": csr}) for i in range(n_eps)]
+        p = tmp_path / name
+        p.write_text(json.dumps({"setting": {"checkpoint": "v1.msgpack", "episodes": n_eps}, "records": recs}))
+        return p
+    early = card.earlier_rows([write("grid.json", 4, 0.0), write("targets.json", 32, 1.0)])
+    assert early[("random", 16)][0] == "v1" and early[("random", 16)][1]["episodes"] == 32
+    recs = [dict(_rec("random", 16, arm, f"m{i}"), metrics={k: 0.5 for k in card.KEYS}) for arm in ("model", "model+STEAM")
+            for i in range(2)]
+    table = card.model_card_table(recs, "random", early)
+    assert "earlier checkpoint CSR (episodes)" in table.splitlines()[0] and "episodes (model)" in table
+    row = [line for line in table.splitlines() if line.startswith("| 16 |")][0]
+    assert "| v1: 1.000±0.000 (32) |" in row and row.count("|") == 15
