@@ -194,6 +194,10 @@ def main(argv=None):
                     help="CS-PIBT arms on the dense cells only (mazes 32-64, warehouse 96-192) or on every cell")
     ap.add_argument("--reuse", action="append", default=[],
                     help="take the cells this run lacks from FILE (same checkpoint, action mode and dtype, >= episodes)")
+    ap.add_argument("--chunk-size", type=int, default=None,
+                    help="episodes per jitted call (changes no result). Default: 1 for MAPF-GPT, so every episode "
+                         "stops at its own end instead of running until the chunk's longest one is done (the network "
+                         "dominates a step, and costs the same per agent-step alone as in a batch); the whole cell for greedy")
     ap.add_argument("--compare", action="append", default=[],
                     help="an earlier checkpoint's model_card_eval output: its model CSR becomes a column")
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="MAPF-GPT compute dtype")
@@ -236,7 +240,7 @@ def main(argv=None):
                                      dtype=args.dtype if policy == "mapf-gpt" else None)
         t0 = time.time()
         res = evaluation.evaluate(cfg, pol, pol.params, cell_specs(set_name, n, args.episodes), algorithm=alias,
-                                  chunk_size=args.episodes, filters=filters, action_mode=args.action_mode, progress=False)
+                                  chunk_size=args.chunk_size or (1 if policy == "mapf-gpt" else args.episodes), filters=filters, action_mode=args.action_mode, progress=False)
         for r in res:
             r["env_grid_search"]["set"] = set_name
         records += res
