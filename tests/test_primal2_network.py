@@ -151,7 +151,10 @@ def test_matches_float64_numpy_reference_over_steps(params):
         np.testing.assert_allclose(np.asarray(value), rv, atol=1e-5, rtol=0)
         np.testing.assert_allclose(np.asarray(carry[0]), ref_carry[0], atol=1e-5, rtol=0)
         np.testing.assert_allclose(np.asarray(carry[1]), ref_carry[1], atol=1e-5, rtol=0)
-        np.testing.assert_allclose(np.asarray(network_trunk(params, maps, vec)), rh3, atol=1e-5, rtol=1e-6)
+        # The trunk's 512-wide hidden layer sums ~1e3 float32 terms of O(10) before the ReLU: elements
+        # that cancel to O(1) keep that absolute error (1.4e-5 seen once, 2026-12-17, jaxlib 0.10.2),
+        # so 5e-5 here (the logits, value and carry above stay at 1e-5).
+        np.testing.assert_allclose(np.asarray(network_trunk(params, maps, vec)), rh3, atol=5e-5, rtol=1e-6)
         assert logits.dtype == value.dtype == carry[0].dtype == jnp.float32
 
 
