@@ -1,4 +1,4 @@
-"""experiments/paper/run_paper.py: per-arm resume (a killed set restarts at the arm it stopped in and
+"""experiments/paper/run_paper.py: resume (a killed set restarts at the episode it stopped in and
 never leaves a results file that looks complete), the dtype plumbing and the paired STEAM table.
 Rollouts are replaced by a recording stand-in: this checks the script's bookkeeping, not the policy."""
 
@@ -16,15 +16,26 @@ def paper():
     return load_experiment("paper/run_paper.py", "run_paper")
 
 
-def _fake_evaluate(calls, kill_on=None):
-    def evaluate(env_config, pol, params, specs, *, algorithm, **kw):
-        if algorithm == kill_on:
-            raise KeyboardInterrupt("killed")
-        calls.append(algorithm)
+def _fake_evaluate(calls, kill_on=None, kill_after=0):
+    """Stands in for evaluation.evaluate: honours ``done`` / ``on_chunk`` (one episode per chunk) and,
+    for ``kill_on``, is killed after ``kill_after`` new episodes."""
+    def evaluate(env_config, pol, params, specs, *, algorithm, done=None, on_chunk=None, **kw):
         steam = algorithm.endswith("-STEAM")
-        return [{"algorithm": algorithm, "env_grid_search": {"map_name": s.map_name, "num_agents": s.num_agents, "seed": s.seed},
-                 "metrics": {"CSR": float(steam), "ISR": 0.5 + 0.25 * steam, "SoC": 100.0 - 10 * steam, "makespan": 50.0,
-                             "runtime_per_step": 0.0, "agent_density": 0.1}} for s in specs]
+        out = []
+        for k, s in enumerate(specs):
+            if (0, k) in (done or {}):
+                out.append(done[(0, k)])
+                continue
+            if algorithm == kill_on and sum(a == algorithm for a in calls) == kill_after:
+                raise KeyboardInterrupt("killed")
+            calls.append(algorithm)
+            rec = {"algorithm": algorithm, "env_grid_search": {"map_name": s.map_name, "num_agents": s.num_agents, "seed": s.seed},
+                   "metrics": {"CSR": float(steam), "ISR": 0.5 + 0.25 * steam, "SoC": 100.0 - 10 * steam, "makespan": 50.0,
+                               "runtime_per_step": 0.0, "agent_density": 0.1}}
+            if on_chunk:
+                on_chunk({(0, k): rec})
+            out.append(rec)
+        return out
     return evaluate
 
 
@@ -32,20 +43,23 @@ def test_killed_set_resumes_at_its_arm_and_tables_pair_episodes(paper, tmp_path,
     monkeypatch.setattr(paper.viz, "plot_vs_agents", lambda *a, **k: None)
     argv = ["--policy", "greedy", "--sets", "random", "--episodes", "2", "--out-dir", str(tmp_path)]
     calls = []
-    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate(calls, kill_on="greedy-STEAM"))
+    # killed after 3 of the STEAM arm's 4 episodes (2 per agent count)
+    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate(calls, kill_on="greedy-STEAM", kill_after=3))
     with pytest.raises(KeyboardInterrupt):
         paper.main(argv)
-    assert calls == ["greedy"]
+    assert calls == ["greedy"] * 4 + ["greedy-STEAM"] * 3
     assert not (tmp_path / "random.json").exists()  # nothing that looks complete
-    assert [r["algorithm"] for r in json.loads((tmp_path / "random.partial.json").read_text())["results"]] == ["greedy"] * 4
+    part = json.loads((tmp_path / "random.partial.json").read_text())
+    assert [r["algorithm"] for r in part["results"]] == ["greedy"] * 4 and len(part["episodes"]["greedy-STEAM"]) == 3
 
     calls.clear()
     monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate(calls))
     paper.main(argv)
-    assert calls == ["greedy-STEAM"]  # the finished arm is reused, not rerun
+    assert calls == ["greedy-STEAM"]  # the finished arm and the 3 finished episodes are reused, not rerun
     assert not (tmp_path / "random.partial.json").exists()
     data = json.loads((tmp_path / "random.json").read_text())
-    assert sorted({r["algorithm"] for r in data["results"]}) == ["greedy", "greedy-STEAM"]
+    assert sorted({r["algorithm"] for r in data["results"]}) == ["greedy", "greedy-STEAM"] and "episodes" not in data
+    assert len(data["results"]) == 8
     md = (tmp_path / "paper_tables.md").read_text()
     # 2 episodes per agent count (64, 96), paired: CSR +1, ISR +0.25, SoC -10 on every episode
     assert "| 64 | 2 | +1.000 ± 0.000 | +0.250 ± 0.000 | -10.000 ± 0.000 | +0.000 ± 0.000 |" in md

@@ -9,8 +9,9 @@ steps) on the same episodes, then write
 * results/paper_tables.md      Table-I-style comparison (mean ± 95% CI) and the agent-density table.
 
 A set whose results file exists for the same (policy, episodes, checkpoint, dtype) is reused; inside a
-set each finished arm is kept in ``<set>.partial.json`` (never mistaken for a result) until the set is
-complete, so an interrupted run resumes at the arm it stopped in. The tables add the paired ``STEAM - w/o``
+set the finished arms and the finished episodes of the arm in progress are kept in
+``<set>.partial.json`` (never mistaken for a result) until the set is complete, so an interrupted run
+resumes at the episode it stopped in (episode keys do not depend on chunking). The tables add the paired ``STEAM - w/o``
 difference (same map, agents and seed, hence the same task and PRNG key). Every number comes from this
 run; the paper's own numbers are quoted in RESULTS.md.
 
@@ -128,21 +129,31 @@ def main(argv=None):
                 results = old["results"]
                 print(f"[{set_name}] reusing {path}", file=sys.stderr)
         if results is None:
+            # Finished arms, and the finished episodes of the arm in progress (spec index -> record,
+            # saved after every chunk), live in <set>.partial.json until the whole set is done.
             partial = path.with_suffix(".partial.json")
-            done = {"tag": tag, "wall_seconds": 0.0, "results": []}
+            state = {"tag": tag, "wall_seconds": 0.0, "results": [], "episodes": {}}
             if partial.exists() and json.loads(partial.read_text()).get("tag") == tag:
-                done = json.loads(partial.read_text())
-            results = done["results"]
+                state = {"episodes": {}, **json.loads(partial.read_text())}
+            results = state["results"]
             for a in cfg.algorithms:
                 if any(r["algorithm"] == a.alias for r in results):
                     print(f"[{set_name}] {a.alias}: reusing {partial}", file=sys.stderr)
                     continue
                 t0 = time.time()
                 pol, filters = evaluation.build_arm(a.policy, a.checkpoint, SteamConfig(**a.steam) if a.steam is not None else None, a.shield, a.stall_escape, env_config.max_episode_steps, env_config.collision_system, dtype=a.dtype)
-                results += evaluation.evaluate(env_config, pol, pol.params, specs, algorithm=a.alias, chunk_size=args.chunk_size if a.chunk_size is None else a.chunk_size, filters=filters, action_mode=a.action_mode, temperature=a.temperature, seed=a.seed, progress=True)
-                done["wall_seconds"] += time.time() - t0
-                evaluation.write_json_atomic(str(partial), done)
-            evaluation.write_json_atomic(str(path), done)
+                episodes = state["episodes"].setdefault(a.alias, {})
+
+                def save(new, episodes=episodes, t0=t0):
+                    episodes.update({str(k): r for (_, k), r in new.items()})
+                    evaluation.write_json_atomic(str(partial), {**state, "wall_seconds": state["wall_seconds"] + time.time() - t0})
+
+                results += evaluation.evaluate(env_config, pol, pol.params, specs, algorithm=a.alias, chunk_size=args.chunk_size if a.chunk_size is None else a.chunk_size, filters=filters, action_mode=a.action_mode, temperature=a.temperature, seed=a.seed, progress=True,
+                                               done={(0, int(k)): r for k, r in episodes.items()}, on_chunk=save)
+                state["wall_seconds"] += time.time() - t0
+                del state["episodes"][a.alias]
+                evaluation.write_json_atomic(str(partial), state)
+            evaluation.write_json_atomic(str(path), {k: v for k, v in state.items() if k != "episodes"})
             partial.unlink()
         rows = evaluation.summarize(results, keys=("CSR", "ISR", "makespan", "SoC", "runtime_per_step", "agent_density"))
         by_alias = {}
