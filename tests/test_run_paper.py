@@ -77,3 +77,17 @@ def test_dtype_is_refused_for_greedy_before_compute(paper, tmp_path, monkeypatch
     with pytest.raises(SystemExit, match="unknown set"):
         paper.main(["--policy", "greedy", "--sets", "random,nope", "--out-dir", str(tmp_path)])
     assert list(tmp_path.iterdir()) == []
+
+
+def test_checkpoint_path_is_the_callers_and_checked_first(paper, tmp_path, monkeypatch):
+    """A relative --checkpoint is resolved against the working directory (not experiments/paper/configs),
+    and a missing one stops the run before anything is evaluated."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "c.msgpack").write_bytes(b"")
+    cfg = paper.load("random", "mapf-gpt", "c.msgpack", "bfloat16")
+    assert {a.checkpoint for a in cfg.algorithms} == {str(tmp_path / "c.msgpack")}
+    assert {a.dtype for a in cfg.algorithms} == {"bfloat16"}
+    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate([], kill_on="mapf-gpt"))
+    with pytest.raises(SystemExit, match="no such file"):
+        paper.main(["--policy", "mapf-gpt", "--checkpoint", "gone.msgpack", "--out-dir", str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists()

@@ -44,8 +44,8 @@ def load(set_name: str, policy: str, checkpoint: str | None, dtype: str | None =
     text = (HERE / "configs" / f"{set_name}.yaml").read_text().replace("POLICY", policy)
     data = yaml.safe_load(text)
     for a in data["algorithms"].values():
-        if checkpoint:
-            a["checkpoint"] = checkpoint
+        if checkpoint:  # a command-line path is the caller's, not relative to configs/
+            a["checkpoint"] = str(Path(checkpoint).resolve())
         if dtype:
             a["dtype"] = dtype  # refused by parse_config for a policy without a network
     return eval_config.parse_config(data, HERE)
@@ -100,6 +100,8 @@ def main(argv=None):
     ap.add_argument("--dtype", default=None, choices=["float32", "bfloat16"], help="network compute dtype (mapf-gpt)")
     args = ap.parse_args(argv)
     sets = args.sets.split(",")
+    if args.checkpoint and not Path(args.checkpoint).is_file():
+        raise SystemExit(f"--checkpoint {args.checkpoint}: no such file")
     for set_name in sets:  # every bad argument is an error before any compute
         if set_name not in SETS:
             raise SystemExit(f"unknown set {set_name!r}; expected {SETS}")
