@@ -120,6 +120,11 @@ def load_records(out: Path, setting: dict) -> list:
     return data["records"]
 
 
+def cell_key(r) -> tuple:
+    """(set, agents, arm) of a record: the unit a run finishes, resumes and reuses."""
+    return r["env_grid_search"]["set"], r["env_grid_search"]["num_agents"], r["algorithm"]
+
+
 def reuse_records(paths, setting: dict, have: set) -> list:
     """Cells finished by another run of the same checkpoint, action mode and dtype with at least as
     many episodes (e.g. issue 14's 32-episode target cells) that ``have`` lacks: their records as
@@ -134,9 +139,8 @@ def reuse_records(paths, setting: dict, have: set) -> list:
         if other["episodes"] < setting["episodes"]:
             raise SystemExit(f"--reuse {path} has {other['episodes']} episodes per cell, fewer than --episodes "
                              f"{setting['episodes']}")
-        cell = lambda r: (r["env_grid_search"]["set"], r["env_grid_search"]["num_agents"], r["algorithm"])  # noqa: E731
-        new = [r for r in data["records"] if cell(r) not in have]
-        have = have | {cell(r) for r in new}
+        new = [r for r in data["records"] if cell_key(r) not in have]
+        have = have | {cell_key(r) for r in new}
         out += new
     return out
 
@@ -202,6 +206,8 @@ def main(argv=None):
                     help="an earlier checkpoint's model_card_eval output: its model CSR becomes a column")
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="MAPF-GPT compute dtype")
     args = ap.parse_args(argv)
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise SystemExit(f"--chunk-size must be >= 1, got {args.chunk_size}")
     cells, cell_sets = parse_cells(args.cells)
     arms = None
     if args.arms:
@@ -219,11 +225,11 @@ def main(argv=None):
         setting["dtype"] = args.dtype
     out = Path(args.out)
     records = load_records(out, setting)
-    done = {(r["env_grid_search"]["set"], r["env_grid_search"]["num_agents"], r["algorithm"]) for r in records}
+    done = {cell_key(r) for r in records}
     imported = reuse_records(args.reuse, setting, done)
     if imported:
         records += imported
-        done |= {(r["env_grid_search"]["set"], r["env_grid_search"]["num_agents"], r["algorithm"]) for r in imported}
+        done |= {cell_key(r) for r in imported}
         evaluation.write_json_atomic(str(out), {"setting": setting, "records": records})
         print(f"imported {len(imported)} records from {args.reuse}", flush=True)
     cfg = EnvConfig("soft", "nothing", 128, 5)
@@ -251,8 +257,9 @@ def main(argv=None):
     md = [f"Checkpoint `{setting['checkpoint']}` (sha256 {setting['sha256'][:12]}…), {args.episodes} episodes per cell "
           "(more where a row's episodes column says so), "
           f"{args.action_mode} actions, {args.dtype} compute; ± = 95% CI over episodes.\n"]
+    earlier = earlier_rows(args.compare)
     for s in sets:
-        md += [f"### {s}\n", model_card_table(records, s, earlier_rows(args.compare)), ""]
+        md += [f"### {s}\n", model_card_table(records, s, earlier), ""]
     # A shield table for every cell that has shield records (the dense cells, or the whole grid).
     shielded = {(r["env_grid_search"]["set"], r["env_grid_search"]["num_agents"]) for r in records if "CS-PIBT" in r["algorithm"]}
     shield_recs = [r for r in records if (r["env_grid_search"]["set"], r["env_grid_search"]["num_agents"]) in shielded
