@@ -278,9 +278,11 @@ def main(argv=None):
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
         sharding = NamedSharding(Mesh(np.array(jax.devices()), ("episodes",)), PartitionSpec("episodes"))
-        name = f"steam_jax, {args.host_devices} host devices"
-        runners[name] = runners["steam_jax"]
-        inputs[name] = jax.device_put((tasks, keys), sharding)
+        sharded_inputs = jax.device_put((tasks, keys), sharding)
+        for base in ["steam_jax"] + [f"alt:{path}" for path in args.alt]:  # --alt A/Bs on the same layout
+            name = f"{base}, {args.host_devices} host devices"
+            runners[name] = runners[base]
+            inputs[name] = sharded_inputs
     compile_s = {}
     for name, f in list(runners.items()):
         if isinstance(f, tuple):

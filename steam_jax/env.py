@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from steam_jax.types import MOVES, NUM_ACTIONS, Array, EnvState, StepInfo, Task
+from steam_jax.types import NUM_ACTIONS, Array, EnvState, StepInfo, Task
 
 COLLISION_SYSTEMS = ("soft", "priority", "block_both")
 ON_TARGET_MODES = ("nothing", "finish", "restart")
@@ -294,10 +294,14 @@ def _move(config: EnvConfig, state: EnvState, a: Array):
     hw = h * w
     n = state.positions.shape[0]
     pos = state.positions
-    tgt = pos + MOVES[a]
-    inb = (tgt[:, 0] >= 0) & (tgt[:, 0] < h) & (tgt[:, 1] >= 0) & (tgt[:, 1] < w)
-    p_flat = pos[:, 0] * w + pos[:, 1]
-    t_in = jnp.where(inb, tgt[:, 0] * w + tgt[:, 1], p_flat)
+    # pogema's MOVES (0 wait, 1 up, 2 down, 3 left, 4 right) as selects on rows and columns apart:
+    # a table lookup is a gather, and ops on the trailing size-2 axis are slow on CPU
+    r, c = pos[:, 0], pos[:, 1]
+    tr = r + jnp.where(a == 1, -1, jnp.where(a == 2, 1, 0))
+    tc = c + jnp.where(a == 3, -1, jnp.where(a == 4, 1, 0))
+    inb = (tr >= 0) & (tr < h) & (tc >= 0) & (tc < w)
+    p_flat = r * w + c
+    t_in = jnp.where(inb, tr * w + tc, p_flat)
     active = state.active
     # One H x W grid per step: n + 1 on obstacles, the index of the active agent on its cell, n
     # elsewhere. A single gather per agent answers "obstacle?" and "who stands there?"; the collision
@@ -313,9 +317,9 @@ def _move(config: EnvConfig, state: EnvState, a: Array):
     move = {"priority": _move_priority, "block_both": _move_block_both, "soft": _move_soft}
     moved = move[config.collision_system](free_t, t_flat, p_flat, active, a != 0, occupant, grid)
     moved = moved & (a != 0)
-    new_pos = jnp.where(moved[:, None], tgt, pos)
+    new_r, new_c = jnp.where(moved, tr, r), jnp.where(moved, tc, c)
     blocked = active & (a != 0) & free_t & ~moved
-    return new_pos, moved, blocked
+    return (new_r, new_c), moved, blocked
 
 
 _DYNAMIC = ("positions", "goals", "goal_index", "active", "step", "done", "streak_start", "arrived_step",
@@ -339,8 +343,9 @@ def step(config: EnvConfig, state: EnvState, actions: Array) -> tuple[EnvState, 
     s = state.step
     active = state.active
 
-    new_pos, moved, blocked = _move(config, state, a)
-    on_goal = jnp.all(new_pos == state.goals, axis=-1)
+    (new_r, new_c), moved, blocked = _move(config, state, a)
+    on_goal = (new_r == state.goals[:, 0]) & (new_c == state.goals[:, 1])
+    new_pos = jnp.stack([new_r, new_c], axis=-1)
     was = on_goal & active                       # pogema's was_on_goal
     new_step = s + 1
     truncated = new_step >= config.max_episode_steps

@@ -125,7 +125,8 @@ def _random_states(rng, count, h, w, n, density):
 def _both_moves(cs, cfg, tasks, active, actions):
     def one(task, act, a):
         st = E.reset(cfg, task).replace(active=act)
-        return E._move(cfg, st, a), _ref_move(cs, st, a)
+        (new_r, new_c), moved, blocked = E._move(cfg, st, a)
+        return (jnp.stack([new_r, new_c], axis=-1), moved, blocked), _ref_move(cs, st, a)
 
     return jax.vmap(one)(tasks, active, actions)
 
