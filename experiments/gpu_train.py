@@ -16,14 +16,22 @@ Stages (each one resumable: rerunning the command continues where it stopped):
    sampled actions, ``--eval-episodes`` per cell (first E benchmark maps with task seed 0; warehouse
    seeds 0..E-1), one JSON entry per finished cell in ``OUT/eval.json``.
 
-Benchmark tasks need pogema (``pogema_bridge``); where it is missing (the device image has none),
-``--eval-source heldout`` evaluates on generated held-out maps (seeds 3,000,000...) instead, and
-``auto`` (default) picks that fallback by itself and says so in ``summary.json``.
+Benchmark tasks need pogema (``pogema_bridge``), which the device image lacks. So make them here first,
+into an ignored folder that the device call carries (the bundle holds the benchmark's maps: never
+commit it)::
 
-Device command (the lead's; nothing here runs it)::
+    echo /.device_tasks/ >> .git/info/exclude
+    python experiments/gpu_train.py --make-task-bundle .device_tasks/cells.npz --eval-episodes 32
+
+and pass ``--task-bundle .device_tasks/cells.npz`` there: the grid then runs on exactly the benchmark's
+tasks. Without pogema and without a bundle, ``--eval-source heldout`` evaluates on generated held-out maps
+(seeds 3,000,000...) instead, and ``auto`` (default) picks that fallback by itself and says so in
+``summary.json``. A bundle that does not hold every cell's episodes is refused before any data or training.
+
+Device command (the lead's; nothing here runs it; ``carry: [".device_tasks"]``)::
 
     PYTHONUNBUFFERED=1 python experiments/gpu_train.py --out $OUT/run --train-minutes 5.5 \
-        --data-budget 3000000 --max-iters 2000 2>&1 | tee $OUT/log.txt
+        --data-budget 3000000 --max-iters 2000 --task-bundle .device_tasks/cells.npz 2>&1 | tee $OUT/log.txt
 """
 
 from __future__ import annotations
@@ -46,7 +54,7 @@ TINY_CELLS = [("random", 4), ("mazes", 4)]
 
 def _args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--out", help="run folder (required unless --make-task-bundle)")
     ap.add_argument("--tiny", action="store_true", help="toy sizes for a CPU smoke test")
     ap.add_argument("--workers", type=int, default=16, help="CPU processes for the data")
     ap.add_argument("--data-budget", type=int, default=3_000_000, help="training samples to generate at most")
@@ -61,7 +69,13 @@ def _args(argv=None):
     ap.add_argument("--max-iters", type=int, default=2000)
     ap.add_argument("--eval-episodes", type=int, default=32)
     ap.add_argument("--eval-source", default="auto", choices=["auto", "benchmark", "heldout"])
+    ap.add_argument("--task-bundle", help="the benchmark cells' tasks, made here with --make-task-bundle: the "
+                    "device image has no pogema, and with this file the grid still runs on the benchmark's tasks")
+    ap.add_argument("--make-task-bundle", metavar="FILE",
+                    help="write the eval cells' tasks (needs pogema) to FILE and exit; keep FILE in an ignored folder")
     a = ap.parse_args(argv)
+    if not a.out and not a.make_task_bundle:
+        ap.error("--out is required")
     if a.tiny:
         a.workers, a.data_budget, a.val_budget, a.min_samples = 2, 150, 40, 150
         a.batch_size, a.micro_batch, a.lr, a.warmup_iters, a.max_iters = 16, 16, 1e-3, 1, 3
@@ -100,17 +114,39 @@ def _train_config(a):
                        log_every=1 if a.tiny else 10)
 
 
-def _eval_grid(a, policy_path, out_json, source: str) -> dict:
-    from steam_jax import evaluation
+def _env_config(a):
     from steam_jax.env import EnvConfig
+
+    return EnvConfig(collision_system="soft", on_target="nothing", max_episode_steps=32 if a.tiny else 128)
+
+
+def _cell_specs(a, set_name, n):
+    """The benchmark episodes of one cell: first E maps with task seed 0; warehouse seeds 0..E-1."""
+    from steam_jax import evaluation, maps
+
+    m = maps.benchmark_maps(set_name)
+    if set_name == "warehouse":
+        return evaluation.make_specs(m, [n], range(a.eval_episodes))
+    return evaluation.make_specs({k: m[k] for k in list(m)[:a.eval_episodes]}, [n], [0])
+
+
+def _bundle_tasks(a):
+    """{cell: tasks} from --task-bundle, read (and checked against every cell) before any compute."""
+    from steam_jax import evaluation
+
+    cells = TINY_CELLS if a.tiny else CELLS
+    return {f"{s}-{n}": evaluation.load_task_bundle(a.task_bundle, _cell_specs(a, s, n), _env_config(a)) for s, n in cells}
+
+
+def _eval_grid(a, policy_path, out_json, source: str, bundle=None) -> dict:
+    from steam_jax import evaluation
     from steam_jax.policies.mapf_gpt import load_checkpoint, make_mapf_gpt_policy
 
     from steam_jax._io import atomic_write_json
 
     cfg, params = load_checkpoint(policy_path)
     policy = make_mapf_gpt_policy(cfg, params)
-    steps = 32 if a.tiny else 128
-    env_cfg = EnvConfig(collision_system="soft", on_target="nothing", max_episode_steps=steps)
+    env_cfg = _env_config(a)
     done = json.loads(Path(out_json).read_text()) if Path(out_json).is_file() else {}
     if done and done.get("_setting") != {"policy": str(policy_path), "episodes": a.eval_episodes, "source": source}:
         done = {}  # another checkpoint or size: start the grid again
@@ -120,16 +156,10 @@ def _eval_grid(a, policy_path, out_json, source: str) -> dict:
         if key in done:
             continue
         t0 = time.time()
-        if source == "benchmark":
-            from steam_jax import maps
-
-            m = maps.benchmark_maps(set_name)
-            if set_name == "warehouse":
-                specs = evaluation.make_specs(m, [n], range(a.eval_episodes))
-            else:
-                specs = evaluation.make_specs({k: m[k] for k in list(m)[:a.eval_episodes]}, [n], [0])
-            recs = evaluation.evaluate(env_cfg, policy, policy.params, specs, algorithm="model", seed=0,
-                                       chunk_size=64, action_mode="sample", progress=False)
+        if source == "benchmark":  # the tasks from pogema, or from the bundle made where pogema is
+            recs = evaluation.evaluate(env_cfg, policy, policy.params, _cell_specs(a, set_name, n), algorithm="model",
+                                       seed=0, chunk_size=64, action_mode="sample", progress=False,
+                                       tasks=None if bundle is None else bundle[key])
             csr = [r["metrics"]["CSR"] for r in recs]
             isr = [r["metrics"]["ISR"] for r in recs]
         else:  # generated held-out maps of the same kind (no pogema needed); warehouse has no generator here
@@ -163,6 +193,14 @@ def main(argv=None) -> int:
     from steam_jax.train import trainer
     from steam_jax.train.data import generate_dataset
 
+    if a.make_task_bundle:
+        from steam_jax import evaluation
+
+        specs = [sp for s, n in (TINY_CELLS if a.tiny else CELLS) for sp in _cell_specs(a, s, n)]
+        path = evaluation.save_task_bundle(a.make_task_bundle, specs, _env_config(a))
+        print(f"wrote {len(specs)} tasks to {path} ({path.stat().st_size} bytes)")
+        return 0
+    bundle = _bundle_tasks(a) if a.task_bundle else None  # a wrong bundle fails here, before any data or training
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     t_all = time.time()
@@ -200,9 +238,11 @@ def main(argv=None) -> int:
 
             source = "benchmark"
         except ImportError:
-            source = "heldout"
+            source = "benchmark" if bundle is not None else "heldout"
+    if source == "benchmark" and bundle is None:
+        import pogema  # noqa: F401  (the benchmark's tasks come from pogema or from --task-bundle)
     t0 = time.time()
-    grid = _eval_grid(a, policy, out / "eval.json", source)
+    grid = _eval_grid(a, policy, out / "eval.json", source, bundle)
     timings["eval_s"] = round(time.time() - t0, 1)
     timings["total_s"] = round(time.time() - t_all, 1)
     import jax

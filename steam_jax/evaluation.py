@@ -90,6 +90,72 @@ def task_for_spec(spec: EpisodeSpec, env_config: env_lib.EnvConfig) -> Task:
         ) from e
 
 
+#: the EnvConfig fields that task_for_spec hands to pogema's GridConfig: a task bundle made under other
+#: values would not hold the tasks of this run
+TASK_ENV_FIELDS = ("obs_radius", "max_episode_steps", "on_target", "collision_system")
+_BUNDLE_FORMAT = 1
+
+
+def _spec_id(spec: EpisodeSpec) -> tuple:
+    import hashlib
+
+    return (spec.map_name, int(spec.num_agents), int(spec.seed), hashlib.sha256(spec.map_str.encode()).hexdigest())
+
+
+def save_task_bundle(path, specs: Sequence[EpisodeSpec], env_config: env_lib.EnvConfig):
+    """Write the exact pogema tasks of ``specs`` to one ``.npz``, so they can be evaluated where pogema
+    is not installed (the device machine): ``evaluate(..., tasks=load_task_bundle(...))``.
+
+    Made here with pogema (``task_for_spec``), written atomically. It holds the benchmark's maps, so
+    keep it in an ignored folder, never in the repository. Returns the path.
+    """
+    import json
+
+    from steam_jax._io import atomic_write
+
+    specs = list(specs)
+    if not specs:
+        raise ValueError("no episode specs to bundle")
+    tasks = [task_for_spec(s, env_config) for s in specs]  # every spec validated before anything is written
+    manifest = {"format": _BUNDLE_FORMAT, "env": {f: getattr(env_config, f) for f in TASK_ENV_FIELDS},
+                "specs": [list(_spec_id(s)) for s in specs]}
+    arrays = {"manifest": np.frombuffer(json.dumps(manifest).encode(), np.uint8)}
+    for k, t in enumerate(tasks):
+        for field in ("obstacles", "starts", "goals", "map_shape"):
+            arrays[f"{k}.{field}"] = np.asarray(getattr(t, field))
+    return atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
+
+
+def load_task_bundle(path, specs: Sequence[EpisodeSpec], env_config: env_lib.EnvConfig) -> list[Task]:
+    """The tasks of ``specs`` from a bundle written by ``save_task_bundle`` (it may hold more episodes).
+
+    Refuses a bundle made under other task-relevant env settings (``TASK_ENV_FIELDS``) and names the
+    first spec it lacks (map name, agents, seed and the map text's hash must all match).
+    """
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"task bundle {path} does not exist")
+    with np.load(path) as z:
+        manifest = json.loads(z["manifest"].tobytes().decode())
+        if manifest.get("format") != _BUNDLE_FORMAT:
+            raise ValueError(f"task bundle {path}: format {manifest.get('format')!r}, expected {_BUNDLE_FORMAT}")
+        want = {f: getattr(env_config, f) for f in TASK_ENV_FIELDS}
+        if manifest["env"] != want:
+            raise ValueError(f"task bundle {path} was made with env settings {manifest['env']}, this run uses {want}")
+        index = {tuple(sid): k for k, sid in enumerate(manifest["specs"])}
+        out = []
+        for s in specs:
+            k = index.get(_spec_id(s))
+            if k is None:
+                raise ValueError(f"task bundle {path} has no task for map {s.map_name!r} with {s.num_agents} agents "
+                                 f"and seed {s.seed} (or its map text differs); make it for these episodes")
+            out.append(Task(**{f: np.asarray(z[f"{k}.{f}"]) for f in ("obstacles", "starts", "goals", "map_shape")}))
+    return out
+
+
 def stack_tasks(tasks: Sequence[Task], shape: tuple[int, int] | None = None) -> Task:
     """Stack tasks with the same N into a batch (leading axis), padding every map with obstacles on the
     bottom/right to ``shape`` (default: the largest map among ``tasks``). Coordinates do not change."""
@@ -150,6 +216,7 @@ def evaluate(
     sweep_labels: Sequence[str] | None = None,
     done: dict[tuple[int, int], dict] | None = None,
     on_chunk: Callable[[dict[tuple[int, int], dict]], None] | None = None,
+    tasks: Sequence[Task] | None = None,
 ) -> list[dict]:
     """Evaluate ``policy`` on every spec; returns pogema-toolbox result records (one per episode).
 
@@ -177,12 +244,24 @@ def evaluate(
     earlier; those episodes are not run again and their records take their place in the returned
     list, so it equals an uninterrupted run's (episode keys do not depend on chunking).
     ``on_chunk(new)`` is called after every chunk with that chunk's records keyed the same way.
+
+    ``tasks``: the tasks of ``specs``, one each, made beforehand (``load_task_bundle`` where pogema is
+    not installed); default ``task_for_spec`` of every spec. Each must have the spec's agent count.
     """
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     action_mode = resolve_action_mode(policy, action_mode)
     done = dict(done or {})
-    tasks = [task_for_spec(s, env_config) for s in specs]  # validates everything before any jit
+    if tasks is None:
+        tasks = [task_for_spec(s, env_config) for s in specs]  # validates everything before any jit
+    else:
+        tasks = list(tasks)
+        if len(tasks) != len(specs):
+            raise ValueError(f"got {len(tasks)} tasks for {len(specs)} episode specs")
+        for k, (s, t) in enumerate(zip(specs, tasks)):
+            if t.starts.shape[0] != s.num_agents:
+                raise ValueError(f"task {k} has {t.starts.shape[0]} agents, its spec ({s.map_name!r}, seed {s.seed}) "
+                                 f"{s.num_agents}")
     base_key = jax.random.PRNGKey(seed)
     labels = list(sweep_labels) if sweep_labels is not None else [""]
     order: dict[int, list[int]] = {}

@@ -212,3 +212,43 @@ def test_cli_eval_writes_results(tmp_path, capsys):
     assert "| greedy | 4 | 2 |" in table
     recs = json.loads(out.read_text())
     assert [r["env_grid_search"]["map_name"] for r in recs] == ["validation-random-seed-000", "validation-random-seed-001"]
+
+
+# ---------------------------------------------------------------- task bundles (no pogema needed)
+
+def _no_pogema(*a, **k):
+    raise AssertionError("task_for_spec (pogema) was called although the tasks were given")
+
+
+def test_task_bundle_evaluates_exactly_as_pogema_tasks(tmp_path, greedy_results, specs, monkeypatch):
+    path = evaluation.save_task_bundle(tmp_path / "b.npz", specs, CFG)
+    monkeypatch.setattr(evaluation, "task_for_spec", _no_pogema)  # as on a machine without pogema
+    tasks = evaluation.load_task_bundle(path, specs, CFG)
+    pol = make_greedy_policy()
+    got = evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="greedy", chunk_size=4, progress=False,
+                              tasks=tasks, **SAMPLED)
+    assert [r["env_grid_search"] for r in got] == [r["env_grid_search"] for r in greedy_results]
+    assert _metrics(got) == _metrics(greedy_results)
+
+
+def test_task_bundle_refuses_what_it_does_not_hold(tmp_path, specs):
+    path = evaluation.save_task_bundle(tmp_path / "b.npz", specs[:2], CFG)
+    ref = [evaluation.task_for_spec(s, CFG) for s in specs[:2]]
+    for t, r in zip(evaluation.load_task_bundle(path, specs[1::-1], CFG)[::-1], ref):  # any order, by spec
+        for f in ("obstacles", "starts", "goals", "map_shape"):
+            np.testing.assert_array_equal(getattr(t, f), getattr(r, f))
+    with pytest.raises(ValueError, match="env settings"):
+        evaluation.load_task_bundle(path, specs[:2], EnvConfig("soft", "nothing", 32, 5))
+    with pytest.raises(ValueError, match="has no task for map 'validation-mazes-seed-000' with 10 agents and seed 0"):
+        evaluation.load_task_bundle(path, specs[:3], CFG)
+    other_text = evaluation.EpisodeSpec(specs[0].map_name, specs[0].map_str + "\n", specs[0].num_agents, specs[0].seed)
+    with pytest.raises(ValueError, match="map text differs"):
+        evaluation.load_task_bundle(path, [other_text], CFG)
+    with pytest.raises(ValueError, match="does not exist"):
+        evaluation.load_task_bundle(tmp_path / "missing.npz", specs[:1], CFG)
+    pol = make_greedy_policy()
+    tasks = evaluation.load_task_bundle(path, specs[:2], CFG)
+    with pytest.raises(ValueError, match="got 1 tasks for 2 episode specs"):
+        evaluation.evaluate(CFG, pol, pol.params, specs[:2], tasks=tasks[:1], algorithm="greedy", progress=False)
+    with pytest.raises(ValueError, match="task 0 has 6 agents"):
+        evaluation.evaluate(CFG, pol, pol.params, [specs[2]], tasks=tasks[:1], algorithm="greedy", progress=False)

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -35,3 +36,35 @@ def test_gpu_train_script_tiny(tmp_path):
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads((out / "summary.json").read_text())["eval"] == s["eval"]
+
+
+def test_task_bundle_carries_the_benchmark_cells_to_a_machine_without_pogema(tmp_path, tiny_checkpoint, monkeypatch):
+    """--make-task-bundle here, then the device side: every cell read (and checked) before any work,
+    and the grid run on the bundle's tasks with pogema out of reach."""
+    sys.path.insert(0, str(REPO / "experiments"))
+    import gpu_train as g
+    from steam_jax import evaluation
+
+    bundle = tmp_path / "cells.npz"
+    assert g.main(["--tiny", "--make-task-bundle", str(bundle)]) == 0
+    a = g._args(["--tiny", "--out", str(tmp_path / "run"), "--task-bundle", str(bundle)])
+    tasks = g._bundle_tasks(a)
+    assert set(tasks) == {f"{s}-{n}" for s, n in g.TINY_CELLS}
+    for s, n in g.TINY_CELLS:
+        ref = [evaluation.task_for_spec(sp, g._env_config(a)) for sp in g._cell_specs(a, s, n)]
+        for t, r in zip(tasks[f"{s}-{n}"], ref):
+            np.testing.assert_array_equal(t.starts, r.starts)
+            np.testing.assert_array_equal(t.goals, r.goals)
+    evaluation.save_task_bundle(tmp_path / "part.npz", g._cell_specs(a, *g.TINY_CELLS[0]), g._env_config(a))
+
+    def no_pogema(*args, **kw):
+        raise AssertionError("pogema was asked for a task")
+
+    monkeypatch.setattr(evaluation, "task_for_spec", no_pogema)
+    grid = g._eval_grid(a, tiny_checkpoint, tmp_path / "eval.json", "benchmark", tasks)
+    assert {k for k in grid if not k.startswith("_")} == set(tasks)
+    assert all(grid[k]["episodes"] == 1 for k in tasks)
+    # a bundle without one of the cells is refused before any data is made or any model trained
+    with pytest.raises(ValueError, match="has no task for map"):
+        g.main(["--tiny", "--out", str(tmp_path / "run2"), "--task-bundle", str(tmp_path / "part.npz")])
+    assert not (tmp_path / "run2").exists()
