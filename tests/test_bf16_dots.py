@@ -45,13 +45,16 @@ def test_bf16_forms_close_to_float32_forward_and_gradients():
         lg = module.apply({"params": p}, tok)
         return -jnp.take_along_axis(jax.nn.log_softmax(lg), lab[:, None], 1).mean()
 
+    def grad(module):  # jitted: op-by-op grad of a transformer costs ~10x its compile
+        return jax.jit(jax.grad(lambda p: loss(p, module)))(params)
+
     f32 = np.asarray(gpt.apply(TINY, params, tok))
-    g32 = jax.grad(loss)(params, gpt.make_module(TINY))
+    g32 = grad(gpt.make_module(TINY))
     for form in gpt.BF16_DOTS:
         out = np.asarray(gpt.apply(TINY, params, tok, dtype="bfloat16", bf16_dot=form))
         assert out.dtype == np.float32
         assert np.abs(out - f32).max() < 0.02 * max(1.0, np.abs(f32).max()), form
-        g = jax.grad(loss)(params, gpt.make_module(TINY, "bfloat16", form))
+        g = grad(gpt.make_module(TINY, "bfloat16", form))
         for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(g), jax.tree_util.tree_leaves(g32)):
             assert x.dtype == jnp.float32
             err = float(jnp.abs(x - y).max() / (jnp.abs(y).max() + 1e-12))
