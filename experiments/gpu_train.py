@@ -201,6 +201,12 @@ def main(argv=None) -> int:
         print(f"wrote {len(specs)} tasks to {path} ({path.stat().st_size} bytes)")
         return 0
     bundle = _bundle_tasks(a) if a.task_bundle else None  # a wrong bundle fails here, before any data or training
+    if a.eval_source == "benchmark" and bundle is None:
+        try:
+            import pogema  # noqa: F401
+        except ImportError:
+            raise SystemExit("--eval-source benchmark needs pogema or --task-bundle (made with --make-task-bundle "
+                             "where pogema is installed)") from None
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     t_all = time.time()
@@ -239,8 +245,6 @@ def main(argv=None) -> int:
             source = "benchmark"
         except ImportError:
             source = "benchmark" if bundle is not None else "heldout"
-    if source == "benchmark" and bundle is None:
-        import pogema  # noqa: F401  (the benchmark's tasks come from pogema or from --task-bundle)
     t0 = time.time()
     grid = _eval_grid(a, policy, out / "eval.json", source, bundle)
     timings["eval_s"] = round(time.time() - t0, 1)

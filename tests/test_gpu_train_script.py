@@ -68,3 +68,8 @@ def test_task_bundle_carries_the_benchmark_cells_to_a_machine_without_pogema(tmp
     with pytest.raises(ValueError, match="has no task for map"):
         g.main(["--tiny", "--out", str(tmp_path / "run2"), "--task-bundle", str(tmp_path / "part.npz")])
     assert not (tmp_path / "run2").exists()
+    # asking for the benchmark's tasks without pogema and without a bundle stops at once, too
+    monkeypatch.setitem(sys.modules, "pogema", None)  # import pogema now raises ImportError
+    with pytest.raises(SystemExit, match="needs pogema or --task-bundle"):
+        g.main(["--tiny", "--out", str(tmp_path / "run3"), "--eval-source", "benchmark"])
+    assert not (tmp_path / "run3").exists()
