@@ -221,14 +221,15 @@ def _no_pogema(*a, **k):
 
 
 def test_task_bundle_evaluates_exactly_as_pogema_tasks(tmp_path, greedy_results, specs, monkeypatch):
-    path = evaluation.save_task_bundle(tmp_path / "b.npz", specs, CFG)
+    some = specs[:2]  # one agent count: one compile; episode k keeps its key, so it must equal run k above
+    path = evaluation.save_task_bundle(tmp_path / "b.npz", some, CFG)
     monkeypatch.setattr(evaluation, "task_for_spec", _no_pogema)  # as on a machine without pogema
-    tasks = evaluation.load_task_bundle(path, specs, CFG)
+    tasks = evaluation.load_task_bundle(path, some, CFG)
     pol = make_greedy_policy()
-    got = evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="greedy", chunk_size=4, progress=False,
+    got = evaluation.evaluate(CFG, pol, pol.params, some, algorithm="greedy", chunk_size=4, progress=False,
                               tasks=tasks, **SAMPLED)
-    assert [r["env_grid_search"] for r in got] == [r["env_grid_search"] for r in greedy_results]
-    assert _metrics(got) == _metrics(greedy_results)
+    assert [r["env_grid_search"] for r in got] == [r["env_grid_search"] for r in greedy_results[:2]]
+    assert _metrics(got) == _metrics(greedy_results[:2])
 
 
 def test_task_bundle_refuses_what_it_does_not_hold(tmp_path, specs):
