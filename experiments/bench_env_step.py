@@ -17,7 +17,8 @@ median is reported, because the machine is shared.
 
 ``--host-devices K`` splits the CPU into K XLA host devices (``--xla_force_host_platform_device_count``,
 set before jax is imported) and adds a row with the episode axis sharded over them, the layout
-``steam-jax eval --devices all`` uses; its final states are checked equal to the one-device run.
+``steam-jax eval --devices all`` uses (and one per ``--alt`` module, so A/Bs hold on that layout too); its final
+states are checked equal to the one-device run.
 
 Agent-steps/s = episodes x steps x agents / seconds.
 """
