@@ -121,13 +121,10 @@ def _env_config(a):
 
 
 def _cell_specs(a, set_name, n):
-    """The benchmark episodes of one cell: first E maps with task seed 0; warehouse seeds 0..E-1."""
-    from steam_jax import evaluation, maps
+    """The benchmark episodes of one cell, as the model card picks them (``model_card_eval.cell_specs``)."""
+    from model_card_eval import cell_specs
 
-    m = maps.benchmark_maps(set_name)
-    if set_name == "warehouse":
-        return evaluation.make_specs(m, [n], range(a.eval_episodes))
-    return evaluation.make_specs({k: m[k] for k in list(m)[:a.eval_episodes]}, [n], [0])
+    return cell_specs(set_name, n, a.eval_episodes)
 
 
 def _bundle_tasks(a):
@@ -201,12 +198,19 @@ def main(argv=None) -> int:
         print(f"wrote {len(specs)} tasks to {path} ({path.stat().st_size} bytes)")
         return 0
     bundle = _bundle_tasks(a) if a.task_bundle else None  # a wrong bundle fails here, before any data or training
-    if a.eval_source == "benchmark" and bundle is None:
+    source = a.eval_source  # settled now, so a benchmark grid that cannot run stops before any data or training
+    if source != "heldout" and bundle is None:
         try:
             import pogema  # noqa: F401
+
+            source = "benchmark"
         except ImportError:
-            raise SystemExit("--eval-source benchmark needs pogema or --task-bundle (made with --make-task-bundle "
-                             "where pogema is installed)") from None
+            if source == "benchmark":
+                raise SystemExit("--eval-source benchmark needs pogema or --task-bundle (made with --make-task-bundle "
+                                 "where pogema is installed)") from None
+            source = "heldout"
+    elif source == "auto":
+        source = "benchmark"  # the bundle holds the benchmark's tasks
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     t_all = time.time()
@@ -237,14 +241,6 @@ def main(argv=None) -> int:
         exported = str(export_torch_checkpoint(policy, out / f"mapf-gpt-{'tiny' if a.tiny else a.model}-steam-jax.pt")[1])
     except ImportError as e:  # no torch: the msgpack policy is still there
         exported = f"not exported: {e}"
-    source = a.eval_source
-    if source == "auto":
-        try:
-            import pogema  # noqa: F401
-
-            source = "benchmark"
-        except ImportError:
-            source = "benchmark" if bundle is not None else "heldout"
     t0 = time.time()
     grid = _eval_grid(a, policy, out / "eval.json", source, bundle)
     timings["eval_s"] = round(time.time() - t0, 1)
