@@ -5,15 +5,43 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import jax
-import pytest
+REPO = Path(__file__).resolve().parents[1]
+
+# The suite is compile-bound: ~60 % of its wall time is XLA:CPU compiling small programs, ~15 % tracing
+# and lowering them. Two settings, made before jax starts its backend and inherited by the scripts that
+# tests start as subprocesses:
+# - TEST_XLA_FLAGS: XLA:CPU's classic fusion emitters instead of the MLIR ones, and LLVM at O1 without
+#   its expensive passes. A STEAM + CS-PIBT rollout compiles ~2.3x faster (24.7 s -> 10.8 s here) and
+#   computes bit-identical values (test_test_settings.py checks rollouts and MAPF-GPT / PRIMAL2 logits
+#   byte for byte against default flags). O0 compiles faster still but rounds some floats differently
+#   (1 ulp in MAPF-GPT's logits), so the suite would no longer test what users run.
+# - a persistent compilation cache shared by the xdist workers and subprocesses: one module's programs
+#   are sometimes another's (the same rollout at the same shapes).
+# Benchmarks never run under these settings. STEAM_JAX_TEST_DEFAULT_XLA=1 runs the suite without them.
+TEST_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=1 "
+                  "--xla_llvm_disable_expensive_passes=true")
+if os.environ.get("STEAM_JAX_TEST_DEFAULT_XLA") != "1":
+    if TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAGS).strip()
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(REPO / ".pytest_cache" / "jax-compile"))
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 # Exact float32 matmuls everywhere in tests (logit parity with torch needs it; harmless elsewhere).
 jax.config.update("jax_default_matmul_precision", "highest")
 
-REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("STEAM_JAX_SHARED", REPO.parent / "shared"))
 BENCHMARK_MAPS = SHARED / "benchmark-maps"
+
+
+def host_devices_env(n: int, **extra) -> dict:
+    """The environment for a subprocess that needs ``n`` host CPU devices: the suite's XLA flags kept
+    (a plain ``XLA_FLAGS=...`` would drop them and compile at the slower default settings)."""
+    flags = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}").strip()
+    return dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu", **extra)
 
 
 def load_experiment(rel: str, name: str):

@@ -14,6 +14,7 @@ import xml.etree.ElementTree as ET
 
 import pytest
 
+from conftest import host_devices_env
 from steam_jax import cli, eval_config, evaluation, maps, viz
 from steam_jax.policies.mapf_gpt import load_checkpoint
 from steam_jax.policies.mapf_gpt.checkpoint import CHECKPOINT_ENV
@@ -148,7 +149,7 @@ def test_eval_devices_equals_one_device(tmp_path):
             assert cli.main(["eval", *args, "--devices", d, "--out", sys.argv[1] + d + ".json"]) == 0
         """
     )
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = host_devices_env(2)
     prefix = str(tmp_path / "dev")
     out = subprocess.run([sys.executable, "-c", script, prefix], capture_output=True, text=True, env=env, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]

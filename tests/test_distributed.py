@@ -17,6 +17,7 @@ import time
 
 import pytest
 
+from conftest import host_devices_env
 from steam_jax import distributed
 
 TINY = ["--max-steps", "12", "--quiet", "--agents", "4"]
@@ -162,7 +163,7 @@ def test_python_api_over_a_mesh_pads_and_keeps_every_key(tmp_path):
                           bool(np.any(np.asarray(ref["SoC"][0]) != np.asarray(ref["SoC"][1])))]))
         """
     )
-    env = dict(ENV, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = host_devices_env(2)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     same, shape, batch_same, beta_matters = json.loads(out.stdout.strip().splitlines()[-1])

@@ -12,6 +12,7 @@ import textwrap
 import numpy as np
 import pytest
 
+from conftest import host_devices_env
 from steam_jax import cli, eval_config, evaluation, maps
 from steam_jax.env import EnvConfig
 from steam_jax.policies.greedy import make_greedy_policy
@@ -109,7 +110,7 @@ def test_multi_device_results_identical_to_one_device(tmp_path):
         print(json.dumps([strip(one) == strip(four), len(one)]))
         """
     )
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    env = host_devices_env(4)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     same, n = json.loads(out.stdout.strip().splitlines()[-1])
