@@ -127,12 +127,17 @@ def _cell_specs(a, set_name, n):
     return cell_specs(set_name, n, a.eval_episodes)
 
 
+def _cells(a):
+    """The evaluation cells of this run: the toy grid under --tiny, else the issue's."""
+    return TINY_CELLS if a.tiny else CELLS
+
+
 def _bundle_tasks(a):
     """{cell: tasks} from --task-bundle, read (and checked against every cell) before any compute."""
     from steam_jax import evaluation
 
-    cells = TINY_CELLS if a.tiny else CELLS
-    return {f"{s}-{n}": evaluation.load_task_bundle(a.task_bundle, _cell_specs(a, s, n), _env_config(a)) for s, n in cells}
+    return {f"{s}-{n}": evaluation.load_task_bundle(a.task_bundle, _cell_specs(a, s, n), _env_config(a))
+            for s, n in _cells(a)}
 
 
 def _eval_grid(a, policy_path, out_json, source: str, bundle=None) -> dict:
@@ -148,7 +153,7 @@ def _eval_grid(a, policy_path, out_json, source: str, bundle=None) -> dict:
     if done and done.get("_setting") != {"policy": str(policy_path), "episodes": a.eval_episodes, "source": source}:
         done = {}  # another checkpoint or size: start the grid again
     done["_setting"] = {"policy": str(policy_path), "episodes": a.eval_episodes, "source": source}
-    for set_name, n in TINY_CELLS if a.tiny else CELLS:
+    for set_name, n in _cells(a):
         key = f"{set_name}-{n}"
         if key in done:
             continue
@@ -193,7 +198,7 @@ def main(argv=None) -> int:
     if a.make_task_bundle:
         from steam_jax import evaluation
 
-        specs = [sp for s, n in (TINY_CELLS if a.tiny else CELLS) for sp in _cell_specs(a, s, n)]
+        specs = [sp for s, n in _cells(a) for sp in _cell_specs(a, s, n)]
         path = evaluation.save_task_bundle(a.make_task_bundle, specs, _env_config(a))
         print(f"wrote {len(specs)} tasks to {path} ({path.stat().st_size} bytes)")
         return 0
