@@ -20,7 +20,8 @@ REPO = Path(__file__).resolve().parents[1]
 # Benchmarks never run under these settings. STEAM_JAX_TEST_DEFAULT_XLA=1 runs the suite without them.
 TEST_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=1 "
                   "--xla_llvm_disable_expensive_passes=true")
-if os.environ.get("STEAM_JAX_TEST_DEFAULT_XLA") != "1":
+SUITE_SETTINGS = os.environ.get("STEAM_JAX_TEST_DEFAULT_XLA") != "1"
+if SUITE_SETTINGS:
     if TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAGS).strip()
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(REPO / ".pytest_cache" / "jax-compile"))
@@ -37,11 +38,11 @@ SHARED = Path(os.environ.get("STEAM_JAX_SHARED", REPO.parent / "shared"))
 BENCHMARK_MAPS = SHARED / "benchmark-maps"
 
 
-def host_devices_env(n: int, **extra) -> dict:
+def host_devices_env(n: int) -> dict:
     """The environment for a subprocess that needs ``n`` host CPU devices: the suite's XLA flags kept
     (a plain ``XLA_FLAGS=...`` would drop them and compile at the slower default settings)."""
     flags = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}").strip()
-    return dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu", **extra)
+    return dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
 
 
 def load_experiment(rel: str, name: str):

@@ -11,7 +11,7 @@ import sys
 import textwrap
 
 import pytest
-from conftest import TEST_XLA_FLAGS
+from conftest import SUITE_SETTINGS, TEST_XLA_FLAGS
 
 # Digests of raw bytes, so one ulp of difference fails (XLA at O0 does fail this: 1 ulp in MAPF-GPT's
 # logits). Covered: a sampled greedy + STEAM rollout (env, BFS and Bellman fields, STEAM's update and
@@ -60,7 +60,7 @@ def _run(ckpt, env):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.skipif(os.environ.get("STEAM_JAX_TEST_DEFAULT_XLA") == "1", reason="suite runs at default flags")
+@pytest.mark.skipif(not SUITE_SETTINGS, reason="STEAM_JAX_TEST_DEFAULT_XLA=1: the suite runs at default flags")
 def test_suite_compiler_settings_compute_what_default_flags_compute(tiny_checkpoint):
     assert TEST_XLA_FLAGS in os.environ["XLA_FLAGS"] and os.environ.get("JAX_COMPILATION_CACHE_DIR")
     default = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
