@@ -1,14 +1,14 @@
 #!/bin/bash
 # Issue 14: choose MAPF-GPT's size by closed-loop success, not validation loss. One data stream (data
 # seed 0), one schedule (2,400 steps of 64 = 153,600 samples, cosine 1e-3 -> 1e-4 after 30 warmup
-# steps, bf16), three shapes: 2l64, 3l128 (v1's shape) and the official 2M. Then each finished model
-# plays the held-out closed-loop set of gpt_learning_curve.py (paired episodes and keys).
+# steps, bf16), three shapes: 2l64, 3l128 (v1's shape) and the official 2M; and 2l64 again at 4x the
+# steps (equal CPU time to 3l128, see ARMS below). Then each finished model plays the held-out closed-loop set of gpt_learning_curve.py (paired episodes and keys).
 #
 #   DATA=/work/data RUNS=/work/runs/size nice -n 10 experiments/model_size_study.sh
 #
 # Resumable at every stage: the data is kept, each training resumes exactly from its train_state
 # (--resume), the curve skips checkpoints it has already scored (sha256). Rerun the same command
-# after an interruption. STOP=N stops every training at step N (the schedule is unchanged).
+# after an interruption. STOP=N stops every training at step N (the 2l64x4 arm at 4N; the schedules are unchanged).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${DATA:?set DATA (dataset directory, outside the repo)}
@@ -17,14 +17,21 @@ STOP=${STOP:-2400}
 OUT=${OUT:-experiments/results/model_size.json}
 [ -f "$DATA/train/manifest.json" ] || python -m steam_jax.cli data --out "$DATA/train" --budget 160000 --quiet
 [ -f "$DATA/val/manifest.json" ] || python -m steam_jax.cli data --out "$DATA/val" --map-seed-offset 1000000 --budget 9000 --quiet
-for m in "2l64:--n-layer 2 --n-head 2 --n-embd 64" "3l128:--n-layer 3 --n-head 4 --n-embd 128" "2M:--model 2M"; do
-  name=${m%%:*}; args=${m#*:}; run=$RUNS/$name
+# ARMS picks a subset by name (e.g. ARMS="2l64x4"). 2l64x4 is 2l64 at 4x the steps (its own cosine over
+# 9,600 steps, the same data repeated ~3.8 times): about 3l128's training CPU time (median step 0.65 s
+# against 2.35 s here), so it compares the shapes per CPU-hour, not per sample.
+ARMS=${ARMS:-2l64 3l128 2M 2l64x4}
+for m in "2l64:2400:--n-layer 2 --n-head 2 --n-embd 64" "3l128:2400:--n-layer 3 --n-head 4 --n-embd 128" \
+         "2M:2400:--model 2M" "2l64x4:9600:--n-layer 2 --n-head 2 --n-embd 64"; do
+  name=${m%%:*}; rest=${m#*:}; iters=${rest%%:*}; args=${rest#*:}; run=$RUNS/$name
+  [[ " $ARMS " == *" $name "* ]] || continue
+  stop=$(( STOP * iters / 2400 ))
   resume=(); [ -f "$run/train_state.msgpack" ] && resume=(--resume)
   # shellcheck disable=SC2086  # $args is a list of flags
   python -m steam_jax.cli train --data "$DATA/train" --val "$DATA/val" --out "$run" $args --batch-size 64 \
-      --micro-batch 32 --dtype bfloat16 --max-iters 2400 --warmup-iters 30 --lr 1e-3 --stop-step "$STOP" \
+      --micro-batch 32 --dtype bfloat16 --max-iters "$iters" --warmup-iters 30 --lr 1e-3 --stop-step "$stop" \
       --quiet "${resume[@]}"
-  if [ "$STOP" -ge 2400 ]; then
-    python experiments/gpt_learning_curve.py --out "$OUT" --checkpoint "$name-2400=$run/policy.msgpack"
+  if [ "$stop" -ge "$iters" ]; then
+    python experiments/gpt_learning_curve.py --out "$OUT" --checkpoint "$name-$iters=$run/policy.msgpack"
   fi
 done
