@@ -35,6 +35,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import _machine
+
 REPO = Path(__file__).resolve().parents[1]
 
 #: XLA:CPU flag sets (names in jaxlib 0.7.1 and 0.10.2 alike; unknown flags abort XLA, so the
@@ -272,7 +274,7 @@ def main(argv=None):
         spec["micros"] = sorted(set(spec["micros"]) | {32})
     flags = ["default"] + [f for f in args.flags if f != "default"]
     print(f"# bench_cpu_stack {time.strftime('%Y-%m-%d %H:%M:%S %Z')} on {os.uname().nodename}, "
-          f"{os.cpu_count()} cpus; start: {_uptime()}")
+          f"{_machine.describe()}; start: {_uptime()}")
     print(f"# spec {json.dumps(spec)} flags {flags} rounds {args.rounds}")
     cells: dict[tuple, list[float]] = {}
     cpu_cells: dict[tuple, list[float]] = {}

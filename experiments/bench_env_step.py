@@ -29,7 +29,6 @@ import argparse
 import datetime
 import importlib.util
 import os
-import platform
 import statistics
 import sys
 import time
@@ -58,6 +57,7 @@ import numpy as np  # noqa: E402
 
 warnings.filterwarnings("ignore")
 
+import _machine  # noqa: E402
 from steam_jax import env as E  # noqa: E402
 from steam_jax import pogema_bridge as B  # noqa: E402
 
@@ -245,7 +245,7 @@ def main(argv=None):
         raise ValueError(f"--chunk must be >= 1 and divide --steps={args.steps}, got {args.chunk}")
 
     now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    print(f"# bench_env_step {now}; {platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} "
+    print(f"# bench_env_step {now}; {_machine.describe()}, jax {jax.__version__} "
           f"({jax.default_backend()}); load {os.getloadavg()}")
     print(f"# {args.episodes} distinct tasks {args.size}x{args.size} d={args.density}, N={args.agents}, "
           f"{args.steps} steps, {args.collision}/{args.on_target}, actions {args.draw} every {args.chunk} "

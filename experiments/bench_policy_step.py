@@ -6,7 +6,8 @@ One jitted ``runner.batch_rollout`` (observation / tokenizer + network + env ste
 per arm, on the protocol's dense PRIMAL2 mazes (``maps.primal2_maze_map``, w = 40, 43x43, map seeds
 1000 + e, task seed e), ``finish``, soft collisions, argmax. Arms: ``greedy`` (no network), the shipped
 ``mapf-gpt`` (``checkpoints/mapf-gpt-3l128-cpu``), MAPF-GPT-2M's shape with random weights (the
-official model's cost; weights do not change the time), the shipped ``primal2``; each network arm in
+official model's cost; weights do not change the time; ``mapf-gpt-2l64-random`` likewise for the size
+study's 2-layer 64-wide shape), the shipped ``primal2``; each network arm in
 float32 and bfloat16. Compilation is excluded (one warm-up call); the timed calls of all arms are
 interleaved round by round, so drift of a shared VM hits every arm alike, and the median round is
 reported. Prints one JSON line per arm: ms per agent-step (wall and process CPU, XLA's threads
@@ -21,6 +22,13 @@ import os
 import statistics
 import time
 
+import _machine
+
+
+# network shapes timed with random weights (weights do not change the time): the official 2M, and the
+# size study's 2l64 (experiments/model_size_study.sh)
+RANDOM_SHAPES = {"mapf-gpt-2M-random": "2M", "mapf-gpt-2l64-random": {"n_layer": 2, "n_head": 2, "n_embd": 64}}
+
 
 def _arms(names, dtypes):
     import jax
@@ -33,8 +41,8 @@ def _arms(names, dtypes):
             yield name, None, make_policy("greedy")
             continue
         for dt in dtypes:
-            if name == "mapf-gpt-2M-random":
-                cfg = mapf_gpt.get_config("2M")
+            if name in RANDOM_SHAPES:
+                cfg = mapf_gpt.get_config(RANDOM_SHAPES[name])
                 pol = mapf_gpt.make_mapf_gpt_policy(cfg, mapf_gpt.init_params(cfg, jax.random.PRNGKey(0)), dtype=dt)
             else:
                 pol = make_policy(name, dtype=dt)
@@ -54,7 +62,7 @@ def main():
         if getattr(args, k) < 1:
             ap.error(f"--{k} must be >= 1, got {getattr(args, k)}")
     names = args.policies.split(",")
-    known = ("greedy", "mapf-gpt", "mapf-gpt-2M-random", "primal2")
+    known = ("greedy", "mapf-gpt", *RANDOM_SHAPES, "primal2")
     if bad := [n for n in names if n not in known]:
         ap.error(f"unknown --policies {bad}; choose from {known}")
     dtypes = args.dtypes.split(",")
@@ -66,7 +74,7 @@ def main():
     from steam_jax import maps, runner, tasks
     from steam_jax.env import EnvConfig
 
-    print(json.dumps({"cpus": os.cpu_count(), "load_avg": os.getloadavg(), "jax": jax.__version__,
+    print(json.dumps({"cpu": _machine.cpu(), "load_avg": os.getloadavg(), "jax": jax.__version__,
                       "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}), flush=True)
     ts = [tasks.sample_task(jax.random.PRNGKey(e), maps.parse_map(maps.primal2_maze_map(1000 + e, 40)), args.agents)
           for e in range(args.episodes)]

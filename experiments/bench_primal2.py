@@ -20,6 +20,8 @@ import json
 import os
 import time
 
+import _machine
+
 
 _CPU = {}
 
@@ -120,7 +122,7 @@ def main():
     ap.add_argument("--dtype", default="float32")
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
-    print(json.dumps({"cpus": os.cpu_count(), "load_avg": os.getloadavg()}), flush=True)
+    print(json.dumps({"cpu": _machine.cpu(), "load_avg": os.getloadavg()}), flush=True)
     for w in args.what.split(","):
         {"forward": bench_forward, "rollout": bench_rollout, "train": bench_train}[w](args)
 

@@ -32,6 +32,8 @@ import time
 
 import numpy as np
 
+import _machine
+
 
 def _median_times(fns: dict, repeats: int, prepare=None) -> dict:
     """fns: name -> zero-arg callable returning something to block on. -> name -> (wall, cpu) medians."""
@@ -239,7 +241,7 @@ def main():
         raise SystemExit(f"bad --what {bad} (choose from train,net,forward,conv) or --repeats {args.repeats}")
     import jax
 
-    print(json.dumps({"jax": jax.__version__, "python": platform.python_version(), "cpus": os.cpu_count(),
+    print(json.dumps({"jax": jax.__version__, "python": platform.python_version(), "cpu": _machine.cpu(),
                       "load_avg": [round(x, 2) for x in os.getloadavg()],
                       "date": time.strftime("%Y-%m-%d %H:%M"), "repeats": args.repeats}), flush=True)
     out = []

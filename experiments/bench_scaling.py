@@ -46,6 +46,8 @@ import sys
 import time
 from pathlib import Path
 
+import _machine
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -224,7 +226,7 @@ def main(argv=None) -> int:
 
         check_writable(a.out)
     started = datetime.datetime.now(datetime.timezone.utc)
-    print(f"# bench_scaling {started:%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} CPUs, "
+    print(f"# bench_scaling {started:%Y-%m-%d %H:%M} UTC, {platform.node()}, {_machine.describe()}, "
           f"load {os.getloadavg()[0]:.1f}; N={','.join(map(str, a.agents))}, {a.max_steps} steps", flush=True)
     rows = []
     for arm in arms:
@@ -240,7 +242,7 @@ def main(argv=None) -> int:
     if a.out:
         from steam_jax._io import atomic_write_json
 
-        atomic_write_json(a.out, {"started": started.isoformat(), "cpus": os.cpu_count(), "host": platform.node(),
+        atomic_write_json(a.out, {"started": started.isoformat(), "cpus": os.cpu_count(), "cpu": _machine.cpu(), "host": platform.node(),
                                   "argv": sys.argv[1:], "rows": rows})
     return 0
 

@@ -13,6 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import _machine
+
 from steam_jax.policies.mapf_gpt.model import init_params
 from steam_jax.train.trainer import TrainConfig, make_optimizer, make_train_step
 
@@ -24,6 +26,8 @@ def main():
     ap.add_argument("--dtype", default="bfloat16")
     ap.add_argument("--steps", type=int, default=3)
     args = ap.parse_args()
+    print(f"# bench_train_step {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; {_machine.describe()}; "
+          f"jax {jax.__version__}, batch {args.batch}, micro {args.micro}, {args.dtype}")
     base = None
     for layers, heads, width in [(5, 5, 160), (3, 4, 128), (2, 4, 128)]:
         cfg = TrainConfig(n_layer=layers, n_head=heads, n_embd=width, batch_size=args.batch,

@@ -29,6 +29,8 @@ import subprocess
 import sys
 import time
 
+import _machine
+
 FLAG_SETS = {
     "default": "",
     "classic": "--xla_cpu_use_fusion_emitters=false",
@@ -105,7 +107,7 @@ def main(argv=None):
         return 0
 
     print(f"# {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M UTC}, {platform.node()}, "
-          f"{os.cpu_count()} CPUs; {a.episodes} episodes, {a.size}x{a.size} d=0.3, {a.agents} agents, "
+          f"{_machine.describe()}; {a.episodes} episodes, {a.size}x{a.size} d=0.3, {a.agents} agents, "
           f"{a.steps} steps, {a.rounds} rounds x {a.repeats} repeats", flush=True)
     args = [sys.executable, __file__, "--worker"] + [f"--{k}={getattr(a, k)}" for k in
                                                      ("episodes", "size", "agents", "steps", "repeats")]
