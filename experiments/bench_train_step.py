@@ -3,7 +3,8 @@
     nice -n 10 python experiments/bench_train_step.py [--batch 64 --micro 32 --dtype bfloat16]
 
 Random tokens/labels; one jitted step (grad accumulation over micro-batches, AdamW); reports the
-mean of 3 steps after compilation. Ratios are against the official 2M size measured in the same run.
+mean of 3 steps after compilation. Ratios are against the first --shapes entry (default: the official
+2M size) measured in the same run.
 """
 
 import argparse
@@ -25,11 +26,18 @@ def main():
     ap.add_argument("--micro", type=int, default=32)
     ap.add_argument("--dtype", default="bfloat16")
     ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--shapes", default="5x5x160,3x4x128,2x4x128",
+                    help="LAYERSxHEADSxWIDTH list; the first is the ratios' baseline (default: 2M first)")
     args = ap.parse_args()
+    try:
+        shapes = [tuple(int(v) for v in s.split("x")) for s in args.shapes.split(",")]
+        assert all(len(s) == 3 and min(s) >= 1 for s in shapes)
+    except (ValueError, AssertionError):
+        ap.error(f"--shapes: expected e.g. 5x5x160,2x2x64, got {args.shapes!r}")
     print(f"# bench_train_step {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; {_machine.describe()}; "
           f"jax {jax.__version__}, batch {args.batch}, micro {args.micro}, {args.dtype}")
     base = None
-    for layers, heads, width in [(5, 5, 160), (3, 4, 128), (2, 4, 128)]:
+    for layers, heads, width in shapes:
         cfg = TrainConfig(n_layer=layers, n_head=heads, n_embd=width, batch_size=args.batch,
                           micro_batch=args.micro, dtype=args.dtype)
         params = init_params(cfg.model_config(), jax.random.PRNGKey(0))
@@ -48,7 +56,7 @@ def main():
         dt = (time.time() - t0) / args.steps
         base = base or dt
         print(f"{layers}L/{heads}H/{width}: {cfg.model_config().num_params():,} params, {dt:.2f} s/step, "
-              f"{args.batch / dt * 3600:,.0f} samples/h, speed x{base / dt:.2f} vs 2M")
+              f"{args.batch / dt * 3600:,.0f} samples/h, speed x{base / dt:.2f} vs {shapes[0][0]}L/{shapes[0][1]}H/{shapes[0][2]}")
 
 
 if __name__ == "__main__":

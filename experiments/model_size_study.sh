@@ -1,14 +1,14 @@
 #!/bin/bash
 # Issue 14: choose MAPF-GPT's size by closed-loop success, not validation loss. One data stream (data
 # seed 0), one schedule (2,400 steps of 64 = 153,600 samples, cosine 1e-3 -> 1e-4 after 30 warmup
-# steps, bf16), three shapes: 2l64, 3l128 (v1's shape) and the official 2M; and 2l64 again at 4x the
+# steps, bf16), three shapes: 2l64, 3l128 (v1's shape) and the official 2M; and 2l64 again at 5x the
 # steps (equal CPU time to 3l128, see ARMS below). Then each finished model plays the held-out closed-loop set of gpt_learning_curve.py (paired episodes and keys).
 #
 #   DATA=/work/data RUNS=/work/runs/size nice -n 10 experiments/model_size_study.sh
 #
 # Resumable at every stage: the data is kept, each training resumes exactly from its train_state
 # (--resume), the curve skips checkpoints it has already scored (sha256). Rerun the same command
-# after an interruption. STOP=N stops every training at step N (the 2l64x4 arm at 4N; the schedules are unchanged).
+# after an interruption. STOP=N stops every training at step N (the 2l64x5 arm at 5N; the schedules are unchanged).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${DATA:?set DATA (dataset directory, outside the repo)}
@@ -17,12 +17,13 @@ STOP=${STOP:-2400}
 OUT=${OUT:-experiments/results/model_size.json}
 [ -f "$DATA/train/manifest.json" ] || python -m steam_jax.cli data --out "$DATA/train" --budget 160000 --quiet
 [ -f "$DATA/val/manifest.json" ] || python -m steam_jax.cli data --out "$DATA/val" --map-seed-offset 1000000 --budget 9000 --quiet
-# ARMS picks a subset by name (e.g. ARMS="2l64x4"). 2l64x4 is 2l64 at 4x the steps (its own cosine over
-# 9,600 steps, the same data repeated ~3.8 times): about 3l128's training CPU time (median step 0.65 s
-# against 2.35 s here), so it compares the shapes per CPU-hour, not per sample.
-ARMS=${ARMS:-2l64 3l128 2M 2l64x4}
+# ARMS picks a subset by name (e.g. ARMS="2l64x5"). 2l64x5 is 2l64 at 5x the steps (its own cosine over
+# 12,000 steps = 768,000 samples, v2's count, the same data repeated ~4.8 times): 3l128's training CPU
+# time (a 2l64 step costs 1/5.1 of a 3l128 step, bench_train_step, session 15), so it compares the
+# shapes per CPU-hour, not per sample.
+ARMS=${ARMS:-2l64 3l128 2M 2l64x5}
 for m in "2l64:2400:--n-layer 2 --n-head 2 --n-embd 64" "3l128:2400:--n-layer 3 --n-head 4 --n-embd 128" \
-         "2M:2400:--model 2M" "2l64x4:9600:--n-layer 2 --n-head 2 --n-embd 64"; do
+         "2M:2400:--model 2M" "2l64x5:12000:--n-layer 2 --n-head 2 --n-embd 64"; do
   name=${m%%:*}; rest=${m#*:}; iters=${rest%%:*}; args=${rest#*:}; run=$RUNS/$name
   [[ " $ARMS " == *" $name "* ]] || continue
   stop=$(( STOP * iters / 2400 ))
