@@ -73,6 +73,19 @@ def paired(a: list[dict], b: list[dict], key: str):
     return (d[key], d["n"]) if d else ((float("nan"), float("nan")), 0)
 
 
+def add_row(out: Path, doc: dict, name: str, row: dict) -> dict:
+    """Write ``doc`` with ``row`` under ``name``, keeping rows another process wrote to ``out`` since
+    ``doc`` was read (two size-study arms can finish their evaluations into one file). Returns the
+    merged document."""
+    if out.exists():
+        fresh = json.loads(out.read_text())
+        if fresh.get("held_out") == doc["held_out"] and fresh.get("dtype") == doc["dtype"]:
+            doc = {**doc, "rows": {**doc["rows"], **fresh["rows"]}}
+    doc = {**doc, "rows": {**doc["rows"], name: row}}
+    atomic_write_json(out, doc)
+    return doc
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", action="append", required=True, help="NAME=PATH[@SAMPLES]; repeat")
@@ -111,8 +124,7 @@ def main(argv=None) -> int:
         res = evaluate_held_out(HELD_OUT, cfg, jax.tree_util.tree_map(jnp.asarray, params), dtype=args.dtype)
         res.update(sha256=digest, path=str(path), samples=samples, eval_wall_s=round(time.time() - t, 1),
                    date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
-        doc["rows"][name] = res
-        atomic_write_json(out, doc)
+        doc = add_row(out, doc, name, res)
         print(f"{name}: CSR {res['CSR'][0]:.3f}±{res['CSR'][1]:.3f} ISR {res['ISR'][0]:.3f}±{res['ISR'][1]:.3f} "
               f"({res['eval_wall_s']} s)", flush=True)
     done = [n for n in names if n in doc["rows"]]

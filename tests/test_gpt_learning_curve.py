@@ -58,3 +58,14 @@ def test_paired_column_is_the_mean_per_episode_difference(curve):
     assert n == 4 and m == pytest.approx((0.5 + 0 + 0.25 + 0.5) / 4)
     table = curve.render(doc, ["ref", "new"], "ref")
     assert "| new | 64 | 0.750" in table and "+0.500 ±" in table and "+0.312 ±" in table
+
+
+def test_a_row_written_meanwhile_by_another_process_is_kept(curve, tmp_path):
+    out = tmp_path / "size.json"
+    cfg = {"format": curve.FORMAT, "held_out": {"eval_episodes": 2}, "dtype": "bfloat16"}
+    mine = {**cfg, "rows": {"old": {"CSR": [0.1, 0.0]}}}           # what this process read at its start
+    out.write_text(json.dumps({**cfg, "rows": {"old": {"CSR": [0.1, 0.0]}, "theirs": {"CSR": [0.5, 0.0]}}}))
+    merged = curve.add_row(out, mine, "mine", {"CSR": [0.9, 0.0]})  # the other arm finished first
+    on_disk = json.loads(out.read_text())
+    assert on_disk == merged and set(on_disk["rows"]) == {"old", "theirs", "mine"}
+    assert on_disk["rows"]["mine"] == {"CSR": [0.9, 0.0]} and on_disk["rows"]["theirs"] == {"CSR": [0.5, 0.0]}
