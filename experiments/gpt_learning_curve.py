@@ -73,14 +73,24 @@ def paired(a: list[dict], b: list[dict], key: str):
     return (d[key], d["n"]) if d else ((float("nan"), float("nan")), 0)
 
 
+def read_existing(out: Path, doc: dict) -> dict | None:
+    """The document already at ``out`` (None if there is none); refused if it was made with another
+    held-out config or dtype than ``doc``, whose rows it must not be mixed with."""
+    if not out.exists():
+        return None
+    old = json.loads(out.read_text())
+    if old.get("format") != FORMAT or old.get("held_out") != doc["held_out"] or old.get("dtype") != doc["dtype"]:
+        raise ValueError(f"{out} was made with another held-out config or dtype; use another --out")
+    return old
+
+
 def add_row(out: Path, doc: dict, name: str, row: dict) -> dict:
     """Write ``doc`` with ``row`` under ``name``, keeping rows another process wrote to ``out`` since
     ``doc`` was read (two size-study arms can finish their evaluations into one file). Returns the
     merged document."""
-    if out.exists():
-        fresh = json.loads(out.read_text())
-        if fresh.get("held_out") == doc["held_out"] and fresh.get("dtype") == doc["dtype"]:
-            doc = {**doc, "rows": {**doc["rows"], **fresh["rows"]}}
+    fresh = read_existing(out, doc)
+    if fresh is not None:
+        doc = {**doc, "rows": {**doc["rows"], **fresh["rows"]}}
     doc = {**doc, "rows": {**doc["rows"], name: row}}
     atomic_write_json(out, doc)
     return doc
@@ -105,11 +115,7 @@ def main(argv=None) -> int:
         raise ValueError(f"--reference {ref!r} is not one of {names}")
     out = Path(args.out)
     doc = {"format": FORMAT, "held_out": held_out_fields(HELD_OUT), "dtype": args.dtype, "rows": {}}
-    if out.exists():
-        old = json.loads(out.read_text())
-        if old.get("format") != FORMAT or old.get("held_out") != doc["held_out"] or old.get("dtype") != args.dtype:
-            raise ValueError(f"{out} was made with another held-out config or dtype; use another --out")
-        doc = old
+    doc = read_existing(out, doc) or doc
     t0 = time.time()
     for name, path, samples in ckpts:
         digest = resumable.file_digest(path)

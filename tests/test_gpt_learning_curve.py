@@ -69,3 +69,13 @@ def test_a_row_written_meanwhile_by_another_process_is_kept(curve, tmp_path):
     on_disk = json.loads(out.read_text())
     assert on_disk == merged and set(on_disk["rows"]) == {"old", "theirs", "mine"}
     assert on_disk["rows"]["mine"] == {"CSR": [0.9, 0.0]} and on_disk["rows"]["theirs"] == {"CSR": [0.5, 0.0]}
+
+
+def test_a_file_replaced_meanwhile_by_another_config_is_refused_not_overwritten(curve, tmp_path):
+    out = tmp_path / "size.json"
+    cfg = {"format": curve.FORMAT, "held_out": {"eval_episodes": 2}, "dtype": "bfloat16"}
+    theirs = json.dumps({**cfg, "dtype": "float32", "rows": {"theirs": {"CSR": [0.5, 0.0]}}})
+    out.write_text(theirs)
+    with pytest.raises(ValueError, match="another held-out config or dtype"):
+        curve.add_row(out, {**cfg, "rows": {}}, "mine", {"CSR": [0.9, 0.0]})
+    assert out.read_text() == theirs
