@@ -29,11 +29,10 @@ def main():
     ap.add_argument("--shapes", default="5x5x160,3x4x128,2x4x128",
                     help="LAYERSxHEADSxWIDTH list; the first is the ratios' baseline (default: 2M first)")
     args = ap.parse_args()
-    try:
-        shapes = [tuple(int(v) for v in s.split("x")) for s in args.shapes.split(",")]
-        assert all(len(s) == 3 and min(s) >= 1 for s in shapes)
-    except (ValueError, AssertionError):
+    parts = [s.split("x") for s in args.shapes.split(",")]
+    if not all(len(p) == 3 and all(v.isdigit() and int(v) >= 1 for v in p) for p in parts):
         ap.error(f"--shapes: expected e.g. 5x5x160,2x2x64, got {args.shapes!r}")
+    shapes = [tuple(int(v) for v in p) for p in parts]
     print(f"# bench_train_step {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; {_machine.describe()}; "
           f"jax {jax.__version__}, batch {args.batch}, micro {args.micro}, {args.dtype}")
     base = None

@@ -2,13 +2,15 @@
 # Issue 14: choose MAPF-GPT's size by closed-loop success, not validation loss. One data stream (data
 # seed 0), one schedule (2,400 steps of 64 = 153,600 samples, cosine 1e-3 -> 1e-4 after 30 warmup
 # steps, bf16), three shapes: 2l64, 3l128 (v1's shape) and the official 2M; and 2l64 again at 5x the
-# steps (equal CPU time to 3l128, see ARMS below). Then each finished model plays the held-out closed-loop set of gpt_learning_curve.py (paired episodes and keys).
+# steps (equal CPU time to 3l128, see ARMS below). Then each finished model plays the held-out
+# closed-loop set of gpt_learning_curve.py (paired episodes and keys).
 #
 #   DATA=/work/data RUNS=/work/runs/size nice -n 10 experiments/model_size_study.sh
 #
 # Resumable at every stage: the data is kept, each training resumes exactly from its train_state
 # (--resume), the curve skips checkpoints it has already scored (sha256). Rerun the same command
-# after an interruption. STOP=N stops every training at step N (the 2l64x5 arm at 5N; the schedules are unchanged).
+# after an interruption. STOP=N stops every training at step N (the 2l64x5 arm at 5N; the schedules
+# are unchanged).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${DATA:?set DATA (dataset directory, outside the repo)}
