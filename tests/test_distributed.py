@@ -186,28 +186,41 @@ def test_bad_job_arguments_are_refused_before_joining():
         distributed.initialize("127.0.0.1:1", 2, 0)
 
 
-def test_processes_reaching_the_gather_far_apart_still_gather(tmp_path):
+LATE_GATHER = textwrap.dedent(
+    """
+    import sys, time, json
+    from steam_jax import distributed
+    pid = int(sys.argv[2])
+    distributed.initialize(sys.argv[1], 2, pid, init_timeout=90, heartbeat_timeout=20, announce=False)
+    import jax, numpy as np
+    mesh = distributed.episode_mesh()
+    x = distributed.put(np.arange(4, dtype=np.int32), distributed.episode_sharding(mesh))
+    if pid == 1:
+        time.sleep(40)  # > gloo's 30 s rendezvous timeout
+    print(json.dumps(distributed.to_host(x).tolist()), flush=True)
+    """
+)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def late_gather_job(tmp_path_factory):
+    """The job of the last test, started when the module starts: it mostly sleeps, so its 40 s run
+    beside this module's other tests instead of after them (the suite's wall time is its budget)."""
+    port, cwd = _port(), tmp_path_factory.mktemp("late_gather")
+    ps = [subprocess.Popen([sys.executable, "-c", LATE_GATHER, f"127.0.0.1:{port}", str(i)], env=ENV, text=True,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=cwd) for i in range(2)]
+    yield ps
+    for p in ps:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+
+
+def test_processes_reaching_the_gather_far_apart_still_gather(late_gather_job):
     """A process that finishes its episodes minutes after the others (uneven STEAM work) must not
     fail the job: gloo's own rendezvous gives up after ~30 s, so ``to_host`` waits at a
     coordination-service barrier first. Here process 1 arrives 40 s late; both get the whole array."""
-    script = textwrap.dedent(
-        """
-        import sys, time, json
-        from steam_jax import distributed
-        pid = int(sys.argv[2])
-        distributed.initialize(sys.argv[1], 2, pid, init_timeout=60, heartbeat_timeout=20, announce=False)
-        import jax, numpy as np
-        mesh = distributed.episode_mesh()
-        x = distributed.put(np.arange(4, dtype=np.int32), distributed.episode_sharding(mesh))
-        if pid == 1:
-            time.sleep(40)  # > gloo's 30 s rendezvous timeout
-        print(json.dumps(distributed.to_host(x).tolist()), flush=True)
-        """
-    )
-    port = _port()
-    ps = [subprocess.Popen([sys.executable, "-c", script, f"127.0.0.1:{port}", str(i)], env=ENV, text=True,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path) for i in range(2)]
-    outs = [p.communicate(timeout=240) for p in ps]
-    for p, (out, err) in zip(ps, outs):
+    outs = [p.communicate(timeout=240) for p in late_gather_job]
+    for p, (out, err) in zip(late_gather_job, outs):
         assert p.returncode == 0, err[-3000:]
         assert json.loads(out.strip().splitlines()[-1]) == [0, 1, 2, 3]
