@@ -1,5 +1,6 @@
-"""experiments/model_card_eval.py bookkeeping (no rollouts): the order of the plan, the shield-cell
-choice, and importing cells from a run with more episodes (issue 14's 32-episode target cells)."""
+"""experiments/model_card_eval.py bookkeeping: the order of the plan, the shield-cell choice, importing
+cells from a run with more episodes (issue 14's 32-episode target cells), and resuming a cell mid-way
+(one tiny greedy cell is played for that)."""
 
 from __future__ import annotations
 
@@ -64,3 +65,47 @@ def test_earlier_checkpoint_column_takes_the_longest_run_per_cell(card, tmp_path
     assert "earlier checkpoint CSR (episodes)" in table.splitlines()[0] and "episodes (model)" in table
     row = [line for line in table.splitlines() if line.startswith("| 16 |")][0]
     assert "| v1: 1.000±0.000 (32) |" in row and row.count("|") == 15
+
+
+def test_a_run_killed_mid_cell_resumes_from_its_last_episode(card, tmp_path, tiny_checkpoint, monkeypatch):
+    """A cell's finished episodes go to OUT.partial after every chunk, so a run stopped mid-cell (a
+    session's end) runs only the rest of it, and the cell then equals an uninterrupted run's."""
+    real = card.evaluation.evaluate
+
+    class Killed(Exception):
+        pass
+
+    def killed_after_one_chunk(*a, on_chunk, **kw):
+        def once(new):
+            on_chunk(new)
+            raise Killed
+        return real(*a, on_chunk=once, **kw)
+
+    argv = ["--checkpoint", str(tiny_checkpoint), "--episodes", "3", "--cells", "random-8", "--arms", "greedy",
+            "--chunk-size", "1", "--out"]
+    out, ref = tmp_path / "card.json", tmp_path / "ref.json"
+    monkeypatch.setattr(card.evaluation, "evaluate", killed_after_one_chunk)
+    with pytest.raises(Killed):
+        card.main(argv + [str(out)])
+    partial = card.resumable.partial_path(out)
+    assert not out.exists() and partial.exists()
+    assert [len(v) for v in json.loads(partial.read_text())["cells"].values()] == [1]
+
+    seen = []
+
+    def counting(*a, done, **kw):
+        seen.append(len(done))
+        return real(*a, done=done, **kw)
+
+    monkeypatch.setattr(card.evaluation, "evaluate", counting)
+    card.main(argv + [str(out)])
+    card.main(argv + [str(ref)])
+    assert seen == [1, 0] and not partial.exists()
+    strip = lambda recs: [(r["env_grid_search"], {k: v for k, v in r["metrics"].items() if not k.startswith("runtime")})  # noqa: E731
+                          for r in recs]
+    assert strip(json.loads(out.read_text())["records"]) == strip(json.loads(ref.read_text())["records"])
+
+    # episodes of another run's setting are refused, naming the file
+    card.save_partial(out, {"checkpoint": "other.msgpack"}, {"random-8 greedy": {0: {}}})
+    with pytest.raises(SystemExit, match="another run"):
+        card.main(argv + [str(out)])
