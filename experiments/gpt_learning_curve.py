@@ -14,7 +14,9 @@ what it is then reported on.
 ``--checkpoint NAME=PATH[@SAMPLES]``: SAMPLES (training samples seen) is taken from the name's
 trailing step (``...-STEP``, x batch 64) when not given, else left unknown. Each finished checkpoint is
 written at once (atomically) and skipped when the script is rerun with the same file (sha256); a
-file made with another held-out config is refused. Prints the curve and each row's paired difference
+file made with another held-out config is refused. A checkpoint's finished chunks wait in
+``OUT.<sha256[:16]>.partial`` until its row is written, so a run killed mid-evaluation (a 2M model
+takes an hour here) resumes from its last chunk with the same result. Prints the curve and each row's paired difference
 against ``--reference`` (default: the first checkpoint).
 """
 
@@ -84,6 +86,25 @@ def read_existing(out: Path, doc: dict) -> dict | None:
     return old
 
 
+def partial_path(out: Path, digest: str) -> Path:
+    """Where the finished chunks of one checkpoint's evaluation wait (one file per checkpoint, so two
+    processes evaluating into one ``out`` never write the same file; not ``*.json``)."""
+    return Path(f"{out}.{digest[:16]}.partial")
+
+
+def load_partial(out: Path, doc: dict, digest: str) -> dict:
+    """Episodes an interrupted evaluation of this checkpoint finished: ``{index: {steps, CSR, ISR}}``.
+    A partial file of another held-out config or dtype is refused."""
+    p = partial_path(out, digest)
+    if not p.exists():
+        return {}
+    part = json.loads(p.read_text())
+    if (part.get("format") != FORMAT + ".partial" or part.get("held_out") != doc["held_out"]
+            or part.get("dtype") != doc["dtype"] or part.get("sha256") != digest):
+        raise ValueError(f"{p} holds another held-out config, dtype or checkpoint; delete it or use another --out")
+    return {int(k): v for k, v in part["episodes"]}
+
+
 def add_row(out: Path, doc: dict, name: str, row: dict) -> dict:
     """Write ``doc`` with ``row`` under ``name``, keeping rows another process wrote to ``out`` since
     ``doc`` was read (two size-study arms can finish their evaluations into one file). Returns the
@@ -127,10 +148,22 @@ def main(argv=None) -> int:
             break
         cfg, params = load_checkpoint(path)
         t = time.time()
-        res = evaluate_held_out(HELD_OUT, cfg, jax.tree_util.tree_map(jnp.asarray, params), dtype=args.dtype)
+        finished = load_partial(out, doc, digest)
+        if finished:
+            print(f"{name}: resuming after {len(finished)} finished episodes", flush=True)
+
+        def keep(new, finished=finished, digest=digest):  # after every chunk, so a killed run loses one chunk at most
+            finished.update(new)
+            atomic_write_json(partial_path(out, digest), {
+                "format": FORMAT + ".partial", "held_out": doc["held_out"], "dtype": doc["dtype"], "sha256": digest,
+                "episodes": sorted([k, v] for k, v in finished.items())})
+
+        res = evaluate_held_out(HELD_OUT, cfg, jax.tree_util.tree_map(jnp.asarray, params), dtype=args.dtype,
+                                done=finished, on_chunk=keep)
         res.update(sha256=digest, path=str(path), samples=samples, eval_wall_s=round(time.time() - t, 1),
                    date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
         doc = add_row(out, doc, name, res)
+        partial_path(out, digest).unlink(missing_ok=True)
         print(f"{name}: CSR {res['CSR'][0]:.3f}±{res['CSR'][1]:.3f} ISR {res['ISR'][0]:.3f}±{res['ISR'][1]:.3f} "
               f"({res['eval_wall_s']} s)", flush=True)
     done = [n for n in names if n in doc["rows"]]
@@ -165,12 +198,13 @@ def plot(doc: dict, names: list[str], path) -> None:
 
 def render(doc: dict, names: list[str], ref: str) -> str:
     rows = doc["rows"]
-    lines = ["| checkpoint | samples | CSR | ISR | 16 agents CSR / ISR | 32 agents CSR / ISR | "
-             f"CSR − {ref} | ISR − {ref} |", "|---|---|---|---|---|---|---|---|"]
+    agents = sorted({a for n in names for a in rows[n]["by_agents"]}, key=int)  # 16 and 32 for HELD_OUT
+    lines = ["| checkpoint | samples | CSR | ISR | " + "".join(f"{a} agents CSR / ISR | " for a in agents)
+             + f"CSR − {ref} | ISR − {ref} |", "|---|---|---|---|" + "---|" * len(agents) + "---|---|"]
     for n in names:
         r = rows[n]
         by = r["by_agents"]
-        cells = [f"{by[a]['CSR'][0]:.3f} / {by[a]['ISR'][0]:.3f}" for a in ("16", "32")]
+        cells = [f"{by[a]['CSR'][0]:.3f} / {by[a]['ISR'][0]:.3f}" if a in by else "–" for a in agents]
         if n == ref or ref not in rows:
             d = ["-", "-"]
         else:
@@ -180,7 +214,7 @@ def render(doc: dict, names: list[str], ref: str) -> str:
                 d.append(f"{m:+.3f} ± {ci:.3f}")
         s = f"{r['samples']:,}" if r.get("samples") else "?"
         lines.append(f"| {n} | {s} | {r['CSR'][0]:.3f} ± {r['CSR'][1]:.3f} | {r['ISR'][0]:.3f} ± {r['ISR'][1]:.3f} | "
-                     f"{cells[0]} | {cells[1]} | {d[0]} | {d[1]} |")
+                     + "".join(f"{c} | " for c in cells) + f"{d[0]} | {d[1]} |")
     return "\n".join(lines)
 
 

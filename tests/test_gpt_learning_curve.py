@@ -1,4 +1,4 @@
-"""experiments/gpt_learning_curve.py: argument checks, resume rules and the paired column (no rollouts)."""
+"""experiments/gpt_learning_curve.py: argument checks, resume rules (one tiny rollout for resuming mid-evaluation) and the paired column."""
 
 from __future__ import annotations
 
@@ -79,3 +79,52 @@ def test_a_file_replaced_meanwhile_by_another_config_is_refused_not_overwritten(
     with pytest.raises(ValueError, match="another held-out config or dtype"):
         curve.add_row(out, {**cfg, "rows": {}}, "mine", {"CSR": [0.9, 0.0]})
     assert out.read_text() == theirs
+
+
+def test_an_evaluation_killed_mid_way_resumes_from_its_last_chunk(curve, tmp_path, tiny_checkpoint, monkeypatch):
+    """Each finished chunk waits in OUT.<sha>.partial, so a killed evaluation runs only the chunks it
+    had not finished, and its row equals an uninterrupted run's."""
+    from steam_jax.train.ddg import DDGConfig
+
+    monkeypatch.setattr(curve, "HELD_OUT", DDGConfig(eval_episodes=2, eval_agents=(2, 3), eval_chunk=1,
+                                                     max_episode_steps=6, window=2))
+    real = curve.evaluate_held_out
+
+    class Killed(Exception):
+        pass
+
+    def killed_after_one_chunk(*a, on_chunk, **kw):
+        def once(new):
+            on_chunk(new)
+            raise Killed
+        return real(*a, on_chunk=once, **kw)
+
+    out, ref = tmp_path / "curve.json", tmp_path / "ref.json"
+    argv = ["--checkpoint", f"tiny={tiny_checkpoint}", "--dtype", "float32", "--out"]
+    monkeypatch.setattr(curve, "evaluate_held_out", killed_after_one_chunk)
+    with pytest.raises(Killed):
+        curve.main(argv + [str(out)])
+    digest = curve.resumable.file_digest(tiny_checkpoint)
+    part = curve.partial_path(out, digest)
+    assert not out.exists() and len(json.loads(part.read_text())["episodes"]) == 1
+
+    seen = []
+
+    def counting(*a, done, **kw):
+        seen.append(len(done))
+        return real(*a, done=done, **kw)
+
+    monkeypatch.setattr(curve, "evaluate_held_out", counting)
+    curve.main(argv + [str(out)])
+    curve.main(argv + [str(ref)])
+    assert seen == [1, 0] and not part.exists()
+    a, b = (json.loads(p.read_text())["rows"]["tiny"] for p in (out, ref))
+    assert a["episodes"] == 4 and a["per_episode"] == b["per_episode"] and a["CSR"] == b["CSR"]
+
+    # a partial file of another dtype is refused, naming it
+    third = tmp_path / "third.json"
+    curve.partial_path(third, digest).write_text(json.dumps({
+        "format": curve.FORMAT + ".partial", "held_out": curve.held_out_fields(curve.HELD_OUT), "dtype": "bfloat16",
+        "sha256": digest, "episodes": []}))
+    with pytest.raises(ValueError, match="partial"):
+        curve.main(argv + [str(third)])

@@ -294,13 +294,20 @@ def policy_rollout_fn(env_config, policy, action_mode: str, temperature: float, 
                               temperature=temperature, record=record))
 
 
-def run_episodes(fn, params, tasks: list, keys, *, chunk: int, shape) -> dict:
+def run_episodes(fn, params, tasks: list, keys, *, chunk: int, shape, done: dict | None = None,
+                 on_chunk=None) -> dict:
     """Run ``tasks`` (single-episode Tasks, grouped by agent count) in chunks of ``chunk`` episodes
     (the last chunk padded by repeating its last episode, so one compiled shape serves all) -> numpy
     dict of per-episode lists: ``positions`` (T+1, N, 2), ``actions`` (T, N), ``steps``, ``CSR``, ``ISR``
-    (only trajectories when ``fn`` records)."""
+    (only trajectories when ``fn`` records).
+
+    Resuming (metrics only): ``done`` maps episode index -> ``{"steps", "CSR", "ISR"}`` of an earlier
+    run of the same call; a chunk whose episodes are all there is not run again. Chunks are the same
+    whatever ``done`` holds, so the result equals an uninterrupted run's bit for bit. ``on_chunk(new)``
+    gets each chunk's episodes, keyed the same way, after it ran."""
     from steam_jax import tasks as tasks_lib
 
+    done = done or {}
     out = {"positions": [None] * len(tasks), "actions": [None] * len(tasks), "steps": np.zeros(len(tasks), np.int64),
            "CSR": np.zeros(len(tasks)), "ISR": np.zeros(len(tasks))}
     groups: dict[int, list[int]] = {}
@@ -310,6 +317,10 @@ def run_episodes(fn, params, tasks: list, keys, *, chunk: int, shape) -> dict:
         size = min(chunk, len(idx))
         for c in range(0, len(idx), chunk):
             part = idx[c:c + chunk]
+            if all(i in done for i in part):
+                for i in part:
+                    out["steps"][i], out["CSR"][i], out["ISR"][i] = done[i]["steps"], done[i]["CSR"], done[i]["ISR"]
+                continue
             pad = part + [part[-1]] * (size - len(part))
             batch = tasks_lib.batch_tasks([tasks[i] for i in pad], shape)
             o = fn(params, batch, jnp.stack([keys[i] for i in pad]))
@@ -320,6 +331,9 @@ def run_episodes(fn, params, tasks: list, keys, *, chunk: int, shape) -> dict:
                 out["CSR"][i], out["ISR"][i] = float(m["CSR"][row]), float(m["ISR"][row])
                 if pos.shape[1]:
                     out["positions"][i], out["actions"][i] = pos[row], act[row]
+            if on_chunk is not None:
+                on_chunk({i: {"steps": int(out["steps"][i]), "CSR": float(out["CSR"][i]), "ISR": float(out["ISR"][i])}
+                          for i in part})
     return out
 
 
@@ -600,12 +614,13 @@ def _init_run(run: _Run, cfg: DDGConfig, *, init_train_state, init_checkpoint, t
     return ft, old
 
 
-def evaluate_held_out(cfg: DDGConfig, gpt_cfg, params, *, dtype: str | None = None) -> dict:
+def evaluate_held_out(cfg: DDGConfig, gpt_cfg, params, *, dtype: str | None = None, done: dict | None = None,
+                      on_chunk=None) -> dict:
     """Closed-loop CSR / ISR of MAPF-GPT ``params`` on the run's held-out episodes: maps from
     ``eval_map_seed_offset`` on, ``eval_episodes`` per agent count in ``eval_agents``, one fixed key per
     episode (the same every call, so calls pair episode by episode). ``dtype``: the policy's matmul
     compute; None = ``cfg.rollout_dtype``, as the rounds evaluate. -> means with 95 % CIs, per agent count,
-    and ``per_episode`` records."""
+    and ``per_episode`` records. ``done`` / ``on_chunk``: resume a stopped call (:func:`run_episodes`)."""
     from steam_jax.env import EnvConfig
     from steam_jax.evaluation import mean_ci
 
@@ -616,7 +631,8 @@ def evaluate_held_out(cfg: DDGConfig, gpt_cfg, params, *, dtype: str | None = No
     keys = [jax.random.fold_in(base, k) for k in range(len(pairs))]
     fn = _rollout_fn(env_cfg, gpt_cfg, cfg.action_mode, float(cfg.temperature), False,
                      cfg.rollout_dtype if dtype is None else dtype)
-    out = run_episodes(fn, params, _tasks(inst), keys, chunk=cfg.eval_chunk, shape=(cfg.pad_to, cfg.pad_to))
+    out = run_episodes(fn, params, _tasks(inst), keys, chunk=cfg.eval_chunk, shape=(cfg.pad_to, cfg.pad_to),
+                       done=done, on_chunk=on_chunk)
     res = {"CSR": list(mean_ci(out["CSR"])), "ISR": list(mean_ci(out["ISR"])), "episodes": len(pairs),
            "by_agents": {}}
     for n in cfg.eval_agents:
