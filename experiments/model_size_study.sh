@@ -23,7 +23,7 @@ OUT=${OUT:-experiments/results/model_size.json}
 # 12,000 steps = 768,000 samples, v2's count, the same data repeated ~4.8 times): 3l128's training CPU
 # time (a 2l64 step costs 1/5.1 of a 3l128 step, bench_train_step, session 15), so it compares the
 # shapes per CPU-hour, not per sample.
-ARMS=${ARMS:-2l64 3l128 2M 2l64x5}
+ARMS=${ARMS:-2l64 3l128 2M 2l64x5}  # and 2l64v2 (below), only by name
 for m in "2l64:2400:--n-layer 2 --n-head 2 --n-embd 64" "3l128:2400:--n-layer 3 --n-head 4 --n-embd 128" \
          "2M:2400:--model 2M" "2l64x5:12000:--n-layer 2 --n-head 2 --n-embd 64"; do
   name=${m%%:*}; rest=${m#*:}; iters=${rest%%:*}; args=${rest#*:}; run=$RUNS/$name
@@ -38,3 +38,19 @@ for m in "2l64:2400:--n-layer 2 --n-head 2 --n-embd 64" "3l128:2400:--n-layer 3 
     python experiments/gpt_learning_curve.py --out "$OUT" --checkpoint "$name-$iters=$run/policy.msgpack"
   fi
 done
+# 2l64v2: v2's recipe on the small shape, so the two differ in shape only. v2 = v1 (3l128, 2,400 steps) +
+# a phase 3 that resumed it with a cosine restart (lr 5e-4, to step 12,000) over the grown dataset: the
+# rest of epoch 0, then all 129 shards (map seeds 128..643). Here phase 3 resumes the 2l64 arm's
+# step-2,400 state the same way. DATA_V2 = a dataset directory holding DATA/train's shards (hard links)
+# grown to v2's 129: `steam-jax data --out DATA_V2 --budget 100000000 --max-shards 129 --maps-per-shard 4`.
+if [[ " $ARMS " == *" 2l64v2 "* ]]; then
+  DATA_V2=${DATA_V2:?the 2l64v2 arm needs DATA_V2, the 129 shards v2 saw (see above)}
+  run=$RUNS/2l64v2; stop=$(( STOP * 5 ))
+  from=(--resume-from "$RUNS/2l64/train_state.msgpack"); [ -f "$run/train_state.msgpack" ] && from=(--resume)
+  python -m steam_jax.cli train --data "$DATA_V2" --val "$DATA/val" --out "$run" --n-layer 2 --n-head 2 --n-embd 64 \
+      --batch-size 64 --micro-batch 32 --dtype bfloat16 --max-iters 12000 --warmup-iters 30 --lr 5e-4 \
+      --allow-change max_iters --allow-change lr --stop-step "$stop" --quiet "${from[@]}"
+  if [ "$stop" -ge 12000 ]; then
+    python experiments/gpt_learning_curve.py --out "$OUT" --checkpoint "2l64v2-12000=$run/policy.msgpack"
+  fi
+fi
