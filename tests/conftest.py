@@ -58,6 +58,29 @@ def load_experiment(rel: str, name: str):
     return mod
 
 
+class Killed(Exception):
+    """A run killed where a session ends (tests of resuming)."""
+
+
+def killed_after_first_chunk(fn):
+    """``fn`` (an evaluation that takes ``on_chunk``) as if its process died just after saving its
+    first chunk."""
+    def run(*a, on_chunk, **kw):
+        def once(new):
+            on_chunk(new)
+            raise Killed
+        return fn(*a, on_chunk=once, **kw)
+    return run
+
+
+def counting_done(fn, seen: list):
+    """``fn`` (an evaluation that takes ``done``) appending how many finished episodes it was given."""
+    def run(*a, done, **kw):
+        seen.append(len(done))
+        return fn(*a, done=done, **kw)
+    return run
+
+
 @pytest.fixture(scope="session")
 def benchmark_dir() -> Path:
     if not BENCHMARK_MAPS.is_dir():

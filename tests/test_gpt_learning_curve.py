@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import load_experiment
+from conftest import Killed, counting_done, killed_after_first_chunk, load_experiment
 
 
 @pytest.fixture(scope="module")
@@ -89,19 +89,9 @@ def test_an_evaluation_killed_mid_way_resumes_from_its_last_chunk(curve, tmp_pat
     monkeypatch.setattr(curve, "HELD_OUT", DDGConfig(eval_episodes=2, eval_agents=(2, 3), eval_chunk=1,
                                                      max_episode_steps=6, window=2))
     real = curve.evaluate_held_out
-
-    class Killed(Exception):
-        pass
-
-    def killed_after_one_chunk(*a, on_chunk, **kw):
-        def once(new):
-            on_chunk(new)
-            raise Killed
-        return real(*a, on_chunk=once, **kw)
-
     out, ref = tmp_path / "curve.json", tmp_path / "ref.json"
     argv = ["--checkpoint", f"tiny={tiny_checkpoint}", "--dtype", "float32", "--out"]
-    monkeypatch.setattr(curve, "evaluate_held_out", killed_after_one_chunk)
+    monkeypatch.setattr(curve, "evaluate_held_out", killed_after_first_chunk(real))
     with pytest.raises(Killed):
         curve.main(argv + [str(out)])
     digest = curve.resumable.file_digest(tiny_checkpoint)
@@ -109,12 +99,7 @@ def test_an_evaluation_killed_mid_way_resumes_from_its_last_chunk(curve, tmp_pat
     assert not out.exists() and len(json.loads(part.read_text())["episodes"]) == 1
 
     seen = []
-
-    def counting(*a, done, **kw):
-        seen.append(len(done))
-        return real(*a, done=done, **kw)
-
-    monkeypatch.setattr(curve, "evaluate_held_out", counting)
+    monkeypatch.setattr(curve, "evaluate_held_out", counting_done(real, seen))
     curve.main(argv + [str(out)])
     curve.main(argv + [str(ref)])
     assert seen == [1, 0] and not part.exists()

@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from conftest import load_experiment
+from conftest import Killed, counting_done, killed_after_first_chunk, load_experiment
 
 
 @pytest.fixture(scope="module")
@@ -71,20 +71,10 @@ def test_a_run_killed_mid_cell_resumes_from_its_last_episode(card, tmp_path, tin
     """A cell's finished episodes go to OUT.partial after every chunk, so a run stopped mid-cell (a
     session's end) runs only the rest of it, and the cell then equals an uninterrupted run's."""
     real = card.evaluation.evaluate
-
-    class Killed(Exception):
-        pass
-
-    def killed_after_one_chunk(*a, on_chunk, **kw):
-        def once(new):
-            on_chunk(new)
-            raise Killed
-        return real(*a, on_chunk=once, **kw)
-
     argv = ["--checkpoint", str(tiny_checkpoint), "--episodes", "3", "--cells", "random-8", "--arms", "greedy",
             "--chunk-size", "1", "--out"]
     out, ref = tmp_path / "card.json", tmp_path / "ref.json"
-    monkeypatch.setattr(card.evaluation, "evaluate", killed_after_one_chunk)
+    monkeypatch.setattr(card.evaluation, "evaluate", killed_after_first_chunk(real))
     with pytest.raises(Killed):
         card.main(argv + [str(out)])
     partial = card.resumable.partial_path(out)
@@ -92,12 +82,7 @@ def test_a_run_killed_mid_cell_resumes_from_its_last_episode(card, tmp_path, tin
     assert [len(v) for v in json.loads(partial.read_text())["cells"].values()] == [1]
 
     seen = []
-
-    def counting(*a, done, **kw):
-        seen.append(len(done))
-        return real(*a, done=done, **kw)
-
-    monkeypatch.setattr(card.evaluation, "evaluate", counting)
+    monkeypatch.setattr(card.evaluation, "evaluate", counting_done(real, seen))
     card.main(argv + [str(out)])
     card.main(argv + [str(ref)])
     assert seen == [1, 0] and not partial.exists()
