@@ -86,23 +86,12 @@ def read_existing(out: Path, doc: dict) -> dict | None:
     return old
 
 
-def partial_path(out: Path, digest: str) -> Path:
-    """Where the finished chunks of one checkpoint's evaluation wait (one file per checkpoint, so two
-    processes evaluating into one ``out`` never write the same file; not ``*.json``)."""
-    return Path(f"{out}.{digest[:16]}.partial")
-
-
-def load_partial(out: Path, doc: dict, digest: str) -> dict:
-    """Episodes an interrupted evaluation of this checkpoint finished: ``{index: {steps, CSR, ISR}}``.
-    A partial file of another held-out config or dtype is refused."""
-    p = partial_path(out, digest)
-    if not p.exists():
-        return {}
-    part = json.loads(p.read_text())
-    if (part.get("format") != FORMAT + ".partial" or part.get("held_out") != doc["held_out"]
-            or part.get("dtype") != doc["dtype"] or part.get("sha256") != digest):
-        raise ValueError(f"{p} holds another held-out config, dtype or checkpoint; delete it or use another --out")
-    return {int(k): v for k, v in part["episodes"]}
+def partial_run(out: Path, doc: dict, digest: str) -> resumable.PartialRun:
+    """The finished chunks of one checkpoint's evaluation (``OUT.<sha256[:16]>.partial``: one file per
+    checkpoint, so two processes evaluating into one ``out`` never write the same file). One of
+    another held-out config, dtype or checkpoint is refused (``ValueError``)."""
+    config = {"held_out": doc["held_out"], "dtype": doc["dtype"], "sha256": digest}
+    return resumable.PartialRun.open(f"{out}.{digest[:16]}", config, resume=True)
 
 
 def add_row(out: Path, doc: dict, name: str, row: dict) -> dict:
@@ -148,22 +137,17 @@ def main(argv=None) -> int:
             break
         cfg, params = load_checkpoint(path)
         t = time.time()
-        finished = load_partial(out, doc, digest)
+        part = partial_run(out, doc, digest)  # after every chunk, so a killed run loses one chunk at most
+        finished = {k: v for (_, k), v in part.done(name).items()}
         if finished:
             print(f"{name}: resuming after {len(finished)} finished episodes", flush=True)
-
-        def keep(new, finished=finished, digest=digest):  # after every chunk, so a killed run loses one chunk at most
-            finished.update(new)
-            atomic_write_json(partial_path(out, digest), {
-                "format": FORMAT + ".partial", "held_out": doc["held_out"], "dtype": doc["dtype"], "sha256": digest,
-                "episodes": sorted([k, v] for k, v in finished.items())})
-
         res = evaluate_held_out(HELD_OUT, cfg, jax.tree_util.tree_map(jnp.asarray, params), dtype=args.dtype,
-                                done=finished, on_chunk=keep)
+                                done=finished, on_chunk=lambda new, part=part, name=name: part.add(
+                                    name, {(0, k): v for k, v in new.items()}))
         res.update(sha256=digest, path=str(path), samples=samples, eval_wall_s=round(time.time() - t, 1),
                    date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
         doc = add_row(out, doc, name, res)
-        partial_path(out, digest).unlink(missing_ok=True)
+        part.drop(name)
         print(f"{name}: CSR {res['CSR'][0]:.3f}±{res['CSR'][1]:.3f} ISR {res['ISR'][0]:.3f}±{res['ISR'][1]:.3f} "
               f"({res['eval_wall_s']} s)", flush=True)
     done = [n for n in names if n in doc["rows"]]

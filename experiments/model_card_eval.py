@@ -7,9 +7,10 @@ episode index, the same PRNG key: sampled greedy (reference), the checkpoint, th
 (paper defaults). On mazes 32/48/64 and warehouse 96/128/192 also + CS-PIBT and + CS-PIBT + STEAM.
 
 Each finished (set, agents, arm) cell is written to ``--out`` at once (atomically), and the episodes of
-the cell in progress go to ``OUT.partial`` after every chunk, so an interrupted run resumes from its
-last finished episode; a file made with another checkpoint, episode count or action mode is refused. ``--time-budget`` stops before starting a cell once that many seconds have passed; the
-tables then list only finished cells and the script names the missing ones.
+the cell in progress go to ``OUT.partial`` (``steam_jax.resumable.PartialRun``) after every chunk, so an
+interrupted run resumes from its last finished episode; a file made with another checkpoint, episode
+count or action mode is refused. ``--time-budget`` stops before starting a cell once that many seconds
+have passed; the tables then list only finished cells and the script names the missing ones.
 
     python experiments/model_card_eval.py --episodes 4 --time-budget 5400
     # issue 14's target cells first, model alone and + STEAM, 32 paired episodes, bf16 compute
@@ -120,34 +121,6 @@ def load_records(out: Path, setting: dict) -> list:
     return data["records"]
 
 
-PARTIAL_FORMAT = "steam-jax-model-card-partial/1"
-
-
-def load_partial(out: Path, setting: dict) -> dict:
-    """Episodes of cells still running when a run stopped, from ``OUT.partial`` (rewritten after every
-    chunk): ``{"SET-AGENTS ARM": {spec_index: record}}``. A warehouse cell takes hours on a 2-core CPU,
-    so a run killed mid-cell resumes from its last episode, not from the cell's start."""
-    p = resumable.partial_path(out)
-    if not p.exists():
-        return {}
-    doc = json.loads(p.read_text())
-    if doc.get("format") != PARTIAL_FORMAT or doc.get("setting") != setting:
-        raise SystemExit(f"{p} holds episodes of another run ({doc.get('setting')}, not {setting}); "
-                         "delete it or pass another --out")
-    return {cell: {int(k): r for k, r in eps} for cell, eps in doc["cells"].items()}
-
-
-def save_partial(out: Path, setting: dict, partial: dict) -> None:
-    """Write ``OUT.partial`` atomically; remove it once no cell is unfinished. Its name does not end in
-    ``.json``, so nothing that reads results takes it for them."""
-    p = resumable.partial_path(out)
-    cells = {c: sorted([k, r] for k, r in eps.items()) for c, eps in partial.items() if eps}
-    if cells:
-        evaluation.write_json_atomic(str(p), {"format": PARTIAL_FORMAT, "setting": setting, "cells": cells})
-    elif p.exists():
-        p.unlink()
-
-
 def cell_key(r) -> tuple:
     """(set, agents, arm) of a record: the unit a run finishes, resumes and reuses."""
     return r["env_grid_search"]["set"], r["env_grid_search"]["num_agents"], r["algorithm"]
@@ -254,7 +227,10 @@ def main(argv=None):
     out = Path(args.out)
     records = load_records(out, setting)
     done = {cell_key(r) for r in records}
-    partial = load_partial(out, setting)
+    try:  # the cell in progress: its finished episodes, kept after every chunk
+        partial = resumable.PartialRun.open(out, setting, resume=True)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     imported = reuse_records(args.reuse, setting, done)
     if imported:
         records += imported
@@ -275,24 +251,18 @@ def main(argv=None):
                                      dtype=args.dtype if policy == "mapf-gpt" else None)
         t0 = time.time()
         name = f"{set_name}-{n} {alias}"
-        earlier = partial.setdefault(name, {})
-
-        def keep(new, earlier=earlier):  # after every chunk: the cell's finished episodes to OUT.partial
-            earlier.update({k: r for (_, k), r in new.items()})
-            save_partial(out, setting, partial)
-
+        earlier = partial.done(name)
         if earlier:
             print(f"[{set_name}-{n}] {alias}: resuming after {len(earlier)} of {args.episodes} episodes", flush=True)
         res = evaluation.evaluate(cfg, pol, pol.params, cell_specs(set_name, n, args.episodes), algorithm=alias,
                                   chunk_size=args.chunk_size or (1 if policy == "mapf-gpt" else args.episodes), filters=filters,
                                   action_mode=args.action_mode, progress=False,
-                                  done={(0, k): r for k, r in earlier.items()}, on_chunk=keep)
+                                  done=earlier, on_chunk=lambda new, name=name: partial.add(name, new))
         for r in res:
             r["env_grid_search"]["set"] = set_name
         records += res
         evaluation.write_json_atomic(str(out), {"setting": setting, "records": records})
-        del partial[name]  # the cell is in OUT now
-        save_partial(out, setting, partial)
+        partial.drop(name)  # the cell is in OUT now
         rows = evaluation.summarize(res, keys=("CSR", "ISR"))
         print(f"[{set_name}-{n}] {alias}: CSR {rows[0]['CSR'][0]:.3f} ISR {rows[0]['ISR'][0]:.3f} ({time.time() - t0:.0f} s)", flush=True)
 

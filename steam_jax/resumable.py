@@ -143,6 +143,18 @@ class PartialRun:
     def add(self, alias: str, new: dict[tuple[int, int], dict]) -> None:
         """Record a finished chunk and rewrite the partial file atomically."""
         self.arms.setdefault(alias, {}).update(new)
+        self._write()
+
+    def drop(self, alias: str) -> None:
+        """Forget an arm whose records the caller has written elsewhere (a results file that grows arm
+        by arm); the partial file is rewritten, or removed once no arm is left."""
+        self.arms.pop(alias, None)
+        if self.arms:
+            self._write()
+        elif self.path.exists():
+            os.unlink(self.path)
+
+    def _write(self) -> None:
         payload = {
             "format": FORMAT,
             "final": self.out.name,

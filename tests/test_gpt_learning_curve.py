@@ -95,8 +95,9 @@ def test_an_evaluation_killed_mid_way_resumes_from_its_last_chunk(curve, tmp_pat
     with pytest.raises(Killed):
         curve.main(argv + [str(out)])
     digest = curve.resumable.file_digest(tiny_checkpoint)
-    part = curve.partial_path(out, digest)
-    assert not out.exists() and len(json.loads(part.read_text())["episodes"]) == 1
+    part = curve.partial_run(out, {"held_out": curve.held_out_fields(curve.HELD_OUT), "dtype": "float32"}, digest).path
+    assert part.name == f"curve.json.{digest[:16]}.partial"
+    assert not out.exists() and [len(v) for v in json.loads(part.read_text())["arms"].values()] == [1]
 
     seen = []
     monkeypatch.setattr(curve, "evaluate_held_out", counting_done(real, seen))
@@ -108,8 +109,7 @@ def test_an_evaluation_killed_mid_way_resumes_from_its_last_chunk(curve, tmp_pat
 
     # a partial file of another dtype is refused, naming it
     third = tmp_path / "third.json"
-    curve.partial_path(third, digest).write_text(json.dumps({
-        "format": curve.FORMAT + ".partial", "held_out": curve.held_out_fields(curve.HELD_OUT), "dtype": "bfloat16",
-        "sha256": digest, "episodes": []}))
+    curve.partial_run(third, {"held_out": curve.held_out_fields(curve.HELD_OUT), "dtype": "bfloat16"}, digest).add(
+        "tiny", {(0, 0): {"steps": 1, "CSR": 0.0, "ISR": 0.0}})
     with pytest.raises(ValueError, match="partial"):
         curve.main(argv + [str(third)])

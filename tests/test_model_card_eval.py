@@ -79,7 +79,7 @@ def test_a_run_killed_mid_cell_resumes_from_its_last_episode(card, tmp_path, tin
         card.main(argv + [str(out)])
     partial = card.resumable.partial_path(out)
     assert not out.exists() and partial.exists()
-    assert [len(v) for v in json.loads(partial.read_text())["cells"].values()] == [1]
+    assert [len(v) for v in json.loads(partial.read_text())["arms"].values()] == [1]
 
     seen = []
     monkeypatch.setattr(card.evaluation, "evaluate", counting_done(real, seen))
@@ -91,6 +91,6 @@ def test_a_run_killed_mid_cell_resumes_from_its_last_episode(card, tmp_path, tin
     assert strip(json.loads(out.read_text())["records"]) == strip(json.loads(ref.read_text())["records"])
 
     # episodes of another run's setting are refused, naming the file
-    card.save_partial(out, {"checkpoint": "other.msgpack"}, {"random-8 greedy": {0: {}}})
-    with pytest.raises(SystemExit, match="another run"):
+    card.resumable.PartialRun(out, {"checkpoint": "other.msgpack"}).add("random-8 greedy", {(0, 0): {}})
+    with pytest.raises(SystemExit, match="another evaluation"):
         card.main(argv + [str(out)])
