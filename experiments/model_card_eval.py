@@ -22,7 +22,8 @@ have passed; the tables then list only finished cells and the script names the m
 (same map, task seed and PRNG key), with its 95% CI. ``--shield-cells all`` adds the CS-PIBT arms on
 every cell (after the dense ones); ``--reuse FILE`` takes the cells this run lacks from a run of the
 same setting with more episodes (episode k's task and key do not depend on the count);
-``--compare FILE`` adds an earlier checkpoint's model CSR as a column; ``--time-budget 0`` only
+``--compare FILE`` adds an earlier checkpoint's model CSR as a column, and the paired model −
+earlier CSR / ISR over the episodes both played; ``--time-budget 0`` only
 renders the tables of what is there.
 
     # v2's grid (issue 14): 16 episodes per cell, the 32-episode target cells reused, v1 beside it
@@ -147,8 +148,9 @@ def reuse_records(paths, setting: dict, have: set) -> list:
 
 
 def earlier_rows(paths) -> dict:
-    """(set, agents) -> (label, summary row) of the earlier checkpoint's model arm, from ``--compare``
-    files (model_card_eval outputs); per cell the file with the most episodes wins."""
+    """(set, agents) -> (label, summary row, records) of the earlier checkpoint's model arm, from
+    ``--compare`` files (model_card_eval outputs); per cell the file with the most episodes wins. The
+    records pair with this run's (an episode's map, agents and seed fix its task and key)."""
     out = {}
     for path in paths:
         data = json.loads(Path(path).read_text())
@@ -158,7 +160,7 @@ def earlier_rows(paths) -> dict:
             for row in evaluation.summarize(recs, keys=("CSR", "ISR")):
                 key = (s, row["num_agents"])
                 if key not in out or row["episodes"] > out[key][1]["episodes"]:
-                    out[key] = (label, row)
+                    out[key] = (label, row, [r for r in recs if r["env_grid_search"]["num_agents"] == row["num_agents"]])
     return out
 
 
@@ -167,8 +169,9 @@ def model_card_table(records, set_name: str, earlier: dict | None = None) -> str
     earlier = earlier or {}
     head = ("| agents | episodes (model) | greedy CSR | greedy ISR | model CSR | model ISR | model SoC "
             "| +STEAM CSR | +STEAM ISR | +STEAM SoC | +STEAM - model CSR (paired) | +STEAM - model ISR (paired) "
-            + ("| earlier checkpoint CSR (episodes) " if earlier else "") + "| official 2M CSR |")
-    lines = [head, "|" + "---|" * (14 if earlier else 13)]
+            + ("| earlier checkpoint CSR (episodes) | model - earlier CSR, ISR (paired, pairs) " if earlier else "")
+            + "| official 2M CSR |")
+    lines = [head, "|" + "---|" * (15 if earlier else 13)]
     for i, n in enumerate(AGENTS[set_name]):
         g, b, s = (rows.get((a, n)) for a in ("greedy", "model", "model+STEAM"))
         if b is None:
@@ -177,9 +180,13 @@ def model_card_table(records, set_name: str, earlier: dict | None = None) -> str
         d = paired_diff(records, set_name, n, "model+STEAM", "model")
         fd = lambda k: f"{d[k][0]:+.3f} ± {d[k][1]:.3f}" if d else "–"  # noqa: E731
         fe = lambda e: f"{e[0]}: {f(e[1], 'CSR')} ({e[1]['episodes']})" if e else "–"  # noqa: E731
+        e = earlier.get((set_name, n))
+        cell = [r for r in records if r["env_grid_search"]["set"] == set_name and r["env_grid_search"]["num_agents"] == n]
+        p = evaluation.paired_differences([r for r in cell if r["algorithm"] == "model"], e[2], ("CSR", "ISR")) if e else None
+        fp = (f"{p['CSR'][0]:+.3f} ± {p['CSR'][1]:.3f}, {p['ISR'][0]:+.3f} ± {p['ISR'][1]:.3f} ({p['n']})" if p else "–")
         lines.append(f"| {n} | {b['episodes']} | {f(g, 'CSR')} | {f(g, 'ISR')} | {f(b, 'CSR')} | {f(b, 'ISR')} | {f(b, 'SoC')} "
                      f"| {f(s, 'CSR')} | {f(s, 'ISR')} | {f(s, 'SoC')} | {fd('CSR')} | {fd('ISR')} "
-                     + (f"| {fe(earlier.get((set_name, n)))} " if earlier else "")
+                     + (f"| {fe(e)} | {fp} " if earlier else "")
                      + f"| {OFFICIAL_2M_CSR[set_name][i]:.3f} |")
     return "\n".join(lines)
 
@@ -204,7 +211,8 @@ def main(argv=None):
                          "stops at its own end instead of running until the chunk's longest one is done (the network "
                          "dominates a step, and costs the same per agent-step alone as in a batch); the whole cell for greedy")
     ap.add_argument("--compare", action="append", default=[],
-                    help="an earlier checkpoint's model_card_eval output: its model CSR becomes a column")
+                    help="an earlier checkpoint's model_card_eval output: its model CSR becomes a column, and this "
+                         "checkpoint's paired difference from it over the episodes both played another")
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="MAPF-GPT compute dtype")
     args = ap.parse_args(argv)
     if args.chunk_size is not None and args.chunk_size < 1:

@@ -8,6 +8,8 @@ import json
 
 import pytest
 
+from steam_jax import evaluation
+
 from conftest import Killed, counting_done, killed_after_first_chunk, load_experiment
 
 
@@ -51,20 +53,26 @@ def test_reuse_imports_only_missing_cells_of_a_matching_longer_run(card, tmp_pat
             card.reuse_records([src], setting, set())
 
 
-def test_earlier_checkpoint_column_takes_the_longest_run_per_cell(card, tmp_path):
-    def write(name, n_eps, csr):
-        recs = [dict(_rec("random", 16, "model", f"m{i}"), metrics={"CSR": csr, "ISR": csr}) for i in range(n_eps)]
+def test_earlier_checkpoint_column_takes_the_longest_run_per_cell_and_pairs_by_episode(card, tmp_path):
+    def write(name, csr_of):
+        recs = [dict(_rec("random", 16, "model", f"m{i}"), metrics={"CSR": csr_of(i), "ISR": csr_of(i)})
+                for i in range(len(csr_of.__defaults__[0]))]
         p = tmp_path / name
-        p.write_text(json.dumps({"setting": {"checkpoint": "v1.msgpack", "episodes": n_eps}, "records": recs}))
+        p.write_text(json.dumps({"setting": {"checkpoint": "v1.msgpack", "episodes": len(recs)}, "records": recs}))
         return p
-    early = card.earlier_rows([write("grid.json", 4, 0.0), write("targets.json", 32, 1.0)])
+    # the 32-episode file wins; in it only episode m0 succeeds (CSR 1/32)
+    early = card.earlier_rows([write("grid.json", lambda i, v=[0.0] * 4: v[i]),
+                               write("targets.json", lambda i, v=[1.0] + [0.0] * 31: v[i])])
     assert early[("random", 16)][0] == "v1" and early[("random", 16)][1]["episodes"] == 32
-    recs = [dict(_rec("random", 16, arm, f"m{i}"), metrics={k: 0.5 for k in card.KEYS}) for arm in ("model", "model+STEAM")
-            for i in range(2)]
+    recs = [dict(_rec("random", 16, arm, f"m{i}"), metrics={**{k: 0.5 for k in card.KEYS}, "CSR": c, "ISR": c})
+            for arm in ("model", "model+STEAM") for i, c in enumerate((1.0, 0.5))]
     table = card.model_card_table(recs, "random", early)
     assert "earlier checkpoint CSR (episodes)" in table.splitlines()[0] and "episodes (model)" in table
     row = [line for line in table.splitlines() if line.startswith("| 16 |")][0]
-    assert "| v1: 1.000±0.000 (32) |" in row and row.count("|") == 15
+    assert "| v1: 0.031±0.061 (32) |" in row and row.count("|") == 16
+    # paired over the 2 episodes both played (m0: 1 - 1, m1: 0.5 - 0): +0.25, not the unpaired 0.75 - 1/32
+    half = evaluation.mean_ci([0.0, 0.5])[1]
+    assert f"| +0.250 ± {half:.3f}, +0.250 ± {half:.3f} (2) |" in row
 
 
 def test_a_run_killed_mid_cell_resumes_from_its_last_episode(card, tmp_path, tiny_checkpoint, monkeypatch):

@@ -108,14 +108,16 @@ def load_metadata(path) -> dict:
 CHECKPOINT_ENV = "STEAM_JAX_MAPF_GPT_CHECKPOINT"
 _REPO_CHECKPOINTS = REPO_CHECKPOINTS
 # A converted official 2M checkpoint wins when a user put one there; otherwise the project's own
-# CPU-trained checkpoint: v2 (checkpoints/mapf-gpt-3l128-cpu-v2.md), v1 where only v1 is present.
-DEFAULT_NAMES = ("mapf-gpt-2M.msgpack", "MAPF-GPT-2M.msgpack", "mapf-gpt-3l128-cpu-v2.msgpack", "mapf-gpt-3l128-cpu.msgpack")
+# CPU-trained checkpoint, the best on the held-out maps first: 2l64 (checkpoints/mapf-gpt-2l64-cpu.md),
+# then the older 3l128 v2 and v1 where a checkout has only those.
+DEFAULT_NAMES = ("mapf-gpt-2M.msgpack", "MAPF-GPT-2M.msgpack", "mapf-gpt-2l64-cpu.msgpack",
+                 "mapf-gpt-3l128-cpu-v2.msgpack", "mapf-gpt-3l128-cpu.msgpack")
 
 
 def default_checkpoint() -> str:
     """Path of the default MAPF-GPT checkpoint: ``$STEAM_JAX_MAPF_GPT_CHECKPOINT`` if set, else
     the first of ``DEFAULT_NAMES`` found in the repository's ``checkpoints/``: a converted official
-    ``mapf-gpt-2M.msgpack`` if present, else the shipped ``mapf-gpt-3l128-cpu-v2.msgpack``.
+    ``mapf-gpt-2M.msgpack`` if present, else the shipped ``mapf-gpt-2l64-cpu.msgpack``.
 
     Raises ``MissingCheckpointError`` (a FileNotFoundError and a ValueError) with instructions when
     there is none (e.g. a non-editable install, which does not carry ``checkpoints/``).
