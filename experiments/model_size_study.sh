@@ -23,7 +23,7 @@ OUT=${OUT:-experiments/results/model_size.json}
 # 12,000 steps = 768,000 samples, v2's count, the same data repeated ~4.8 times): 3l128's training CPU
 # time (a 2l64 step costs 1/5.1 of a 3l128 step, bench_train_step, session 15), so it compares the
 # shapes per CPU-hour, not per sample.
-ARMS=${ARMS:-2l64 3l128 2M 2l64x5}  # and 2l64v2 (below), only by name
+ARMS=${ARMS:-2l64 3l128 2M 2l64x5}  # and 2l64v2, 2l64d2 (below), only by name
 for m in "2l64:2400:--n-layer 2 --n-head 2 --n-embd 64" "3l128:2400:--n-layer 3 --n-head 4 --n-embd 128" \
          "2M:2400:--model 2M" "2l64x5:12000:--n-layer 2 --n-head 2 --n-embd 64"; do
   name=${m%%:*}; rest=${m#*:}; iters=${rest%%:*}; args=${rest#*:}; run=$RUNS/$name
@@ -52,5 +52,22 @@ if [[ " $ARMS " == *" 2l64v2 "* ]]; then
       --allow-change max_iters --allow-change lr --stop-step "$stop" --quiet "${from[@]}"
   if [ "$stop" -ge 12000 ]; then
     python experiments/gpt_learning_curve.py --out "$OUT" --checkpoint "2l64v2-12000=$run/policy.msgpack"
+  fi
+fi
+# 2l64d2: the small shape on 2x the *distinct* data, from scratch. Continuing 2l64v2 over the same 1.0M
+# samples to step 24,000 (session 17) lowered validation CE but not closed-loop success, so this arm asks
+# whether new samples do what repeated ones do not: 24,000 steps of 64 = 1,536,000 samples, all within
+# epoch 0 of DATA_V3 (v2's 129 shards grown to 258, 1,978,820 samples, map seeds 128..1159), one cosine
+# 1e-3 -> 1e-4. DATA_V3: `mkdir $DATA_V3 && ln $DATA_V2/* $DATA_V3/ && steam-jax data --out $DATA_V3
+# --budget 100000000 --max-shards 258 --maps-per-shard 4`. Only by name.
+if [[ " $ARMS " == *" 2l64d2 "* ]]; then
+  DATA_V3=${DATA_V3:?the 2l64d2 arm needs DATA_V3, the v2 shards grown to 258 (see above)}
+  run=$RUNS/2l64d2; stop=$(( STOP * 10 ))
+  resume=(); [ -f "$run/train_state.msgpack" ] && resume=(--resume)
+  python -m steam_jax.cli train --data "$DATA_V3" --val "$DATA/val" --out "$run" --n-layer 2 --n-head 2 --n-embd 64 \
+      --batch-size 64 --micro-batch 32 --dtype bfloat16 --max-iters 24000 --warmup-iters 30 --lr 1e-3 \
+      --stop-step "$stop" --quiet "${resume[@]}"
+  if [ "$stop" -ge 24000 ]; then
+    python experiments/gpt_learning_curve.py --out "$OUT" --checkpoint "2l64d2-24000=$run/policy.msgpack"
   fi
 fi
