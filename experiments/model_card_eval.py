@@ -105,9 +105,14 @@ def parse_cells(text: str | None):
     return set(cells), sorted({c.rpartition("-")[0] for c in cells}, key=list(AGENTS).index)
 
 
+def cell_records(records, set_name: str, n: int) -> list:
+    """The records of one (set, agents) cell, every arm."""
+    return [r for r in records if r["env_grid_search"]["set"] == set_name and r["env_grid_search"]["num_agents"] == n]
+
+
 def paired_diff(records, set_name: str, n: int, arm: str, ref: str):
     """Mean and 95% CI of ``arm - ref`` CSR / ISR over the episodes both played (same map and seed)."""
-    cell = [r for r in records if r["env_grid_search"]["set"] == set_name and r["env_grid_search"]["num_agents"] == n]
+    cell = cell_records(records, set_name, n)
     return evaluation.paired_differences([r for r in cell if r["algorithm"] == arm],
                                          [r for r in cell if r["algorithm"] == ref], ("CSR", "ISR"))
 
@@ -181,8 +186,8 @@ def model_card_table(records, set_name: str, earlier: dict | None = None) -> str
         fd = lambda k: f"{d[k][0]:+.3f} ± {d[k][1]:.3f}" if d else "–"  # noqa: E731
         fe = lambda e: f"{e[0]}: {f(e[1], 'CSR')} ({e[1]['episodes']})" if e else "–"  # noqa: E731
         e = earlier.get((set_name, n))
-        cell = [r for r in records if r["env_grid_search"]["set"] == set_name and r["env_grid_search"]["num_agents"] == n]
-        p = evaluation.paired_differences([r for r in cell if r["algorithm"] == "model"], e[2], ("CSR", "ISR")) if e else None
+        p = (evaluation.paired_differences([r for r in cell_records(records, set_name, n) if r["algorithm"] == "model"],
+                                           e[2], ("CSR", "ISR")) if e else None)
         fp = (f"{p['CSR'][0]:+.3f} ± {p['CSR'][1]:.3f}, {p['ISR'][0]:+.3f} ± {p['ISR'][1]:.3f} ({p['n']})" if p else "–")
         lines.append(f"| {n} | {b['episodes']} | {f(g, 'CSR')} | {f(g, 'ISR')} | {f(b, 'CSR')} | {f(b, 'ISR')} | {f(b, 'SoC')} "
                      f"| {f(s, 'CSR')} | {f(s, 'ISR')} | {f(s, 'SoC')} | {fd('CSR')} | {fd('ISR')} "

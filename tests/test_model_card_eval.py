@@ -54,15 +54,13 @@ def test_reuse_imports_only_missing_cells_of_a_matching_longer_run(card, tmp_pat
 
 
 def test_earlier_checkpoint_column_takes_the_longest_run_per_cell_and_pairs_by_episode(card, tmp_path):
-    def write(name, csr_of):
-        recs = [dict(_rec("random", 16, "model", f"m{i}"), metrics={"CSR": csr_of(i), "ISR": csr_of(i)})
-                for i in range(len(csr_of.__defaults__[0]))]
+    def write(name, csrs):
+        recs = [dict(_rec("random", 16, "model", f"m{i}"), metrics={"CSR": c, "ISR": c}) for i, c in enumerate(csrs)]
         p = tmp_path / name
         p.write_text(json.dumps({"setting": {"checkpoint": "v1.msgpack", "episodes": len(recs)}, "records": recs}))
         return p
     # the 32-episode file wins; in it only episode m0 succeeds (CSR 1/32)
-    early = card.earlier_rows([write("grid.json", lambda i, v=[0.0] * 4: v[i]),
-                               write("targets.json", lambda i, v=[1.0] + [0.0] * 31: v[i])])
+    early = card.earlier_rows([write("grid.json", [0.0] * 4), write("targets.json", [1.0] + [0.0] * 31)])
     assert early[("random", 16)][0] == "v1" and early[("random", 16)][1]["episodes"] == 32
     recs = [dict(_rec("random", 16, arm, f"m{i}"), metrics={**{k: 0.5 for k in card.KEYS}, "CSR": c, "ISR": c})
             for arm in ("model", "model+STEAM") for i, c in enumerate((1.0, 0.5))]
