@@ -45,6 +45,27 @@ def host_devices_env(n: int) -> dict:
     return dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
 
 
+def write_tiny_dataset(path, n=40, seed=0):
+    """A tiny dataset dir (manifest + one shard): random tokens whose label is a function of token 130
+    (learnable). Returns ``(tokens, labels)``."""
+    import json
+
+    import numpy as np
+
+    from steam_jax.train import data as D
+
+    rng = np.random.default_rng(seed)
+    tok = rng.integers(0, 67, (n, 256)).astype(np.int8)
+    lab = (tok[:, 130].astype(np.int64) % 5).astype(np.int8)
+    path.mkdir(parents=True, exist_ok=True)
+    np.savez(path / "shard_00000.npz", tokens=tok, labels=lab,
+             stats=np.asarray(json.dumps({"shard": 0, "num_samples": n, "instances": 1, "solved": 1,
+                                          "unsolved": 0, "invalid": 0, "maps": ["x"],
+                                          "label_counts": np.bincount(lab, minlength=5).tolist()})))
+    D._write_manifest(path, D.DataConfig(), {0: D.read_shard_stats(path / "shard_00000.npz")})
+    return tok, lab
+
+
 def load_experiment(rel: str, name: str):
     """Import a script under experiments/ (not a package) as module ``name``, registered in
     ``sys.modules`` so dataclasses and pickling inside it resolve."""

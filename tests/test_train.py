@@ -9,29 +9,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import write_tiny_dataset
 
 from steam_jax.policies.mapf_gpt.checkpoint import load_checkpoint
 from steam_jax.policies.mapf_gpt.model import init_params
 from steam_jax.train import cli
-from steam_jax.train import data as D
 from steam_jax.train import trainer as T
 
 TINY = dict(n_layer=1, n_head=2, n_embd=16, batch_size=16, micro_batch=8, lr=3e-3, warmup_iters=1,
             max_iters=6, dtype="float32", eval_every=2, eval_samples=16, eval_batch=8, ckpt_every_s=1e9)
-
-
-def _dataset(path, n=40, seed=0):
-    """A tiny dataset dir: random tokens whose label is a function of token 130 (learnable)."""
-    rng = np.random.default_rng(seed)
-    tok = rng.integers(0, 67, (n, 256)).astype(np.int8)
-    lab = (tok[:, 130].astype(np.int64) % 5).astype(np.int8)
-    path.mkdir(parents=True, exist_ok=True)
-    np.savez(path / "shard_00000.npz", tokens=tok, labels=lab,
-             stats=np.asarray(json.dumps({"shard": 0, "num_samples": n, "instances": 1, "solved": 1,
-                                          "unsolved": 0, "invalid": 0, "maps": ["x"],
-                                          "label_counts": np.bincount(lab, minlength=5).tolist()})))
-    D._write_manifest(path, D.DataConfig(), {0: D.read_shard_stats(path / "shard_00000.npz")})
-    return tok, lab
 
 
 def test_loss_falls_on_fixed_batch():
@@ -96,8 +82,8 @@ def test_grad_accumulation_equals_full_batch():
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("train")
-    _dataset(root / "data")
-    _dataset(root / "val", n=16, seed=5)
+    write_tiny_dataset(root / "data")
+    write_tiny_dataset(root / "val", n=16, seed=5)
     cfg = T.TrainConfig(**TINY)
     straight = T.train(cfg, root / "data", root / "a", val_dir=root / "val", progress=False, plot=True)
     T.train(cfg, root / "data", root / "b", val_dir=root / "val", stop_step=3, progress=False, plot=False)

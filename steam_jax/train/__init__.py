@@ -21,6 +21,7 @@ from steam_jax.train.trainer import (
     CheckpointMismatchError,
     TrainConfig,
     evaluate_loss,
+    per_sample_loss,
     export_policy_checkpoint,
     load_train_state,
     make_optimizer,
@@ -31,7 +32,7 @@ from steam_jax.train.trainer import (
 
 __all__ = [
     "CheckpointMismatchError", "DataConfig", "TrainConfig", "build_history", "build_labels",
-    "cap_goal_waits", "dedup_samples", "evaluate_loss", "export_policy_checkpoint", "filter_map_samples",
+    "cap_goal_waits", "dedup_samples", "evaluate_loss", "per_sample_loss", "export_policy_checkpoint", "filter_map_samples",
     "generate_dataset", "instance_for", "load_dataset", "load_train_state", "make_optimizer",
     "make_train_step", "save_train_state", "solve_instance", "train", "trajectory_samples",
 ]

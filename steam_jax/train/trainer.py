@@ -212,6 +212,32 @@ def evaluate_loss(cfg: TrainConfig, params, tokens, labels, eval_fn=None) -> dic
     return {"val_loss": tot_nll / n, "val_acc": tot_acc / n, "val_samples": n}
 
 
+@functools.lru_cache(maxsize=8)
+def _per_sample_fn(config: GPTConfig, dtype: str):
+    module = make_module(config, dtype=dtype)
+    return jax.jit(lambda params, tokens, labels: _loss_and_acc(module, params, tokens, labels))
+
+
+def per_sample_loss(config: GPTConfig, params, tokens, labels, *, dtype: str = "float32", batch: int = 128):
+    """Per-sample cross-entropy (67-way) and argmax-correctness -> ``(nll (M,) float64, correct (M,) bool)``.
+
+    For a *policy* checkpoint (no TrainConfig needed), so scripts can pair two checkpoints sample by
+    sample on one validation set; :func:`evaluate_loss` is the mean of the same quantities.
+    """
+    n = len(labels)
+    if n == 0:
+        raise ValueError("per_sample_loss: empty validation set")
+    if len(tokens) != n:
+        raise ValueError(f"per_sample_loss: {len(tokens)} token rows for {n} labels")
+    fn = _per_sample_fn(config, str(dtype))
+    nll, ok = [], []
+    for i in range(0, n, batch):  # the last, smaller chunk compiles once more
+        a, b = fn(params, jnp.asarray(tokens[i:i + batch]), jnp.asarray(labels[i:i + batch]))
+        nll.append(np.asarray(a, np.float64))
+        ok.append(np.asarray(b))
+    return np.concatenate(nll), np.concatenate(ok)
+
+
 # ----------------------------------------------------------------------------- checkpoints
 
 
