@@ -16,7 +16,7 @@ def paper():
     return load_experiment("paper/run_paper.py", "run_paper")
 
 
-def _fake_evaluate(calls, kill_on=None, kill_after=0):
+def _fake_evaluate(calls, kill_on=None, kill_after=0, isr_shift=0.0):
     """Stands in for evaluation.evaluate: honours ``done`` / ``on_chunk`` (one episode per chunk) and,
     for ``kill_on``, is killed after ``kill_after`` new episodes."""
     def evaluate(env_config, pol, params, specs, *, algorithm, done=None, on_chunk=None, **kw):
@@ -30,7 +30,7 @@ def _fake_evaluate(calls, kill_on=None, kill_after=0):
                 raise KeyboardInterrupt("killed")
             calls.append(algorithm)
             rec = {"algorithm": algorithm, "env_grid_search": {"map_name": s.map_name, "num_agents": s.num_agents, "seed": s.seed},
-                   "metrics": {"CSR": float(steam), "ISR": 0.5 + 0.25 * steam, "SoC": 100.0 - 10 * steam, "makespan": 50.0,
+                   "metrics": {"CSR": float(steam), "ISR": 0.5 + 0.25 * steam + isr_shift, "SoC": 100.0 - 10 * steam, "makespan": 50.0,
                                "runtime_per_step": 0.0, "agent_density": 0.1}}
             if on_chunk:
                 on_chunk({(0, k): rec})
@@ -62,7 +62,7 @@ def test_killed_set_resumes_at_its_arm_and_tables_pair_episodes(paper, tmp_path,
     assert len(data["results"]) == 8
     md = (tmp_path / "paper_tables.md").read_text()
     # 2 episodes per agent count (64, 96), paired: CSR +1, ISR +0.25, SoC -10 on every episode
-    assert "| 64 | 2 | +1.000 ± 0.000 | +0.250 ± 0.000 | -10.000 ± 0.000 | +0.000 ± 0.000 |" in md
+    assert "| 64 | 2 | +1.000 ± 0.000 | +0.250 ± 0.000 | -10.000 ± 0.000 | +0.000 ± 0.000 | +0.000 ± 0.000 |" in md
     assert "| 96 | 2 |" in md
 
     calls.clear()
@@ -91,3 +91,24 @@ def test_checkpoint_path_is_the_callers_and_checked_first(paper, tmp_path, monke
     with pytest.raises(SystemExit, match="no such file"):
         paper.main(["--policy", "mapf-gpt", "--checkpoint", "gone.msgpack", "--out-dir", str(tmp_path / "o")])
     assert not (tmp_path / "o").exists()
+
+
+def test_compare_pairs_per_arm_over_the_episodes_both_played(paper, tmp_path, monkeypatch):
+    monkeypatch.setattr(paper.viz, "plot_vs_agents", lambda *a, **k: None)
+    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate([]))
+    paper.main(["--policy", "greedy", "--sets", "random", "--episodes", "1", "--out-dir", str(tmp_path / "old")])
+    # the new run: 2 episodes per agent count (the old one has 1), ISR 0.125 higher on every episode
+    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate([], isr_shift=0.125))
+    with pytest.raises(SystemExit, match="NAME=DIR"):
+        paper.main(["--policy", "greedy", "--sets", "random", "--out-dir", str(tmp_path / "new"), "--compare", "old"])
+    with pytest.raises(SystemExit, match="no directory"):
+        paper.main(["--policy", "greedy", "--sets", "random", "--out-dir", str(tmp_path / "new"),
+                    "--compare", f"old={tmp_path / 'gone'}"])
+    assert not (tmp_path / "new").exists()  # refused before any compute
+    paper.main(["--policy", "greedy", "--sets", "random", "--episodes", "2", "--out-dir", str(tmp_path / "new"),
+                "--compare", f"old={tmp_path / 'old'}"])
+    md = (tmp_path / "new" / "paper_tables.md").read_text()
+    # one pair per (arm, agent count): CSR equal, ISR +0.125, SoC and density equal
+    for arm in ("greedy", "greedy-STEAM"):
+        for n in (64, 96):
+            assert f"| {arm} | {n} | 1 | +0.000 ± 0.000 | +0.125 ± 0.000 | +0.000 ± 0.000 | +0.000 ± 0.000 |" in md

@@ -19,6 +19,8 @@ run; the paper's own numbers are quoted in RESULTS.md.
     # the learned-policy counterpart (issue 14): MAPF-GPT v2, sampled, bf16, the paper's denser cells
     python experiments/paper/run_paper.py --policy mapf-gpt --checkpoint checkpoints/mapf-gpt-3l128-cpu-v2.msgpack \
         --dtype bfloat16 --sets random,mazes --episodes 32 --out-dir experiments/paper/results_mapf_gpt_v2
+    # ... and a paired table against an earlier run (per arm, over the episodes both played)
+    python experiments/paper/run_paper.py ... --compare v2=experiments/paper/results_mapf_gpt_v2
 """
 
 from __future__ import annotations
@@ -51,9 +53,12 @@ def load(set_name: str, policy: str, checkpoint: str | None, dtype: str | None =
     return eval_config.parse_config(data, HERE)
 
 
+PAIRED_KEYS = ("CSR", "ISR", "SoC", "makespan", "agent_density")
+
+
 def paired_table(results, base, steam):
     """Paired ``steam - base`` per agent count (episodes matched by map, agents and seed)."""
-    keys = ("CSR", "ISR", "SoC", "makespan")
+    keys = PAIRED_KEYS
     lines = ["| agents | pairs | " + " | ".join(f"{k} STEAM - w/o" for k in keys) + " |", "|" + "---|" * (2 + len(keys))]
     for n in sorted({r["env_grid_search"]["num_agents"] for r in results}):
         cell = [r for r in results if r["env_grid_search"]["num_agents"] == n]
@@ -62,6 +67,29 @@ def paired_table(results, base, steam):
         if d:
             lines.append(f"| {n} | {d['n']} | " + " | ".join(f"{d[k][0]:+.3f} ± {d[k][1]:.3f}" for k in keys) + " |")
     return "\n".join(lines)
+
+
+def compare_table(results, earlier, name, aliases):
+    """Paired ``this run - earlier run`` per arm and agent count, over the episodes both played (an
+    earlier run with fewer episodes pairs on its episodes; same map, agents and seed = same task and key)."""
+    keys = ("CSR", "ISR", "SoC", "agent_density")
+    lines = [f"| arm | agents | pairs | " + " | ".join(f"{k} this - {name}" for k in keys) + " |", "|" + "---|" * (3 + len(keys))]
+    for alias in aliases:
+        for n in sorted({r["env_grid_search"]["num_agents"] for r in results}):
+            pick = lambda rs: [r for r in rs if r["algorithm"] == alias and r["env_grid_search"]["num_agents"] == n]
+            d = evaluation.paired_differences(pick(results), pick(earlier), keys)
+            if d:
+                lines.append(f"| {alias} | {n} | {d['n']} | " + " | ".join(f"{d[k][0]:+.3f} ± {d[k][1]:.3f}" for k in keys) + " |")
+    return "\n".join(lines)
+
+
+def parse_compare(text: str) -> tuple[str, Path]:
+    name, sep, d = text.partition("=")
+    if not sep or not name or not d:
+        raise SystemExit(f"--compare {text!r}: expected NAME=DIR (an earlier --out-dir)")
+    if not Path(d).is_dir():
+        raise SystemExit(f"--compare {text!r}: no directory {d}")
+    return name, Path(d)
 
 
 def first_per_cell(specs, n):
@@ -98,8 +126,11 @@ def main(argv=None):
     ap.add_argument("--chunk-size", type=int, default=32)
     ap.add_argument("--out-dir", default=str(HERE / "results"))
     ap.add_argument("--dtype", default=None, choices=["float32", "bfloat16"], help="network compute dtype (mapf-gpt)")
+    ap.add_argument("--compare", action="append", default=[], metavar="NAME=DIR",
+                    help="add a paired table against an earlier run's results (its --out-dir), per arm")
     args = ap.parse_args(argv)
     sets = args.sets.split(",")
+    compares = [parse_compare(c) for c in args.compare]
     if args.checkpoint and not Path(args.checkpoint).is_file():
         raise SystemExit(f"--checkpoint {args.checkpoint}: no such file")
     for set_name in sets:  # every bad argument is an error before any compute
@@ -165,6 +196,13 @@ def main(argv=None):
         md.append(f"## {set_name} ({env_config.max_episode_steps} steps, {episodes} episodes per row)\n")
         md.append(table(by_alias, base, steam_alias) + "\n")
         md.append("Paired, same episodes and keys (mean ± 95% CI):\n\n" + paired_table(results, base, steam_alias) + "\n")
+        for name, d in compares:
+            f = d / f"{set_name}.json"
+            if not f.is_file():  # said, not skipped silently
+                md.append(f"(no `{f}` to compare with `{name}`)\n")
+                continue
+            md.append(f"Paired against `{name}` ({f}):\n\n"
+                      + compare_table(results, json.loads(f.read_text())["results"], name, (base, steam_alias)) + "\n")
         viz.plot_vs_agents(rows, str(Path(args.out_dir) / f"{set_name}.png"), metrics=("CSR", "ISR", "makespan", "SoC"),
                            title=f"{set_name}: {args.policy} vs {args.policy}-STEAM ({episodes} episodes per point)")
         for rb, rs in zip(by_alias[base], by_alias[steam_alias]):
