@@ -196,6 +196,26 @@ def model_card_table(records, set_name: str, earlier: dict | None = None) -> str
     return "\n".join(lines)
 
 
+SHIELD_PAIRS = (("model+CS-PIBT", "model"), ("model+CS-PIBT+STEAM", "model+CS-PIBT"),
+                ("model+CS-PIBT+STEAM", "model+STEAM"))
+
+
+def shield_paired_table(records, set_name: str) -> str:
+    """Paired CSR / ISR differences between the shield arms, per agent count: what the shield adds to
+    the model, what STEAM adds on top of the shield, and the shield under STEAM (same episodes and keys)."""
+    head = "| agents | pairs | " + " | ".join(f"{a.removeprefix('model+')} − {b.removeprefix('model+')} {k}"
+                                             for a, b in SHIELD_PAIRS for k in ("CSR", "ISR")) + " |"
+    lines = [head, "|" + "---|" * (2 + 2 * len(SHIELD_PAIRS))]
+    for n in AGENTS[set_name]:
+        ds = [paired_diff(records, set_name, n, a, b) for a, b in SHIELD_PAIRS]
+        if not any(ds):
+            continue
+        pairs = "/".join(str(d["n"]) if d else "–" for d in ds)
+        cells = [f"{d[k][0]:+.3f} ± {d[k][1]:.3f}" if d else "–" for d in ds for k in ("CSR", "ISR")]
+        lines.append(f"| {n} | {pairs} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", default=None, help="MAPF-GPT msgpack (default: the package default)")
@@ -294,7 +314,8 @@ def main(argv=None):
         if sub:
             order = {a[0]: i for i, a in enumerate(ARMS)}
             rows = sorted(evaluation.summarize(sub, keys=KEYS), key=lambda r: (r["num_agents"], order[r["algorithm"]]))
-            md += [f"### {s}: STEAM vs CS-PIBT\n", evaluation.format_table(rows, keys=KEYS), ""]
+            md += [f"### {s}: STEAM vs CS-PIBT\n", evaluation.format_table(rows, keys=KEYS), "",
+                   "Paired (same episodes and keys, mean ± 95% CI):\n", shield_paired_table(records, s), ""]
     if missing:
         md.append("Not run yet (time budget): " + ", ".join(missing))
     text = "\n".join(md)

@@ -73,6 +73,21 @@ def test_earlier_checkpoint_column_takes_the_longest_run_per_cell_and_pairs_by_e
     assert f"| +0.250 ± {half:.3f}, +0.250 ± {half:.3f} (2) |" in row
 
 
+def test_shield_pairs_are_per_episode_differences_by_hand(card):
+    # two maze-32 episodes; CSR/ISR per arm and episode
+    vals = {"model": (0.0, 1.0), "model+STEAM": (0.0, 0.0), "model+CS-PIBT": (1.0, 1.0), "model+CS-PIBT+STEAM": (1.0, 0.0)}
+    recs = [dict(_rec("mazes", 32, arm, f"m{i}"), metrics={"CSR": v[i], "ISR": v[i] / 2}) for arm, v in vals.items()
+            for i in range(2)]
+    recs += [_rec("mazes", 48, "model", "m0")]  # a cell without shield arms gets no row
+    table = card.shield_paired_table(recs, "mazes")
+    rows = [line for line in table.splitlines() if line.startswith("| ")][1:]
+    assert len(rows) == 1 and rows[0].startswith("| 32 | 2/2/2 |")
+    one = evaluation.mean_ci([1.0, 0.0])[1]  # CS-PIBT − model: +1, 0
+    assert rows[0].split(" | ")[2:4] == [f"+0.500 ± {one:.3f}", f"+0.250 ± {one / 2:.3f}"]
+    assert rows[0].split(" | ")[4:6] == [f"-0.500 ± {one:.3f}", f"-0.250 ± {one / 2:.3f}"]  # +STEAM on the shield: 0, -1
+    assert rows[0].split(" | ")[6] == f"+0.500 ± {one:.3f}"  # the shield under STEAM: +1, 0
+
+
 def test_a_run_killed_mid_cell_resumes_from_its_last_episode(card, tmp_path, tiny_checkpoint, monkeypatch):
     """A cell's finished episodes go to OUT.partial after every chunk, so a run stopped mid-cell (a
     session's end) runs only the rest of it, and the cell then equals an uninterrupted run's."""
