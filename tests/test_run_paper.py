@@ -64,6 +64,7 @@ def test_killed_set_resumes_at_its_arm_and_tables_pair_episodes(paper, tmp_path,
     # 2 episodes per agent count (64, 96), paired: CSR +1, ISR +0.25, SoC -10 on every episode
     assert "| 64 | 2 | +1.000 ± 0.000 | +0.250 ± 0.000 | -10.000 ± 0.000 | +0.000 ± 0.000 | +0.000 ± 0.000 |" in md
     assert "| 96 | 2 |" in md
+    assert "## random (128 steps, 2 episodes per row)" in md  # the cell size, also when the set was just run
 
     calls.clear()
     paper.main(argv)  # complete set: reused whole

@@ -175,14 +175,15 @@ def main(argv=None):
                     continue
                 t0 = time.time()
                 pol, filters = evaluation.build_arm(a.policy, a.checkpoint, SteamConfig(**a.steam) if a.steam is not None else None, a.shield, a.stall_escape, env_config.max_episode_steps, env_config.collision_system, dtype=a.dtype)
-                episodes = state["episodes"].setdefault(a.alias, {})
+                # this arm's finished episodes (not `episodes`: that is the cell size the tables print)
+                arm_done = state["episodes"].setdefault(a.alias, {})
 
-                def save(new, episodes=episodes, t0=t0):
-                    episodes.update({str(k): r for (_, k), r in new.items()})
+                def save(new, arm_done=arm_done, t0=t0):
+                    arm_done.update({str(k): r for (_, k), r in new.items()})
                     evaluation.write_json_atomic(str(partial), {**state, "wall_seconds": state["wall_seconds"] + time.time() - t0})
 
                 results += evaluation.evaluate(env_config, pol, pol.params, specs, algorithm=a.alias, chunk_size=args.chunk_size if a.chunk_size is None else a.chunk_size, filters=filters, action_mode=a.action_mode, temperature=a.temperature, seed=a.seed, progress=True,
-                                               done={(0, int(k)): r for k, r in episodes.items()}, on_chunk=save)
+                                               done={(0, int(k)): r for k, r in arm_done.items()}, on_chunk=save)
                 state["wall_seconds"] += time.time() - t0
                 del state["episodes"][a.alias]
                 evaluation.write_json_atomic(str(partial), state)
