@@ -13,6 +13,7 @@ import pytest
 from conftest import load_experiment, write_tiny_dataset
 
 from steam_jax.policies.mapf_gpt import GPTConfig, init_params, save_checkpoint
+from steam_jax.policies.mapf_gpt.checkpoint import load_checkpoint
 from steam_jax.train import trainer as T
 
 
@@ -47,7 +48,6 @@ def test_rows_pair_sample_by_sample_and_match_the_trainer(vl, tiny_checkpoint, t
     assert b["dacc"][0] == pytest.approx(b["acc"] - a["acc"], abs=1e-12)
     # the same numbers as the trainer's validation pass (other chunking, same model)
     tc = T.TrainConfig(n_layer=2, n_head=2, n_embd=16, dtype="float32", eval_batch=12)
-    from steam_jax.policies.mapf_gpt.checkpoint import load_checkpoint
     ref = T.evaluate_loss(tc, load_checkpoint(other)[1], tok, lab)
     assert b["CE"] == pytest.approx(ref["val_loss"], rel=1e-6) and b["acc"] == pytest.approx(ref["val_acc"])
     doc = json.loads(out.read_text())

@@ -176,42 +176,6 @@ def _make_train_step(cfg: TrainConfig):
     return jax.jit(step, donate_argnums=(0, 1))
 
 
-def make_eval_fn(cfg: TrainConfig):
-    """Jitted ``(params, tokens, labels) -> (sum of CE, number correct)`` (cached per configuration)."""
-    return _make_eval_fn(_step_key(cfg))
-
-
-@functools.lru_cache(maxsize=8)
-def _make_eval_fn(cfg: TrainConfig):
-    module = make_module(cfg.model_config(), dtype=cfg.dtype)
-
-    @jax.jit
-    def f(params, tokens, labels):
-        nll, acc = _loss_and_acc(module, params, tokens, labels)
-        return nll.sum(), acc.sum()
-
-    return f
-
-
-def evaluate_loss(cfg: TrainConfig, params, tokens, labels, eval_fn=None) -> dict:
-    """Mean validation cross-entropy (67-way) and action accuracy over all samples (chunks of eval_batch)."""
-    eval_fn = eval_fn or make_eval_fn(cfg)
-    n = len(labels)
-    if n == 0:
-        raise ValueError("evaluate_loss: empty validation set")
-    b = cfg.eval_batch
-    tot_nll = tot_acc = 0.0
-    for i in range(0, n - n % b, b):
-        s_nll, s_acc = eval_fn(params, jnp.asarray(tokens[i:i + b]), jnp.asarray(labels[i:i + b]))
-        tot_nll += float(s_nll)
-        tot_acc += float(s_acc)
-    if n % b:  # the remainder as one smaller batch (one extra compilation)
-        s_nll, s_acc = eval_fn(params, jnp.asarray(tokens[n - n % b:]), jnp.asarray(labels[n - n % b:]))
-        tot_nll += float(s_nll)
-        tot_acc += float(s_acc)
-    return {"val_loss": tot_nll / n, "val_acc": tot_acc / n, "val_samples": n}
-
-
 @functools.lru_cache(maxsize=8)
 def _per_sample_fn(config: GPTConfig, dtype: str):
     module = make_module(config, dtype=dtype)
@@ -236,6 +200,14 @@ def per_sample_loss(config: GPTConfig, params, tokens, labels, *, dtype: str = "
         nll.append(np.asarray(a, np.float64))
         ok.append(np.asarray(b))
     return np.concatenate(nll), np.concatenate(ok)
+
+
+def evaluate_loss(cfg: TrainConfig, params, tokens, labels) -> dict:
+    """Mean validation cross-entropy (67-way) and action accuracy over all samples (chunks of eval_batch)."""
+    if len(labels) == 0:
+        raise ValueError("evaluate_loss: empty validation set")
+    nll, ok = per_sample_loss(cfg.model_config(), params, tokens, labels, dtype=cfg.dtype, batch=cfg.eval_batch)
+    return {"val_loss": float(nll.mean()), "val_acc": float(ok.mean()), "val_samples": len(labels)}
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -415,7 +387,6 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, val_dir=None, resume: bool = F
     if val_dir is not None:
         vt, vl, _ = data_lib.load_dataset(val_dir, max_samples=cfg.eval_samples)
         val = (vt, vl)
-    eval_fn = make_eval_fn(cfg) if val is not None else None
     step_fn = make_train_step(cfg)
     sched = lr_schedule(cfg)
     samples = int(extra.get("samples", 0))
@@ -437,7 +408,7 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, val_dir=None, resume: bool = F
             plot_log(log_path, out_dir / "loss.png")
 
     def run_val():
-        r = evaluate_loss(cfg, params, *val, eval_fn=eval_fn)
+        r = evaluate_loss(cfg, params, *val)
         last.update(r)
         val_step[0] = step
         append_jsonl(log_path, {"kind": "val", "step": step, "samples": samples, **r,
