@@ -179,18 +179,17 @@ def test_default_checkpoint_env_var(tmp_path, tiny_params, monkeypatch):
 
 
 def test_shipped_default_is_2l64_and_an_official_2m_wins(tmp_path, monkeypatch):
-    """In a checkout the default is the shipped 2l64 (the best on the held-out maps); a converted
-    official 2M placed in checkpoints/ wins over it; the older 3l128 v2, then v1, are the fallbacks."""
+    """In a checkout the default is the shipped 2l64; a converted official 2M placed in checkpoints/
+    wins over it; a file of another name (a retired checkpoint) is never picked."""
     from steam_jax.policies.mapf_gpt import checkpoint as ck
 
     monkeypatch.delenv(ck.CHECKPOINT_ENV, raising=False)
     assert Path(ck.default_checkpoint()).name == "mapf-gpt-2l64-cpu.msgpack"
     assert ck.load_checkpoint(ck.default_checkpoint())[0].n_layer == 2  # the file is the 2l64 shape
     monkeypatch.setattr(ck, "_REPO_CHECKPOINTS", tmp_path)
-    (tmp_path / "mapf-gpt-3l128-cpu.msgpack").write_bytes(b"")
-    assert Path(ck.default_checkpoint()).name == "mapf-gpt-3l128-cpu.msgpack"
     (tmp_path / "mapf-gpt-3l128-cpu-v2.msgpack").write_bytes(b"")
-    assert Path(ck.default_checkpoint()).name == "mapf-gpt-3l128-cpu-v2.msgpack"
+    with pytest.raises(FileNotFoundError):
+        ck.default_checkpoint()
     (tmp_path / "mapf-gpt-2l64-cpu.msgpack").write_bytes(b"")
     assert Path(ck.default_checkpoint()).name == "mapf-gpt-2l64-cpu.msgpack"
     (tmp_path / "mapf-gpt-2M.msgpack").write_bytes(b"")

@@ -108,10 +108,8 @@ def load_metadata(path) -> dict:
 CHECKPOINT_ENV = "STEAM_JAX_MAPF_GPT_CHECKPOINT"
 _REPO_CHECKPOINTS = REPO_CHECKPOINTS
 # A converted official 2M checkpoint wins when a user put one there; otherwise the project's own
-# CPU-trained checkpoint, the best on the held-out maps first: 2l64 (checkpoints/mapf-gpt-2l64-cpu.md),
-# then the older 3l128 v2 and v1 where a checkout has only those.
-DEFAULT_NAMES = ("mapf-gpt-2M.msgpack", "MAPF-GPT-2M.msgpack", "mapf-gpt-2l64-cpu.msgpack",
-                 "mapf-gpt-3l128-cpu-v2.msgpack", "mapf-gpt-3l128-cpu.msgpack")
+# CPU-trained checkpoint (checkpoints/mapf-gpt-2l64-cpu.md).
+DEFAULT_NAMES = ("mapf-gpt-2M.msgpack", "MAPF-GPT-2M.msgpack", "mapf-gpt-2l64-cpu.msgpack")
 
 
 def default_checkpoint() -> str:
