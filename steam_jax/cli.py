@@ -188,7 +188,7 @@ def cmd_eval_config(args) -> int:
         if run is not None:
             run.finish(res)
         results += res
-    keys = evaluation.TABLE_KEYS[env_config.on_target]
+    keys = evaluation.table_keys(env_config.on_target, [a.policy for a in cfg.algorithms])
     print(f"{len(specs)} episodes per algorithm; mean ± 95% CI")
     print(evaluation.format_table(evaluation.summarize(results, keys=keys), keys=keys))
     return 0
@@ -355,7 +355,7 @@ def cmd_eval(args) -> int:
         )
     if not main_proc:
         return _worker_done()
-    keys = evaluation.TABLE_KEYS[env_config.on_target]
+    keys = evaluation.table_keys(env_config.on_target, [args.policy])
     rows = evaluation.summarize(results, keys=keys)
     print(
         f"{len(specs)} episodes per algorithm; {env_config.collision_system} collisions, on_target="

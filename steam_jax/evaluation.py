@@ -42,6 +42,15 @@ TABLE_KEYS = {
 }
 
 
+def table_keys(on_target: str, policies: Sequence[str]) -> tuple[str, ...]:
+    """``TABLE_KEYS[on_target]``, with PRIMAL2's reward columns only when a ``primal2`` arm is in the table
+    (every record still holds the rewards; for other policies they are not a quantity anyone reads)."""
+    keys = TABLE_KEYS[on_target]
+    if "primal2" in policies:
+        return keys
+    return tuple(k for k in keys if not k.startswith("primal2_reward"))
+
+
 @dataclass(frozen=True)
 class EpisodeSpec:
     """One evaluation episode: a named map string, an agent count and a task seed."""

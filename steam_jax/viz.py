@@ -48,7 +48,9 @@ def render_svg(
       penalised: per step, cells with a STEAM spatial penalty (orange squares).
       rerouted / delayed: (T + 1, N) bool; re-routed agents get a blue ring, delayed agents an orange ring.
     Returns:
-      SVG text.
+      SVG text. A legend under the map names every mark drawn. Each animated attribute's static value is
+      its step-0 value, so a viewer without SMIL (an image preview, a PDF) shows the first frame,
+      overlays included.
     """
     obstacles = np.asarray(obstacles, bool)
     positions = np.asarray(positions)
@@ -60,15 +62,18 @@ def render_svg(
     dur = max(t1, 1) * seconds_per_step
     cols = _colors(n)
     top = 18 if title else 0
-    width = max(w * cell, int(len(title) * 6.6) + 8)  # room for the title line
+    steam = any(x is not None for x in (congestion, penalised, rerouted, delayed))
+    legend = _legend(steam)
+    width = max(w * cell, int(len(title) * 6.6) + 8, _LEGEND_COL * 2)  # room for the title and legend
+    height = h * cell + top + _LEGEND_ROW * ((len(legend) + 1) // 2) + 6
     out = [
-        f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{h * cell + top}" '
-        f'viewBox="0 0 {width} {h * cell + top}">',
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
+        f'viewBox="0 0 {width} {height}">',
         '<rect width="100%" height="100%" fill="#ffffff"/>',
     ]
     if title:
         out.append(f'<text x="4" y="13" font-family="sans-serif" font-size="12">{title}</text>')
-    out.append(f'<g transform="translate(0,{top})">')
+    out.append(f'<g id="episode" transform="translate(0,{top})">')
     for r, c in np.argwhere(obstacles):
         out.append(f'<rect x="{c * cell}" y="{r * cell}" width="{cell}" height="{cell}" fill="#3a3a3a"/>')
     key_times = ";".join(f"{k / max(t1 - 1, 1):.5f}" for k in range(t1))
@@ -89,12 +94,12 @@ def render_svg(
             for rc in cells:
                 where.setdefault((int(rc[0]), int(rc[1])), np.zeros(t1, bool))[t] = True
         for (r, c), vis in where.items():
-            out.append(draw(r, c, discrete("opacity", [1 if v else 0 for v in vis])))
+            out.append(draw(r, c, int(vis[0]), discrete("opacity", [1 if v else 0 for v in vis])))
 
     overlay(
         penalised,
-        lambda r, c, anim: f'<rect x="{c * cell}" y="{r * cell}" width="{cell}" height="{cell}" '
-        f'fill="#ff9900" opacity="0" fill-opacity="0.35">{anim}</rect>',
+        lambda r, c, op, anim: f'<rect x="{c * cell}" y="{r * cell}" width="{cell}" height="{cell}" '
+        f'fill="{_PENALISED}" opacity="{op}" fill-opacity="0.35">{anim}</rect>',
     )
     # goals: small squares in the agent colour
     for i in range(n):
@@ -107,10 +112,7 @@ def render_svg(
         )
     overlay(
         congestion,
-        lambda r, c, anim: f'<g opacity="0">{anim}<line x1="{c * cell + 2}" y1="{r * cell + 2}" '
-        f'x2="{(c + 1) * cell - 2}" y2="{(r + 1) * cell - 2}" stroke="#e00000" stroke-width="2"/>'
-        f'<line x1="{(c + 1) * cell - 2}" y1="{r * cell + 2}" x2="{c * cell + 2}" y2="{(r + 1) * cell - 2}" '
-        f'stroke="#e00000" stroke-width="2"/></g>',
+        lambda r, c, op, anim: f'<g opacity="{op}">{anim}{_cross(c * cell, r * cell, cell)}</g>',
     )
     rad = cell * 0.38
     for i in range(n):
@@ -124,18 +126,54 @@ def render_svg(
                 f'<circle cx="{lx[0]}" cy="{ly[0]}" r="{rad * 0.45:.1f}" fill="{cols[i]}" opacity="{op}">'
                 f'{discrete("cx", lx)}{discrete("cy", ly)}</circle>'
             )
-        ring = ""
+        ring, stroke = "", "none"
         if rerouted is not None or delayed is not None:
             rr = np.zeros(t1, bool) if rerouted is None else np.asarray(rerouted)[:t1, i]
             dd = np.zeros(t1, bool) if delayed is None else np.asarray(delayed)[:t1, i]
-            strokes = ["#ff8800" if d else ("#0055ff" if r else "none") for r, d in zip(rr, dd)]
-            ring = discrete("stroke", strokes)
+            strokes = [_DELAYED if d else (_REROUTED if r else "none") for r, d in zip(rr, dd)]
+            ring, stroke = discrete("stroke", strokes), strokes[0]
         out.append(
-            f'<circle cx="{xs[0]}" cy="{ys[0]}" r="{rad:.1f}" fill="{cols[i]}" stroke="none" stroke-width="2.5">'
+            f'<circle cx="{xs[0]}" cy="{ys[0]}" r="{rad:.1f}" fill="{cols[i]}" stroke="{stroke}" stroke-width="2.5">'
             f'{discrete("cx", xs)}{discrete("cy", ys)}{ring}</circle>'
         )
+    out.append("</g>")
+    out.append(f'<g id="legend" transform="translate(0,{top + h * cell + 4})" font-family="sans-serif" font-size="11">')
+    for k, (mark, label) in enumerate(legend):
+        x, y = (k % 2) * _LEGEND_COL + 4, (k // 2) * _LEGEND_ROW
+        out.append(f'<g transform="translate({x},{y})">{mark}<text x="18" y="11">{label}</text></g>')
     out.append("</g></svg>")
     return "\n".join(out)
+
+
+_PENALISED, _REROUTED, _DELAYED = "#ff9900", "#0055ff", "#ff8800"
+_LEGEND_ROW, _LEGEND_COL = 16, 240
+
+
+def _cross(x, y, cell) -> str:
+    return (f'<line x1="{x + 2}" y1="{y + 2}" x2="{x + cell - 2}" y2="{y + cell - 2}" stroke="#e00000" stroke-width="2"/>'
+            f'<line x1="{x + cell - 2}" y1="{y + 2}" x2="{x + 2}" y2="{y + cell - 2}" stroke="#e00000" stroke-width="2"/>')
+
+
+def _legend(steam: bool) -> list[tuple[str, str]]:
+    """(mark in a 14-px box, label) for every kind of mark ``render_svg`` draws; STEAM's only when drawn."""
+    # the agent mark is a rounded square, so the picture's circles are exactly its agents and trails
+    items = [
+        ('<rect x="2" y="2" width="11" height="11" rx="5.5" fill="#3c8dd9"/>', "agent (faded dots: its trail)"),
+        ('<rect x="3" y="3" width="8" height="8" fill="none" stroke="#3c8dd9" stroke-width="2"/>',
+         "goal (outline in the agent's colour)"),
+        ('<rect x="1" y="1" width="12" height="12" fill="#3a3a3a"/>', "obstacle"),
+    ]
+    if steam:
+        items += [
+            (f'<g>{_cross(0, 0, 14)}</g>', "predicted congestion point"),
+            (f'<rect x="1" y="1" width="12" height="12" fill="{_PENALISED}" fill-opacity="0.35"/>',
+             "cell penalised for a re-routed agent"),
+            (f'<rect x="2" y="2" width="11" height="11" rx="5.5" fill="#dddddd" stroke="{_REROUTED}" stroke-width="2.5"/>',
+             "re-routed agent"),
+            (f'<rect x="2" y="2" width="11" height="11" rx="5.5" fill="#dddddd" stroke="{_DELAYED}" stroke-width="2.5"/>',
+             "delayed agent"),
+        ]
+    return items
 
 
 def render_gif(obstacles, positions, goals, path: str, *, cell: int = 12, fps: int = 6, congestion=None) -> None:

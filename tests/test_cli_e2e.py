@@ -201,7 +201,9 @@ def test_demo_at_a_tiny_size(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv(CHECKPOINT_ENV, str(tmp_path / "none.msgpack"))
     out = tmp_path / "demo"
     assert cli.main(["demo", "--out-dir", str(out), "--quiet", "--num-maps", "1", "--agents", "2", "--max-steps", "8"]) == 0
-    assert "greedy baseline" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "greedy baseline" in printed
+    assert "| CSR | ISR |" in printed and "primal2_reward" not in printed  # PRIMAL2's reward: primal2 tables only
     recs = _json(out / "results.json")
     assert [(r["algorithm"], r["env_grid_search"]["map_name"]) for r in recs] == [
         ("greedy", "validation-mazes-seed-000"), ("greedy-STEAM", "validation-mazes-seed-000")]

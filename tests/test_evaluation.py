@@ -75,6 +75,13 @@ def _rec(map_name, n, seed, **metrics):
     return {"metrics": metrics, "env_grid_search": {"map_name": map_name, "num_agents": n, "seed": seed}}
 
 
+def test_table_keys_show_primal2_reward_only_for_primal2():
+    assert evaluation.table_keys("nothing", ["mapf-gpt"]) == evaluation.METRIC_KEYS
+    assert evaluation.table_keys("finish", ["greedy"]) == ("CSR", "ISR", "ep_length", "runtime_per_step", "agent_density")
+    assert evaluation.table_keys("finish", ["greedy", "primal2"]) == evaluation.TABLE_KEYS["finish"]
+    assert "primal2_reward" in evaluation.table_keys("restart", ["primal2"])
+
+
 def test_paired_differences_pair_by_episode_not_by_order():
     ref = [_rec("a", 4, 0, ISR=0.5, CSR=0.0), _rec("b", 4, 0, ISR=0.25, CSR=0.0), _rec("c", 4, 0, ISR=1.0, CSR=1.0)]
     # arm in another order, one episode the reference lacks, and one at another agent count

@@ -69,7 +69,8 @@ def test_render_svg_is_valid_and_animated(setup, tmp_path):
     assert len(circles) == 4 * 12
     assert all(c.find(f"{ns}animate") is not None for c in circles)
     h, w = (int(x) for x in np.asarray(task.map_shape))
-    obstacle_rects = [r for r in root.findall(f".//{ns}rect") if r.get("fill") == "#3a3a3a"]
+    episode = root.find(f".//{ns}g[@id='episode']")
+    obstacle_rects = [r for r in episode.findall(f".//{ns}rect") if r.get("fill") == "#3a3a3a"]
     assert len(obstacle_rects) == int(np.asarray(task.obstacles)[:h, :w].sum())
     assert 0.0 <= m["ISR"] <= 1.0
 
@@ -82,3 +83,35 @@ def test_plot_vs_agents_writes_png(tmp_path):
     p = tmp_path / "fig.png"
     viz.plot_vs_agents(rows, str(p))
     assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_render_svg_legend_and_first_frame_without_smil():
+    # 1 agent on a 3x3 map, 2 steps: congestion and a penalty at step 0, another congestion cell at
+    # step 1 only; the agent is re-routed at step 0 and delayed at step 1
+    ns = "{http://www.w3.org/2000/svg}"
+    svg = viz.render_svg(np.zeros((3, 3), bool), np.array([[[0, 0]], [[0, 1]]]), np.array([[2, 2]]),
+                         congestion=[[(0, 1)], [(2, 0)]], penalised=[[(1, 1)], []],
+                         rerouted=np.array([[True], [False]]), delayed=np.array([[False], [True]]))
+    root = ET.fromstring(svg)
+    labels = [t.text for t in root.find(f".//{ns}g[@id='legend']").iter(f"{ns}text")]
+    assert labels == ["agent (faded dots: its trail)", "goal (outline in the agent's colour)", "obstacle",
+                      "predicted congestion point", "cell penalised for a re-routed agent", "re-routed agent",
+                      "delayed agent"]
+    # a viewer without SMIL shows the static attributes: they must be frame 0's values
+    crosses = [g for g in root.iter(f"{ns}g") if g.find(f"{ns}line") is not None and g.find(f"{ns}animate") is not None]
+    assert sorted((g.find(f"{ns}line").get("x1"), g.get("opacity")) for g in crosses) == [("18", "1"), ("2", "0")]
+    penalty = [r for r in root.iter(f"{ns}rect") if r.get("fill") == "#ff9900" and r.find(f"{ns}animate") is not None]
+    assert [(r.get("x"), r.get("y"), r.get("opacity")) for r in penalty] == [("16", "16", "1")]
+    body = [c for c in root.iter(f"{ns}circle") if c.get("stroke-width") == "2.5"]
+    assert [c.get("stroke") for c in body] == ["#0055ff"]  # re-routed at step 0
+    stroke_anim = [a for a in body[0].iter(f"{ns}animate") if a.get("attributeName") == "stroke"]
+    assert stroke_anim[0].get("values") == "#0055ff;#ff8800"
+    # circles are exactly the agents' bodies and trails; the legend draws none
+    assert len(root.findall(f".//{ns}circle")) == 4
+
+
+def test_render_svg_legend_without_steam_has_no_steam_marks():
+    ns = "{http://www.w3.org/2000/svg}"
+    root = ET.fromstring(viz.render_svg(np.zeros((2, 2), bool), np.array([[[0, 0]]]), np.array([[1, 1]])))
+    labels = [t.text for t in root.find(f".//{ns}g[@id='legend']").iter(f"{ns}text")]
+    assert labels == ["agent (faded dots: its trail)", "goal (outline in the agent's colour)", "obstacle"]
