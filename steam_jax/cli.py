@@ -537,8 +537,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw = sub.add_parser("sweep", help="STEAM hyper-parameter grid in one compiled function (vmap over params)")
     _add_common(sw)
     _add_distributed(sw)
-    sw.add_argument("--alpha", type=_floats, default=[0.0, 0.3, 1.0], help="comma-separated values")
-    sw.add_argument("--gamma-time", type=_floats, default=[0.0, 4.0, 8.0], help="comma-separated values")
+    sw.add_argument("--alpha", type=_floats, default=[0.0, 0.3, 1.0], help="comma-separated values (default: 0,0.3,1)")
+    sw.add_argument("--gamma-time", type=_floats, default=[0.0, 4.0, 8.0], help="comma-separated values (default: 0,4,8)")
     sw.add_argument("--gamma-dist", type=_floats, default=None, help="comma-separated values (default: fixed)")
     sw.add_argument("--out-dir", help="write results JSON, summary and heatmap PNG here")
     sw.set_defaults(func=cmd_sweep)
@@ -546,13 +546,15 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("render", help="animated SVG (and GIF) of one episode, with STEAM overlays")
     _add_common(r)
     r.add_argument("--steam", action="store_true", help="wrap the policy with STEAM (draws its diagnostics)")
-    r.add_argument("--out", default="episode.svg", help="SVG path")
+    r.add_argument("--out", default="episode.svg", help="SVG path (default: %(default)s)")
     r.add_argument("--gif", default=None, help="also write a GIF here")
     r.set_defaults(func=cmd_render)
 
-    d = sub.add_parser("demo", help="the main job: with vs without STEAM on benchmark mazes + one rendered episode")
-    d.add_argument("--out-dir", default="steam_jax_demo")
-    d.add_argument("--quiet", action="store_true")
+    d = sub.add_parser("demo", help="the shipped MAPF-GPT checkpoint with and without STEAM on 8 benchmark mazes, "
+                       "plus one rendered episode")
+    d.add_argument("--out-dir", default="steam_jax_demo",
+                   help="where results.json and episode.svg go (default: %(default)s)")
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
     # size knobs for smoke tests (tests/test_cli_e2e.py); the demo's documented size is the default
     d.add_argument("--num-maps", type=int, default=8, help=argparse.SUPPRESS)
     d.add_argument("--agents", type=int, action="append", default=None, help=argparse.SUPPRESS)
@@ -579,8 +581,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--from", dest="source", choices=["mapf-gpt", "primal2"], default="mapf-gpt",
                    help="mapf-gpt: IN is a PyTorch .pt (needs [convert]); primal2: IN is a TF1 checkpoint "
                    "prefix such as model-31300.cptk (needs [tf])")
-    c.add_argument("input")
-    c.add_argument("output")
+    c.add_argument("input", help="the official checkpoint (.pt, or the TF1 prefix with --from primal2)")
+    c.add_argument("output", help="the project checkpoint to write (.msgpack)")
     c.set_defaults(func=cmd_convert)
 
     x = sub.add_parser("export", help="export a project MAPF-GPT checkpoint to the official PyTorch format")
@@ -597,7 +599,7 @@ def _add_distributed(e) -> None:
     cluster environment (SLURM under srun, Open MPI, Kubernetes, TPU) or JAX_COORDINATOR_ADDRESS."""
     g = e.add_argument_group("multi-process job (docs/distributed.md)")
     g.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="process 0's address and a free port")
-    g.add_argument("--num-processes", type=int, default=None, metavar="P")
+    g.add_argument("--num-processes", type=int, default=None, metavar="P", help="number of processes in the job")
     g.add_argument("--process-id", type=int, default=None, metavar="I", help="0..P-1; process 0 writes the results")
     g.add_argument("--distributed", action="store_true",
                    help="join a job whose unset parameters come from the cluster environment (srun, mpirun)")
@@ -612,54 +614,69 @@ def _add_common(e) -> None:
     src.add_argument("--maps", help="a pogema-toolbox maps.yaml file or a MovingAI .map file")
     src.add_argument("--benchmark", choices=["random", "mazes", "warehouse"], help="regenerated POGEMA benchmark set")
     src.add_argument("--generator", choices=["random", "maze", "primal2-maze", "warehouse"], help="generate maps with seeds 0..K-1")
-    src.add_argument("--size", type=int, default=20, help="generator side length")
-    src.add_argument("--height", type=int, default=None)
-    src.add_argument("--width", type=int, default=None)
-    src.add_argument("--density", type=float, default=0.3, help="generator obstacle density")
-    src.add_argument("--num-maps", type=int, default=8, help="generator: number of maps (K)")
+    src.add_argument("--size", type=int, default=20, help="generator side length (default: %(default)s)")
+    src.add_argument("--height", type=int, default=None, help="generator map height (default: --size)")
+    src.add_argument("--width", type=int, default=None, help="generator map width (default: --size)")
+    src.add_argument("--density", type=float, default=0.3, help="generator obstacle density (default: %(default)s)")
+    src.add_argument("--num-maps", type=int, default=8, help="generator: number of maps K (default: %(default)s)")
     src.add_argument("--map-names", help="regular expression the whole map name must match")
-    e.add_argument("--agents", type=int, action="append", help="number of agents (repeatable); default 16")
-    e.add_argument("--seeds", type=_parse_seeds, default=[0], help="task seeds: A:B (B exclusive), A or A,B,C")
-    e.add_argument("--policy", default="greedy", choices=["greedy", "mapf-gpt", "lacam", "primal2"])
+    e.add_argument("--agents", type=int, action="append", help="number of agents (repeatable; default: 16)")
+    e.add_argument("--seeds", type=_parse_seeds, default=[0], help="task seeds: A:B (B exclusive), A or A,B,C (default: 0)")
+    e.add_argument("--policy", default="greedy", choices=["greedy", "mapf-gpt", "lacam", "primal2"],
+                   help="the policy to run (default: %(default)s)")
     e.add_argument("--checkpoint", help="MAPF-GPT or PRIMAL2 checkpoint (project format); default: the shipped one")
     e.add_argument("--dtype", default=None, choices=["float32", "bfloat16"],
                    help="MAPF-GPT / PRIMAL2 network compute dtype (default float32; bfloat16 = bf16 x bf16 -> f32 "
                         "matmuls, docs/cpu_stack.md); refused for greedy / lacam")
-    e.add_argument("--max-steps", type=int, default=128)
-    e.add_argument("--collision", default="soft", choices=["soft", "priority", "block_both"])
-    e.add_argument("--on-target", default="nothing", choices=["nothing", "finish", "restart"])
-    e.add_argument("--obs-radius", type=int, default=5)
+    e.add_argument("--max-steps", type=int, default=128, help="episode length limit (default: %(default)s)")
+    e.add_argument("--collision", default="soft", choices=["soft", "priority", "block_both"],
+                   help="POGEMA collision system (default: %(default)s)")
+    e.add_argument("--on-target", default="nothing", choices=["nothing", "finish", "restart"],
+                   help="what an agent on its goal does: stays (nothing), leaves the map (finish) or gets its "
+                        "next goal (restart, lifelong) (default: %(default)s)")
+    e.add_argument("--obs-radius", type=int, default=5, help="observation radius (default: %(default)s)")
     e.add_argument("--action-mode", default=None, choices=["argmax", "sample"],
                    help="default: the policy's own (mapf-gpt samples, as the official inference; greedy/lacam argmax)")
-    e.add_argument("--temperature", type=float, default=1.0)
-    e.add_argument("--seed", type=int, default=0, help="PRNG seed for sampling policies / filters")
-    e.add_argument("--chunk-size", type=int, default=64, help="episodes per jitted call")
+    e.add_argument("--temperature", type=float, default=1.0,
+                   help="softmax temperature with --action-mode sample (default: %(default)s)")
+    e.add_argument("--seed", type=int, default=0, help="PRNG seed for sampling policies / filters (default: %(default)s)")
+    e.add_argument("--chunk-size", type=int, default=64, help="episodes per jitted call (default: %(default)s)")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.add_argument("--devices", default=None, help="'all' (or a count): shard episodes over devices")
     st = e.add_argument_group("STEAM")
-    st.add_argument("--steam-alpha", type=float, default=0.3)
-    st.add_argument("--steam-gamma-time", type=float, default=4.0)
-    st.add_argument("--steam-gamma-dist", type=float, default=4.0)
-    st.add_argument("--steam-interval", type=int, default=5)
+    st.add_argument("--steam-alpha", type=float, default=0.3,
+                    help="emergent (crowding) correction strength alpha (default: %(default)s)")
+    st.add_argument("--steam-gamma-time", type=float, default=4.0,
+                    help="temporal correction coefficient gamma_time (default: %(default)s)")
+    st.add_argument("--steam-gamma-dist", type=float, default=4.0,
+                    help="temporal correction coefficient gamma_dist (default: %(default)s)")
+    st.add_argument("--steam-interval", type=int, default=5,
+                    help="steps between congestion-aware updates (default: %(default)s)")
     st.add_argument("--steam-horizon", type=_horizon_arg, default=None,
                     help="prediction horizon H (static): an int or 'full' (whole path, bounded by --max-steps); "
                          "default: SteamConfig's")
     st.add_argument("--steam-parked", choices=["include", "exclude"], default=None,
-                    help="agents on their goal: in points but never delayed (include) or in no point (exclude)")
+                    help="agents on their goal: in points but never delayed (include) or in no point (exclude) "
+                         "(default: SteamConfig's, include)")
     st.add_argument("--steam-field", choices=["enter", "exit"], default=None,
-                    help="form of the corrected cost-to-go (see docs/steam.md)")
+                    help="form of the corrected cost-to-go, docs/steam.md (default: SteamConfig's, exit)")
     st.add_argument("--steam-pair-group", type=int, default=None,
-                    help="agents sharing a (cell, h) paired by the window scan (static)")
-    st.add_argument("--steam-max-points", type=int, default=128, help="congestion-point buffer K (static)")
-    st.add_argument("--steam-window", type=int, default=5, help="emergent neighbourhood radius (Chebyshev)")
-    st.add_argument("--steam-swaps", action="store_true", help="also predict edge-swap conflicts")
-    st.add_argument("--steam-tie-margin", type=float, default=0.0, help="added to every spatial penalty (0 = paper)")
-    st.add_argument("--no-spatial", action="store_true")
-    st.add_argument("--no-temporal", action="store_true")
-    st.add_argument("--no-emergent", action="store_true")
+                    help="agents sharing a (cell, h) paired by the window scan (static; default: SteamConfig's, 4)")
+    st.add_argument("--steam-max-points", type=int, default=128,
+                    help="congestion-point buffer K (static; default: %(default)s)")
+    st.add_argument("--steam-window", type=int, default=5,
+                    help="emergent neighbourhood radius, Chebyshev (default: %(default)s)")
+    st.add_argument("--steam-swaps", action="store_true", help="also predict edge-swap conflicts (default: off, as the paper)")
+    st.add_argument("--steam-tie-margin", type=float, default=0.0,
+                    help="added to every spatial penalty (default: %(default)s, the paper's)")
+    st.add_argument("--no-spatial", action="store_true", help="switch off STEAM's spatial re-routing (default: on)")
+    st.add_argument("--no-temporal", action="store_true", help="switch off STEAM's temporal delays (default: on)")
+    st.add_argument("--no-emergent", action="store_true",
+                    help="switch off STEAM's emergent (crowding) correction (default: on)")
     sh = e.add_argument_group("action filters")
-    sh.add_argument("--shield", default=None, choices=["none", "cs-pibt"], help="CS-PIBT collision shield")
-    sh.add_argument("--stall-escape", type=int, default=0, metavar="K", help="random valid move after K stalled steps")
+    sh.add_argument("--shield", default=None, choices=["none", "cs-pibt"], help="CS-PIBT collision shield (default: none)")
+    sh.add_argument("--stall-escape", type=int, default=0, metavar="K",
+                    help="random valid move after K stalled steps (default: %(default)s = off)")
 
 
 def _join_job(argv):
