@@ -105,7 +105,7 @@ def test_every_eval_flag_has_help_and_shows_its_default():
             assert "default" in a.help, (a.option_strings, a.help)
 
 
-@pytest.mark.parametrize("words", ["main job", "the lead", "session"])
+@pytest.mark.parametrize("words", ["main job", "the lead", "session"])  # check-text: allow (the words it checks for)
 def test_subcommand_help_speaks_about_the_software(words):
     p = build_parser()
     (sub,) = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)]
