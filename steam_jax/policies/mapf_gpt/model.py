@@ -1,6 +1,7 @@
 """MAPF-GPT transformer in Flax linen: exactly the official nanoGPT-style network.
 
-Architecture (see /work/shared/specs/mapf_gpt.md section 1 and docs/mapf_gpt.md):
+Architecture (MAPF-GPT, Andreychuk et al. 2025: ``gpt/model.py`` of github.com/CognitiveAISystems/MAPF-GPT;
+docs/mapf_gpt.md):
 
 * ``x = wte[tokens] + wpe[0..255]`` (learned absolute positions over 256 slots);
 * ``n_layer`` pre-LN blocks ``x += attn(ln_1(x)); x += mlp(ln_2(x))``;
@@ -33,8 +34,8 @@ measurements (experiments/bench_cpu_stack.py):
   float32 rate, so float32 is the fast inference there), yet its train step is still the fastest
   of the three forms. Every dot is written as a canonical (batched) matmul: both XLA:CPU versions
   reject some other bf16 x bf16 -> f32 layouts at run time.
-* ``'bf16-out'``: the dots take and give bf16 (flax ``Dense(dtype=bfloat16)``): the form used up
-  to issue 15 (the shipped checkpoint was trained with it); slower than 'f32-out' on both stacks.
+* ``'bf16-out'``: the dots take and give bf16 (flax ``Dense(dtype=bfloat16)``): the earlier form,
+  kept selectable; slower than 'f32-out' on both stacks.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ File content (a msgpack map), the same layout as the MAPF-GPT format with its ow
      "metadata": {...},            # free-form, msgpack-serialisable (str/int/float/bool/list/dict)
      "params": <the network_apply param tree, float32 numpy arrays>}
 
-The architecture is fixed (spec section 3), so there is no config entry: the params are checked
+The architecture is fixed (the official ``Ray_ACNet.py`` graph), so there is no config entry: the params are checked
 against ``network.param_shapes()`` on save and on load. The ``format`` tag keeps a MAPF-GPT file from
 loading as PRIMAL2 and the other way round. About 14.5 MB per checkpoint (3,634,852 float32).
 """

@@ -3,7 +3,7 @@
 Reading uses TensorFlow's checkpoint reader (``tf.train.load_checkpoint``), imported only here and
 only when called: ``pip install 'steam_jax[tf]'`` (tensorflow-cpu 2.19, see docs/primal2.md).
 
-Exactly the 24 weight tensors are kept (spec section 7; layouts are already Flax's: conv kernels HWIO,
+Exactly the 24 weight tensors of the official graph are kept (layouts are already Flax's: conv kernels HWIO,
 dense kernels [in, out], so every tensor is copied unchanged, the LSTM bias included: the forget bias
 +1 is added at run time by the network, never folded in)::
 
@@ -86,7 +86,7 @@ def check_variables(shapes: dict, dtypes: dict | None = None) -> list[str]:
     weights, ignored, unknown = classify_variables(shapes)
     want = {SCOPE + k: shape for k, (_, shape) in VARIABLES.items()}
     got = {k: tuple(int(d) for d in shapes[k]) for k in weights + unknown}
-    raise_on_shape_diff(want, got, "not an official PRIMAL2 checkpoint (spec section 7)", ignorable=set(ignored))
+    raise_on_shape_diff(want, got, "not an official PRIMAL2 checkpoint (github.com/marmotlab/PRIMAL2)", ignorable=set(ignored))
     if dtypes is not None:
         bad = sorted(f"{k}: {dtypes[k]}" for k in weights if not str(dtypes[k]).startswith(("float", "bfloat", "half")))
         if bad:

@@ -1,6 +1,7 @@
 """PRIMAL2's static corridor analysis (``Env_Builder.World.get_corridors``) as jittable JAX.
 
-Spec: /work/shared/specs/primal2.md section 2.4; decisions in docs/primal2.md "Observation".
+Ports ``Env_Builder.World.get_corridors`` of PRIMAL2 (Damani et al. 2021, github.com/marmotlab/PRIMAL2);
+decisions in docs/primal2.md "Observation".
 
 A cell's *degree* is its number of free 4-neighbours; cells off the map count as obstacles, so a
 map padded bottom/right with obstacles and a POGEMA map without an obstacle border give the same

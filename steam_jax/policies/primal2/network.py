@@ -1,6 +1,7 @@
 """PRIMAL2's actor-critic network in Flax linen: exactly the official ``Ray_ACNet.py`` graph.
 
-Spec: /work/shared/specs/primal2.md section 3; docs/primal2.md "Network and checkpoints".
+Ports ``Ray_ACNet.py`` of PRIMAL2 (Damani et al. 2021, github.com/marmotlab/PRIMAL2); docs/primal2.md
+"Network and checkpoints".
 
 * input maps ``(B, 11, 11, 11)`` channels first, as the observer returns them; transposed to NHWC
   inside (H = window rows, W = window cols), as the official graph does;
@@ -51,7 +52,7 @@ RNN_SIZE = 512
 GOAL_FEATURES = 12
 CONV_FEATURES = RNN_SIZE - GOAL_FEATURES  # 500
 FORGET_BIAS = 1.0
-#: Parameter count of the official network (spec section 3; checked by the tests).
+#: Parameter count of the official network (checked by the tests).
 NUM_PARAMS = 3_634_852
 
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
@@ -384,7 +385,7 @@ def num_params(params) -> int:
 
 
 def init_params(key) -> dict:
-    """Random params with the official initialisers (spec section 3). Returns the param tree without
+    """Random params with the official initialisers (``Ray_ACNet.py``). Returns the param tree without
     the ``{'params': ...}`` wrapper, i.e. what :func:`network_apply` takes."""
     maps = jnp.zeros((1, NUM_CHANNELS, OBS_SIZE, OBS_SIZE), jnp.float32)
     vec = jnp.zeros((1, VECTOR_SIZE), jnp.float32)

@@ -1,7 +1,7 @@
 """PRIMAL2's observation (``Primal2Observer``) as pure, jittable JAX, vectorised over agents.
 
-Spec: /work/shared/specs/primal2.md section 2; every channel, quirk and decision is in
-docs/primal2.md "Observation".
+Ports ``Primal2Observer._get`` of PRIMAL2 (Damani et al. 2021, github.com/marmotlab/PRIMAL2); every
+channel, quirk and decision is in docs/primal2.md "Observation".
 
 Per agent: ``maps`` (11, 11, 11) float32, channels first, window cell (i, j) = world cell
 (row - 5 + i, col - 5 + j), and ``vector`` [dx, dy, mag] float32. Channels:
@@ -13,7 +13,7 @@ Per agent: ``maps`` (11, 11, 11) float32, channels first, window cell (i, j) = w
 
 Entry points:
 
-* :func:`observe` - the contract of issue 11, host side: validates its input (ValueError), computes
+* :func:`observe` - the host-side entry: validates its input (ValueError), computes
   unit BFS fields when none are given and the corridor tables, then runs the jitted kernel.
 * :func:`observe_from_tables` - the jittable kernel the policy calls every step with the corridor
   tables it computed once per episode (:func:`steam_jax.policies.primal2.corridor_tables`).
@@ -104,7 +104,7 @@ def _crop(grid: Array, centers: Array, radius: int, fill) -> Array:
 
 
 def _rank_normalise(v: Array) -> Array:
-    """Channel 4 (spec 2.3): values > 0 -> dense rank among the distinct positive values / K.
+    """Channel 4: values > 0 -> dense rank among the distinct positive values / K.
 
     v: (N, 11, 11) raw window (-1 obstacle / off-map / unreachable, 0 goal).
     """
@@ -141,7 +141,7 @@ _NBR, _PRED = _local_tables()
 
 
 def _future_local(f_win: Array, g_win: Array, goal_rel: Array) -> Array:
-    """Predicted occupancy of one agent in its own 7x7 neighbourhood (spec 2.6).
+    """Predicted occupancy of one agent in its own 7x7 neighbourhood.
 
     f_win / g_win: (7, 7) cost-to-go to the current / next goal around the agent (inf off-map,
     unreachable, obstacles). goal_rel: (2,) goal - position. Returns (3, 7, 7) bool.
@@ -240,7 +240,7 @@ def observe_from_tables(
     occ = jnp.full((hw,), -1, jnp.int32).at[jnp.where(act, pflat, hw)].set(ids, mode="drop")
     occ_grid = (occ >= 0).reshape(h, w)
 
-    # Blocking scans (spec 2.5): the first-hit scan reduces to "any cell fires", since the only
+    # Blocking scans: the first-hit scan reduces to "any cell fires", since the only
     # early stop (an agent on the last cell that came from inside) is the last cell anyway.
     label = tables.label.ravel()
     in_cor = label >= 0
@@ -263,7 +263,7 @@ def observe_from_tables(
     far = tables.far.ravel()
     far_occ = jnp.where(far >= 0, occ[jnp.clip(far, 0, hw - 1)], -1)
 
-    # Future occupancy (spec 2.6) per agent in a 7x7 neighbourhood, summed over agents once.
+    # Future occupancy per agent in a 7x7 neighbourhood, summed over agents once.
     f_loc = _gather_window(fields, positions, _LOCAL, jnp.inf)
     g_loc = _gather_window(next_fields, positions, _LOCAL, jnp.inf)
     fut_loc = jax.vmap(_future_local)(f_loc, g_loc, goals - positions)  # (N, 3, 7, 7)
@@ -393,7 +393,7 @@ def _as_fields(name, x, n, h, w):
 
 
 def observe(obstacles, positions, goals, next_goals, last_positions, still, fields=None, next_fields=None):
-    """PRIMAL2 observations of one scene (issue 11's contract), after validating the input.
+    """PRIMAL2 observations of one scene, after validating the input.
 
     Args:
       obstacles: (H, W) bool, True = obstacle (off-map cells count as obstacles).
