@@ -62,7 +62,7 @@ def write_tiny_dataset(path, n=40, seed=0):
              stats=np.asarray(json.dumps({"shard": 0, "num_samples": n, "instances": 1, "solved": 1,
                                           "unsolved": 0, "invalid": 0, "maps": ["x"],
                                           "label_counts": np.bincount(lab, minlength=5).tolist()})))
-    D._write_manifest(path, D.DataConfig(), {0: D.read_shard_stats(path / "shard_00000.npz")})
+    D.write_manifest(path, D.DataConfig(), {0: D.read_shard_stats(path / "shard_00000.npz")})
     return tok, lab
 
 

@@ -14,7 +14,8 @@ from steam_jax import tasks as tasks_lib
 from steam_jax.env import EnvConfig
 from steam_jax.policies.greedy import make_greedy_policy
 from steam_jax.train import data as data_lib
-from steam_jax.train import ddg, trainer
+from steam_jax.train import ddg, shards, trainer
+from steam_jax.train.ddg import collect
 
 # A corridor with one side pocket: two greedy agents meet head-on and can never pass (soft collisions
 # block the swap), while the expert can (one ducks into the pocket).
@@ -51,7 +52,7 @@ def test_forced_deadlock_yields_expert_labels_from_the_failure_point():
     assert rec["expert"] == "solved" and rec["kept"] and rec["samples"] == len(labels) > 0
 
     # the expert plans from exactly the rollout's joint state at the failure point
-    paths, status, _ = ddg._solve_job((CORRIDOR, pos[2], GOALS, 5.0, 0, cfg.pad_to))
+    paths, status, _ = collect._solve_job((CORRIDOR, pos[2], GOALS, 5.0, 0, cfg.pad_to))
     assert status == "solved"
     np.testing.assert_array_equal(paths[0], pos[2])
     np.testing.assert_array_equal(paths[-1], GOALS)
@@ -73,7 +74,7 @@ def test_forced_deadlock_yields_expert_labels_from_the_failure_point():
 def test_label_steps_keep_the_first_steps_of_every_agent():
     cfg = ddg.DDGConfig(max_episode_steps=16, window=4, min_gain=0, label_steps=2, time_limit=5.0)
     roll = _corridor_rollout(cfg)
-    paths, _, _ = ddg._solve_job((CORRIDOR, roll["positions"][0][2], GOALS, 5.0, 0, cfg.pad_to))
+    paths, _, _ = collect._solve_job((CORRIDOR, roll["positions"][0][2], GOALS, 5.0, 0, cfg.pad_to))
     full_tok, _ = data_lib.trajectory_samples(CORRIDOR, paths, GOALS, pad_to=cfg.pad_to,
                                               prefix_actions=roll["actions"][0][:2])
     tok, lab, _ = ddg.failure_samples(CORRIDOR, paths, GOALS, roll["actions"][0][:2], pad_to=cfg.pad_to, label_steps=2)
@@ -159,9 +160,10 @@ def setup(tmp_path_factory):
     init = save_checkpoint(d / "init.msgpack", TC.model_config(), init_params(TC.model_config(), jax.random.PRNGKey(1)))
     old = d / "old"
     rng = np.random.default_rng(0)
-    ddg._write_shard(old / "shard_00000.npz", rng.integers(0, 67, (64, 256)).astype(np.int8),
-                     rng.integers(0, 5, 64).astype(np.int8), {})
-    ddg._write_manifest(old, [{"file": "shard_00000.npz", "num_samples": 64, "shard": 0}], {})
+    data_lib.write_shard(old / "shard_00000.npz", rng.integers(0, 67, (64, 256)).astype(np.int8),
+                         rng.integers(0, 5, 64).astype(np.int8), {})
+    shards.write_manifest(data_lib.KIND, old, config=None, num_samples=64,
+                          shards=[{"file": "shard_00000.npz", "num_samples": 64, "shard": 0}])
     kw = dict(init_checkpoint=init, train_config=TC, old_data=old, progress=False, plot=False)
     straight = ddg.run_ddg(CFG, d / "straight", rounds=2, **kw)
     return d, kw, straight
@@ -187,7 +189,7 @@ def test_loop_runs_rounds_and_logs_the_curve(setup):
     best = json.loads((run / "best.json").read_text())
     assert rows[best["round"]]["best"] and (run / "best.msgpack").is_file()
     assert (run / "curve.jsonl").read_text().count("\n") == 3
-    assert json.loads((run / "state.json").read_text()) == {"completed_round": 2}
+    assert json.loads((run / "state.json").read_text()) == {"completed_round": 2, "phases": {}}
     assert not (run / "round_001" / "mix").exists() and not (run / "round_002" / "mix").exists()
     col = json.loads((run / "round_001" / "collect.json").read_text())
     ep = col["episodes"][0]
@@ -230,6 +232,9 @@ def test_resumed_round_continues_exactly(setup, monkeypatch):
     mid = trainer.load_train_state(run / "round_002" / "train" / trainer.STATE_FILE)
     assert mid[3] == 3  # one of round 2's two steps was done and checkpointed
     assert not (run / "round_002" / "train.json").exists()
+    state = json.loads((run / "state.json").read_text())  # the state says where the run stands
+    assert state["completed_round"] == 1 and list(state["phases"]) == ["collect"]
+    assert state["phases"]["collect"] == json.loads((run / "round_002" / "collect.json").read_text())
     out = ddg.run_ddg(CFG, run, rounds=2, progress=False, plot=False)  # resume: no init arguments needed
     assert _strip(out["curve"]) == _strip(straight["curve"])
     a = trainer.load_train_state(d / "straight" / "round_002" / "train" / trainer.STATE_FILE)
@@ -249,6 +254,34 @@ def test_resumed_round_continues_exactly(setup, monkeypatch):
         ddg.run_ddg(dataclasses.replace(CFG, window=5), run, rounds=2, progress=False)
 
 
+def test_phases_recorded_in_the_state_or_in_files_of_an_older_run(setup, tmp_path):
+    """A phase the state records is skipped (its result file rewritten from the state if the run stopped
+    between the two writes); a state from before the phase record takes the round's result files."""
+    import shutil
+
+    d, kw, straight = setup
+    run = tmp_path / "run"
+    shutil.copytree(d / "straight", run)
+    r2 = run / "round_002"
+    collect_json, train_json, shard = ((r2 / f).read_bytes() for f in ("collect.json", "train.json", "new/shard_00000.npz"))
+    # stopped after committing round 2's train phase to the state, before writing its copy
+    phases = {k: json.loads((r2 / f"{k}.json").read_text()) for k in ("collect", "train")}
+    (run / "state.json").write_text(json.dumps({"completed_round": 1, "phases": phases}))
+    (r2 / "train.json").unlink()
+    (r2 / "eval.json").unlink()
+    out = ddg.run_ddg(CFG, run, rounds=2, progress=False, plot=False)
+    assert _strip(out["curve"]) == _strip(straight["curve"])
+    assert json.loads((r2 / "train.json").read_text()) == phases["train"]
+    # an older run's state ({"completed_round": 1} only): collect and train done by their files
+    (run / "state.json").write_text(json.dumps({"completed_round": 1}))
+    (r2 / "eval.json").unlink()
+    out = ddg.run_ddg(CFG, run, rounds=2, progress=False, plot=False)
+    assert _strip(out["curve"]) == _strip(straight["curve"])
+    assert [(r2 / f).read_bytes() for f in ("collect.json", "train.json", "new/shard_00000.npz")] == \
+        [collect_json, train_json, shard]  # not redone
+    assert json.loads((run / "state.json").read_text()) == {"completed_round": 2, "phases": {}}
+
+
 def test_cli_finetune_resumes_with_the_stored_config(setup, capsys):
     from steam_jax.cli import main
 
@@ -264,7 +297,7 @@ def test_cli_finetune_resumes_with_the_stored_config(setup, capsys):
 
 
 def test_evaluate_held_out_repeats_the_rounds_eval_and_takes_a_dtype(setup, monkeypatch):
-    """The public held-out evaluation (used by experiments/gpt_learning_curve.py to pair checkpoints
+    """The public held-out evaluation (used by experiments/eval/gpt_learning_curve.py to pair checkpoints
     with the DDG rounds) gives round 0's numbers episode for episode, and hands ``dtype`` to the policy."""
     from steam_jax.policies.mapf_gpt import load_checkpoint
 
@@ -275,13 +308,13 @@ def test_evaluate_held_out_repeats_the_rounds_eval_and_takes_a_dtype(setup, monk
     assert again["per_episode"] == logged["per_episode"] and again["CSR"] == logged["CSR"]
 
     seen = []
-    real = ddg._rollout_fn  # cached per (config, dtype): delegate, so the f32 rollout is not rebuilt
+    real = collect._rollout_fn  # cached per (config, dtype): delegate, so the f32 rollout is not rebuilt
 
     def spy(*a):
         seen.append(a[5])
         return real(*a)
 
-    monkeypatch.setattr(ddg, "_rollout_fn", spy)
+    monkeypatch.setattr(collect, "_rollout_fn", spy)
     p = jax.tree_util.tree_map(jax.numpy.asarray, params)
     bf = ddg.evaluate_held_out(CFG, cfg, p, dtype="bfloat16")
     assert [(e["map"], e["agents"]) for e in bf["per_episode"]] == [(e["map"], e["agents"]) for e in logged["per_episode"]]

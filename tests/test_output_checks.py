@@ -19,7 +19,7 @@ from steam_jax.policies import registry
 from steam_jax.policies.checkpoints import MissingCheckpointError
 from steam_jax.policies.mapf_gpt import checkpoint as gpt_ckpt
 from steam_jax.policies.primal2 import policy as p2_policy
-from steam_jax.train import _common, primal2_data, primal2_trainer, trainer
+from steam_jax.train import core, primal2_data, primal2_trainer, trainer
 
 
 def _boom(*args, **kwargs):
@@ -83,8 +83,8 @@ def test_existing_run_is_not_overwritten(command, tmp_path, capsys, monkeypatch)
 
 def test_check_run_dir_without_a_run(tmp_path):
     for kw in ({"resume": False}, {"resume": False, "resume_from": tmp_path / "x"}):
-        _common.check_run_dir(tmp_path / "missing", "s.msgpack", **kw)  # nothing to overwrite
-        _common.check_run_dir(tmp_path, "s.msgpack", **kw)
+        core.check_run_dir(tmp_path / "missing", "s.msgpack", **kw)  # nothing to overwrite
+        core.check_run_dir(tmp_path, "s.msgpack", **kw)
 
 
 # ----------------------------------------------------------------------------- default checkpoints

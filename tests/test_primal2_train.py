@@ -69,12 +69,42 @@ def test_generation_resumes_and_refuses_another_config(dataset, tmp_path):
     before = shard.read_bytes()
     m2 = pd.generate_dataset(d, cfg, budget=m["num_samples"] + 1, max_shards=2, progress=False)
     assert len(m2["shards"]) == 2 and shard.read_bytes() == before  # kept, not rebuilt
-    assert m2["num_samples"] == m["num_samples"] + m2["shards"][1]["samples"]
+    assert m2["num_samples"] == m["num_samples"] + m2["shards"][1]["num_samples"]
     other = pd.Primal2DataConfig(**{**TINY, "refine_iters": 0})
     with pytest.raises(ValueError, match="another config.*refine_iters"):
         pd.generate_dataset(d, other, budget=10, progress=False)
     with pytest.raises(ValueError, match="no manifest"):
         pd.load_episodes(tmp_path)
+
+
+def test_a_dataset_written_with_the_older_count_key_still_loads_and_resumes(dataset, tmp_path):
+    """PRIMAL2 datasets written before the shared shard layer count a shard's agent-steps as
+    ``samples`` (manifest entries and shard stats): they read back as ``num_samples``."""
+    import shutil
+
+    d, cfg, _ = dataset
+    m = pd.read_manifest(d)  # as it is now (another test may have added a shard)
+    old = tmp_path / "old"
+    shutil.copytree(d, old)
+    name = m["shards"][0]["file"]
+    with np.load(old / name) as z:
+        arrays = {k: z[k] for k in z.files}
+    stats = json.loads(str(arrays.pop("stats")))
+    stats["samples"] = stats.pop("num_samples")
+    np.savez_compressed(old / name, stats=np.asarray(json.dumps(stats)), **arrays)
+    man = json.loads((old / "manifest.json").read_text())
+    for e in man["shards"]:
+        e["samples"] = e.pop("num_samples")
+    (old / "manifest.json").write_text(json.dumps(man))
+    assert "num_samples" not in (old / "manifest.json").read_text().split('"shards"')[1]
+    got = pd.read_manifest(old)
+    assert [e["num_samples"] for e in got["shards"]] == [e["num_samples"] for e in m["shards"]]
+    assert pd.read_shard_stats(old / name)["num_samples"] == m["shards"][0]["num_samples"]
+    assert pd.load_episodes(old).num_samples == m["num_samples"]
+    # resuming the generation reads the old stats (budget reached: nothing new) and rewrites the manifest
+    again = pd.generate_dataset(old, cfg, budget=m["num_samples"], max_shards=len(m["shards"]), progress=False)
+    assert again["num_samples"] == m["num_samples"] and again["shards"] == m["shards"]
+    assert json.loads((old / "manifest.json").read_text())["shards"] == m["shards"]
 
 
 def test_episode_instances_are_deterministic_and_fit():

@@ -27,15 +27,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import time
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from steam_jax._io import atomic_write
-from steam_jax.train._common import generate_shards, refuse_other_config
+from steam_jax.train import shards
+from steam_jax.train.core import Config
 
 SEQ_LEN = 256
 NUM_HISTORY = 5
@@ -45,7 +44,7 @@ VERSION = 1
 
 
 @dataclasses.dataclass(frozen=True)
-class DataConfig:
+class DataConfig(Config):
     """What a dataset is made of (stored in the manifest; a resumed generation must match it).
 
     Attributes:
@@ -88,18 +87,6 @@ class DataConfig:
         if self.pad_to < 21:
             raise ValueError("DataConfig: pad_to must be >= 21 (largest generated side)")
 
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["agents"] = list(self.agents)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "DataConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        if set(d) - known:
-            raise ValueError(f"DataConfig: unknown keys {sorted(set(d) - known)}")
-        return cls(**{k: tuple(v) if k == "agents" else v for k, v in d.items()})
-
 
 # ----------------------------------------------------------------------------- instances
 
@@ -136,13 +123,11 @@ def instance_for(cfg: DataConfig, map_index: int, num_agents: int, task_seed: in
     return name, kind, grid, np.asarray(task.starts, np.int32), np.asarray(task.goals[:, 0], np.int32)
 
 
-def _pad(obstacles: np.ndarray, size: int) -> np.ndarray:
-    h, w = obstacles.shape
-    if h > size or w > size:
-        raise ValueError(f"map {h}x{w} is larger than pad_to={size}")
-    out = np.ones((size, size), bool)
-    out[:h, :w] = obstacles
-    return out
+def _grid(obstacles, pad_to: int | None) -> np.ndarray:
+    from steam_jax.maps import pad_obstacles
+
+    grid = np.asarray(obstacles, bool)
+    return grid if pad_to is None else pad_obstacles(grid, (pad_to, pad_to))
 
 
 def solve_instance(obstacles, starts, goals, *, time_limit: float = 10.0, seed: int = 0, pad_to: int | None = None):
@@ -159,8 +144,7 @@ def solve_instance(obstacles, starts, goals, *, time_limit: float = 10.0, seed: 
     sol = experts.solve(obstacles, starts, goals, time_limit=time_limit, seed=seed)
     paths = np.asarray(sol.paths, np.int32)
     experts.validate_solution(obstacles, starts, goals, paths)  # no vertex / swap conflicts, unit moves
-    grid = np.asarray(obstacles, bool) if pad_to is None else _pad(np.asarray(obstacles, bool), pad_to)
-    experts.replay_in_env(grid, starts, goals, paths)  # raises if a move is blocked or someone misses
+    experts.replay_in_env(_grid(obstacles, pad_to), starts, goals, paths)  # raises if a move is blocked or one misses
     return paths
 
 
@@ -235,7 +219,7 @@ def trajectory_samples(obstacles, paths, goals, *, pad_to: int | None = None, ti
 
     paths = np.asarray(paths, np.int32)
     goals = np.asarray(goals, np.int32)
-    grid = np.asarray(obstacles, bool) if pad_to is None else _pad(np.asarray(obstacles, bool), pad_to)
+    grid = _grid(obstacles, pad_to)
     t1, n, _ = paths.shape
     if not np.array_equal(paths[-1], goals):
         raise ValueError("trajectory_samples: paths[T] must equal the goals (a solved, replayed plan)")
@@ -309,8 +293,9 @@ def filter_map_samples(tokens, labels):
 # ----------------------------------------------------------------------------- shards
 
 
-def shard_path(out_dir, index: int) -> Path:
-    return Path(out_dir) / f"shard_{index:05d}.npz"
+def write_shard(path, tokens: np.ndarray, labels: np.ndarray, stats: dict) -> Path:
+    """A shard: ``tokens (M, 256) int8``, ``labels (M,) int8`` and its ``stats``, written atomically."""
+    return shards.write_shard(path, stats, tokens=tokens, labels=labels)
 
 
 def generate_shard(cfg: DataConfig, index: int, out_dir) -> dict:
@@ -357,68 +342,33 @@ def generate_shard(cfg: DataConfig, index: int, out_dir) -> dict:
     stats["num_samples"] = int(len(tokens))
     stats["label_counts"] = np.bincount(labels.astype(np.int64), minlength=5).tolist()
     stats["seconds"] = round(time.time() - t0, 2)
-    path = shard_path(out_dir, index)
-    atomic_write(path, lambda f: np.savez(f, tokens=tokens, labels=labels,
-                                                 stats=np.asarray(json.dumps(stats))))
+    write_shard(shards.shard_path(out_dir, index), tokens, labels, stats)
     return stats
 
 
-def read_shard_stats(path) -> dict:
-    with np.load(path) as z:
-        return json.loads(str(z["stats"]))
+KIND = shards.DatasetKind(
+    format=FORMAT, version=VERSION, noun="MAPF-GPT", command="data", config=DataConfig, build=generate_shard,
+    totals=(("num_samples", "num_samples", 0), ("num_instances", "instances", 0), ("num_solved", "solved", 0),
+            ("num_unsolved", "unsolved", 0), ("num_invalid", "invalid", 0), ("label_counts", "label_counts", [0] * 5)),
+    entry=("instances", "solved", "unsolved", "maps"), progress=(("unsolved", "unsolved"),))
+read_shard_stats = shards.read_shard_stats
 
 
-def _worker(args):
-    cfg_dict, index, out_dir = args
-    return generate_shard(DataConfig.from_dict(cfg_dict), index, out_dir)
-
-
-def _write_manifest(out_dir: Path, cfg: DataConfig, shard_stats: dict) -> dict:
-    shards = [shard_stats[i] for i in sorted(shard_stats)]
-    manifest = {
-        "format": FORMAT, "version": VERSION, "config": cfg.to_dict(),
-        "num_samples": int(sum(s["num_samples"] for s in shards)),
-        "num_instances": int(sum(s["instances"] for s in shards)),
-        "num_solved": int(sum(s["solved"] for s in shards)),
-        "num_unsolved": int(sum(s["unsolved"] for s in shards)),
-        "num_invalid": int(sum(s["invalid"] for s in shards)),
-        "label_counts": np.sum([s["label_counts"] for s in shards], axis=0).astype(int).tolist() if shards else [0] * 5,
-        "shards": [{"file": shard_path(out_dir, s["shard"]).name, **{k: s[k] for k in
-                    ("shard", "num_samples", "instances", "solved", "unsolved", "maps")}} for s in shards],
-    }
-    path = out_dir / "manifest.json"
-    atomic_write(path, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
-    return manifest
+def write_manifest(out_dir, cfg: DataConfig, shard_stats: dict) -> dict:
+    """The dataset's ``manifest.json`` from its shards' stats (``{index: stats}``)."""
+    return shards.manifest_from_stats(KIND, out_dir, cfg, shard_stats)
 
 
 def read_manifest(data_dir) -> dict:
-    path = Path(data_dir) / "manifest.json"
-    if not path.is_file():
-        raise ValueError(f"{data_dir}: no manifest.json (generate the data with `steam-jax data` first)")
-    m = json.loads(path.read_text())
-    if m.get("format") != FORMAT:
-        raise ValueError(f"{path}: not a steam_jax MAPF-GPT dataset manifest")
-    return m
+    return shards.read_manifest(KIND, data_dir)
 
 
 def generate_dataset(out_dir, cfg: DataConfig = DataConfig(), *, budget: int, workers: int = 1,
                      max_shards: int | None = None, progress: bool = True) -> dict:
-    """Generate shards until the dataset holds ``budget`` samples (resumable; parallel over shards).
-
-    Existing complete shards are kept and counted; a manifest with another ``DataConfig`` is an error.
-    Returns the manifest dict (also written to ``out_dir/manifest.json`` after every shard).
-    """
-    out_dir = Path(out_dir)
-    if budget < 1 or workers < 1:  # before mkdir: a refused call leaves nothing behind
-        raise ValueError("budget and workers must be >= 1")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if (out_dir / "manifest.json").is_file():
-        refuse_other_config(out_dir, DataConfig.from_dict(read_manifest(out_dir)["config"]), cfg, "dataset")
-    return generate_shards(
-        out_dir, cfg, worker=_worker, read_stats=read_shard_stats, write_manifest=_write_manifest,
-        count_key="num_samples", budget=budget, workers=workers, max_shards=max_shards, progress=progress,
-        unit="samples", desc=f"data {out_dir.name}",
-        postfix=lambda st: {"unsolved": sum(x["unsolved"] for x in st.values()), "shards": len(st)})
+    """Generate shards until the dataset holds ``budget`` samples (``shards.generate_dataset``:
+    resumable, parallel over shards; a directory with another ``DataConfig`` is refused)."""
+    return shards.generate_dataset(KIND, out_dir, cfg, budget=budget, workers=workers, max_shards=max_shards,
+                                   progress=progress)
 
 
 def load_dataset(data_dir, shard_files: Sequence[str] | None = None, max_samples: int | None = None):
@@ -427,21 +377,12 @@ def load_dataset(data_dir, shard_files: Sequence[str] | None = None, max_samples
     ``shard_files`` (names inside ``data_dir``) pins an exact shard list (e.g. from a checkpoint); by
     default all shards of the manifest, in shard order. ``max_samples`` truncates (validation sets).
     """
-    data_dir = Path(data_dir)
-    if shard_files is None:
-        shard_files = [s["file"] for s in read_manifest(data_dir)["shards"]]
-    toks, labs = [], []
-    for name in shard_files:
-        p = data_dir / name
-        if not p.is_file():
-            raise ValueError(f"shard {p} is missing")
-        with np.load(p) as z:
-            toks.append(z["tokens"])
-            labs.append(z["labels"])
-    tokens = np.concatenate(toks) if toks else np.zeros((0, SEQ_LEN), np.int8)
-    labels = np.concatenate(labs) if labs else np.zeros((0,), np.int8)
+    shard_files = shards.shard_names(KIND, data_dir, shard_files)
+    parts = shards.read_shards(data_dir, shard_files)
+    tokens = np.concatenate([p["tokens"] for p in parts]) if parts else np.zeros((0, SEQ_LEN), np.int8)
+    labels = np.concatenate([p["labels"] for p in parts]) if parts else np.zeros((0,), np.int8)
     if max_samples is not None:
         tokens, labels = tokens[:max_samples], labels[:max_samples]
     if len(labels) and (labels.min() < 0 or labels.max() > 4):
         raise ValueError(f"{data_dir}: labels outside 0..4")
-    return tokens, labels, list(shard_files)
+    return tokens, labels, shard_files

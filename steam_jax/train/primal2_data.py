@@ -46,29 +46,29 @@ Episode ``j`` of a dataset (all choices from ``numpy.random.default_rng([map_see
    trainer already take ``labels`` when a shard has them. See docs/primal2.md "Training".
 5. ``manifest.json`` (rewritten after every shard) lists the shards; generation is resumable (rerun
    the same command: complete shards are kept), parallel over shards, and stops once the dataset
-   holds ``budget`` agent-steps (sum of ``T_e * N_e``).
+   holds ``budget`` agent-steps (sum of ``T_e * N_e``). Shards, manifest and workers are
+   ``train.shards``' (shared with the MAPF-GPT data); a shard's agent-steps are its ``num_samples``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from steam_jax._io import atomic_write, atomic_write_json
-from steam_jax.train._common import generate_shards, refuse_other_config
+from steam_jax.train import shards
+from steam_jax.train.core import Config
 
 FORMAT = "steam_jax.primal2_data"
 VERSION = 1
-MANIFEST = "manifest.json"
+MANIFEST = shards.MANIFEST
 
 
 @dataclasses.dataclass(frozen=True)
-class Primal2DataConfig:
+class Primal2DataConfig(Config):
     """What a PRIMAL2 imitation dataset is made of (stored in the manifest; a resumed run must match).
 
     Attributes:
@@ -132,18 +132,6 @@ class Primal2DataConfig:
             side = max(side, WAREHOUSE_MAX_SIDE)
         if self.pad_to < side:
             raise ValueError(f"Primal2DataConfig: pad_to={self.pad_to} is smaller than the largest map side ({side})")
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["agents"] = list(self.agents)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "Primal2DataConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        if set(d) - known:
-            raise ValueError(f"Primal2DataConfig: unknown keys {sorted(set(d) - known)}")
-        return cls(**{k: tuple(v) if k == "agents" else v for k, v in d.items()})
 
 
 # ----------------------------------------------------------------------------- instances
@@ -232,10 +220,6 @@ def solve_episode(cfg: Primal2DataConfig, obstacles, starts, goals):
 # ----------------------------------------------------------------------------- shards
 
 
-def shard_path(out_dir, index: int) -> Path:
-    return Path(out_dir) / f"shard_{index:05d}.npz"
-
-
 def pack_episodes(episodes: Sequence[dict], pad_to: int) -> dict:
     """Episodes ``{obstacles (H, W), starts (N, 2), goals (N, 2), actions (T, N)[, labels (T, N)]}`` ->
     the shard arrays (see the module docstring). All or none of the episodes may carry ``labels``."""
@@ -275,8 +259,7 @@ def pack_episodes(episodes: Sequence[dict], pad_to: int) -> dict:
 
 
 def write_shard(path, episodes: Sequence[dict], pad_to: int, stats: dict) -> Path:
-    arrays = pack_episodes(episodes, pad_to)
-    return atomic_write(path, lambda f: np.savez_compressed(f, stats=np.asarray(json.dumps(stats)), **arrays))
+    return shards.write_shard(path, stats, compress=True, **pack_episodes(episodes, pad_to))
 
 
 def generate_shard(cfg: Primal2DataConfig, index: int, out_dir) -> dict:
@@ -285,7 +268,7 @@ def generate_shard(cfg: Primal2DataConfig, index: int, out_dir) -> dict:
 
     t0 = time.time()
     episodes, metas = [], []
-    stats = {"shard": index, "episodes": 0, "skipped": 0, "unsolved": 0, "invalid": 0, "samples": 0}
+    stats = {"shard": index, "episodes": 0, "skipped": 0, "unsolved": 0, "invalid": 0, "num_samples": 0}
     for j in range(index * cfg.episodes_per_shard, (index + 1) * cfg.episodes_per_shard):
         meta, obstacles, starts, goals = episode_instance(cfg, j)
         if obstacles is None:
@@ -302,73 +285,32 @@ def generate_shard(cfg: Primal2DataConfig, index: int, out_dir) -> dict:
         episodes.append({"obstacles": obstacles, "starts": starts, "goals": goals, "actions": actions})
         metas.append({**meta, **info})
         stats["episodes"] += 1
-        stats["samples"] += int(actions.size)
+        stats["num_samples"] += int(actions.size)
     stats["seconds"] = round(time.time() - t0, 2)
     stats["episode_meta"] = metas
-    write_shard(shard_path(out_dir, index), episodes, cfg.pad_to, stats)
+    write_shard(shards.shard_path(out_dir, index), episodes, cfg.pad_to, stats)
     return stats
 
 
-def read_shard_stats(path) -> dict:
-    with np.load(path) as z:
-        return json.loads(str(z["stats"]))
-
-
-def _worker(args):
-    cfg_dict, index, out_dir = args
-    return generate_shard(Primal2DataConfig.from_dict(cfg_dict), index, out_dir)
-
-
-def _write_manifest(out_dir: Path, cfg: Primal2DataConfig, shard_stats: dict) -> dict:
-    shards = [shard_stats[i] for i in sorted(shard_stats)]
-    manifest = {
-        "format": FORMAT, "version": VERSION, "config": cfg.to_dict(),
-        "num_samples": int(sum(s["samples"] for s in shards)),
-        "num_episodes": int(sum(s["episodes"] for s in shards)),
-        "num_skipped": int(sum(s["skipped"] for s in shards)),
-        "num_unsolved": int(sum(s["unsolved"] for s in shards)),
-        "num_invalid": int(sum(s["invalid"] for s in shards)),
-        "shards": [{"file": shard_path(out_dir, s["shard"]).name, "shard": s["shard"], "episodes": s["episodes"],
-                    "samples": s["samples"]} for s in shards],
-    }
-    atomic_write_json(out_dir / MANIFEST, manifest)
-    return manifest
+KIND = shards.DatasetKind(
+    format=FORMAT, version=VERSION, noun="PRIMAL2", command="data-primal2", config=Primal2DataConfig,
+    build=generate_shard, totals=(("num_samples", "num_samples", 0), ("num_episodes", "episodes", 0),
+                                  ("num_skipped", "skipped", 0), ("num_unsolved", "unsolved", 0),
+                                  ("num_invalid", "invalid", 0)),
+    entry=("episodes",), unit="agent-steps", progress=(("episodes", "episodes"), ("unsolved", "unsolved")))
+read_shard_stats = shards.read_shard_stats
 
 
 def read_manifest(data_dir) -> dict:
-    path = Path(data_dir) / MANIFEST
-    if not path.is_file():
-        raise ValueError(f"{data_dir}: no {MANIFEST} (generate the data with `steam-jax data-primal2` first)")
-    m = json.loads(path.read_text())
-    if m.get("format") != FORMAT:
-        raise ValueError(f"{path}: not a steam_jax PRIMAL2 dataset manifest (format {m.get('format')!r})")
-    if m.get("version") != VERSION:
-        raise ValueError(f"{path}: unsupported PRIMAL2 dataset version {m.get('version')!r}")
-    return m
+    return shards.read_manifest(KIND, data_dir)
 
 
 def generate_dataset(out_dir, cfg: Primal2DataConfig = Primal2DataConfig(), *, budget: int, workers: int = 1,
                      max_shards: int | None = None, progress: bool = True) -> dict:
-    """Generate shards until the dataset holds ``budget`` agent-steps (resumable; parallel over shards).
-
-    Existing complete shards are kept; a directory holding a dataset of another config is refused with
-    the differing fields. Returns the manifest (also written after every shard).
-    """
-    out_dir = Path(out_dir)
-    if int(budget) != budget or budget < 1 or workers < 1:
-        raise ValueError("budget and workers must be positive integers")
-    if max_shards is not None and max_shards < 1:
-        raise ValueError("max_shards must be >= 1")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if (out_dir / MANIFEST).is_file():
-        refuse_other_config(out_dir, Primal2DataConfig.from_dict(read_manifest(out_dir)["config"]), cfg,
-                            "PRIMAL2 dataset")
-    return generate_shards(
-        out_dir, cfg, worker=_worker, read_stats=read_shard_stats, write_manifest=_write_manifest,
-        count_key="samples", budget=budget, workers=workers, max_shards=max_shards, progress=progress,
-        unit="agent-steps", desc=f"data-primal2 {out_dir.name}",
-        postfix=lambda st: {"episodes": sum(x["episodes"] for x in st.values()),
-                            "unsolved": sum(x["unsolved"] for x in st.values())})
+    """Generate shards until the dataset holds ``budget`` agent-steps (``shards.generate_dataset``:
+    resumable, parallel over shards; a directory with another config is refused, naming the fields)."""
+    return shards.generate_dataset(KIND, out_dir, cfg, budget=budget, workers=workers, max_shards=max_shards,
+                                   progress=progress)
 
 
 # ----------------------------------------------------------------------------- loading
@@ -412,16 +354,8 @@ class EpisodeSet:
 
 def load_episodes(data_dir, shard_files: Sequence[str] | None = None) -> EpisodeSet:
     """Load shards (default: every shard of the manifest, in shard order) -> :class:`EpisodeSet`."""
-    data_dir = Path(data_dir)
-    if shard_files is None:
-        shard_files = [s["file"] for s in read_manifest(data_dir)["shards"]]
-    parts = []
-    for name in shard_files:
-        p = data_dir / name
-        if not p.is_file():
-            raise ValueError(f"shard {p} is missing")
-        with np.load(p) as z:
-            parts.append({k: z[k] for k in z.files if k != "stats"})
+    shard_files = shards.shard_names(KIND, data_dir, shard_files)
+    parts = shards.read_shards(data_dir, shard_files)
     if not parts:
         raise ValueError(f"{data_dir}: no shards")
     has_labels = ["labels" in p for p in parts]

@@ -42,9 +42,9 @@ from pathlib import Path
 
 import numpy as np
 
-from steam_jax._io import atomic_write_json
 from steam_jax.resumable import file_digest
 from steam_jax.train import primal2_data as pdata
+from steam_jax.train import shards
 
 RECOVERY_PREFIX = "recovery_"
 
@@ -119,7 +119,7 @@ def collect_shard(params, rcfg: RecoveryConfig, index: int) -> tuple[list[dict],
         meta, obst, starts, goals = pdata.episode_instance(cfg, j)
         if obst is not None:
             insts.append((meta, obst, starts, goals))
-    stats = {"shard": index, "instances": len(insts), "episodes": 0, "samples": 0, "unsolved": 0, "invalid": 0,
+    stats = {"shard": index, "instances": len(insts), "episodes": 0, "num_samples": 0, "unsolved": 0, "invalid": 0,
              "skipped": cfg.episodes_per_shard - len(insts), "records": []}
     if insts:
         policy = make_primal2_policy(params, dtype=rcfg.dtype)
@@ -128,7 +128,7 @@ def collect_shard(params, rcfg: RecoveryConfig, index: int) -> tuple[list[dict],
         task_list = [tasks_lib.make_task(o, s, g) for _, o, s, g in insts]
         keys = [jax.random.fold_in(jax.random.PRNGKey(index), k) for k in range(len(insts))]  # argmax: unused
         roll = ddg.run_episodes(fn, policy.params, task_list, keys, chunk=rcfg.chunk, shape=shape)
-        det = ddg._detect_by_agents(np.stack([pad_obstacles(o, shape) for _, o, _, _ in insts]), roll["positions"],
+        det = ddg.detect_by_agents(np.stack([pad_obstacles(o, shape) for _, o, _, _ in insts]), roll["positions"],
                                     [g for *_, g in insts], roll["steps"], window=rcfg.window)
     episodes = []
     for i, (meta, obst, _, goals) in enumerate(insts):
@@ -161,7 +161,7 @@ def collect_shard(params, rcfg: RecoveryConfig, index: int) -> tuple[list[dict],
         rec["kept"] = True
         episodes.append({"obstacles": obst, "starts": starts, "goals": goals, "actions": actions})
         stats["episodes"] += 1
-        stats["samples"] += int(actions.size)
+        stats["num_samples"] += int(actions.size)
     stats["seconds"] = round(time.time() - t_start, 2)
     # as in base shards: episode_meta[e] describes the shard's episode e
     stats["episode_meta"] = [r for r in stats["records"] if r.get("kept")]
@@ -169,7 +169,7 @@ def collect_shard(params, rcfg: RecoveryConfig, index: int) -> tuple[list[dict],
 
 
 def recovery_path(out_dir, index: int) -> Path:
-    return Path(out_dir) / f"{RECOVERY_PREFIX}{index:05d}.npz"
+    return shards.shard_path(out_dir, index, prefix=RECOVERY_PREFIX)
 
 
 def _write_union_manifest(out_dir: Path, base_dir: Path, setting: dict, rec_stats: dict, weight: int = 1) -> dict:
@@ -179,22 +179,13 @@ def _write_union_manifest(out_dir: Path, base_dir: Path, setting: dict, rec_stat
         if not link.exists():
             os.symlink((base_dir / s["file"]).resolve(), link)
     rec = [rec_stats[i] for i in sorted(rec_stats)]
-    manifest = {
-        "format": pdata.FORMAT, "version": pdata.VERSION, "config": base["config"], "recovery": setting,
-        "num_samples": int(base["num_samples"] + sum(s["samples"] for s in rec)),
-        "num_episodes": int(base["num_episodes"] + sum(s["episodes"] for s in rec)),
-        "num_skipped": int(base["num_skipped"] + sum(s["skipped"] for s in rec)),
-        "num_unsolved": int(base["num_unsolved"] + sum(s["unsolved"] for s in rec)),
-        "num_invalid": int(base["num_invalid"] + sum(s["invalid"] for s in rec)),
-        "num_recovery_samples": int(sum(s["samples"] for s in rec)),
-        "recovery_weight": int(weight),
-        # a recovery shard listed `weight` times is visited that many times per epoch (the mix knob)
-        "shards": list(base["shards"]) + [
-            {"file": recovery_path(out_dir, s["shard"]).name, "shard": s["shard"], "episodes": s["episodes"],
-             "samples": s["samples"], "recovery": True} for s in rec] * int(weight),
-    }
-    atomic_write_json(out_dir / pdata.MANIFEST, manifest)
-    return manifest
+    totals = {key: int(base[key] + sum(s[k] for s in rec)) for key, k, _ in pdata.KIND.totals}
+    entries = [{"file": recovery_path(out_dir, s["shard"]).name, "shard": s["shard"], "num_samples": s["num_samples"],
+                "episodes": s["episodes"], "recovery": True} for s in rec]
+    # a recovery shard listed `weight` times is visited that many times per epoch (the mix knob)
+    return shards.write_manifest(pdata.KIND, out_dir, config=base["config"], recovery=setting, **totals,
+                                 num_recovery_samples=int(sum(s["num_samples"] for s in rec)),
+                                 recovery_weight=int(weight), shards=list(base["shards"]) + entries * int(weight))
 
 
 def generate_recovery_dataset(out_dir, checkpoint, base_dir, rcfg: RecoveryConfig, *, shards: int,
@@ -240,6 +231,6 @@ def generate_recovery_dataset(out_dir, checkpoint, base_dir, rcfg: RecoveryConfi
             kinds = {}
             for r in st["records"]:
                 kinds[r["failure"]] = kinds.get(r["failure"], 0) + 1
-            print(f"recovery shard {i}: {st['episodes']} episodes, {st['samples']} agent-steps from "
+            print(f"recovery shard {i}: {st['episodes']} episodes, {st['num_samples']} agent-steps from "
                   f"{st['instances']} rollouts ({kinds}); {st['seconds']:.0f} s", flush=True)
     return _write_union_manifest(out_dir, base_dir, setting, rec_stats, weight)

@@ -48,6 +48,9 @@ is success vs samples and vs CPU-hours (``curve.png``).
 policy's own failure states, as ordinary shards of a union dataset (no trainer change). A shard may
 also carry ``labels`` beside ``actions``: the replay then follows ``actions`` (e.g. the policy's own
 moves) and the loss uses ``labels`` (the expert's action in each visited state).
+
+The optimiser, the step skeleton, the train-state file, the loop and the log are ``train.core``'s
+(shared with MAPF-GPT); this module holds the lanes, the PRIMAL2 loss and its validation.
 """
 
 from __future__ import annotations
@@ -55,22 +58,20 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-from functools import partial
-import resource
 import time
+from functools import partial
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
-from flax import serialization, struct
+from flax import struct
 from jax import lax
 
-from steam_jax._io import atomic_write_bytes
+from steam_jax.train import core
 from steam_jax.train import primal2_data as data_lib
-from steam_jax.train._common import (CheckpointMismatchError, append_jsonl, check_run_dir, config_diff, global_norm,
-                                     np_tree, read_state_payload, restore_opt_state)
+# the optimiser and its schedule are the core's, re-exported with the error type as this module's API
+from steam_jax.train.core import CheckpointMismatchError, lr_schedule, make_optimizer, np_tree  # noqa: F401
 
 STATE_FORMAT = "steam_jax.primal2_train_state"
 STATE_VERSION = 1
@@ -86,7 +87,7 @@ _RESUME_FREE = ("val_every_s", "val_episodes", "val_agents", "val_world", "val_m
 
 
 @dataclasses.dataclass(frozen=True)
-class Primal2TrainConfig:
+class Primal2TrainConfig(core.Config):
     """Hyper-parameters (static; stored in every checkpoint).
 
     Attributes:
@@ -161,38 +162,10 @@ class Primal2TrainConfig:
     def sequences_per_step(self) -> int:
         return sum(n * l for n, l in self.lanes)
 
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["lanes"] = [list(x) for x in self.lanes]
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "Primal2TrainConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        if set(d) - known:
-            raise ValueError(f"Primal2TrainConfig: unknown keys {sorted(set(d) - known)}")
-        return cls(**{k: tuple(tuple(x) for x in v) if k == "lanes" else v for k, v in d.items()})
-
-
-def lr_schedule(cfg: Primal2TrainConfig):
-    def sched(step):
-        step = jnp.asarray(step, jnp.float32)
-        warm = jnp.minimum(1.0, (step + 1.0) / max(cfg.warmup_steps, 1)) if cfg.warmup_steps else 1.0
-        return cfg.lr * warm / jnp.sqrt(1.0 + cfg.lr_decay * step)
-
-    return sched
-
-
-def make_optimizer(cfg: Primal2TrainConfig) -> optax.GradientTransformation:
-    opt = optax.nadam if cfg.optimizer == "nadam" else optax.adam
-    return optax.chain(optax.clip_by_global_norm(cfg.grad_clip),
-                       opt(lr_schedule(cfg), b1=cfg.beta1, b2=cfg.beta2, eps=cfg.eps))
-
-
-def _step_key(cfg: Primal2TrainConfig) -> Primal2TrainConfig:
-    # cadence, validation, seeds and the run length do not change the compiled train step
-    free = (*_RESUME_FREE, "max_steps", "data_seed", "param_seed")
-    return dataclasses.replace(cfg, **{k: getattr(Primal2TrainConfig, k) for k in free})
+    def optim(self) -> core.Optim:
+        """Nadam or Adam, ``lr * min(1, (step + 1) / warmup_steps) / sqrt(1 + lr_decay * step)``."""
+        return core.Optim(self.optimizer, self.lr, "rsqrt", self.warmup_steps, self.beta1, self.beta2, self.grad_clip,
+                          eps=self.eps, lr_decay=self.lr_decay)
 
 
 # ----------------------------------------------------------------------------- lanes (device side)
@@ -317,7 +290,8 @@ def make_train_step(cfg: Primal2TrainConfig):
     """Jitted ``step(params, opt_state, groups, actions, labels, valid) -> (params, opt_state, groups,
     metrics)``; ``groups`` a tuple of ``LaneState`` (one per entry of ``cfg.lanes``), ``actions`` /
     ``labels`` tuples of (L, T, N) int32 POGEMA ids, ``valid`` tuples of (L, T) bool."""
-    return _make_train_step(_step_key(cfg))
+    # cadence, validation, seeds and the run length do not change the compiled train step
+    return _make_train_step(core.step_key(cfg, (*_RESUME_FREE, "max_steps", "data_seed", "param_seed")))
 
 
 @functools.lru_cache(maxsize=8)
@@ -330,14 +304,11 @@ def _make_train_step(cfg: Primal2TrainConfig):
 
         def loss_fn(p):
             nll, correct, carry = _nll(cfg.dtype, p, maps, vecs, labs, mask, carry0)
-            return jnp.sum(nll) / count, (jnp.sum(correct) / count, carry)
+            return jnp.sum(nll) / count, ({"acc": jnp.sum(correct) / count}, carry)
 
-        (loss, (acc, carry)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-        updates, opt_state = opt.update(grads, opt_state, params)
-        params = optax.apply_updates(params, updates)
+        params, opt_state, carry, m = core.optimizer_step(opt, loss_fn, params, opt_state)
         groups = _split_carry(groups, jax.lax.stop_gradient(carry))
-        return params, opt_state, tuple(groups), {"loss": loss, "acc": acc, "grad_norm": global_norm(grads),
-                                                  "valid": jnp.sum(mask)}
+        return params, opt_state, tuple(groups), {**m, "valid": jnp.sum(mask)}
 
     return jax.jit(step, donate_argnums=(0, 1, 2))
 
@@ -506,6 +477,20 @@ class _Lanes:
             for lane in g.lanes:
                 lane["t0"] += self.cfg.chunk_len
 
+    def next(self) -> tuple:
+        """The train step's inputs: ``(groups, actions, labels, valid)`` (see :func:`make_train_step`)."""
+        acts, labs, vals = self.next_batch()
+        return tuple(self.states), *(tuple(map(jnp.asarray, x)) for x in (acts, labs, vals))
+
+    def update(self, outputs, metrics) -> int:
+        """The groups after the step; the step's valid (agent, step) pairs are its samples."""
+        self.states = list(outputs[0])
+        self.advance()
+        return int(metrics.pop("valid"))
+
+    def log_fields(self) -> dict:
+        return {}
+
 
 # ----------------------------------------------------------------------------- validation
 
@@ -577,43 +562,16 @@ def teacher_forced_loss(cfg: Primal2TrainConfig, params, episodes: data_lib.Epis
 
 def save_train_state(path, cfg: Primal2TrainConfig, params, opt_state, *, step: int, lanes: _Lanes,
                      extra: dict | None = None):
-    payload = {
-        "format": STATE_FORMAT, "version": STATE_VERSION, "train_config": cfg.to_dict(), "step": int(step),
-        "cursor": json.dumps(lanes.cursor()), "lanes": lanes.dynamic(), "extra": json.dumps(extra or {}),
-        "params": np_tree(params), "opt_state": np_tree(serialization.to_state_dict(opt_state)),
-    }
-    atomic_write_bytes(path, serialization.msgpack_serialize(payload))
-    return Path(path)
+    return core.save_state(RECIPE, path, cfg, params, opt_state, step=step, cursor=json.dumps(lanes.cursor()),
+                           extra=extra, lanes=lanes.dynamic())
 
 
 def load_train_state(path, cfg: Primal2TrainConfig | None = None, allow_changes=()):
     """-> ``(cfg, params, opt_state, step, cursor, lanes_dynamic, extra)``; CheckpointMismatchError
     naming the differing fields when ``cfg`` differs in a trajectory-relevant field (cadence and
     validation fields may differ; ``allow_changes`` lists more, e.g. ``max_steps`` or ``lr``)."""
-    from steam_jax.policies.primal2.network import check_params
-
-    fixed = {"lanes", "chunk_len", "optimizer"} & set(allow_changes)
-    if fixed:
-        raise CheckpointMismatchError(f"{sorted(fixed)} cannot change when resuming")
-    payload = read_state_payload(path, fmt=STATE_FORMAT, version=STATE_VERSION, kind="PRIMAL2 training",
-                                 required=("train_config", "params", "opt_state", "step", "cursor", "lanes"))
-    try:
-        stored = Primal2TrainConfig.from_dict(dict(payload["train_config"]))
-    except (TypeError, ValueError) as e:
-        raise CheckpointMismatchError(f"{path}: stored train config is invalid: {e}") from e
-    if cfg is not None:
-        diff = config_diff(stored.to_dict(), cfg.to_dict(), _RESUME_FREE, allow_changes)
-        if diff:
-            raise CheckpointMismatchError(f"{path} does not match the requested run: " + "; ".join(diff))
-        stored = dataclasses.replace(stored, **{k: getattr(cfg, k) for k in (*_RESUME_FREE, *allow_changes)})
-    try:
-        check_params(payload["params"])
-    except ValueError as e:
-        raise CheckpointMismatchError(f"{path}: {e}") from e
-    params = jax.tree_util.tree_map(jnp.asarray, payload["params"])
-    opt_state = restore_opt_state(path, make_optimizer(stored).init(params), payload["opt_state"])
-    return (stored, params, opt_state, int(payload["step"]), json.loads(payload["cursor"]), payload["lanes"],
-            json.loads(payload.get("extra", "{}")))
+    stored, params, opt_state, step, payload, extra = core.load_state(RECIPE, path, cfg, allow_changes)
+    return stored, params, opt_state, step, json.loads(payload["cursor"]), payload["lanes"], extra
 
 
 def export_policy_checkpoint(path, params, metadata: dict | None = None):
@@ -623,57 +581,28 @@ def export_policy_checkpoint(path, params, metadata: dict | None = None):
     return save_checkpoint(path, np_tree(params), metadata or {})
 
 
+def _check_params(cfg, params):
+    from steam_jax.policies.primal2.network import check_params
+
+    check_params(params)
+
+
+RECIPE = core.Recipe(
+    config=Primal2TrainConfig, state_format=STATE_FORMAT, state_version=STATE_VERSION, state_kind="PRIMAL2 training",
+    state_keys=("lanes",), resume_free=_RESUME_FREE, fixed=("lanes", "chunk_len", "optimizer"),
+    check_params=_check_params, export=lambda path, cfg, params, meta: export_policy_checkpoint(path, params, meta),
+    final_validation=False, plot_file="curve.png",
+    plot_labels={"samples": "agent-steps seen", "loss": "cross-entropy", "acc": "expert-action accuracy",
+                 "val": "held-out"})
+
+
 # ----------------------------------------------------------------------------- loop
-
-
-def _cpu_seconds() -> float:
-    r = resource.getrusage(resource.RUSAGE_SELF)  # all threads of this process
-    return r.ru_utime + r.ru_stime
-
-
-def plot_log(log_path, png_path) -> None:
-    """Training loss / accuracy and closed-loop success vs samples and vs CPU-hours."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = [json.loads(l) for l in Path(log_path).read_text().splitlines() if l.strip()]
-    tr = [r for r in rows if r.get("kind") == "train"]
-    va = [r for r in rows if r.get("kind") == "val" and "val_CSR" in r]
-    if not tr:
-        return
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
-    x = np.array([r["samples"] for r in tr])
-    for ax, key in zip(axes[:2], ("loss", "acc")):
-        y = np.array([r[key] for r in tr])
-        k = max(1, min(25, len(y) // 10))
-        ax.plot(x, y, alpha=0.25, color="C0")
-        ax.plot(x[k - 1:], np.convolve(y, np.ones(k) / k, mode="valid"), color="C0", label="train (smoothed)")
-        tf = [r for r in rows if r.get("kind") == "val" and f"val_{key}" in r]
-        if tf:
-            ax.plot([r["samples"] for r in tf], [r[f"val_{key}"] for r in tf], "o-", color="C1", label="held-out")
-        ax.set_xlabel("agent-steps seen")
-        ax.set_ylabel({"loss": "cross-entropy", "acc": "expert-action accuracy"}[key])
-    ax = axes[2]
-    if va:
-        ax.plot([r["cpu_s"] / 3600 for r in va], [r["val_CSR"] for r in va], "o-", label="success (CSR)")
-        ax.plot([r["cpu_s"] / 3600 for r in va], [r["val_ISR"] for r in va], "s--", label="ISR")
-    ax.set_xlabel("CPU-hours")
-    ax.set_ylabel("closed-loop validation")
-    ax.set_ylim(-0.02, 1.02)
-    for a in axes:
-        a.grid(alpha=0.3)
-        a.legend()
-    fig.tight_layout()
-    fig.savefig(png_path, dpi=100)
-    plt.close(fig)
 
 
 def train(cfg: Primal2TrainConfig, data_dir, out_dir, *, val_dir=None, resume: bool = False, resume_from=None,
           init_from=None, allow_changes=(), stop_step: int | None = None, time_budget_s: float | None = None,
           progress: bool = True, plot: bool = True) -> dict:
-    """Train (or resume) PRIMAL2 by imitation of the expert plans in ``data_dir``.
+    """Train (or resume) PRIMAL2 by imitation of the expert plans in ``data_dir`` (the loop: ``core.fit``).
 
     Args:
       cfg: hyper-parameters; on resume they must match the checkpoint (except cadence / validation).
@@ -692,18 +621,15 @@ def train(cfg: Primal2TrainConfig, data_dir, out_dir, *, val_dir=None, resume: b
     """
     from steam_jax.policies.primal2.network import init_params
 
-    out_dir = Path(out_dir)
-    state_path, log_path = out_dir / STATE_FILE, out_dir / LOG_FILE
     if init_from is not None and (resume or resume_from is not None):
         raise ValueError("init_from starts a new run; it cannot be combined with resume / resume_from")
-    check_run_dir(out_dir, STATE_FILE, resume=resume, resume_from=resume_from)
+    src = core.resume_source(RECIPE, out_dir, resume=resume, resume_from=resume_from)
     data_lib.read_manifest(data_dir)  # clear error before any compute
     if init_from is not None:
         from steam_jax.policies.primal2.checkpoint import load_checkpoint
 
         init_params_ = jax.tree_util.tree_map(jnp.asarray, load_checkpoint(init_from))  # names a bad file
-    if resume or resume_from is not None:
-        src = Path(resume_from) if resume_from is not None else state_path
+    if src is not None:
         cfg, params, opt_state, step, cursor, dynamic, extra = load_train_state(src, cfg, allow_changes)
         lanes = _Lanes(data_dir, cfg, cursor, dynamic)
     else:
@@ -711,77 +637,22 @@ def train(cfg: Primal2TrainConfig, data_dir, out_dir, *, val_dir=None, resume: b
         params = init_params(jax.random.PRNGKey(cfg.param_seed)) if init_from is None else init_params_
         opt_state = make_optimizer(cfg).init(params)
         step, extra = 0, ({} if init_from is None else {"init_from": str(init_from)})
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if step == 0 and log_path.exists():
-        log_path.unlink()
-    stop = cfg.max_steps if stop_step is None else min(int(stop_step), cfg.max_steps)
-    step_fn = make_train_step(cfg)
-    sched = lr_schedule(cfg)
     val_eps = data_lib.load_episodes(val_dir) if val_dir is not None else None
     closed = _ClosedLoop(cfg, params) if cfg.val_every_s > 0 else None
-    samples = int(extra.get("samples", 0))
-    wall0, cpu0 = float(extra.get("wall_s", 0.0)), float(extra.get("cpu_s", 0.0))
-    t_start, c_start = time.time(), _cpu_seconds()
-    t_ckpt = t_val = t_start
-    last = dict(extra.get("last", {}))
-    clock = lambda: {"wall_s": round(wall0 + time.time() - t_start, 1),  # noqa: E731
-                     "cpu_s": round(cpu0 + _cpu_seconds() - c_start, 1)}
 
-    def bookkeeping():
-        return {"samples": samples, **clock(), "last": last, "data_dir": str(data_dir),
-                "val_dir": None if val_dir is None else str(val_dir),
-                **({"init_from": extra["init_from"]} if "init_from" in extra else {})}
-
-    def checkpoint():
-        save_train_state(state_path, cfg, params, opt_state, step=step, lanes=lanes, extra=bookkeeping())
-        export_policy_checkpoint(out_dir / POLICY_FILE, params, {
-            "step": step, "samples": samples, **clock(),
-            **{k: v for k, v in last.items() if isinstance(v, (int, float))}})
-        if plot and log_path.exists():
-            plot_log(log_path, out_dir / "curve.png")
-
-    def validate():
+    def validate(params):
         r = {}
         if closed is not None:
             r.update(closed(params))
         if val_eps is not None:
             r.update(teacher_forced_loss(cfg, params, val_eps))
-        if r:
-            last.update(r)
-            append_jsonl(log_path, {"kind": "val", "step": step, "samples": samples, **clock(), **r})
-            if progress:
-                print("[val] step", step, " ".join(f"{k} {v:.4g}" for k, v in r.items()), flush=True)
+        return r
 
-    if step == 0:
-        validate()
-    step_at_start = step
-    while step < stop:
-        if time_budget_s is not None and time.time() - t_start > time_budget_s:
-            break
-        acts, labs, vals = lanes.next_batch()
-        lr = float(sched(step))
-        t0 = time.time()
-        params, opt_state, states, m = step_fn(params, opt_state, tuple(lanes.states), tuple(map(jnp.asarray, acts)),
-                                               tuple(map(jnp.asarray, labs)), tuple(map(jnp.asarray, vals)))
-        lanes.states = list(states)
-        lanes.advance()
-        m = {k: float(v) for k, v in m.items()}
-        step += 1
-        samples += int(m.pop("valid"))
-        last.update({"loss": m["loss"], "acc": m["acc"]})
-        if step % cfg.log_every == 0 or step == stop:
-            row = {"kind": "train", "step": step, "samples": samples, "lr": lr, **m,
-                   "step_s": round(time.time() - t0, 3), **clock()}
-            append_jsonl(log_path, row)
-            if progress:
-                print(f"step {step} samples {samples} loss {m['loss']:.4f} acc {m['acc']:.3f} "
-                      f"|g| {m['grad_norm']:.3f} lr {lr:.2e} {row['step_s']:.2f}s/step", flush=True)
-        if cfg.val_every_s > 0 and time.time() - t_val > cfg.val_every_s:
-            validate()
-            t_val = time.time()
-        if time.time() - t_ckpt > cfg.ckpt_every_s:
-            checkpoint()
-            t_ckpt = time.time()
-    if step > step_at_start or not state_path.exists():  # a resume that took no step rewrites nothing
-        checkpoint()
-    return {"step": step, "samples": samples, **clock(), **last}
+    def save(path, cfg, params, opt_state, step, extra):
+        save_train_state(path, cfg, params, opt_state, step=step, lanes=lanes, extra=extra)
+
+    return core.fit(RECIPE, cfg, out_dir, params=params, opt_state=opt_state, step=step, extra=extra, stream=lanes,
+                    step_fn=make_train_step(cfg), save=save, max_steps=cfg.max_steps, stop_step=stop_step,
+                    validate=validate, val_due=lambda step, secs: cfg.val_every_s > 0 and secs > cfg.val_every_s,
+                    info={"data_dir": str(data_dir), "val_dir": None if val_dir is None else str(val_dir)},
+                    time_budget_s=time_budget_s, progress=progress, plot=plot)

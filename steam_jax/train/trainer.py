@@ -15,28 +15,26 @@
 * Checkpoints (``train_state.msgpack``, atomic): params, optimiser state, step, cursor, data seed,
   configs. Resuming checks that the stored configs match the requested ones and says what differs.
 * Log: ``log.jsonl`` (one JSON object per step, plus ``"kind": "val"`` rows); ``loss.png``.
+
+The optimiser, the step skeleton, the train-state file, the loop and the log are ``train.core``'s
+(shared with PRIMAL2 and DDG); this module holds the MAPF-GPT loss, its data stream and its config.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import json
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
-from flax import serialization
-from jax import lax
 
-from steam_jax._io import atomic_write_bytes
 from steam_jax.policies.mapf_gpt.model import GPTConfig, check_params, init_params, make_module
+from steam_jax.train import core
 from steam_jax.train import data as data_lib
-from steam_jax.train._common import (CheckpointMismatchError, append_jsonl, check_run_dir, config_diff, global_norm,
-                                     np_tree, read_state_payload, restore_opt_state)
+# the optimiser and its schedule are the core's, re-exported with the error type as this module's API
+from steam_jax.train.core import CheckpointMismatchError, lr_schedule, make_optimizer, np_tree  # noqa: F401
 
 STATE_FORMAT = "steam_jax.mapf_gpt_train_state"
 STATE_VERSION = 1
@@ -48,7 +46,7 @@ _RESUME_FREE = ("eval_every", "eval_samples", "ckpt_every_s", "log_every", "eval
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(core.Config):
     """Training hyper-parameters (static; stored in every checkpoint).
 
     Attributes:
@@ -103,32 +101,10 @@ class TrainConfig:
     def accum_steps(self) -> int:
         return self.batch_size // self.micro_batch
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        if set(d) - known:
-            raise ValueError(f"TrainConfig: unknown keys {sorted(set(d) - known)}")
-        return cls(**d)
-
-
-def lr_schedule(cfg: TrainConfig):
-    """step -> learning rate: linear warmup 0 -> lr, cosine to lr * min_lr_ratio at max_iters."""
-    return optax.warmup_cosine_decay_schedule(
-        init_value=0.0, peak_value=cfg.lr, warmup_steps=cfg.warmup_iters,
-        decay_steps=cfg.max_iters, end_value=cfg.lr * cfg.min_lr_ratio)
-
-
-def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
-    """clip(grad_clip) -> AdamW(schedule, b1, b2, weight decay on rank >= 2 params only)."""
-    decay_mask = lambda params: jax.tree_util.tree_map(lambda p: p.ndim >= 2, params)
-    return optax.chain(
-        optax.clip_by_global_norm(cfg.grad_clip),
-        optax.adamw(lr_schedule(cfg), b1=cfg.beta1, b2=cfg.beta2, weight_decay=cfg.weight_decay,
-                    mask=decay_mask),
-    )
+    def optim(self) -> core.Optim:
+        """AdamW (decay on rank >= 2 params), warmup 0 -> lr, cosine to lr * min_lr_ratio at max_iters."""
+        return core.Optim("adamw", self.lr, "cosine", self.warmup_iters, self.beta1, self.beta2, self.grad_clip,
+                          weight_decay=self.weight_decay, decay_steps=self.max_iters, end_ratio=self.min_lr_ratio)
 
 
 def _loss_and_acc(module, params, tokens, labels):
@@ -139,15 +115,11 @@ def _loss_and_acc(module, params, tokens, labels):
     return nll, acc
 
 
-def _step_key(cfg: TrainConfig) -> TrainConfig:
-    # cadence fields do not change the compiled functions: one compilation per model/optimiser
-    return dataclasses.replace(cfg, **{k: getattr(TrainConfig, k) for k in _RESUME_FREE})
-
-
 def make_train_step(cfg: TrainConfig):
     """The jitted ``step(params, opt_state, tokens (A, mb, 256) int8, labels (A, mb) int8)
-    -> (params, opt_state, metrics)`` with A = accum_steps micro-batches (cached per configuration)."""
-    return _make_train_step(_step_key(cfg))
+    -> (params, opt_state, metrics)`` with A = accum_steps micro-batches (cached per configuration:
+    cadence fields do not change it)."""
+    return _make_train_step(core.step_key(cfg, _RESUME_FREE))
 
 
 @functools.lru_cache(maxsize=8)
@@ -157,21 +129,12 @@ def _make_train_step(cfg: TrainConfig):
 
     def micro_loss(params, tok, lab):
         nll, acc = _loss_and_acc(module, params, tok, lab)
-        return nll.mean(), acc.mean()
-
-    grad_fn = jax.value_and_grad(micro_loss, has_aux=True)
+        return nll.mean(), ({"acc": acc.mean()}, None)
 
     def step(params, opt_state, tokens, labels):
-        def body(g_sum, xs):
-            (loss, acc), g = grad_fn(params, *xs)
-            return jax.tree_util.tree_map(jnp.add, g_sum, g), (loss, acc)
-
-        zeros = jax.tree_util.tree_map(jnp.zeros_like, params)
-        g_sum, (loss, acc) = lax.scan(body, zeros, (tokens, labels))
-        grads = jax.tree_util.tree_map(lambda g: g / tokens.shape[0], g_sum)
-        updates, opt_state = opt.update(grads, opt_state, params)
-        params = optax.apply_updates(params, updates)
-        return params, opt_state, {"loss": loss.mean(), "acc": acc.mean(), "grad_norm": global_norm(grads)}
+        params, opt_state, _, m = core.optimizer_step(opt, micro_loss, params, opt_state, tokens, labels,
+                                                      micro_batches=True)
+        return params, opt_state, m
 
     return jax.jit(step, donate_argnums=(0, 1))
 
@@ -216,17 +179,9 @@ def evaluate_loss(cfg: TrainConfig, params, tokens, labels) -> dict:
 def save_train_state(path, cfg: TrainConfig, params, opt_state, *, step: int, cursor: dict, extra: dict | None = None):
     """Write the full training state atomically (msgpack): configs, step, params, optimiser state,
     data cursor ``{epoch, index, shards}`` and bookkeeping ``extra`` (samples seen, wall time, ...)."""
-    payload = {
-        "format": STATE_FORMAT, "version": STATE_VERSION,
-        "train_config": cfg.to_dict(), "model_config": cfg.model_config().to_dict(),
-        "step": int(step), "cursor": {"epoch": int(cursor["epoch"]), "index": int(cursor["index"]),
-                                      "shards": list(cursor["shards"])},
-        "extra": json.dumps(extra or {}),
-        "params": np_tree(params),
-        "opt_state": np_tree(serialization.to_state_dict(opt_state)),
-    }
-    atomic_write_bytes(path, serialization.msgpack_serialize(payload))
-    return Path(path)
+    cursor = {"epoch": int(cursor["epoch"]), "index": int(cursor["index"]), "shards": list(cursor["shards"])}
+    return core.save_state(RECIPE, path, cfg, params, opt_state, step=step, cursor=cursor, extra=extra,
+                           model_config=cfg.model_config().to_dict())
 
 
 def load_train_state(path, cfg: TrainConfig | None = None, allow_changes=()):
@@ -238,29 +193,10 @@ def load_train_state(path, cfg: TrainConfig | None = None, allow_changes=()):
     extend the schedule; the continuation is then no longer the original run's trajectory). Model
     sizes and ``batch_size``/``micro_batch`` can never change.
     """
-    fixed = {"n_layer", "n_head", "n_embd", "batch_size", "micro_batch"} & set(allow_changes)
-    if fixed:
-        raise CheckpointMismatchError(f"{sorted(fixed)} cannot change when resuming")
-    payload = read_state_payload(path, fmt=STATE_FORMAT, version=STATE_VERSION, kind="training",
-                                 required=("train_config", "params", "opt_state", "step", "cursor"))
-    try:
-        stored = TrainConfig.from_dict(dict(payload["train_config"]))
-    except (TypeError, ValueError) as e:
-        raise CheckpointMismatchError(f"{path}: stored train config is invalid: {e}") from e
-    if cfg is not None:
-        diff = config_diff(stored.to_dict(), cfg.to_dict(), _RESUME_FREE, allow_changes)
-        if diff:
-            raise CheckpointMismatchError(f"{path} does not match the requested run: " + "; ".join(diff))
-        stored = dataclasses.replace(stored, **{k: getattr(cfg, k) for k in (*_RESUME_FREE, *allow_changes)})
-    try:
-        check_params(stored.model_config(), payload["params"])
-    except ValueError as e:
-        raise CheckpointMismatchError(f"{path}: {e}") from e
-    params = jax.tree_util.tree_map(jnp.asarray, payload["params"])
-    opt_state = restore_opt_state(path, make_optimizer(stored).init(params), payload["opt_state"])
+    stored, params, opt_state, step, payload, extra = core.load_state(RECIPE, path, cfg, allow_changes)
     cur = payload["cursor"]
     cursor = {"epoch": int(cur["epoch"]), "index": int(cur["index"]), "shards": [str(s) for s in cur["shards"]]}
-    return stored, params, opt_state, int(payload["step"]), cursor, json.loads(payload.get("extra", "{}"))
+    return stored, params, opt_state, step, cursor, extra
 
 
 def export_policy_checkpoint(path, cfg: TrainConfig, params, metadata: dict | None = None):
@@ -268,6 +204,15 @@ def export_policy_checkpoint(path, cfg: TrainConfig, params, metadata: dict | No
     from steam_jax.policies.mapf_gpt.checkpoint import save_checkpoint
 
     return save_checkpoint(path, cfg.model_config(), np_tree(params), metadata or {})
+
+
+RECIPE = core.Recipe(
+    config=TrainConfig, state_format=STATE_FORMAT, state_version=STATE_VERSION, state_kind="training", state_keys=(),
+    resume_free=_RESUME_FREE,
+    fixed=("n_layer", "n_head", "n_embd", "batch_size", "micro_batch"),
+    check_params=lambda cfg, params: check_params(cfg.model_config(), params), export=export_policy_checkpoint,
+    final_validation=True, plot_file="loss.png",
+    plot_labels={"loss": "cross-entropy (67-way)", "acc": "action accuracy", "val": "validation"})
 
 
 # ----------------------------------------------------------------------------- data stream
@@ -299,65 +244,37 @@ class _Stream:
         return {"epoch": self.epoch, "index": self.index, "shards": list(self.shards)}
 
     def next(self):
+        """The next batch: ``(tokens (A, mb, 256), labels (A, mb))``."""
         b = self.cfg.batch_size
         if self.index + b > len(self.perm):
             self._start_epoch(self.epoch + 1)
         idx = self.perm[self.index:self.index + b]
         self.index += b
         a, mb = self.cfg.accum_steps, self.cfg.micro_batch
-        return self.tokens[idx].reshape(a, mb, -1), self.labels[idx].reshape(a, mb)
+        return jnp.asarray(self.tokens[idx].reshape(a, mb, -1)), jnp.asarray(self.labels[idx].reshape(a, mb))
+
+    def update(self, outputs, metrics) -> int:
+        return self.cfg.batch_size
+
+    def log_fields(self) -> dict:
+        return {"epoch": self.epoch}
 
 
 # ----------------------------------------------------------------------------- loop
 
 
-def plot_log(log_path, png_path) -> None:
-    """Loss curve (train per step, smoothed; validation points) and accuracy vs samples seen."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = [json.loads(l) for l in Path(log_path).read_text().splitlines() if l.strip()]
-    tr = [r for r in rows if r.get("kind") == "train"]
-    va = [r for r in rows if r.get("kind") == "val"]
-    if not tr:
-        return
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
-    x = np.array([r["samples"] for r in tr])
-    loss = np.array([r["loss"] for r in tr])
-    acc = np.array([r["acc"] for r in tr])
-    k = max(1, min(25, len(loss) // 10))
-    sm = lambda v: np.convolve(v, np.ones(k) / k, mode="valid")
-    ax1.plot(x, loss, alpha=0.25, color="C0")
-    ax1.plot(x[k - 1:], sm(loss), color="C0", label="train (smoothed)")
-    ax2.plot(x[k - 1:], sm(acc), color="C0", label="train (smoothed)")
-    if va:
-        ax1.plot([r["samples"] for r in va], [r["val_loss"] for r in va], "o-", color="C1", label="validation")
-        ax2.plot([r["samples"] for r in va], [r["val_acc"] for r in va], "o-", color="C1", label="validation")
-    ax1.set_xlabel("samples seen")
-    ax1.set_ylabel("cross-entropy (67-way)")
-    ax2.set_xlabel("samples seen")
-    ax2.set_ylabel("action accuracy")
-    for ax in (ax1, ax2):
-        ax.grid(alpha=0.3)
-        ax.legend()
-    fig.tight_layout()
-    fig.savefig(png_path, dpi=100)
-    plt.close(fig)
-
-
 def train(cfg: TrainConfig, data_dir, out_dir, *, val_dir=None, resume: bool = False, resume_from=None,
           allow_changes=(), stop_step: int | None = None, time_budget_s: float | None = None,
           progress: bool = True, plot: bool = True) -> dict:
-    """Train (or resume) a MAPF-GPT policy by imitation.
+    """Train (or resume) a MAPF-GPT policy by imitation (the loop: ``core.fit``).
 
     Args:
       cfg: hyper-parameters; on resume they must match the checkpoint (except logging/eval cadence).
       data_dir: training shards (``steam-jax data``); new shards are picked up at epoch boundaries.
       out_dir: run directory: ``train_state.msgpack`` (resume), ``policy.msgpack`` (params only, the
         policy checkpoint), ``log.jsonl``, ``loss.png``.
-      val_dir: held-out shards for validation loss / accuracy (first ``eval_samples`` samples).
+      val_dir: held-out shards for validation loss / accuracy (first ``eval_samples`` samples), every
+        ``eval_every`` steps, at step 0 and at the end.
       resume: continue from ``out_dir/train_state.msgpack`` (error if absent or mismatched).
       resume_from: continue from this training checkpoint instead (e.g. the shipped one in
         checkpoints/); later checkpoints go to ``out_dir``. Implies ``resume``.
@@ -365,83 +282,26 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, val_dir=None, resume: bool = F
       stop_step: stop after this step (default ``max_iters``); the schedule still uses max_iters.
       time_budget_s: stop (and checkpoint) after this much wall time in this call.
     Returns:
-      summary dict (step, samples, last losses, wall time).
+      summary dict (step, samples, wall and CPU seconds, last losses).
     """
-    out_dir = Path(out_dir)
-    check_run_dir(out_dir, STATE_FILE, resume=resume, resume_from=resume_from)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    state_path = out_dir / STATE_FILE
-    log_path = out_dir / "log.jsonl"
-    if resume_from is not None or resume:
-        src = Path(resume_from) if resume_from is not None else state_path
+    src = core.resume_source(RECIPE, out_dir, resume=resume, resume_from=resume_from)
+    if src is not None:
         cfg, params, opt_state, step, cursor, extra = load_train_state(src, cfg, allow_changes)
     else:
         params = init_params(cfg.model_config(), jax.random.PRNGKey(cfg.param_seed))
         opt_state = make_optimizer(cfg).init(params)
         step, cursor, extra = 0, None, {}
-        if log_path.exists():
-            log_path.unlink()
-    stop = cfg.max_iters if stop_step is None else min(int(stop_step), cfg.max_iters)
     stream = _Stream(data_dir, cfg, cursor)
-    val = None
+    validate = lambda params: {}  # noqa: E731
     if val_dir is not None:
-        vt, vl, _ = data_lib.load_dataset(val_dir, max_samples=cfg.eval_samples)
-        val = (vt, vl)
-    step_fn = make_train_step(cfg)
-    sched = lr_schedule(cfg)
-    samples = int(extra.get("samples", 0))
-    wall_before = float(extra.get("wall_s", 0.0))
-    t_start = time.time()
-    t_ckpt = t_start
-    last = dict(extra.get("last", {}))
-    val_step = [None]
+        val = data_lib.load_dataset(val_dir, max_samples=cfg.eval_samples)[:2]
+        validate = lambda params: evaluate_loss(cfg, params, *val)  # noqa: E731
 
-    def bookkeeping():
-        return {"samples": samples, "wall_s": wall_before + (time.time() - t_start), "last": last,
-                "data_dir": str(data_dir), "val_dir": None if val_dir is None else str(val_dir)}
+    def save(path, cfg, params, opt_state, step, extra):
+        save_train_state(path, cfg, params, opt_state, step=step, cursor=stream.cursor(), extra=extra)
 
-    def checkpoint():
-        save_train_state(state_path, cfg, params, opt_state, step=step, cursor=stream.cursor(), extra=bookkeeping())
-        export_policy_checkpoint(out_dir / POLICY_FILE, cfg, params,
-                                 {"step": step, "samples": samples, **{k: v for k, v in last.items() if isinstance(v, float)}})
-        if plot and log_path.exists():
-            plot_log(log_path, out_dir / "loss.png")
-
-    def run_val():
-        r = evaluate_loss(cfg, params, *val)
-        last.update(r)
-        val_step[0] = step
-        append_jsonl(log_path, {"kind": "val", "step": step, "samples": samples, **r,
-                                 "wall_s": round(wall_before + time.time() - t_start, 1)})
-        if progress:
-            print(f"[val] step {step} samples {samples} loss {r['val_loss']:.4f} acc {r['val_acc']:.4f}", flush=True)
-
-    if val is not None and step == 0:
-        run_val()
-    while step < stop:
-        if time_budget_s is not None and time.time() - t_start > time_budget_s:
-            break
-        tok, lab = stream.next()
-        lr = float(sched(step))
-        t0 = time.time()
-        params, opt_state, m = step_fn(params, opt_state, jnp.asarray(tok), jnp.asarray(lab))
-        m = {k: float(v) for k, v in m.items()}
-        step += 1
-        samples += cfg.batch_size
-        last.update({"loss": m["loss"], "acc": m["acc"]})
-        if step % cfg.log_every == 0 or step == stop:
-            row = {"kind": "train", "step": step, "samples": samples, "epoch": stream.epoch, "lr": lr, **m,
-                   "step_s": round(time.time() - t0, 3), "wall_s": round(wall_before + time.time() - t_start, 1)}
-            append_jsonl(log_path, row)
-            if progress:
-                print(f"step {step} samples {samples} loss {m['loss']:.4f} acc {m['acc']:.3f} lr {lr:.2e} "
-                      f"{row['step_s']:.2f}s/step", flush=True)
-        if val is not None and cfg.eval_every and step % cfg.eval_every == 0:
-            run_val()
-        if time.time() - t_ckpt > cfg.ckpt_every_s:
-            checkpoint()
-            t_ckpt = time.time()
-    if val is not None and val_step[0] != step:
-        run_val()  # the final checkpoint carries current validation numbers
-    checkpoint()
-    return {"step": step, "samples": samples, "wall_s": wall_before + time.time() - t_start, **last}
+    return core.fit(RECIPE, cfg, out_dir, params=params, opt_state=opt_state, step=step, extra=extra, stream=stream,
+                    step_fn=make_train_step(cfg), save=save, max_steps=cfg.max_iters, stop_step=stop_step,
+                    validate=validate, val_due=lambda step, _: bool(cfg.eval_every) and step % cfg.eval_every == 0,
+                    info={"data_dir": str(data_dir), "val_dir": None if val_dir is None else str(val_dir)},
+                    time_budget_s=time_budget_s, progress=progress, plot=plot)
