@@ -83,7 +83,7 @@ def bench_train(args):
 
     from steam_jax.policies.primal2.network import init_params
     from steam_jax.train import primal2_trainer as tr
-    from steam_jax.train.primal2_cli import _lanes
+    from steam_jax.train.cli import parse_lanes as _lanes
 
     cfg = tr.Primal2TrainConfig(lanes=_lanes(args.lanes), chunk_len=args.chunk_len, dtype=args.dtype)
     lanes = tr._Lanes(args.data, cfg)

@@ -107,7 +107,7 @@ def bench_train(args, out):
 
     from steam_jax.policies.primal2.network import init_params
     from steam_jax.train import primal2_trainer as tr
-    from steam_jax.train.primal2_cli import _lanes
+    from steam_jax.train.cli import parse_lanes as _lanes
 
     base = tr.Primal2TrainConfig(lanes=_lanes(args.lanes), chunk_len=args.chunk_len)
     groups0, acts, labs, vals = _lane_inputs(args, base)
@@ -147,7 +147,7 @@ def bench_net(args, out):
 
     from steam_jax.policies.primal2.network import init_params
     from steam_jax.train import primal2_trainer as tr
-    from steam_jax.train.primal2_cli import _lanes
+    from steam_jax.train.cli import parse_lanes as _lanes
 
     base = tr.Primal2TrainConfig(lanes=_lanes(args.lanes), chunk_len=args.chunk_len)
     groups0, acts, labs, vals = _lane_inputs(args, base)

@@ -182,10 +182,10 @@ def _heldout_cell(a, env_cfg, policy, set_name, n):
 
     cfg = ddg.DDGConfig(maze_fraction=1.0 if set_name == "mazes" else 0.0, eval_map_seed_offset=3_000_000,
                         agents=(n,), eval_agents=(n,), eval_episodes=a.eval_episodes)
-    inst = ddg._instances(cfg, cfg.eval_map_seed_offset, [(j, n) for j in range(a.eval_episodes)])
+    inst = ddg.map_instances(cfg, cfg.eval_map_seed_offset, [(j, n) for j in range(a.eval_episodes)])
     keys = [jax.random.fold_in(jax.random.PRNGKey(0), k) for k in range(len(inst))]
     fn = ddg.policy_rollout_fn(env_cfg, policy, "sample", 1.0, False)
-    out = ddg.run_episodes(fn, policy.params, ddg._tasks(inst), keys, chunk=64, shape=(cfg.pad_to, cfg.pad_to))
+    out = ddg.run_episodes(fn, policy.params, ddg.make_tasks(inst), keys, chunk=64, shape=(cfg.pad_to, cfg.pad_to))
     return out["CSR"].tolist(), out["ISR"].tolist()
 
 

@@ -57,7 +57,7 @@ TINY_DATA = dict(episodes_per_shard=2, world_min=10, world_max=10, density_min=0
 
 
 def _args(argv=None):
-    from steam_jax.train.primal2_cli import _lanes
+    from steam_jax.train.cli import parse_lanes as _lanes
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True)

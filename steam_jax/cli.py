@@ -561,20 +561,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--max-steps", type=int, default=128, help=argparse.SUPPRESS)
     d.set_defaults(func=cmd_demo)
 
-    from steam_jax.train.cli import add_data_parser, add_train_parser
+    from steam_jax.train.cli import add_parsers
 
-    add_data_parser(sub)
-    add_train_parser(sub)
-
-    from steam_jax.train.ddg_cli import add_finetune_parser
-
-    add_finetune_parser(sub)
-
-    from steam_jax.train import primal2_cli
-
-    primal2_cli.add_data_parser(sub)
-    primal2_cli.add_recovery_parser(sub)
-    primal2_cli.add_train_parser(sub)
+    add_parsers(sub)  # data, train, finetune, data-primal2, data-primal2-recovery, train-primal2
 
     c = sub.add_parser("convert", help="convert an official MAPF-GPT .pt (or, with --from primal2, a PRIMAL2 "
                        "TF1 checkpoint) to the project format")

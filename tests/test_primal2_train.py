@@ -300,8 +300,8 @@ def test_bad_train_config(kwargs, match):
 def test_cli_lanes_parser():
     import argparse
 
-    from steam_jax.train.primal2_cli import _lanes
+    from steam_jax.train.cli import parse_lanes
 
-    assert _lanes("8x2,16x1") == ((8, 2), (16, 1))
+    assert parse_lanes("8x2,16x1") == ((8, 2), (16, 1))
     with pytest.raises(argparse.ArgumentTypeError):
-        _lanes("8-2")
+        parse_lanes("8-2")
