@@ -1,4 +1,4 @@
-"""experiments/gpt_learning_curve.py: argument checks, resume rules (one tiny rollout for resuming mid-evaluation) and the paired column."""
+"""experiments/eval/gpt_learning_curve.py: argument checks, resume rules (one tiny rollout for resuming mid-evaluation) and the paired column."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from conftest import Killed, counting_done, killed_after_first_chunk, load_exper
 
 @pytest.fixture(scope="module")
 def curve():
-    return load_experiment("gpt_learning_curve.py", "gpt_learning_curve")
+    return load_experiment("eval/gpt_learning_curve.py", "gpt_learning_curve")
 
 
 def test_checkpoint_argument_names_samples_and_refuses_missing_files(curve, tmp_path):

@@ -1,4 +1,4 @@
-"""experiments/gpu_train_primal2.py (the prepared PRIMAL2 device-session script) at toy size on the CPU:
+"""experiments/device/gpu_train_primal2.py (the prepared PRIMAL2 device-session script) at toy size on the CPU:
 the CPU dataset copied in and continued by a background data process, a warm start from the shipped
 checkpoint, the dense-maze cells alone and +STEAM written, and a rerun that resumes everything."""
 
@@ -19,14 +19,14 @@ def test_gpu_train_primal2_script_tiny(tmp_path):
     from steam_jax.train import primal2_data as pd
     from steam_jax.train import primal2_trainer as tr
 
-    sys.path.insert(0, str(REPO / "experiments"))
+    sys.path.insert(0, str(REPO / "experiments" / "device"))
     import gpu_train_primal2 as g
 
     seed = tmp_path / "cpu_data"  # stands for the CPU run's dataset: same config, one shard
     pd.generate_dataset(seed, pd.Primal2DataConfig(**g.TINY_DATA), budget=1, max_shards=1, progress=False)
     seed_files = sorted(p.name for p in seed.glob("shard_*.npz"))
     out = tmp_path / "run"
-    cmd = [sys.executable, str(REPO / "experiments" / "gpu_train_primal2.py"), "--tiny", "--out", str(out),
+    cmd = [sys.executable, str(REPO / "experiments" / "device" / "gpu_train_primal2.py"), "--tiny", "--out", str(out),
            "--init-data", str(seed)]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -49,7 +49,7 @@ def test_gpu_train_primal2_script_tiny(tmp_path):
 
 
 def test_gpu_train_primal2_script_bad_arguments(tmp_path):
-    sys.path.insert(0, str(REPO / "experiments"))
+    sys.path.insert(0, str(REPO / "experiments" / "device"))
     import gpu_train_primal2 as g
 
     with pytest.raises(SystemExit):

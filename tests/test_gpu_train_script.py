@@ -1,4 +1,4 @@
-"""experiments/gpu_train.py (the prepared device-session script) at toy size on the CPU: data in a
+"""experiments/device/gpu_train.py (the prepared device-session script) at toy size on the CPU: data in a
 background process beside training, the trained policy exported, the evaluation grid written."""
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.mark.slow
 def test_gpu_train_script_tiny(tmp_path):
     out = tmp_path / "run"
-    cmd = [sys.executable, str(REPO / "experiments" / "gpu_train.py"), "--tiny", "--out", str(out)]
+    cmd = [sys.executable, str(REPO / "experiments" / "device" / "gpu_train.py"), "--tiny", "--out", str(out)]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())
@@ -41,7 +41,7 @@ def test_gpu_train_script_tiny(tmp_path):
 def test_task_bundle_carries_the_benchmark_cells_to_a_machine_without_pogema(tmp_path, tiny_checkpoint, monkeypatch):
     """--make-task-bundle here, then the device side: every cell read (and checked) before any work,
     and the grid run on the bundle's tasks with pogema out of reach."""
-    sys.path.insert(0, str(REPO / "experiments"))
+    sys.path.insert(0, str(REPO / "experiments" / "device"))
     import gpu_train as g
     from steam_jax import evaluation
 

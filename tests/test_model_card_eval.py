@@ -1,4 +1,4 @@
-"""experiments/model_card_eval.py bookkeeping: the order of the plan, the shield-cell choice, importing
+"""experiments/eval/model_card_eval.py bookkeeping: the order of the plan, the shield-cell choice, importing
 cells from a run with more episodes (issue 14's 32-episode target cells), and resuming a cell mid-way
 (one tiny greedy cell is played for that)."""
 
@@ -15,7 +15,7 @@ from conftest import Killed, counting_done, killed_after_first_chunk, load_exper
 
 @pytest.fixture(scope="module")
 def card():
-    return load_experiment("model_card_eval.py", "model_card_eval")
+    return load_experiment("eval/model_card_eval.py", "model_card_eval")
 
 
 def test_plan_puts_the_model_arms_first_then_dense_then_all_shield_cells(card):

@@ -1,4 +1,4 @@
-"""experiments/val_loss.py: the batch-means CI by hand, the paired columns, agreement with the trainer's
+"""experiments/eval/val_loss.py: the batch-means CI by hand, the paired columns, agreement with the trainer's
 validation loss, and bad arguments refused before any scoring."""
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from steam_jax.train import trainer as T
 
 @pytest.fixture(scope="module")
 def vl():
-    return load_experiment("val_loss.py", "val_loss")
+    return load_experiment("eval/val_loss.py", "val_loss")
 
 
 def test_block_ci_is_batch_means_by_hand(vl):

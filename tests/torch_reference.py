@@ -1,6 +1,6 @@
 """A small PyTorch MAPF-GPT written from /work/shared/specs/mapf_gpt.md section 1 (not the official code).
 
-Used by the parity tests and experiments/bench_policy.py: random weights, saved in the official
+Used by the parity tests and experiments/bench/mapf_gpt_vs_torch.py: random weights, saved in the official
 checkpoint layout (``{'model': state_dict with '_orig_mod.' keys, 'model_args': ...}``), converted
 and compared with the Flax port. Importing this module requires torch.
 """

@@ -1,0 +1,87 @@
+"""Paired closed-loop comparison of PRIMAL2 checkpoints on the protocol's dense mazes (issue 11).
+
+Every checkpoint plays the same episodes with the same keys: ``primal2_protocol.cell_specs``
+(PRIMAL2 mazes, w = 40, map seeds 1000 + e), ``finish``, soft collisions, 256 steps, argmax, no
+STEAM. The table gives CSR / ISR per checkpoint and agent count, and the paired difference of each
+checkpoint against the first one (mean +- 95% CI over episodes). Used to decide whether a training
+change helps closed-loop success (``docs/primal2.md``, "On-policy recovery data").
+
+    python experiments/studies/primal2_compare.py A.msgpack B.msgpack C.msgpack --agents 32:16,64:8 --out cmp.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "paper"))
+
+import primal2_protocol as P  # noqa: E402
+
+from steam_jax import evaluation, resumable  # noqa: E402
+from steam_jax.env import EnvConfig  # noqa: E402
+
+
+def _cells(text: str):
+    try:
+        out = [tuple(int(x) for x in part.split(":")) for part in text.split(",")]
+    except ValueError:
+        raise SystemExit(f"--agents expects N:EPISODES[,N:EPISODES...], got {text!r}") from None
+    if not out or any(len(c) != 2 or c[0] < 1 or c[1] < 1 for c in out):
+        raise SystemExit(f"--agents expects positive N:EPISODES pairs, got {text!r}")
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("checkpoints", nargs="+", help="PRIMAL2 policy.msgpack files; the first is the reference")
+    ap.add_argument("--agents", default="32:16,64:8", help="agent count:episodes pairs")
+    ap.add_argument("--max-steps", type=int, default=P.MAX_STEPS)
+    ap.add_argument("--dtype", default="bfloat16", choices=["float32", "bfloat16"])
+    ap.add_argument("--out", default=None, help="write the per-episode metrics here (JSON)")
+    args = ap.parse_args(argv)
+    cells = _cells(args.agents)
+    for c in args.checkpoints:
+        if not Path(c).is_file():
+            raise SystemExit(f"no such checkpoint: {c}")
+    cfg = EnvConfig("soft", "finish", args.max_steps, 5)
+    res = {}
+    for ck in args.checkpoints:
+        pol, _ = evaluation.build_arm("primal2", ck, None, None, 0, args.max_steps, "soft", dtype=args.dtype)
+        for n, e in cells:
+            t0 = time.time()
+            recs = evaluation.evaluate(cfg, pol, pol.params, P.cell_specs("dense_mazes", n, e), algorithm="primal2",
+                                       chunk_size=e, progress=False)
+            res[(ck, n)] = recs
+            s = evaluation.summarize(recs, keys=("CSR", "ISR"))[0]
+            print(f"{ck} N={n}: CSR {s['CSR'][0]:.3f} ISR {s['ISR'][0]:.3f} ({time.time() - t0:.0f} s)", flush=True)
+    ref = args.checkpoints[0]
+    lines = ["| checkpoint | agents | episodes | CSR | ISR | CSR - first (paired) | ISR - first (paired) |",
+             "|---|---|---|---|---|---|---|"]
+    for ck in args.checkpoints:
+        for n, e in cells:
+            s = evaluation.summarize(res[(ck, n)], keys=("CSR", "ISR"))[0]
+            csr, isr = s["CSR"], s["ISR"]
+            if ck == ref:
+                d = "–", "–"
+            else:
+                p = evaluation.paired_differences(res[(ck, n)], res[(ref, n)], ("CSR", "ISR"))
+                d = tuple("{:+.3f}±{:.3f}".format(*p[k]) for k in ("CSR", "ISR"))
+            lines.append(f"| `{Path(ck).parent.name}/{Path(ck).name}` | {n} | {e} | {csr[0]:.3f}±{csr[1]:.3f} | "
+                         f"{isr[0]:.3f}±{isr[1]:.3f} | {d[0]} | {d[1]} |")
+    print("\n".join(lines))
+    if args.out:
+        evaluation.write_json_atomic(args.out, {
+            "checkpoints": [{"path": c, "sha256": resumable.file_digest(c)} for c in args.checkpoints],
+            "cells": [{"checkpoint": c, "num_agents": n,
+                       "episodes": [{k: r["metrics"][k] for k in ("CSR", "ISR")} for r in res[(c, n)]]} for c in args.checkpoints
+                      for n, _ in cells]})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
