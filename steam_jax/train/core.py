@@ -28,6 +28,10 @@ from jax import lax
 from steam_jax._io import atomic_write_bytes, read_tagged_msgpack
 
 
+#: the files of a run directory
+STATE_FILE, POLICY_FILE, LOG_FILE = "train_state.msgpack", "policy.msgpack", "log.jsonl"
+
+
 class CheckpointMismatchError(ValueError):
     """A training checkpoint is corrupt or does not match the requested run."""
 
@@ -206,9 +210,9 @@ class Recipe:
     plot_file: str
     plot_labels: dict
     state_version: int = 1
-    state_file: str = "train_state.msgpack"
-    policy_file: str = "policy.msgpack"
-    log_file: str = "log.jsonl"
+    state_file: str = STATE_FILE
+    policy_file: str = POLICY_FILE
+    log_file: str = LOG_FILE
 
 
 def check_run_dir(out_dir, state_file: str, *, resume: bool, resume_from=None) -> None:

@@ -70,14 +70,12 @@ from jax import lax
 
 from steam_jax.train import core
 from steam_jax.train import primal2_data as data_lib
-# the optimiser and its schedule are the core's, re-exported with the error type as this module's API
-from steam_jax.train.core import CheckpointMismatchError, lr_schedule, make_optimizer, np_tree  # noqa: F401
+# the run files, the optimiser and its schedule are the core's, re-exported with the error type as this module's API
+from steam_jax.train.core import (LOG_FILE, POLICY_FILE, STATE_FILE, CheckpointMismatchError,  # noqa: F401
+                                  lr_schedule, make_optimizer, np_tree)
 
 STATE_FORMAT = "steam_jax.primal2_train_state"
 STATE_VERSION = 1
-STATE_FILE = "train_state.msgpack"
-POLICY_FILE = "policy.msgpack"
-LOG_FILE = "log.jsonl"
 #: the replay env (soft collisions, ``replay_on_target``) has no time limit within a plan
 REPLAY_ENV_STEPS = 1 << 20
 

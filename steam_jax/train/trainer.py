@@ -33,13 +33,11 @@ import numpy as np
 from steam_jax.policies.mapf_gpt.model import GPTConfig, check_params, init_params, make_module
 from steam_jax.train import core
 from steam_jax.train import data as data_lib
-# the optimiser and its schedule are the core's, re-exported with the error type as this module's API
-from steam_jax.train.core import CheckpointMismatchError, lr_schedule, make_optimizer, np_tree  # noqa: F401
+# the run files, the optimiser and its schedule are the core's, re-exported with the error type as this module's API
+from steam_jax.train.core import POLICY_FILE, STATE_FILE, CheckpointMismatchError, lr_schedule, make_optimizer, np_tree  # noqa: F401
 
 STATE_FORMAT = "steam_jax.mapf_gpt_train_state"
 STATE_VERSION = 1
-STATE_FILE = "train_state.msgpack"
-POLICY_FILE = "policy.msgpack"
 
 # Fields that may change between a run and its resumption (they do not change the trajectory).
 _RESUME_FREE = ("eval_every", "eval_samples", "ckpt_every_s", "log_every", "eval_batch")
