@@ -164,25 +164,26 @@ def _job(a, arm, size, agents, episodes, procs, devs) -> dict:
 
 
 def _table(rows) -> str:
+    from steam_jax import report
+
     def base(r, key):
         return next((b for b in rows if "error" not in b and all(b[k] == r[k] for k in key)), None)
 
     head = ["arm", "size", "N", "E", "PxD", "compile s", "run s", "eps/s", "agent-steps/s", "peak RSS MiB",
             "x 1x1", "x E0 eps/s", "x E0 RSS"]
-    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    body = []
     for r in rows:
         cells = [r["arm"], f"{r['size']}x{r['size']}", str(r["agents"]), str(r["episodes"]), r["layout"]]
         if "error" in r:
-            out.append("| " + " | ".join(cells + [f"failed: {r['error']}"] + [""] * (len(head) - 6)) + " |")
+            body.append(cells + [f"failed: {r['error']}"] + [""] * (len(head) - 6))
             continue
         one = base({**r, "layout": "1x1"}, ("arm", "size", "agents", "episodes", "layout"))
         e0 = min((b for b in rows if "error" not in b and all(b[k] == r[k] for k in ("arm", "size", "agents", "layout"))),
                  key=lambda b: b["episodes"])
-        cells += [f"{r['compile_s']:.1f}", f"{r['run_s']:.2f}", f"{r['eps_per_s']:.1f}", f"{r['agent_steps_per_s']:.3g}",
-                  f"{r['rss_MiB']:.0f}", f"{r['eps_per_s'] / one['eps_per_s']:.2f}" if one else "-",
-                  f"{r['eps_per_s'] / e0['eps_per_s']:.2f}", f"{r['rss_MiB'] / e0['rss_MiB']:.2f}"]
-        out.append("| " + " | ".join(cells) + " |")
-    return "\n".join(out)
+        body.append(cells + [f"{r['compile_s']:.1f}", f"{r['run_s']:.2f}", f"{r['eps_per_s']:.1f}", f"{r['agent_steps_per_s']:.3g}",
+                             f"{r['rss_MiB']:.0f}", f"{r['eps_per_s'] / one['eps_per_s']:.2f}" if one else "-",
+                             f"{r['eps_per_s'] / e0['eps_per_s']:.2f}", f"{r['rss_MiB'] / e0['rss_MiB']:.2f}"])
+    return report.markdown_table(head, body)
 
 
 def slopes(rows, budget_mib):
@@ -215,14 +216,15 @@ def memory_table(files, budget_gib: float) -> str:
     that fits ``budget_gib`` extrapolated from it. A sweep's E counts episode-settings (episodes x
     settings, each its own rollout). For a PxD layout the RSS is the largest process's, which holds
     E / P episodes, so its slope per episode of the job is multiplied by P before it is converted."""
+    from steam_jax import report
+
     rows = [r for f in files for r in json.loads(Path(f).read_text())["rows"]]
-    out = [f"| arm | size | N | layout | E pair | peak RSS MiB | MiB / episode | N x H x W fields / episode "
-           f"| fixed MiB | largest E in {budget_gib:g} GiB |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for s in slopes(rows, budget_gib * 1024):
-        out.append(f"| {s['arm']} | {s['size']}x{s['size']} | {s['agents']} | {s['layout']} | {s['e1']} -> {s['e2']} "
-                   f"| {s['rss1']:.0f} -> {s['rss2']:.0f} | {s['mib_per_episode']:.3f} | {s['fields_per_episode']:.1f} "
-                   f"| {s['fixed_mib']:.0f} | {s['largest_fit']:,} |")
-    return "\n".join(out)
+    head = ["arm", "size", "N", "layout", "E pair", "peak RSS MiB", "MiB / episode", "N x H x W fields / episode",
+            "fixed MiB", f"largest E in {budget_gib:g} GiB"]
+    return report.markdown_table(head, ([s["arm"], f"{s['size']}x{s['size']}", s["agents"], s["layout"], f"{s['e1']} -> {s['e2']}",
+                                         f"{s['rss1']:.0f} -> {s['rss2']:.0f}", f"{s['mib_per_episode']:.3f}",
+                                         f"{s['fields_per_episode']:.1f}", f"{s['fixed_mib']:.0f}", f"{s['largest_fit']:,}"]
+                                        for s in slopes(rows, budget_gib * 1024)))
 
 
 def _ints(text):

@@ -202,9 +202,11 @@ def main(argv=None) -> int:
               "s_per_step_median": float(sorted(step_s)[len(step_s) // 2]) if step_s else None,
               "policy": str(policy), "eval": cells, "timings": timings}
     atomic_write_json(out / "summary.json", result)
-    print("| cell | episodes | CSR | ISR |\n|---|---|---|---|")
-    for k, v in cells.items():
-        print(f"| {k} | {v['episodes']} | {v['CSR'][0]:.3f}±{v['CSR'][1]:.3f} | {v['ISR'][0]:.3f}±{v['ISR'][1]:.3f} |")
+    from steam_jax import report
+
+    print(report.markdown_table(["cell", "episodes", "CSR", "ISR"],
+                                ([k, v["episodes"], report.format_value("CSR", v["CSR"]), report.format_value("ISR", v["ISR"])]
+                                 for k, v in cells.items())))
     print(json.dumps({k: result[k] for k in ("device", "train_samples_available", "s_per_step_median", "timings")}))
     return 0
 

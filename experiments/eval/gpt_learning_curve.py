@@ -30,9 +30,8 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from steam_jax import resumable
+from steam_jax import report, resumable
 from steam_jax._io import atomic_write_json
 from steam_jax.evaluation import paired_differences
 from steam_jax.policies.mapf_gpt.checkpoint import load_checkpoint
@@ -183,23 +182,22 @@ def plot(doc: dict, names: list[str], path) -> None:
 def render(doc: dict, names: list[str], ref: str) -> str:
     rows = doc["rows"]
     agents = sorted({a for n in names for a in rows[n]["by_agents"]}, key=int)  # 16 and 32 for HELD_OUT
-    lines = ["| checkpoint | samples | CSR | ISR | " + "".join(f"{a} agents CSR / ISR | " for a in agents)
-             + f"CSR − {ref} | ISR − {ref} |", "|---|---|---|---|" + "---|" * len(agents) + "---|---|"]
+    head = ["checkpoint", "samples", "CSR", "ISR", *(f"{a} agents CSR / ISR" for a in agents), f"CSR − {ref}", f"ISR − {ref}"]
+    body = []
     for n in names:
         r = rows[n]
         by = r["by_agents"]
-        cells = [f"{by[a]['CSR'][0]:.3f} / {by[a]['ISR'][0]:.3f}" if a in by else "–" for a in agents]
+        cells = [f"{by[a]['CSR'][0]:.3f} / {by[a]['ISR'][0]:.3f}" if a in by else report.MISSING for a in agents]
         if n == ref or ref not in rows:
             d = ["-", "-"]
         else:
             d = []
             for k in ("CSR", "ISR"):
                 (m, ci), _ = paired(r["per_episode"], rows[ref]["per_episode"], k)
-                d.append(f"{m:+.3f} ± {ci:.3f}")
+                d.append(report.format_diff((m, ci)))
         s = f"{r['samples']:,}" if r.get("samples") else "?"
-        lines.append(f"| {n} | {s} | {r['CSR'][0]:.3f} ± {r['CSR'][1]:.3f} | {r['ISR'][0]:.3f} ± {r['ISR'][1]:.3f} | "
-                     + "".join(f"{c} | " for c in cells) + f"{d[0]} | {d[1]} |")
-    return "\n".join(lines)
+        body.append([n, s, report.format_mean_ci(r["CSR"]), report.format_mean_ci(r["ISR"]), *cells, *d])
+    return report.markdown_table(head, body)
 
 
 if __name__ == "__main__":

@@ -40,7 +40,7 @@ import json
 import time
 from pathlib import Path
 
-from steam_jax import evaluation, maps, resumable
+from steam_jax import evaluation, maps, report, resumable
 from steam_jax.env import EnvConfig
 from steam_jax.policies.mapf_gpt.checkpoint import default_checkpoint
 from steam_jax.steam import SteamConfig
@@ -170,30 +170,31 @@ def earlier_rows(paths) -> dict:
 
 
 def model_card_table(records, set_name: str, earlier: dict | None = None) -> str:
-    rows = {(r["algorithm"], r["num_agents"]): r for r in evaluation.summarize([x for x in records if x["env_grid_search"]["set"] == set_name], keys=KEYS)}
+    in_set = [x for x in records if x["env_grid_search"]["set"] == set_name]
+    rows = {(r["algorithm"], r["num_agents"]): r for r in evaluation.summarize(in_set, keys=KEYS)}
     earlier = earlier or {}
-    head = ("| agents | episodes (model) | greedy CSR | greedy ISR | model CSR | model ISR | model SoC "
-            "| +STEAM CSR | +STEAM ISR | +STEAM SoC | +STEAM - model CSR (paired) | +STEAM - model ISR (paired) "
-            + ("| earlier checkpoint CSR (episodes) | model - earlier CSR, ISR (paired, pairs) " if earlier else "")
-            + "| official 2M CSR |")
-    lines = [head, "|" + "---|" * (15 if earlier else 13)]
+    head = ["agents", "episodes (model)", "greedy CSR", "greedy ISR", "model CSR", "model ISR", "model SoC",
+            "+STEAM CSR", "+STEAM ISR", "+STEAM SoC", "+STEAM - model CSR (paired)", "+STEAM - model ISR (paired)"]
+    head += ["earlier checkpoint CSR (episodes)", "model - earlier CSR, ISR (paired, pairs)"] if earlier else []
+    head += ["official 2M CSR"]
+    out = []
     for i, n in enumerate(AGENTS[set_name]):
         g, b, s = (rows.get((a, n)) for a in ("greedy", "model", "model+STEAM"))
         if b is None:
             continue
-        f = lambda r, k: evaluation._fmt(k, r[k]) if r is not None else "–"  # noqa: E731
+        f = lambda r, k: report.format_value(k, r[k]) if r is not None else report.MISSING  # noqa: E731
         d = paired_diff(records, set_name, n, "model+STEAM", "model")
-        fd = lambda k: f"{d[k][0]:+.3f} ± {d[k][1]:.3f}" if d else "–"  # noqa: E731
-        fe = lambda e: f"{e[0]}: {f(e[1], 'CSR')} ({e[1]['episodes']})" if e else "–"  # noqa: E731
-        e = earlier.get((set_name, n))
-        p = (evaluation.paired_differences([r for r in cell_records(records, set_name, n) if r["algorithm"] == "model"],
-                                           e[2], ("CSR", "ISR")) if e else None)
-        fp = (f"{p['CSR'][0]:+.3f} ± {p['CSR'][1]:.3f}, {p['ISR'][0]:+.3f} ± {p['ISR'][1]:.3f} ({p['n']})" if p else "–")
-        lines.append(f"| {n} | {b['episodes']} | {f(g, 'CSR')} | {f(g, 'ISR')} | {f(b, 'CSR')} | {f(b, 'ISR')} | {f(b, 'SoC')} "
-                     f"| {f(s, 'CSR')} | {f(s, 'ISR')} | {f(s, 'SoC')} | {fd('CSR')} | {fd('ISR')} "
-                     + (f"| {fe(e)} | {fp} " if earlier else "")
-                     + f"| {OFFICIAL_2M_CSR[set_name][i]:.3f} |")
-    return "\n".join(lines)
+        cells = [n, b["episodes"], f(g, "CSR"), f(g, "ISR"), f(b, "CSR"), f(b, "ISR"), f(b, "SoC"),
+                 f(s, "CSR"), f(s, "ISR"), f(s, "SoC")]
+        cells += [report.format_diff(d[k]) if d else report.MISSING for k in ("CSR", "ISR")]
+        if earlier:
+            e = earlier.get((set_name, n))
+            p = (evaluation.paired_differences([r for r in cell_records(records, set_name, n) if r["algorithm"] == "model"],
+                                               e[2], ("CSR", "ISR")) if e else None)
+            cells += [f"{e[0]}: {f(e[1], 'CSR')} ({e[1]['episodes']})" if e else report.MISSING,
+                      f"{report.format_diff(p['CSR'])}, {report.format_diff(p['ISR'])} ({p['n']})" if p else report.MISSING]
+        out.append(cells + [f"{OFFICIAL_2M_CSR[set_name][i]:.3f}"])
+    return report.markdown_table(head, out)
 
 
 SHIELD_PAIRS = (("model+CS-PIBT", "model"), ("model+CS-PIBT+STEAM", "model+CS-PIBT"),
@@ -203,17 +204,13 @@ SHIELD_PAIRS = (("model+CS-PIBT", "model"), ("model+CS-PIBT+STEAM", "model+CS-PI
 def shield_paired_table(records, set_name: str) -> str:
     """Paired CSR / ISR differences between the shield arms, per agent count: what the shield adds to
     the model, what STEAM adds on top of the shield, and the shield under STEAM (same episodes and keys)."""
-    head = "| agents | pairs | " + " | ".join(f"{a.removeprefix('model+')} − {b.removeprefix('model+')} {k}"
-                                             for a, b in SHIELD_PAIRS for k in ("CSR", "ISR")) + " |"
-    lines = [head, "|" + "---|" * (2 + 2 * len(SHIELD_PAIRS))]
+    names = [f"{a.removeprefix('model+')} − {b.removeprefix('model+')}" for a, b in SHIELD_PAIRS]
+    rows = []
     for n in AGENTS[set_name]:
-        ds = [paired_diff(records, set_name, n, a, b) for a, b in SHIELD_PAIRS]
-        if not any(ds):
-            continue
-        pairs = "/".join(str(d["n"]) if d else "–" for d in ds)
-        cells = [f"{d[k][0]:+.3f} ± {d[k][1]:.3f}" if d else "–" for d in ds for k in ("CSR", "ISR")]
-        lines.append(f"| {n} | {pairs} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+        cell = cell_records(records, set_name, n)
+        pick = lambda alias: [r for r in cell if r["algorithm"] == alias]  # noqa: E731
+        rows.append(([n], [(pick(a), pick(b)) for a, b in SHIELD_PAIRS]))
+    return report.paired_table(["agents"], rows, names, ("CSR", "ISR"))
 
 
 def main(argv=None):
@@ -254,7 +251,8 @@ def main(argv=None):
         if s not in AGENTS:
             raise SystemExit(f"unknown set {s!r}; choose from {sorted(AGENTS)}")
     ckpt = args.checkpoint or default_checkpoint()
-    setting = {"checkpoint": Path(ckpt).name, "sha256": resumable.file_digest(ckpt), "episodes": args.episodes, "action_mode": args.action_mode}
+    setting = {"checkpoint": Path(ckpt).name, "sha256": resumable.file_digest(ckpt), "episodes": args.episodes,
+               "action_mode": args.action_mode}
     if args.dtype != "float32":  # float32 files written before the flag existed stay resumable
         setting["dtype"] = args.dtype
     out = Path(args.out)
@@ -280,7 +278,8 @@ def main(argv=None):
         if time.time() - t_start > args.time_budget:
             missing.append(f"{set_name}-{n} {alias}")
             continue
-        pol, filters = evaluation.build_arm(policy, ckpt if policy == "mapf-gpt" else None, SteamConfig() if steam_on else None, shield, 0, 128, "soft",
+        pol, filters = evaluation.build_arm(policy, ckpt if policy == "mapf-gpt" else None, SteamConfig() if steam_on else None,
+                                            shield, 0, 128, "soft",
                                      dtype=args.dtype if policy == "mapf-gpt" else None)
         t0 = time.time()
         name = f"{set_name}-{n} {alias}"
@@ -314,7 +313,7 @@ def main(argv=None):
         if sub:
             order = {a[0]: i for i, a in enumerate(ARMS)}
             rows = sorted(evaluation.summarize(sub, keys=KEYS), key=lambda r: (r["num_agents"], order[r["algorithm"]]))
-            md += [f"### {s}: STEAM vs CS-PIBT\n", evaluation.format_table(rows, keys=KEYS), "",
+            md += [f"### {s}: STEAM vs CS-PIBT\n", report.summary_table(rows, keys=KEYS), "",
                    "Paired (same episodes and keys, mean ± 95% CI):\n", shield_paired_table(records, s), ""]
     if missing:
         md.append("Not run yet (time budget): " + ", ".join(missing))

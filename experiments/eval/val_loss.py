@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from steam_jax import report
 from steam_jax._io import atomic_write_json
 from steam_jax.policies.mapf_gpt.checkpoint import load_checkpoint
 from steam_jax.train.data import load_dataset
@@ -70,14 +71,11 @@ def score(rows: dict, names: list[str], block: int) -> list[dict]:
 
 def render(table: list[dict], block: int) -> str:
     base = table[0]["name"]
-    lines = [f"| checkpoint | samples | CE | accuracy | CE − {base} (paired) | accuracy − {base} (paired) |",
-             "|---|---|---|---|---|---|"]
-    for r in table:
-        d = ("–", "–") if "dCE" not in r else (f"{r['dCE'][0]:+.4f} ± {r['dCE'][1]:.4f}",
-                                                 f"{r['dacc'][0]:+.4f} ± {r['dacc'][1]:.4f}")
-        lines.append(f"| {r['name']} | {r['samples']:,} | {r['CE']:.4f} | {r['acc']:.4f} | {d[0]} | {d[1]} |")
-    lines.append(f"\n95% CIs by batch means over blocks of {block} consecutive samples.")
-    return "\n".join(lines)
+    head = ["checkpoint", "samples", "CE", "accuracy", f"CE − {base} (paired)", f"accuracy − {base} (paired)"]
+    body = [[r["name"], f"{r['samples']:,}", f"{r['CE']:.4f}", f"{r['acc']:.4f}",
+             *((report.MISSING, report.MISSING) if "dCE" not in r else (report.format_diff(r["dCE"], 4), report.format_diff(r["dacc"], 4)))]
+            for r in table]
+    return report.markdown_table(head, body) + f"\n\n95% CIs by batch means over blocks of {block} consecutive samples."
 
 
 def main(argv=None) -> list[dict]:

@@ -32,7 +32,7 @@ sys.path.insert(0, str(HERE))
 
 import primal2_protocol as P  # noqa: E402
 
-from steam_jax import evaluation  # noqa: E402
+from steam_jax import evaluation, report  # noqa: E402
 from steam_jax.env import EnvConfig  # noqa: E402
 
 ARMS = [("", False), ("+STEAM", True)]
@@ -41,30 +41,30 @@ KEYS = ("avg_throughput", "primal2_reward", "runtime_per_step")
 
 def table(cells, sets, policy: str) -> str:
     lines = []
+    head = ["agents", "episodes", "throughput alone", "throughput +STEAM", "+STEAM - alone (paired)", "reward alone",
+            "reward +STEAM", "runtime/step ms alone / +STEAM"]
+    fmt = lambda mc, d=3: report.format_mean_ci(mc, d, "±")  # noqa: E731
     for s in sets:
         counts = sorted({c["num_agents"] for c in cells if c["set"] == s})
         if not counts:
             continue
-        lines += [f"### {s} (lifelong, restart)", "",
-                  "| agents | episodes | throughput alone | throughput +STEAM | +STEAM - alone (paired) | "
-                  "reward alone | reward +STEAM | runtime/step ms alone / +STEAM |", "|---|---|---|---|---|---|---|---|"]
+        body = []
         for n in counts:
             by = {c["algorithm"]: c["records"] for c in cells if c["set"] == s and c["num_agents"] == n}
             a, b = by.get(policy), by.get(policy + "+STEAM")
             if a is None:
                 continue
             sa = evaluation.summarize(a, keys=KEYS)[0]
-            fmt = lambda mc, d=3: f"{mc[0]:.{d}f}±{mc[1]:.{d}f}"  # noqa: E731
             if b is not None:
                 sb = evaluation.summarize(b, keys=KEYS)[0]
                 d = evaluation.paired_differences(b, a, ("avg_throughput",))["avg_throughput"]
-                lines.append(f"| {n} | {len(a)} | {fmt(sa['avg_throughput'])} | {fmt(sb['avg_throughput'])} | "
-                             f"{d[0]:+.3f}±{d[1]:.3f} | {fmt(sa['primal2_reward'], 1)} | {fmt(sb['primal2_reward'], 1)} | "
-                             f"{1e3 * sa['runtime_per_step'][0]:.1f} / {1e3 * sb['runtime_per_step'][0]:.1f} |")
+                body.append([n, len(a), fmt(sa["avg_throughput"]), fmt(sb["avg_throughput"]), report.format_diff(d, sep="±"),
+                             fmt(sa["primal2_reward"], 1), fmt(sb["primal2_reward"], 1),
+                             f"{1e3 * sa['runtime_per_step'][0]:.1f} / {1e3 * sb['runtime_per_step'][0]:.1f}"])
             else:
-                lines.append(f"| {n} | {len(a)} | {fmt(sa['avg_throughput'])} | – | – | {fmt(sa['primal2_reward'], 1)} "
-                             f"| – | {1e3 * sa['runtime_per_step'][0]:.1f} / – |")
-        lines.append("")
+                body.append([n, len(a), fmt(sa["avg_throughput"]), report.MISSING, report.MISSING, fmt(sa["primal2_reward"], 1),
+                             report.MISSING, f"{1e3 * sa['runtime_per_step'][0]:.1f} / {report.MISSING}"])
+        lines += [f"### {s} (lifelong, restart)", "", report.markdown_table(head, body), ""]
     return "\n".join(lines)
 
 
@@ -104,7 +104,7 @@ def main(argv=None):
             + (f" (checkpoint `{setting['checkpoint']}`, sha256 {setting['sha256'][:12]}…)" if ckpt else "")
             + f", {args.episodes} episodes per cell, restart, soft collisions, {args.max_steps} steps, same "
             "episodes and keys in both arms; ± = 95% CI.\n\n" + table(cells, sets, args.policy))
-    P.report(text, missing, args.md)
+    P.write_tables(text, missing, args.md)
 
 
 if __name__ == "__main__":

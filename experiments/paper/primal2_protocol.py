@@ -39,7 +39,7 @@ import json
 import time
 from pathlib import Path
 
-from steam_jax import evaluation, maps, resumable
+from steam_jax import evaluation, maps, report, resumable
 from steam_jax.env import EnvConfig
 from steam_jax.steam import SteamConfig
 
@@ -151,9 +151,8 @@ def _paper_cell(set_name, n, arm_suffix, key):
     row = PAPER[set_name].get(n)
     col = {"": 0, "+STEAM": 1}.get(arm_suffix)
     if row is None or col is None:
-        return "–"
-    m, c = row[key][col]
-    return f"{m:.2f}±{c:.2f}"
+        return report.MISSING
+    return report.format_mean_ci(row[key][col], 2, "±")
 
 
 def tables(cells, sets, policy: str) -> str:
@@ -167,13 +166,10 @@ def tables(cells, sets, policy: str) -> str:
         rows.sort(key=lambda r: (r["num_agents"], order.get(r["algorithm"], 99)))
         head = ["agents", "arm", "episodes", "success", "ISR", "makespan", "SoC", "runtime/step (ms)", "reward",
                 "reward (stale)", "paper success", "paper makespan", "paper runtime (ms)", "paper reward"]
-        md += [f"### {s} (PRIMAL2 Table I beside ours)\n", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        for r in rows:
-            suffix = r["algorithm"][len(policy):]
-            ours = [evaluation._fmt(k, r[k]) for k in KEYS]
-            paper = [_paper_cell(s, r["num_agents"], suffix, k) for k in ("CSR", "makespan", "runtime", "reward")]
-            md.append("| " + " | ".join([str(r["num_agents"]), r["algorithm"], str(r["episodes"]), *ours, *paper]) + " |")
-        md += ["", paired_table(recs, s, policy), ""]
+        body = [[r["num_agents"], r["algorithm"], r["episodes"], *[report.format_value(k, r[k]) for k in KEYS],
+                 *[_paper_cell(s, r["num_agents"], r["algorithm"][len(policy):], k) for k in ("CSR", "makespan", "runtime", "reward")]]
+                for r in rows]
+        md += [f"### {s} (PRIMAL2 Table I beside ours)\n", report.markdown_table(head, body), "", paired_table(recs, s, policy), ""]
     return "\n".join(md)
 
 
@@ -184,22 +180,19 @@ PAIRED_KEYS = ("CSR", "ISR", "makespan", "SoC", "primal2_reward_stale")
 
 def paired_table(recs, set_name: str, policy: str) -> str:
     """Arm - reference per agent count over the same episodes (every arm of a row plays the same keys)."""
-    head = ["agents", "arm - reference", "episodes", "success", "ISR", "makespan", "SoC", "reward (stale)"]
-    lines = [f"Paired differences ({set_name}, mean ± 95% CI over episodes):", "",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    rows = []
     for n in sorted({r["env_grid_search"]["num_agents"] for r in recs}):
         cell = [r for r in recs if r["env_grid_search"]["num_agents"] == n]
-        for arm, ref in PAIRS:
-            d = evaluation.paired_differences([r for r in cell if r["algorithm"] == policy + arm],
-                                              [r for r in cell if r["algorithm"] == policy + ref], PAIRED_KEYS)
-            if d:
-                vals = [f"{d[k][0]:+.3f}±{d[k][1]:.3f}" if k in ("CSR", "ISR") else f"{d[k][0]:+.1f}±{d[k][1]:.1f}"
-                        for k in PAIRED_KEYS]
-                lines.append(f"| {n} | {policy}{arm} - {policy}{ref} | {d['n']} | " + " | ".join(vals) + " |")
-    return "\n".join(lines)
+        pick = lambda alias: [r for r in cell if r["algorithm"] == alias]  # noqa: E731
+        rows += [([n, f"{policy}{arm} - {policy}{ref}"], [(pick(policy + arm), pick(policy + ref))]) for arm, ref in PAIRS]
+    heads = dict(zip(PAIRED_KEYS, ("success", "ISR", "makespan", "SoC", "reward (stale)")))
+    table = report.paired_table(["agents", "arm - reference"], rows, [""], PAIRED_KEYS, header=lambda p, k: heads[k],
+                                count_head="episodes",
+                                fmt=lambda k, mc: report.format_diff(mc, 3 if k in ("CSR", "ISR") else 1, "±"))
+    return f"Paired differences ({set_name}, mean ± 95% CI over episodes):\n\n" + table
 
 
-def report(text: str, missing: list, md: str | None) -> None:
+def write_tables(text: str, missing: list, md: str | None) -> None:
     """Print the tables (and the cells the time budget left out); also write them to ``md``."""
     if missing:
         text += "\nNot run (time budget): " + ", ".join(missing) + "\n"
@@ -301,7 +294,7 @@ def main(argv=None):
             + f", {args.episodes} episodes per cell, finish, soft collisions, {args.max_steps} steps; ± = 95% CI. "
             "Paper columns: the STEAM paper's Table I (128 episodes, its own PRIMAL2 run; runtime on its machine).\n\n"
             + tables(cells, sets, args.policy))
-    report(text, missing, args.md)
+    write_tables(text, missing, args.md)
 
 
 if __name__ == "__main__":

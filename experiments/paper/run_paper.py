@@ -34,7 +34,7 @@ from pathlib import Path
 
 import yaml
 
-from steam_jax import eval_config, evaluation, resumable, viz
+from steam_jax import eval_config, evaluation, report, resumable, viz
 from steam_jax.env import EnvConfig
 from steam_jax.steam import SteamConfig
 
@@ -56,31 +56,26 @@ def load(set_name: str, policy: str, checkpoint: str | None, dtype: str | None =
 PAIRED_KEYS = ("CSR", "ISR", "SoC", "makespan", "agent_density")
 
 
+def _agents(results):
+    return sorted({r["env_grid_search"]["num_agents"] for r in results})
+
+
+def _pick(results, alias, n):
+    return [r for r in results if r["algorithm"] == alias and r["env_grid_search"]["num_agents"] == n]
+
+
 def paired_table(results, base, steam):
     """Paired ``steam - base`` per agent count (episodes matched by map, agents and seed)."""
-    keys = PAIRED_KEYS
-    lines = ["| agents | pairs | " + " | ".join(f"{k} STEAM - w/o" for k in keys) + " |", "|" + "---|" * (2 + len(keys))]
-    for n in sorted({r["env_grid_search"]["num_agents"] for r in results}):
-        cell = [r for r in results if r["env_grid_search"]["num_agents"] == n]
-        d = evaluation.paired_differences([r for r in cell if r["algorithm"] == steam],
-                                          [r for r in cell if r["algorithm"] == base], keys)
-        if d:
-            lines.append(f"| {n} | {d['n']} | " + " | ".join(f"{d[k][0]:+.3f} ± {d[k][1]:.3f}" for k in keys) + " |")
-    return "\n".join(lines)
+    rows = [([n], [(_pick(results, steam, n), _pick(results, base, n))]) for n in _agents(results)]
+    return report.paired_table(["agents"], rows, ["STEAM - w/o"], PAIRED_KEYS, header=lambda p, k: f"{k} {p}")
 
 
 def compare_table(results, earlier, name, aliases):
     """Paired ``this run - earlier run`` per arm and agent count, over the episodes both played (an
     earlier run with fewer episodes pairs on its episodes; same map, agents and seed = same task and key)."""
-    keys = ("CSR", "ISR", "SoC", "agent_density")
-    lines = [f"| arm | agents | pairs | " + " | ".join(f"{k} this - {name}" for k in keys) + " |", "|" + "---|" * (3 + len(keys))]
-    for alias in aliases:
-        for n in sorted({r["env_grid_search"]["num_agents"] for r in results}):
-            pick = lambda rs: [r for r in rs if r["algorithm"] == alias and r["env_grid_search"]["num_agents"] == n]
-            d = evaluation.paired_differences(pick(results), pick(earlier), keys)
-            if d:
-                lines.append(f"| {alias} | {n} | {d['n']} | " + " | ".join(f"{d[k][0]:+.3f} ± {d[k][1]:.3f}" for k in keys) + " |")
-    return "\n".join(lines)
+    rows = [([alias, n], [(_pick(results, alias, n), _pick(earlier, alias, n))]) for alias in aliases for n in _agents(results)]
+    return report.paired_table(["arm", "agents"], rows, [f"this - {name}"], ("CSR", "ISR", "SoC", "agent_density"),
+                               header=lambda p, k: f"{k} {p}")
 
 
 def parse_compare(text: str) -> tuple[str, Path]:
@@ -104,16 +99,11 @@ def first_per_cell(specs, n):
 
 def table(rows_by_alias, base, steam):
     keys = [("CSR", "Success rate"), ("ISR", "ISR"), ("makespan", "Makespan"), ("SoC", "SoC"), ("runtime_per_step", "Runtime/step (ms)")]
-    head = "| agents | episodes | " + " | ".join(f"{t} w/o | {t} w/STEAM" for _, t in keys) + " |"
-    lines = [head, "|" + "---|" * (2 + 2 * len(keys))]
+    head = ["agents", "episodes"] + [f"{t} {arm}" for _, t in keys for arm in ("w/o", "w/STEAM")]
     b = {r["num_agents"]: r for r in rows_by_alias[base]}
     s = {r["num_agents"]: r for r in rows_by_alias[steam]}
-    for n in sorted(b):
-        cells = [str(n), str(b[n]["episodes"])]
-        for k, _ in keys:
-            cells += [evaluation._fmt(k, b[n][k]), evaluation._fmt(k, s[n][k])]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    return report.markdown_table(head, ([n, b[n]["episodes"]] + [report.format_value(k, x[n][k]) for k, _ in keys for x in (b, s)]
+                                        for n in sorted(b)))
 
 
 def main(argv=None):
@@ -141,8 +131,9 @@ def main(argv=None):
         except ValueError as e:
             raise SystemExit(f"{set_name}: {e}") from e
     os.makedirs(args.out_dir, exist_ok=True)
-    md = [f"# STEAM paper protocol: {args.policy}" + (f" ({Path(args.checkpoint).name}, {args.dtype or 'float32'} compute)" if args.checkpoint else "") + "\n"]
-    density = ["| set | agents | agent density (w/o) | agent density (w/STEAM) |", "|---|---|---|---|"]
+    what = f" ({Path(args.checkpoint).name}, {args.dtype or 'float32'} compute)" if args.checkpoint else ""
+    md = [f"# STEAM paper protocol: {args.policy}{what}\n"]
+    density = []
     for set_name in sets:
         cfg = load(set_name, args.policy, args.checkpoint, args.dtype)
         env_config = EnvConfig(**cfg.env)
@@ -174,7 +165,9 @@ def main(argv=None):
                     print(f"[{set_name}] {a.alias}: reusing {partial}", file=sys.stderr)
                     continue
                 t0 = time.time()
-                pol, filters = evaluation.build_arm(a.policy, a.checkpoint, SteamConfig(**a.steam) if a.steam is not None else None, a.shield, a.stall_escape, env_config.max_episode_steps, env_config.collision_system, dtype=a.dtype)
+                pol, filters = evaluation.build_arm(a.policy, a.checkpoint, SteamConfig(**a.steam) if a.steam is not None else None,
+                                                    a.shield, a.stall_escape, env_config.max_episode_steps,
+                                                    env_config.collision_system, dtype=a.dtype)
                 # this arm's finished episodes (not `episodes`: that is the cell size the tables print)
                 arm_done = state["episodes"].setdefault(a.alias, {})
 
@@ -182,7 +175,10 @@ def main(argv=None):
                     arm_done.update({str(k): r for (_, k), r in new.items()})
                     evaluation.write_json_atomic(str(partial), {**state, "wall_seconds": state["wall_seconds"] + time.time() - t0})
 
-                results += evaluation.evaluate(env_config, pol, pol.params, specs, algorithm=a.alias, chunk_size=args.chunk_size if a.chunk_size is None else a.chunk_size, filters=filters, action_mode=a.action_mode, temperature=a.temperature, seed=a.seed, progress=True,
+                results += evaluation.evaluate(env_config, pol, pol.params, specs, algorithm=a.alias,
+                                               chunk_size=args.chunk_size if a.chunk_size is None else a.chunk_size,
+                                               filters=filters, action_mode=a.action_mode, temperature=a.temperature,
+                                               seed=a.seed, progress=True,
                                                done={(0, int(k)): r for k, r in arm_done.items()}, on_chunk=save)
                 state["wall_seconds"] += time.time() - t0
                 del state["episodes"][a.alias]
@@ -207,9 +203,10 @@ def main(argv=None):
         viz.plot_vs_agents(rows, str(Path(args.out_dir) / f"{set_name}.png"), metrics=("CSR", "ISR", "makespan", "SoC"),
                            title=f"{set_name}: {args.policy} vs {args.policy}-STEAM ({episodes} episodes per point)")
         for rb, rs in zip(by_alias[base], by_alias[steam_alias]):
-            density.append(f"| {set_name} | {rb['num_agents']} | {evaluation._fmt('agent_density', rb['agent_density'])} | {evaluation._fmt('agent_density', rs['agent_density'])} |")
+            density.append([set_name, rb["num_agents"], report.format_value("agent_density", rb["agent_density"]),
+                            report.format_value("agent_density", rs["agent_density"])])
     md.append("## Local agent density (other agents within the 11x11 observation window, mean over agents and steps)\n")
-    md.append("\n".join(density) + "\n")
+    md.append(report.markdown_table(["set", "agents", "agent density (w/o)", "agent density (w/STEAM)"], density) + "\n")
     text = "\n".join(md)
     evaluation_path = Path(args.out_dir) / "paper_tables.md"
     evaluation_path.write_text(text)

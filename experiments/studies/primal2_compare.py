@@ -12,7 +12,6 @@ change helps closed-loop success (``docs/primal2.md``, "On-policy recovery data"
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -22,7 +21,7 @@ sys.path.insert(0, str(HERE.parent / "paper"))
 
 import primal2_protocol as P  # noqa: E402
 
-from steam_jax import evaluation, resumable  # noqa: E402
+from steam_jax import evaluation, report, resumable  # noqa: E402
 from steam_jax.env import EnvConfig  # noqa: E402
 
 
@@ -60,20 +59,20 @@ def main(argv=None) -> int:
             s = evaluation.summarize(recs, keys=("CSR", "ISR"))[0]
             print(f"{ck} N={n}: CSR {s['CSR'][0]:.3f} ISR {s['ISR'][0]:.3f} ({time.time() - t0:.0f} s)", flush=True)
     ref = args.checkpoints[0]
-    lines = ["| checkpoint | agents | episodes | CSR | ISR | CSR - first (paired) | ISR - first (paired) |",
-             "|---|---|---|---|---|---|---|"]
+    body = []
     for ck in args.checkpoints:
         for n, e in cells:
             s = evaluation.summarize(res[(ck, n)], keys=("CSR", "ISR"))[0]
             csr, isr = s["CSR"], s["ISR"]
             if ck == ref:
-                d = "–", "–"
+                d = report.MISSING, report.MISSING
             else:
                 p = evaluation.paired_differences(res[(ck, n)], res[(ref, n)], ("CSR", "ISR"))
-                d = tuple("{:+.3f}±{:.3f}".format(*p[k]) for k in ("CSR", "ISR"))
-            lines.append(f"| `{Path(ck).parent.name}/{Path(ck).name}` | {n} | {e} | {csr[0]:.3f}±{csr[1]:.3f} | "
-                         f"{isr[0]:.3f}±{isr[1]:.3f} | {d[0]} | {d[1]} |")
-    print("\n".join(lines))
+                d = tuple(report.format_diff(p[k], sep="±") for k in ("CSR", "ISR"))
+            body.append([f"`{Path(ck).parent.name}/{Path(ck).name}`", n, e, report.format_value("CSR", csr),
+                         report.format_value("ISR", isr), *d])
+    print(report.markdown_table(["checkpoint", "agents", "episodes", "CSR", "ISR", "CSR - first (paired)",
+                                 "ISR - first (paired)"], body))
     if args.out:
         evaluation.write_json_atomic(args.out, {
             "checkpoints": [{"path": c, "sha256": resumable.file_digest(c)} for c in args.checkpoints],

@@ -14,7 +14,7 @@ import argparse
 import time
 from pathlib import Path
 
-from steam_jax import evaluation, maps
+from steam_jax import evaluation, maps, report
 from steam_jax.env import EnvConfig
 from steam_jax.steam import SteamConfig
 
@@ -49,7 +49,8 @@ def main(argv=None):
     cells = []
     if "mazes" in args.sets:
         m = maps.benchmark_maps("mazes")
-        cells.append(("mazes", evaluation.make_specs({k: m[k] for k in list(m)[: args.episodes]}, [int(x) for x in args.maze_agents.split(",")], [0])))
+        first = {k: m[k] for k in list(m)[: args.episodes]}
+        cells.append(("mazes", evaluation.make_specs(first, [int(x) for x in args.maze_agents.split(",")], [0])))
     if "warehouse" in args.sets:
         w = maps.benchmark_maps("warehouse")
         cells.append(("warehouse", evaluation.make_specs(w, [int(x) for x in args.warehouse_agents.split(",")], range(args.episodes))))
@@ -59,7 +60,8 @@ def main(argv=None):
         set_records = []
         for suffix, steam_on, shield, stall in variants:
             alias = args.policy + suffix
-            pol, filters = evaluation.build_arm(args.policy, args.checkpoint, SteamConfig() if steam_on else None, shield, stall, 128, "soft")
+            pol, filters = evaluation.build_arm(args.policy, args.checkpoint, SteamConfig() if steam_on else None, shield, stall,
+                                                128, "soft")
             t0 = time.time()
             res = evaluation.evaluate(cfg, pol, pol.params, specs, algorithm=alias, chunk_size=args.chunk_size,
                                       filters=filters, action_mode=args.action_mode)
@@ -71,7 +73,7 @@ def main(argv=None):
         rows = evaluation.summarize(set_records, keys=("CSR", "ISR", "SoC", "makespan", "runtime_per_step"))
         n_cells = len({s.num_agents for s in specs})
         out_md.append(f"### {set_name} ({len(specs) // n_cells} episodes per cell, {args.action_mode} actions)\n")
-        out_md.append(evaluation.format_table(rows, keys=("CSR", "ISR", "SoC", "makespan", "runtime_per_step")))
+        out_md.append(report.summary_table(rows, keys=("CSR", "ISR", "SoC", "makespan", "runtime_per_step")))
         print("\n".join(out_md[-2:]), flush=True)
         evaluation.write_json_atomic(args.out, records)
     print("\n\n" + "\n\n".join(out_md))

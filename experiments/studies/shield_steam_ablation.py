@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "eval"))
 
 from model_card_eval import KEYS, cell_specs, load_records  # noqa: E402
 
-from steam_jax import evaluation, resumable  # noqa: E402
+from steam_jax import evaluation, report, resumable  # noqa: E402
 from steam_jax.env import EnvConfig  # noqa: E402
 from steam_jax.policies.mapf_gpt.checkpoint import default_checkpoint  # noqa: E402
 from steam_jax.steam import SteamConfig  # noqa: E402
@@ -54,15 +54,13 @@ ARMS = [  # (alias, STEAM config or None); the shield is on in every arm
 
 def paired_table(records) -> str:
     """ISR of each arm minus model+CS-PIBT's on the same episode (same map, same key), mean ± 95% CI."""
-    lines = ["| num_agents | arm | episodes | ISR − model+CS-PIBT (paired) |", "|---|---|---|---|"]
+    rows = []
     for n in sorted({r["env_grid_search"]["num_agents"] for r in records}):
         cell = [r for r in records if r["env_grid_search"]["num_agents"] == n]
         ref = [r for r in cell if r["algorithm"] == ARMS[0][0]]
-        for alias, _ in ARMS[1:]:
-            d = evaluation.paired_differences([r for r in cell if r["algorithm"] == alias], ref, ("ISR",))
-            if d:
-                lines.append(f"| {n} | {alias} | {d['n']} | {d['ISR'][0]:+.3f} ± {d['ISR'][1]:.3f} |")
-    return "\n".join(lines)
+        rows += [([n, alias], [([r for r in cell if r["algorithm"] == alias], ref)]) for alias, _ in ARMS[1:]]
+    return report.paired_table(["num_agents", "arm"], rows, [f"− {ARMS[0][0]} (paired)"], ("ISR",),
+                               header=lambda p, k: f"{k} {p}", count_head="episodes")
 
 
 def main(argv=None):
@@ -79,8 +77,10 @@ def main(argv=None):
     arms = ARMS if args.arms == "all" else [a for a in ARMS if a[0] in args.arms.split(",")]
     unknown = set(args.arms.split(",")) - {a[0] for a in ARMS} if args.arms != "all" else set()
     if unknown or not arms or arms[0][0] != ARMS[0][0]:
-        raise SystemExit(f"--arms: unknown {sorted(unknown)} or missing the reference arm {ARMS[0][0]!r}; choose from {[a[0] for a in ARMS]}")
-    setting = {"checkpoint": Path(ckpt).name, "sha256": resumable.file_digest(ckpt), "episodes": args.episodes, "action_mode": "sample", "set": args.set}
+        raise SystemExit(f"--arms: unknown {sorted(unknown)} or missing the reference arm {ARMS[0][0]!r}; "
+                         f"choose from {[a[0] for a in ARMS]}")
+    setting = {"checkpoint": Path(ckpt).name, "sha256": resumable.file_digest(ckpt), "episodes": args.episodes,
+               "action_mode": "sample", "set": args.set}
     suffix = "" if args.set == "mazes" else f"_{args.set}"
     out = Path(args.out or HERE / "results" / f"shield_steam_ablation{suffix}.json")
     records = load_records(out, setting)
@@ -101,7 +101,7 @@ def main(argv=None):
     order = {a[0]: i for i, a in enumerate(ARMS)}
     rows = sorted(evaluation.summarize(records, keys=KEYS), key=lambda r: (r["num_agents"], order[r["algorithm"]]))
     text = (f"Checkpoint `{setting['checkpoint']}` (sha256 {setting['sha256'][:12]}…), benchmark {args.set}, "
-            f"{args.episodes} episodes per cell, sampled actions; ± = 95% CI over episodes.\n\n" + evaluation.format_table(rows, keys=KEYS)
+            f"{args.episodes} episodes per cell, sampled actions; ± = 95% CI over episodes.\n\n" + report.summary_table(rows, keys=KEYS)
             + "\n\n" + paired_table(records))
     print("\n" + text)
     if args.md:

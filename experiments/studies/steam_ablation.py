@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from steam_jax import cost2go, env, maps, runner
+from steam_jax import cost2go, env, maps, report, runner
 from steam_jax.evaluation import EpisodeSpec, mean_ci, stack_tasks, task_for_spec
 from steam_jax.policies.greedy import make_greedy_policy
 from steam_jax.steam import SteamConfig, congestion_update, make_params, wrap
@@ -72,7 +72,7 @@ def run_variant(env_cfg, policy, tasks, record=False):
 
 def fmt(v):
     m, c = mean_ci(v)
-    return f"{m:.3f} ± {c:.3f}" if abs(m) < 10 else f"{m:.1f} ± {c:.1f}"
+    return report.format_mean_ci((m, c), 3 if abs(m) < 10 else 1)
 
 
 def cover_gap(env_cfg, tasks_list, out_rec, cfg, n_eps):
@@ -135,7 +135,8 @@ def main():
         tlist = [task_for_spec(s, env_cfg) for s in specs]
         tasks = stack_tasks(tlist)
         print(f"\n## {cell}: {len(specs)} episodes, map {tuple(tasks.obstacles.shape[1:])} (padded)", flush=True)
-        print("| variant | CSR | ISR | ISR - greedy (paired) | makespan | SoC | moves/agent-step | points/update | unpaired/update | overflow/update | rerouted/update | delayed/update | wall s |")
+        print("| variant | CSR | ISR | ISR - greedy (paired) | makespan | SoC | moves/agent-step | points/update "
+              "| unpaired/update | overflow/update | rerouted/update | delayed/update | wall s |")
         print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         base_isr = None
         for name, cfg in variants.items():

@@ -41,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from steam_ablation import cell_specs  # noqa: E402
 
-from steam_jax import env, runner  # noqa: E402
+from steam_jax import env, report, runner  # noqa: E402
 from steam_jax.evaluation import mean_ci, stack_tasks, task_for_spec  # noqa: E402
 from steam_jax.policies.greedy import make_greedy_policy  # noqa: E402
 from steam_jax.steam import SteamConfig, wrap  # noqa: E402
@@ -141,8 +141,8 @@ def main(argv=None):
             cols = ("points_per_update", "unpaired_per_update", "overflow_per_update", "rerouted_per_update",
                     "delayed_per_update")
             c = " | ".join(f"{np.mean(m[k]):.2f}" for k in cols) if cols[0] in m else "- | - | - | - | -"
-            print(f"| {name} | {mm:.3f} ± {mc:.3f} | {dm:+.3f} ± {dc:.3f} | {sm:.0f} ± {sc:.0f} | {c} | {wall:.0f} |",
-                  flush=True)
+            print(f"| {name} | {report.format_mean_ci((mm, mc))} | {report.format_diff((dm, dc))} | "
+                  f"{report.format_mean_ci((sm, sc), 0)} | {c} | {wall:.0f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -55,7 +55,8 @@ def main(argv=None):
     pos_all = np.asarray(out.positions)
     print(f"# steam_field_check {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} cell={args.cell} "
           f"episodes={len(specs)} (states from greedy+STEAM, H=16)")
-    print("| corrected field | re-routed agent-updates | v in window | v adjacent | pulled into v | v downhill bit | clamped tokens (corrected / static) |")
+    print("| corrected field | re-routed agent-updates | v in window | v adjacent | pulled into v | v downhill bit "
+          "| clamped tokens (corrected / static) |")
     print("|---|---|---|---|---|---|---|")
     for form in ("enter", "exit"):
         cfg = dataclasses.replace(base, corrected_field=form, temporal=False)

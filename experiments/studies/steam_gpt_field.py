@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "eval"))
 
 from model_card_eval import cell_specs  # noqa: E402
 
-from steam_jax import evaluation  # noqa: E402
+from steam_jax import evaluation, report  # noqa: E402
 from steam_jax.env import EnvConfig  # noqa: E402
 from steam_jax.policies.mapf_gpt.checkpoint import default_checkpoint  # noqa: E402
 from steam_jax.steam import SteamConfig  # noqa: E402
@@ -92,7 +92,8 @@ def main(argv=None):
         m, c = evaluation.mean_ci(isr)
         dm, dc = evaluation.mean_ci(d) if len(d) else (float("nan"), float("nan"))
         sm, sc = evaluation.mean_ci(soc)
-        print(f"| {alias} | {len(ks)} | {m:.3f} ± {c:.3f} | {dm:+.3f} ± {dc:.3f} | {sm:.0f} ± {sc:.0f} |")
+        print(f"| {alias} | {len(ks)} | {report.format_mean_ci((m, c))} | {report.format_diff((dm, dc))} | "
+              f"{report.format_mean_ci((sm, sc), 0)} |")
 
 
 if __name__ == "__main__":
