@@ -45,6 +45,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "experiments" / "device"))
+sys.path.insert(0, str(REPO / "experiments" / "eval"))  # model_card_eval: the benchmark cells
 
 from _device_session import data_beside, num_samples  # noqa: E402
 
