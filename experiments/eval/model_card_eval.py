@@ -15,7 +15,7 @@ have passed; the tables then list only finished cells and the script names the m
     python experiments/eval/model_card_eval.py --episodes 4 --time-budget 5400
     # issue 14's target cells first, model alone and + STEAM, 32 paired episodes, bf16 compute
     python experiments/eval/model_card_eval.py --episodes 32 --cells random-16,random-32,mazes-16,mazes-32,warehouse-64 \
-        --arms model,model+STEAM --dtype bfloat16 --out experiments/results/model_card_targets.json
+        --arms model,model+STEAM --dtype bfloat16 --out experiments/results/model_card_targets_v1.json
 
 ``--cells`` / ``--arms`` restrict the plan (names as in the tables: ``set-agents``; arm aliases). The
 ``+STEAM - model`` column is the mean per-episode difference over the episodes both arms played
@@ -29,7 +29,7 @@ renders the tables of what is there.
     # v2's grid (issue 14): 16 episodes per cell, the 32-episode target cells reused, v1 beside it
     python experiments/eval/model_card_eval.py --checkpoint checkpoints/mapf-gpt-3l128-cpu-v2.msgpack \
         --episodes 16 --dtype bfloat16 --shield-cells all --reuse experiments/results/model_card_targets_v2.json \
-        --compare experiments/results/model_card.json --compare experiments/results/model_card_targets.json \
+        --compare experiments/results/model_card_v1.json --compare experiments/results/model_card_targets_v1.json \
         --out experiments/results/model_card_v2.json --md experiments/results/model_card_v2.md
 """
 
@@ -46,6 +46,7 @@ from steam_jax.policies.mapf_gpt.checkpoint import default_checkpoint
 from steam_jax.steam import SteamConfig
 
 HERE = Path(__file__).resolve().parent
+RESULTS = HERE.parent / "results"  # experiments/results: every script's outputs
 AGENTS = {"random": (8, 16, 24, 32, 48, 64), "mazes": (8, 16, 24, 32, 48, 64), "warehouse": (32, 64, 96, 128, 160, 192)}
 SHIELD_CELLS = {"mazes": (32, 48, 64), "warehouse": (96, 128, 192)}
 # Official MAPF-GPT-2M CSR, 128 episodes per cell (../shared/specs/mapf_gpt.md section 6).
@@ -220,7 +221,7 @@ def main(argv=None):
     ap.add_argument("--sets", default="random,mazes,warehouse")
     ap.add_argument("--action-mode", default="sample", choices=["argmax", "sample"])
     ap.add_argument("--time-budget", type=float, default=float("inf"), help="seconds; no new cell starts after this")
-    ap.add_argument("--out", default=str(HERE / "results" / "model_card.json"))
+    ap.add_argument("--out", default=str(RESULTS / "model_card.json"))
     ap.add_argument("--md", default=None, help="also write the tables to this markdown file")
     ap.add_argument("--cells", default=None, help="only these cells, e.g. random-16,mazes-32 (overrides --sets)")
     ap.add_argument("--arms", default=None, help=f"only these arms, from {[a[0] for a in ARMS]}")

@@ -19,6 +19,7 @@ from steam_jax.env import EnvConfig
 from steam_jax.steam import SteamConfig
 
 HERE = Path(__file__).resolve().parent
+RESULTS = HERE.parent / "results"  # experiments/results: every script's outputs
 VARIANTS = [  # (suffix, steam, shield, stall)
     ("", False, None, 0),
     ("+STEAM", True, None, 0),
@@ -42,7 +43,7 @@ def main(argv=None):
     ap.add_argument("--action-mode", default="argmax", choices=["argmax", "sample"])
     ap.add_argument("--maze-agents", default="32,48,64")
     ap.add_argument("--warehouse-agents", default="96,128,192")
-    ap.add_argument("--out", default=str(HERE / "results" / "shield_comparison.json"))
+    ap.add_argument("--out", default=str(RESULTS / "shield_comparison.json"))
     args = ap.parse_args(argv)
     cfg = EnvConfig("soft", "nothing", 128, 5)
     variants = VARIANTS if args.variants == "all" else [v for v in VARIANTS if v[0] in args.variants.split(",")]

@@ -34,6 +34,7 @@ from steam_jax.policies.mapf_gpt.checkpoint import default_checkpoint  # noqa: E
 from steam_jax.steam import SteamConfig  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
+RESULTS = HERE.parent / "results"  # experiments/results: every script's outputs
 # The 2026-12-15 arms ran STEAM's defaults of then: H = 16 and the 'enter' corrected field (pinned
 # here; issue 12 also deduplicated the cover's pairs and stopped the cover from choosing parked agents).
 OLD = SteamConfig(horizon=16, corrected_field="enter")
@@ -82,7 +83,7 @@ def main(argv=None):
     setting = {"checkpoint": Path(ckpt).name, "sha256": resumable.file_digest(ckpt), "episodes": args.episodes,
                "action_mode": "sample", "set": args.set}
     suffix = "" if args.set == "mazes" else f"_{args.set}"
-    out = Path(args.out or HERE / "results" / f"shield_steam_ablation{suffix}.json")
+    out = Path(args.out or RESULTS / f"shield_steam_ablation{suffix}.json")
     records = load_records(out, setting)
     done = {(r["env_grid_search"]["num_agents"], r["algorithm"]) for r in records}
     cfg = EnvConfig("soft", "nothing", 128, 5)
