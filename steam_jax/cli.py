@@ -248,7 +248,7 @@ def _arm_config(alias, policy_name, checkpoint, pol, steam_cfg, shield, stall, a
         "steam": resumable.jsonable(steam_cfg), "shield": shield, "stall_escape": stall,
         "action_mode": mode, "temperature": temperature if mode == "sample" else None, "seed": seed,
         # the network's compute dtype (mapf-gpt / primal2 only): a bf16 run never resumes an f32 one
-        **({"dtype": pol.extras["dtype"]} if "dtype" in (pol.extras or {}) else {}),
+        **({"dtype": pol.dtype} if pol.dtype is not None else {}),
     }
 
 
@@ -287,6 +287,7 @@ def _worker_done() -> int:
 
 
 def cmd_eval(args) -> int:
+    _steam_config(args)  # the STEAM flags are validated even when --steam is off, never silently ignored
     if args.config:
         return cmd_eval_config(args)
     from steam_jax import distributed, evaluation, resumable
@@ -430,6 +431,7 @@ def cmd_render(args) -> int:
 
     _check_out(args.out)
     _check_out(args.gif, what="--gif")
+    _steam_config(args)  # the STEAM flags are validated even when --steam is off
     env_config = EnvConfig(args.collision, args.on_target, args.max_steps, args.obs_radius)
     maps_ = _select_maps(args)
     name = next(iter(maps_))
@@ -611,7 +613,7 @@ def _add_common(e) -> None:
     src.add_argument("--map-names", help="regular expression the whole map name must match")
     e.add_argument("--agents", type=int, action="append", help="number of agents (repeatable; default: 16)")
     e.add_argument("--seeds", type=_parse_seeds, default=[0], help="task seeds: A:B (B exclusive), A or A,B,C (default: 0)")
-    e.add_argument("--policy", default="greedy", choices=["greedy", "mapf-gpt", "lacam", "primal2"],
+    e.add_argument("--policy", default="greedy", choices=_policy_names(),
                    help="the policy to run (default: %(default)s)")
     e.add_argument("--checkpoint", help="MAPF-GPT or PRIMAL2 checkpoint (project format); default: the shipped one")
     e.add_argument("--dtype", default=None, choices=["float32", "bfloat16"],
@@ -663,9 +665,23 @@ def _add_common(e) -> None:
     st.add_argument("--no-emergent", action="store_true",
                     help="switch off STEAM's emergent (crowding) correction (default: on)")
     sh = e.add_argument_group("action filters")
-    sh.add_argument("--shield", default=None, choices=["none", "cs-pibt"], help="CS-PIBT collision shield (default: none)")
+    sh.add_argument("--shield", default=None, choices=["none", *_filter_names()], help="CS-PIBT collision shield (default: none)")
     sh.add_argument("--stall-escape", type=int, default=0, metavar="K",
                     help="random valid move after K stalled steps (default: %(default)s = off)")
+
+
+def _policy_names() -> list[str]:
+    """``--policy`` choices: the registered policies (``steam_jax.policies.registry.register``)."""
+    from steam_jax.policies import registry
+
+    return list(registry.names())
+
+
+def _filter_names() -> list[str]:
+    """``--shield`` choices besides 'none': the registered filters (``shields.register_filter``)."""
+    from steam_jax.shields import filter_names
+
+    return list(filter_names())
 
 
 def _join_job(argv):

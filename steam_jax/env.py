@@ -326,17 +326,31 @@ _DYNAMIC = ("positions", "goals", "goal_index", "active", "step", "done", "strea
             "num_arrivals")
 
 
+def _integer_actions(actions):
+    """``actions`` unchanged if their dtype is an integer one; ValueError otherwise (a float action
+    would be truncated silently by the int32 cast)."""
+    dtype = getattr(actions, "dtype", None)
+    if dtype is None:
+        dtype = np.asarray(actions).dtype
+    if not np.issubdtype(dtype, np.integer):
+        raise ValueError(f"actions must be integers in 0..{NUM_ACTIONS - 1} (wait, up, down, left, right), got dtype "
+                         f"{dtype}; round or cast them explicitly (a float would be truncated)")
+    return actions
+
+
 def step(config: EnvConfig, state: EnvState, actions: Array) -> tuple[EnvState, StepInfo]:
     """One pogema step for one episode.
 
     Args:
       config: static ``EnvConfig``.
       state: ``EnvState``.
-      actions: (N,) int32 in 0..4; other values act as wait and set ``invalid_action``.
+      actions: (N,) integers in 0..4; other values act as wait and set ``invalid_action``. Floats
+        (or bools) are a ValueError, not truncated (the dtype is known when traced, so this holds
+        under jit too).
     Returns:
       (new_state, info). After ``state.done`` the state is returned unchanged.
     """
-    actions = jnp.asarray(actions, jnp.int32)
+    actions = jnp.asarray(_integer_actions(actions), jnp.int32)
     invalid = (actions < 0) | (actions >= NUM_ACTIONS)
     a = jnp.where(invalid, 0, actions)
     live = ~state.done
@@ -418,4 +432,4 @@ def scan_actions(config: EnvConfig, task: Task, actions: Array):
                "truncated": info.truncated, "done": info.done, "invalid_action": info.invalid_action}
         return st, out
 
-    return lax.scan(body, state, jnp.asarray(actions, jnp.int32))
+    return lax.scan(body, state, jnp.asarray(_integer_actions(actions), jnp.int32))

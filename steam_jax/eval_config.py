@@ -38,15 +38,14 @@ from typing import Any
 import numpy as np
 import yaml
 
+from steam_jax.policies import registry
+
 ENV_KEYS = {"on_target", "collision_system", "max_episode_steps", "obs_radius", "seed", "num_agents", "map_name"}
 ENV_IGNORED = {"name", "with_animation", "observation_type"}  # toolbox-only; observation is always MAPF
 ALGO_KEYS = {"name", "checkpoint", "path_to_weights", "steam", "shield", "stall_escape", "action_mode", "temperature", "seed", "chunk_size",
              "dtype"}
-NETWORK_POLICIES = ("mapf-gpt", "primal2")  # the policies with a network, hence a compute dtype
 ALGO_IGNORED = {"parallel_backend", "num_process", "device"}
 STEAM_KEYS = {"alpha", "gamma_time", "gamma_dist", "update_interval", "spatial", "temporal", "emergent"}
-ALGO_NAMES = {"greedy": "greedy", "mapf-gpt": "mapf-gpt", "MAPF-GPT": "mapf-gpt", "lacam": "lacam", "primal2": "primal2",
-              "PRIMAL2": "primal2"}
 TOP_KEYS = {"environment", "algorithms", "maps", "results_views"}
 
 
@@ -142,8 +141,11 @@ def parse_config(data: dict, base_dir: str | Path = ".") -> EvalConfig:
         if unknown:
             raise ValueError(f"unknown key(s) in algorithms.{alias}: {sorted(unknown)}; allowed: {sorted(ALGO_KEYS)}")
         name = a.get("name", alias)
-        if name not in ALGO_NAMES:
-            raise ValueError(f"algorithms.{alias}.name {name!r} is unknown; expected one of {sorted(ALGO_NAMES)}")
+        try:  # a registered policy (steam_jax.policies.registry), or an official spelling of one
+            policy = registry.canonical_name(name)
+        except ValueError:
+            raise ValueError(f"algorithms.{alias}.name {name!r} is unknown; expected one of "
+                             f"{sorted(registry.names())}") from None
         st = a.get("steam")
         if st is True:
             st = {}
@@ -167,16 +169,16 @@ def parse_config(data: dict, base_dir: str | Path = ".") -> EvalConfig:
         if dtype not in (None, "float32", "bfloat16"):
             raise ValueError(f"algorithms.{alias}.dtype must be 'float32' or 'bfloat16' (the network's compute dtype), "
                              f"got {dtype!r}")
-        if dtype is not None and ALGO_NAMES[name] not in NETWORK_POLICIES:
-            raise ValueError(f"algorithms.{alias}.dtype: policy {ALGO_NAMES[name]!r} has no network, hence no compute "
-                             f"dtype; drop the key (dtype applies to {list(NETWORK_POLICIES)})")
+        if dtype is not None and not registry.get(policy).dtypes:
+            raise ValueError(f"algorithms.{alias}.dtype: policy {policy!r} has no network, hence no compute "
+                             f"dtype; drop the key (dtype applies to {[n for n in registry.names() if registry.get(n).dtypes]})")
         ckpt = a.get("checkpoint", a.get("path_to_weights"))
         if ckpt is not None:
             ckpt = str((Path(base_dir) / ckpt).resolve())
         algos.append(
             AlgorithmSpec(
                 alias=alias,
-                policy=ALGO_NAMES[name],
+                policy=policy,
                 checkpoint=ckpt,
                 steam=st,
                 shield=a.get("shield"),

@@ -226,6 +226,7 @@ def evaluate(
     done: dict[tuple[int, int], dict] | None = None,
     on_chunk: Callable[[dict[tuple[int, int], dict]], None] | None = None,
     tasks: Sequence[Task] | None = None,
+    accumulators: Sequence[Any] | None = None,
 ) -> list[dict]:
     """Evaluate ``policy`` on every spec; returns pogema-toolbox result records (one per episode).
 
@@ -247,7 +248,7 @@ def evaluate(
 
     ``action_mode``: 'argmax' or 'sample'; None = the policy's ``default_action_mode``. Every record
     says which was used (``record["action_mode"]``, plus ``record["temperature"]`` when sampling), and
-    a policy with a compute dtype (``policy.extras["dtype"]``) its dtype (``record["dtype"]``).
+    a policy with a compute dtype (``policy.dtype``) its dtype (``record["dtype"]``).
 
     Resuming (``steam_jax.resumable``): ``done`` maps (label index, spec index) to records finished
     earlier; those episodes are not run again and their records take their place in the returned
@@ -256,10 +257,26 @@ def evaluate(
 
     ``tasks``: the tasks of ``specs``, one each, made beforehand (``load_task_bundle`` where pogema is
     not installed); default ``task_for_spec`` of every spec. Each must have the spec's agent count.
+
+    ``accumulators``: per-step metrics (``metrics.Accumulator``) whose values join every record's
+    ``metrics``; None = PRIMAL2's reward (``primal2_reward``, ``primal2_reward_stale``), which the
+    tables show.
+
+    Everything is validated before anything is compiled (ValueError): the policy against the env
+    (``Policy.episode_steps``), ``params`` (``Policy.check_params``; a sweep's whole grid), the tasks.
     """
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     action_mode = resolve_action_mode(policy, action_mode)
+    if accumulators is None:
+        from steam_jax.policies.primal2.rewards import primal2_reward_accumulator
+
+        accumulators = (primal2_reward_accumulator(),)
+    filters = tuple(filters)
+    runner.check_static(env_config, policy, filters, tuple(f.params for f in filters), tuple(accumulators))
+    episode_params = policy.episode_params
+    if episode_params is None and policy.check_params is not None:
+        policy.check_params(params)
     done = dict(done or {})
     if tasks is None:
         tasks = [task_for_spec(s, env_config) for s in specs]  # validates everything before any jit
@@ -271,6 +288,10 @@ def evaluate(
             if t.starts.shape[0] != s.num_agents:
                 raise ValueError(f"task {k} has {t.starts.shape[0]} agents, its spec ({s.map_name!r}, seed {s.seed}) "
                                  f"{s.num_agents}")
+            try:
+                env_lib.check_task(env_config, t)
+            except ValueError as e:
+                raise ValueError(f"task {k} ({s.map_name!r}, seed {s.seed}): {e}") from None
     base_key = jax.random.PRNGKey(seed)
     labels = list(sweep_labels) if sweep_labels is not None else [""]
     order: dict[int, list[int]] = {}
@@ -288,7 +309,7 @@ def evaluate(
     if mesh is not None:
         ndev = mesh.size
         sharding = distributed.episode_sharding(mesh)
-        if (policy.extras or {}).get("episode_params") is None:  # shared params: replicated once, over processes too
+        if episode_params is None:  # shared params: replicated once, over processes too
             params = distributed.put(params, distributed.replicated(mesh))
 
     results: list[list[dict | None]] = [[done.get((li, k)) for k in range(len(specs))] for li in range(len(labels))]
@@ -298,9 +319,8 @@ def evaluate(
 
         n_left = sum(len(v) for v in order.values())
         bar = tqdm(total=len(specs), initial=len(specs) - n_left, desc=f"eval {algorithm}", unit="ep", leave=False)
-    kw = dict(filters=tuple(filters), action_mode=action_mode, temperature=temperature)
-    episode_params = (policy.extras or {}).get("episode_params")
-    dtype = (policy.extras or {}).get("dtype")  # network compute dtype; None for greedy / lacam
+    kw = dict(filters=filters, action_mode=action_mode, temperature=temperature, accumulators=tuple(accumulators))
+    dtype = policy.dtype  # network compute dtype; None for greedy / lacam
     if episode_params is not None and sweep_labels is not None:
         raise ValueError(f"policy {policy.name!r} has per-episode params and cannot be swept")
     if episode_params is not None:  # host-side per-episode params (e.g. a planner's solution)

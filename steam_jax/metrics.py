@@ -14,16 +14,21 @@ Steps are indexed s = 0..T-1, T = ``state.step`` (the episode length).
 
 All values are float32 scalars; keys are exactly the ones pogema reports for the mode.
 
-``primal2_step_rewards`` scores one step with PRIMAL2's training reward (spec 6.4) for every policy;
-the runner sums it into ``primal2_reward`` and ``primal2_reward_stale`` (docs/primal2.md, "Reward
-metrics").
+Per-step quantities are :class:`Accumulator` objects (in the spirit of gymnax's ``LogWrapper``):
+the runner folds every one it is given over the episode and merges their ``finalize`` dicts into
+``RolloutOutput.metrics``, so a new metric needs no change to the runner. ``step_counters`` is the
+one the runner always runs (local agent density, moves, blocked moves, invalid actions); PRIMAL2's
+training reward is ``steam_jax.policies.primal2.rewards.primal2_reward_accumulator``.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any, Callable
+
 import jax.numpy as jnp
 
-from steam_jax.types import Array, EnvState
+from steam_jax.types import Array, EnvState, StepInfo
 
 METRIC_KEYS = {
     "finish": ("ISR", "CSR", "ep_length"),
@@ -65,36 +70,6 @@ def episode_metrics(config, state: EnvState) -> dict[str, Array]:
     return {"avg_throughput": jnp.sum(state.num_arrivals).astype(f32) / f32(config.max_episode_steps)}
 
 
-#: PRIMAL2's rewards (``MAPFEnv`` with ``Primal2Env.give_moving_reward``): -0.3 per executed action,
-#: +5 more on reaching the goal, -2 more on any non-executed action. PRIMAL2 scores a stay as a swap
-#: collision with itself, so a wait costs as much as a blocked move.
-PRIMAL2_MOVE, PRIMAL2_ARRIVE, PRIMAL2_STAY = -0.3, -0.3 + 5.0, -0.3 - 2.0
-
-
-def primal2_step_rewards(moved: Array, arrived: Array, active: Array, live: Array, last_reward: Array):
-    """PRIMAL2's per-agent reward for one POGEMA step, plain and stale.
-
-    Args:
-      moved: (N,) bool, the agent changed cell (``StepInfo.moved``).
-      arrived: (N,) bool, the agent is on its goal after the step (``StepInfo.on_goal``).
-      active: (N,) bool, the agent was active before the step. A finished (inactive) agent is not
-        scored: PRIMAL2 removes it.
-      live: () bool, the episode was not over before the step (nothing is scored after the end).
-      last_reward: (N,) float32, each agent's reward at its last scored step (0 before any).
-    Returns:
-      (plain (N,), stale (N,), new_last_reward (N,)). Scored agents (active and live) get the step's
-      reward in both: a move onto the goal +4.7, any other move -0.3, no move (wait, blocked by an
-      agent, into a wall or off the map, an invalid action) -2.3, even when standing on the goal.
-      A finished agent of a live episode gets 0 in ``plain`` and ``last_reward`` in ``stale``
-      (PRIMAL2's one-shot ``individual_rewards`` entry, never updated after removal).
-    """
-    scored = active & live
-    r = jnp.where(moved, jnp.where(arrived, PRIMAL2_ARRIVE, PRIMAL2_MOVE), PRIMAL2_STAY).astype(jnp.float32)
-    plain = jnp.where(scored, r, 0.0)
-    stale = jnp.where(scored, r, jnp.where(live, last_reward, 0.0))
-    return plain, stale, jnp.where(scored, r, last_reward)
-
-
 def local_agent_density(state: EnvState, obs_radius: int) -> Array:
     """The paper's (Section V) local agent density at one step, a float32 scalar in [0, 1].
 
@@ -121,3 +96,60 @@ def local_agent_density(state: EnvState, obs_radius: int) -> Array:
     per_agent = jnp.sum(near, axis=1).astype(jnp.float32) / jnp.float32(max(n - 1, 1))
     num_act = jnp.sum(act)
     return jnp.where(num_act > 0, jnp.sum(jnp.where(act, per_agent, 0.0)) / jnp.maximum(num_act, 1), 0.0)
+
+
+@dataclass(frozen=True, eq=False)
+class Accumulator:
+    """A per-step quantity folded over one episode (vmap for batches), then turned into metrics.
+
+    ::
+
+        acc = accumulator.init(state)                           # at reset
+        acc = accumulator.update(acc, state, info, actions)     # after every step of the episode
+        metrics.update(accumulator.finalize(acc, final_state))  # at the end
+
+    ``state`` is the ``EnvState`` the step started from (what the agents saw), ``info`` the step's
+    ``StepInfo`` (what it did: ``moved``, ``blocked``, ``on_goal`` ... (N,) bool), ``actions`` the (N,)
+    int32 actions sent to the env; ``final_state`` is the last ``EnvState``. ``update`` runs only for
+    the steps the episode plays (a vmapped batch keeps finished episodes' accumulators unchanged).
+    ``acc`` is any pytree; ``finalize`` returns ``{name: scalar array}``, names that must not clash
+    with the other metrics. Compared and hashed by identity (``eq=False``), like the action filters.
+
+    Attributes:
+      init: ``init(state) -> acc``.
+      update: ``update(acc, state, info, actions) -> acc``.
+      finalize: ``finalize(acc, final_state) -> dict`` of scalars.
+      name: for reports and messages.
+    """
+
+    init: Callable[[EnvState], Any]
+    update: Callable[[Any, EnvState, StepInfo, Array], Any]
+    finalize: Callable[[Any, EnvState], dict]
+    name: str = "accumulator"
+
+
+def step_counters(obs_radius: int) -> Accumulator:
+    """The runner's built-in per-step metrics: ``agent_density`` (the paper's local density,
+    ``local_agent_density`` averaged over the episode's steps), ``moves`` (agent moves),
+    ``blocked`` (blocked move attempts) and ``invalid_actions``, summed over agents and steps."""
+    f32 = jnp.float32
+
+    def init(state):
+        del state
+        return {"agent_density": f32(0.0), "blocked": f32(0.0), "invalid_actions": f32(0.0), "moves": f32(0.0)}
+
+    def update(acc, state, info, actions):
+        del actions
+        return {
+            "agent_density": acc["agent_density"] + local_agent_density(state, obs_radius),
+            "moves": acc["moves"] + jnp.sum(info.moved),
+            "blocked": acc["blocked"] + jnp.sum(info.blocked),
+            "invalid_actions": acc["invalid_actions"] + jnp.sum(info.invalid_action),
+        }
+
+    def finalize(acc, final_state):
+        steps = jnp.maximum(final_state.step, 1).astype(f32)
+        return {"agent_density": acc["agent_density"] / steps, "moves": acc["moves"], "blocked": acc["blocked"],
+                "invalid_actions": acc["invalid_actions"]}
+
+    return Accumulator(init=init, update=update, finalize=finalize, name="step_counters")

@@ -11,14 +11,21 @@ Per step::
     logits, pstate = policy.apply(params, pstate, obs, k_policy)       # (N, 5)
     actions        = select_actions(logits, k_select, mode, temperature)
     actions, fst   = filter.apply(fparams, fst, obs, logits, actions, k_filter)   # for each filter
-    state, info    = env.step(env_config, state, actions)
+    new_state, info = env.step(env_config, state, actions)
+    acc            = accumulator.update(acc, state, info, actions)       # for each accumulator
+    state          = new_state
 
 The cost-to-go cache ``fields`` (unit BFS to each agent's current goal) is computed at reset and, in
 lifelong mode, recomputed when some goal changed (``lax.cond``: no BFS on steps without arrivals).
 
-Action filters (e.g. ``steam_jax.shields``) are duck-typed objects with ``init(obs) -> fstate``,
-``apply(fparams, fstate, obs, logits, actions, key) -> (actions, fstate)`` and ``params``; the runner
-does not import them.
+Action filters (e.g. ``steam_jax.shields``) are duck-typed objects with ``init(fparams, obs, key) ->
+fstate``, ``apply(fparams, fstate, obs, logits, actions, key) -> (actions, fstate)`` and ``params``
+(``shields/base.py``); the runner does not import them.
+
+Metrics: pogema's ``metrics.episode_metrics`` of the final state, ``steps``, and the ``finalize`` dict
+of every accumulator (``metrics.Accumulator``): the built-in ``metrics.step_counters``, then those the
+caller passes (``accumulators=``), e.g. PRIMAL2's reward
+(``steam_jax.policies.primal2.rewards.primal2_reward_accumulator``).
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 from jax import lax
 
@@ -41,12 +49,12 @@ class RolloutOutput:
     """Result of one episode (leading batch axes added by vmap).
 
     Attributes:
-      final_state: EnvState after the last step.
-      metrics: dict of scalars: pogema metrics (CSR, ISR, SoC, makespan, ep_length, avg_throughput) plus
-        ``steps`` (steps executed), ``agent_density`` (paper's local density, averaged over agents and
-        steps), ``moves`` (agent moves), ``blocked`` (blocked move attempts), ``invalid_actions``,
-        ``primal2_reward`` / ``primal2_reward_stale`` (PRIMAL2's reward summed per agent over the
-        episode, mean over agents; docs/primal2.md).
+      final_state: EnvState after the last step (positions (N, 2), ...).
+      metrics: dict of float32 scalars: pogema metrics (CSR, ISR, SoC, makespan, ep_length,
+        avg_throughput, as the on_target mode defines them) plus ``steps`` (steps executed),
+        ``agent_density`` (paper's local density, averaged over agents and steps), ``moves`` (agent
+        moves), ``blocked`` (blocked move attempts), ``invalid_actions`` (``metrics.step_counters``)
+        and those of the caller's accumulators (e.g. ``primal2_reward`` / ``primal2_reward_stale``).
       positions: (T + 1, N, 2) int32 trajectory (only with ``record=True``, else shape (0, N, 2));
         rows after the episode ended repeat the final positions.
       actions: (T, N) int32 actions sent to the env (``record=True``), -1 after the end.
@@ -94,6 +102,35 @@ def _refresh_fields(old_goals: Array, state: EnvState, fields: Array) -> Array:
     return lax.cond(jnp.any(changed), recompute, lambda _: fields, None)
 
 
+@struct.dataclass
+class RolloutCarry:
+    """The state of ``rollout``'s loop over the steps of one episode.
+
+    Attributes:
+      env_state: ``EnvState`` before the next step.
+      fields: (N, H, W) float32 cost-to-go to each agent's current goal (the observation's cache).
+      policy_state: the policy's state.
+      filter_states: one state per action filter.
+      last_actions: (N,) int32 actions sent at the previous step (-1 before the first).
+      key: PRNG key, split per step.
+      accumulators: one state per accumulator (the built-in ``metrics.step_counters`` first).
+      positions: (T + 1, N, 2) int32 trajectory buffer (``record``; else (0, N, 2)).
+      actions: (T, N) int32 action buffer (``record``; else (0, N)).
+      trace: stacked ``trace(policy_state)`` buffers (``record`` and ``trace``), else None.
+    """
+
+    env_state: EnvState
+    fields: Array
+    policy_state: Any
+    filter_states: tuple
+    last_actions: Array
+    key: PRNGKey
+    accumulators: tuple
+    positions: Array
+    actions: Array
+    trace: Any = None
+
+
 def rollout(
     env_config: env.EnvConfig,
     policy: Policy,
@@ -107,6 +144,7 @@ def rollout(
     temperature: float = 1.0,
     record: bool = False,
     trace: Callable[[Any], Any] | None = None,
+    accumulators: Sequence[metrics.Accumulator] = (),
 ) -> RolloutOutput:
     """Run one episode until done (terminated or ``max_episode_steps``). Pure; jit with statics.
 
@@ -114,7 +152,7 @@ def rollout(
       env_config: static ``EnvConfig``.
       policy: ``Policy`` (its functions are static; ``params`` are traced).
       params: the policy's params pytree (``policy.params`` for the defaults).
-      task: one ``Task``.
+      task: one ``Task``: obstacles (H, W) bool, starts (N, 2) int32, goals (N, G, 2) int32.
       key: PRNG key; split per step into policy / selection / filter keys.
       filters: action filters applied in order after action selection.
       filter_params: their params (defaults to each filter's ``params``).
@@ -124,13 +162,27 @@ def rollout(
       trace: with ``record``, a static function of the policy state whose (pytree) result after each
         step is stacked into ``RolloutOutput.trace`` with a leading axis T (e.g. STEAM diagnostics
         for pictures).
+      accumulators: extra per-step metrics (``metrics.Accumulator``), folded over the episode after
+        the built-in ``metrics.step_counters``; their ``finalize`` dicts join ``metrics``.
+    Returns:
+      ``RolloutOutput`` of the episode.
+
+    Bad input raises ValueError before anything is compiled: an env whose ``max_episode_steps``
+    differs from ``policy.episode_steps``, a wrong number of filter params, and, when the arguments
+    are concrete (called outside ``jit``), an invalid task (``env.check_task``) or params
+    (``policy.check_params``).
     """
     action_mode = resolve_action_mode(policy, action_mode)
     if filter_params is None:
         filter_params = tuple(f.params for f in filters)
     filter_params = tuple(filter_params)
+    check_static(env_config, policy, filters, filter_params, accumulators)
+    if _concrete(task):
+        env.check_task(env_config, task)
+    if _concrete(params):
+        _check_params(policy, params)
     t_max = env_config.max_episode_steps
-    r = env_config.obs_radius
+    accs = (metrics.step_counters(env_config.obs_radius), *accumulators)
 
     state = env.reset(env_config, task)
     n = state.positions.shape[0]
@@ -139,7 +191,8 @@ def rollout(
     key, k_init = jax.random.split(key)
     obs0 = observation(state, fields, last_actions)
     pstate = policy.init(params, obs0, k_init)
-    fstates = tuple(f.init(obs0) for f in filters)
+    fstates = tuple(f.init(fp, obs0, jax.random.fold_in(k_init, k + 1))
+                    for k, (f, fp) in enumerate(zip(filters, filter_params)))
 
     traj_len = t_max + 1 if record else 0
     act_len = t_max if record else 0
@@ -151,64 +204,54 @@ def rollout(
     trace_buf = None
     if record and trace is not None:
         trace_buf = jax.tree_util.tree_map(lambda x: jnp.zeros((t_max,) + jnp.shape(x), jnp.asarray(x).dtype), trace(pstate))
-    zero = jnp.float32(0.0)
-    acc0 = {"agent_density": zero, "moves": zero, "blocked": zero, "invalid_actions": zero,
-            "primal2_reward": zero, "primal2_reward_stale": zero, "primal2_last": jnp.zeros((n,), jnp.float32)}
 
-    def cond(carry):
-        return ~carry[0].done
+    def cond(c: RolloutCarry):
+        return ~c.env_state.done
 
-    def body(carry):
-        state, fields, pstate, fstates, last_actions, key, acc, pos_buf, act_buf, tr_buf = carry
-        key, k_pol, k_sel, k_fil = jax.random.split(key, 4)
-        obs = observation(state, fields, last_actions)
-        logits, pstate = policy.apply(params, pstate, obs, k_pol)
+    def body(c: RolloutCarry) -> RolloutCarry:
+        state = c.env_state
+        key, k_pol, k_sel, k_fil = jax.random.split(c.key, 4)
+        obs = observation(state, c.fields, c.last_actions)
+        logits, pstate = policy.apply(params, c.policy_state, obs, k_pol)
         actions = select_actions(logits, k_sel, action_mode, temperature)
         new_fstates = []
-        for f, fp, fs, kf in zip(filters, filter_params, fstates, jax.random.split(k_fil, max(len(filters), 1))):
+        for f, fp, fs, kf in zip(filters, filter_params, c.filter_states,
+                                 jax.random.split(k_fil, max(len(filters), 1))):
             actions, fs = f.apply(fp, fs, obs, logits, actions, kf)
             new_fstates.append(fs)
-        density = metrics.local_agent_density(state, r)
         new_state, info = env.step(env_config, state, actions)
+        fields = c.fields
         if env_config.on_target == "restart":
             fields = _refresh_fields(state.goals, new_state, fields)
-        # PRIMAL2's reward from what the step did (policy-agnostic; metrics.primal2_step_rewards)
-        r_plain, r_stale, p2_last = metrics.primal2_step_rewards(
-            info.moved, info.on_goal, state.active, ~state.done, acc["primal2_last"])
-        acc = {
-            "primal2_reward": acc["primal2_reward"] + jnp.sum(r_plain),
-            "primal2_reward_stale": acc["primal2_reward_stale"] + jnp.sum(r_stale),
-            "primal2_last": p2_last,
-            "agent_density": acc["agent_density"] + density,
-            "moves": acc["moves"] + jnp.sum(info.moved),
-            "blocked": acc["blocked"] + jnp.sum(info.blocked),
-            "invalid_actions": acc["invalid_actions"] + jnp.sum(info.invalid_action),
-        }
+        acc_states = tuple(a.update(s, state, info, actions) for a, s in zip(accs, c.accumulators))
+        pos_buf, act_buf, tr_buf = c.positions, c.actions, c.trace
         if record:
             pos_buf = pos_buf.at[state.step + 1].set(new_state.positions)
             act_buf = act_buf.at[state.step].set(actions)
             if tr_buf is not None:
                 tr_buf = jax.tree_util.tree_map(lambda b, x: b.at[state.step].set(x), tr_buf, trace(pstate))
-        return (new_state, fields, pstate, tuple(new_fstates), actions, key, acc, pos_buf, act_buf, tr_buf)
+        return RolloutCarry(env_state=new_state, fields=fields, policy_state=pstate, filter_states=tuple(new_fstates),
+                            last_actions=actions, key=key, accumulators=acc_states, positions=pos_buf,
+                            actions=act_buf, trace=tr_buf)
 
-    carry = (state, fields, pstate, fstates, last_actions, key, acc0, positions_buf, actions_buf, trace_buf)
-    state, fields, pstate, fstates, last_actions, key, acc, positions_buf, actions_buf, trace_buf = lax.while_loop(
-        cond, body, carry
-    )
+    carry = RolloutCarry(env_state=state, fields=fields, policy_state=pstate, filter_states=fstates,
+                         last_actions=last_actions, key=key, accumulators=tuple(a.init(state) for a in accs),
+                         positions=positions_buf, actions=actions_buf, trace=trace_buf)
+    carry = lax.while_loop(cond, body, carry)
+    state, positions_buf = carry.env_state, carry.positions
     if record:  # rows after the end repeat the final positions
         positions_buf = _write_from(positions_buf, state.step + 1, state.positions)
     m = dict(metrics.episode_metrics(env_config, state))
-    steps = jnp.maximum(state.step, 1).astype(jnp.float32)
     m["steps"] = state.step.astype(jnp.float32)
-    m["agent_density"] = acc["agent_density"] / steps
-    m["moves"] = acc["moves"]
-    m["blocked"] = acc["blocked"]
-    m["invalid_actions"] = acc["invalid_actions"]
-    m["primal2_reward"] = acc["primal2_reward"] / n  # per-agent episode sums, averaged over agents
-    m["primal2_reward_stale"] = acc["primal2_reward_stale"] / n
+    for a, s in zip(accs, carry.accumulators):
+        out = a.finalize(s, state)
+        clash = sorted(set(out) & set(m))
+        if clash:
+            raise ValueError(f"accumulator {a.name!r} reports metric(s) {clash}, which another metric already has")
+        m.update(out)
     return RolloutOutput(
-        final_state=state, metrics=m, positions=positions_buf, actions=actions_buf, policy_state=pstate,
-        trace=trace_buf,
+        final_state=state, metrics=m, positions=positions_buf, actions=carry.actions, policy_state=carry.policy_state,
+        trace=carry.trace,
     )
 
 
@@ -228,10 +271,14 @@ def batch_rollout(
     params_axis: int | None = None,
     **kwargs,
 ) -> RolloutOutput:
-    """``rollout`` vmapped over a batch of tasks (leading axis B) and keys (B, ...).
+    """``rollout`` vmapped over a batch of B episodes: ``tasks`` with a leading axis B (obstacles
+    (B, H, W), starts (B, N, 2), goals (B, N, G, 2); ``tasks.batch_tasks`` pads maps to one shape) and
+    keys (B, 2). Returns a ``RolloutOutput`` whose leaves have a leading axis B (metrics (B,)).
 
     ``params`` are shared by all episodes (``params_axis=None``) or per episode (``params_axis=0``,
-    e.g. plans of a centralised planner)."""
+    e.g. plans of a centralised planner). ``kwargs``: those of ``rollout``. Unequal batch sizes are a
+    ValueError naming them; concrete tasks and params are checked as in ``rollout``."""
+    batch_rollout_checks(env_config, policy, params, tasks, keys, params_axis=params_axis)
     fn = partial(rollout, env_config, policy, **kwargs)
     return jax.vmap(fn, in_axes=(params_axis, 0, 0))(params, tasks, keys)
 
@@ -244,11 +291,105 @@ def sweep_rollout(
     keys: PRNGKey,
     **kwargs,
 ) -> RolloutOutput:
-    """``batch_rollout`` vmapped over a leading axis P of ``params_grid`` -> outputs with axes (P, B)."""
+    """``batch_rollout`` vmapped over a leading axis P of ``params_grid`` (e.g. from
+    ``sweep.make_param_grid``) -> outputs with axes (P, B) (metrics (P, B))."""
+    sizes = {tuple(jnp.shape(x))[:1] for x in jax.tree_util.tree_leaves(params_grid)}
+    if len(sizes) > 1 or sizes == {()}:
+        raise ValueError("params_grid must carry one leading axis P (the settings) on every leaf, got leading "
+                         f"shapes {sorted(sizes)}; build it with steam_jax.sweep.make_param_grid")
+    if _concrete(params_grid):
+        _check_params(policy, params_grid)
     fn = partial(batch_rollout, env_config, policy, **kwargs)
     return jax.vmap(fn, in_axes=(0, None, None))(params_grid, tasks, keys)
 
 
 def make_batch_rollout_fn(env_config, policy, **kwargs):
-    """A jitted ``(params, tasks, keys) -> RolloutOutput`` for a fixed static configuration."""
-    return jax.jit(partial(batch_rollout, env_config, policy, **kwargs))
+    """A jitted ``(params, tasks, keys) -> RolloutOutput`` (``batch_rollout``) for a fixed static
+    configuration. Each call first checks its arguments on the host (tasks, batch sizes, params;
+    see ``batch_rollout``); ``.lower`` and ``.jitted`` are the jitted function's, unchecked."""
+    jitted = jax.jit(partial(batch_rollout, env_config, policy, **kwargs))
+
+    def run(params, tasks, keys):
+        batch_rollout_checks(env_config, policy, params, tasks, keys, params_axis=kwargs.get("params_axis"))
+        return jitted(params, tasks, keys)
+
+    run.lower = jitted.lower
+    run.jitted = jitted
+    return run
+
+
+# ----------------------------------------------------------------------------------------------------
+# bad input, refused on the host before anything is compiled
+
+
+def _concrete(tree) -> bool:
+    """True when no leaf of ``tree`` is a tracer (the caller runs outside jit / vmap)."""
+    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+
+
+def _check_params(policy: Policy, params) -> None:
+    if policy.check_params is not None:
+        policy.check_params(params)
+
+
+def check_static(env_config, policy: Policy, filters=(), filter_params=(), accumulators=()) -> None:
+    """The static half of a rollout's checks (valid under jit): the env config type, the policy's
+    ``episode_steps`` against the env's ``max_episode_steps``, filter params and accumulators."""
+    if not isinstance(env_config, env.EnvConfig):
+        raise ValueError(f"env_config must be an env.EnvConfig, got {type(env_config).__name__}")
+    if not isinstance(policy, Policy):
+        raise ValueError(f"policy must be a steam_jax Policy, got {type(policy).__name__}")
+    if policy.episode_steps is not None and policy.episode_steps != env_config.max_episode_steps:
+        raise ValueError(
+            f"policy {policy.name!r} is built for episodes of {policy.episode_steps} steps, but the env runs "
+            f"max_episode_steps={env_config.max_episode_steps}; build it for this env (a STEAM wrap: "
+            f"SteamConfig(episode_steps={env_config.max_episode_steps}), as evaluation.build_arm does)")
+    if len(filter_params) != len(filters):
+        raise ValueError(f"got {len(filters)} filters and {len(filter_params)} filter params; they must match")
+    for a in accumulators:
+        if not isinstance(a, metrics.Accumulator):
+            raise ValueError(f"accumulators must be metrics.Accumulator objects, got {type(a).__name__}")
+
+
+def check_batch(tasks: Task, keys, episode_params=None) -> int:
+    """B, the batch size every leaf of ``tasks``, ``keys`` (and per-episode params) leads with;
+    ValueError naming the sizes if they differ (shapes only, so it also runs under jit)."""
+    if not isinstance(tasks, Task):
+        raise ValueError(f"tasks must be a batched types.Task, got {type(tasks).__name__}")
+    sizes = {}
+    for name in ("obstacles", "starts", "goals", "map_shape"):
+        shape = jnp.shape(getattr(tasks, name))
+        if len(shape) < 1:
+            raise ValueError(f"tasks.{name} has no batch axis (shape {shape}); stack episodes with tasks.batch_tasks "
+                             "or call rollout for one episode")
+        sizes[f"tasks.{name}"] = shape[0]
+    kshape = jnp.shape(keys)
+    if len(kshape) < 1:
+        raise ValueError(f"keys must have a leading batch axis B (e.g. jax.random.split(key, B)), got shape {kshape}")
+    sizes["keys"] = kshape[0]
+    if episode_params is not None:
+        for path, leaf in jax.tree_util.tree_flatten_with_path(episode_params)[0]:
+            shape = jnp.shape(leaf)
+            sizes[f"params{jax.tree_util.keystr(path)}"] = shape[0] if shape else None
+    if len(set(sizes.values())) > 1:
+        raise ValueError("the batch sizes differ: " + ", ".join(f"{k} {v}" for k, v in sizes.items())
+                         + "; every task field, the keys and per-episode params need the same leading axis B")
+    return sizes["keys"]
+
+
+def batch_rollout_checks(env_config, policy: Policy, params, tasks: Task, keys, *, params_axis=None) -> None:
+    """Everything ``batch_rollout`` checks, on the host: batch sizes, every episode's task
+    (``env.check_task``), the policy's ``episode_steps`` and params (``policy.check_params``)."""
+    if params_axis not in (None, 0):
+        raise ValueError(f"params_axis must be None (shared params) or 0 (per episode), got {params_axis!r}")
+    check_static(env_config, policy)
+    b_size = check_batch(tasks, keys, params if params_axis == 0 else None)
+    if _concrete(tasks):
+        host = jax.tree_util.tree_map(np.asarray, tasks)
+        for b in range(b_size):
+            try:
+                env.check_task(env_config, jax.tree_util.tree_map(lambda x: x[b], host))
+            except ValueError as e:
+                raise ValueError(f"episode {b} of the batch: {e}") from None
+    if _concrete(params):
+        _check_params(policy, params)

@@ -11,6 +11,7 @@ the regenerated benchmark maps, so a toolbox YAML can say::
         name: steam-jax
         policy: greedy
         steam: true
+        max_episode_steps: 128        # the environment's (STEAM bounds its horizon by it)
         parallel_backend: sequential
 
 The adapter reads pogema's MAPF observation (``global_obstacles``, ``global_xy``,
@@ -50,7 +51,8 @@ class SteamJaxAlgorithm:
             )
         self.cfg = cfg
         self.policy, self.filters = _build_arm(
-            cfg.policy, cfg.checkpoint, steam_cfg, cfg.shield, cfg.stall_escape, 128, cfg.collision_system
+            cfg.policy, cfg.checkpoint, steam_cfg, cfg.shield, cfg.stall_escape, cfg.max_episode_steps,
+            cfg.collision_system
         )
         # action_mode None (the default): the policy's own default (MAPF-GPT samples, greedy argmax)
         self.action_mode = resolve_action_mode(self.policy, cfg.action_mode)
@@ -101,7 +103,9 @@ class SteamJaxAlgorithm:
             key, k_init = jax.random.split(jax.random.PRNGKey(self.cfg.seed or 0))
             self._key = key
             self._pstate = self._init(self.policy.params, obs, k_init)
-            self._fstates = tuple(f.init(obs) for f in self.filters)
+            # the runner's filter-init keys
+            self._fstates = tuple(f.init(f.params, obs, jax.random.fold_in(k_init, k + 1))
+                                  for k, f in enumerate(self.filters))
         actions, self._pstate, self._fstates, self._key = self._step(
             self.policy.params, self._pstate, self._fstates, obs, self._key
         )
@@ -127,6 +131,7 @@ def _config_class():
         action_mode: Optional[str] = None
         temperature: float = 1.0
         obs_radius: int = 5
+        max_episode_steps: int = 128  # the environment's: STEAM's horizon 'full' is bounded by it
         on_target: str = "nothing"
         collision_system: str = "soft"
         parallel_backend: str = "sequential"

@@ -35,7 +35,7 @@ def _float_dots(pol) -> list[tuple[tuple[str, ...], str]]:
 def test_policy_computes_at_the_dtype_asked_for(tiny_checkpoint):
     f32 = make_policy("mapf-gpt", checkpoint=str(tiny_checkpoint))  # default: float32
     bf16 = make_policy("mapf-gpt", checkpoint=str(tiny_checkpoint), dtype="bfloat16")
-    assert f32.extras["dtype"] == "float32" and bf16.extras["dtype"] == "bfloat16"
+    assert f32.dtype == "float32" and bf16.dtype == "bfloat16"
     dots32, dots16 = _float_dots(f32), _float_dots(bf16)
     # 2 layers: qkv, 2 attention, proj, fc, proj each, plus the output head, all in the asked dtype;
     # bfloat16 is the default bf16_dot='f32-out' form: bf16 operands, float32 products

@@ -17,7 +17,7 @@ def test_lacam_plans_replay_to_success():
     specs = evaluation.make_specs({k: m[k] for k in list(m)[:2]}, [12], [0])
     pol = make_policy("lacam", max_episode_steps=cfg.max_episode_steps)
     res = evaluation.evaluate(cfg, pol, pol.params, specs, algorithm="lacam", progress=False)
-    assert pol.extras["failures"] == []
+    assert pol.episode_params.failures == []
     for spec, r in zip(specs, res):
         task = evaluation.task_for_spec(spec, cfg)
         h, w = (int(x) for x in np.asarray(task.map_shape))

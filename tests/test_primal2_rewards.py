@@ -12,9 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from steam_jax import env, evaluation, metrics, runner
+from steam_jax import env, evaluation, runner
 from steam_jax.policies.base import Policy, stateless_init
 from steam_jax.policies.greedy import make_greedy_policy
+from steam_jax.policies.primal2.rewards import primal2_reward_accumulator, primal2_step_rewards
 from steam_jax.types import Task
 
 W, U, D, L, R = 0, 1, 2, 3, 4  # POGEMA actions
@@ -39,7 +40,8 @@ def _scripted(actions):
 
 
 def _run(cfg, task, actions):
-    out = runner.rollout(cfg, _scripted(actions), {}, task, jax.random.PRNGKey(0))
+    out = runner.rollout(cfg, _scripted(actions), {}, task, jax.random.PRNGKey(0),
+                         accumulators=(primal2_reward_accumulator(),))
     return {k: float(v) for k, v in out.metrics.items()}, out
 
 
@@ -95,11 +97,11 @@ def test_step_rewards_table():
     arrived = jnp.array([True, False, False, True, True])
     active = jnp.array([True, True, True, True, False])
     last = jnp.array([0.0, 0.0, 0.0, 0.0, 4.7])
-    plain, stale, new_last = metrics.primal2_step_rewards(moved, arrived, active, jnp.bool_(True), last)
+    plain, stale, new_last = primal2_step_rewards(moved, arrived, active, jnp.bool_(True), last)
     np.testing.assert_allclose(plain, [4.7, -0.3, -2.3, -2.3, 0.0], atol=1e-6)
     np.testing.assert_allclose(stale, [4.7, -0.3, -2.3, -2.3, 4.7], atol=1e-6)
     np.testing.assert_allclose(new_last, [4.7, -0.3, -2.3, -2.3, 4.7], atol=1e-6)
-    plain, stale, _ = metrics.primal2_step_rewards(moved, arrived, active, jnp.bool_(False), last)
+    plain, stale, _ = primal2_step_rewards(moved, arrived, active, jnp.bool_(False), last)
     assert not np.any(np.asarray(plain)) and not np.any(np.asarray(stale))  # nothing after the end
 
 
@@ -111,7 +113,8 @@ def test_stale_minus_plain_is_arrival_repeats_in_batched_eval():
     specs = evaluation.make_specs({"m": grid}, [6], [0, 1, 2])
     tasks = evaluation.stack_tasks([evaluation.task_for_spec(s, cfg) for s in specs])
     pol = make_greedy_policy()
-    out = runner.make_batch_rollout_fn(cfg, pol)(pol.params, tasks, jax.random.split(jax.random.PRNGKey(1), 3))
+    out = runner.make_batch_rollout_fn(cfg, pol, accumulators=(primal2_reward_accumulator(),))(
+        pol.params, tasks, jax.random.split(jax.random.PRNGKey(1), 3))
     arr = np.asarray(out.final_state.arrived_step)
     steps = np.asarray(out.metrics["steps"])
     assert (arr >= 0).any()

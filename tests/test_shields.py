@@ -522,7 +522,7 @@ def test_off_is_bare_policy(warehouse_like):
 
 def _shift_filter(d):
     """A toy filter: action + d (mod 5), counting its calls; to check composition order and state."""
-    return ActionFilter(init=lambda obs: jnp.int32(0),
+    return ActionFilter(init=lambda p, obs, key: jnp.int32(0),
                         apply=lambda p, s, obs, logits, a, key: ((a + p["d"]) % 5, s + 1),
                         params={"d": jnp.int32(d)}, name=f"shift{d}")
 
@@ -568,7 +568,7 @@ def test_vmap_over_episodes(dense):
     logits = jnp.log(jnp.asarray(dense["probs"]))
     acts = jnp.asarray(dense["first"])
     keys = jax.random.split(jax.random.PRNGKey(0), B)
-    fs = jax.vmap(filt.init)(obs)
+    fs = jax.vmap(lambda o: filt.init(filt.params, o, None))(obs)
     out, fs = jax.jit(jax.vmap(filt.apply, in_axes=(None, 0, 0, 0, 0, 0)))(filt.params, fs, obs, logits, acts, keys)
     # reference: the pure shield with the priorities the filter should have used (eta = 1 off goal)
     pos = dense["pos"]
@@ -698,7 +698,7 @@ def test_stall_escape_after_k_steps():
     filt = make_stall_escape(3)
     apply = jax.jit(filt.apply)
     obs = _obs(obst, pos, goals, fields)
-    fs = filt.init(obs)
+    fs = filt.init(filt.params, obs, None)
     chosen = jnp.array([1, 0], jnp.int32)  # up, into the obstacle
     outs = []
     for t in range(5):
@@ -723,7 +723,7 @@ def test_stall_escape_draws_uniformly_among_free_cells():
     obs = _obs(obst, pos, goals, fields)
 
     def draw(key):
-        fs = filt.init(obs)
+        fs = filt.init(filt.params, obs, None)
         fs = fs.replace(prev_positions=obs.positions, stalled=jnp.array([5, 0], jnp.int32))
         return filt.apply(filt.params, fs, obs, jnp.zeros((2, 5)), jnp.zeros(2, jnp.int32), key)[0][0]
 
@@ -741,7 +741,7 @@ def test_stall_escape_k_is_traced_and_vmappable():
     obs = _obs(obst, pos, goals, fields)
 
     def first_escape(k):
-        fs = filt.init(obs)
+        fs = filt.init(filt.params, obs, None)
         step = -1
         outs = []
         for t in range(6):

@@ -575,7 +575,7 @@ def test_cli_and_build_arm_bound_the_full_horizon_by_the_episode():
     with pytest.raises(SystemExit):
         p.parse_args(["eval", "--benchmark", "mazes", "--steam-horizon", "fulll"])
     pol, _ = evaluation.build_arm("greedy", None, SteamConfig(horizon="full"), None, 0, 256)
-    assert pol.extras["steam_config"].episode_steps == 256
+    assert pol.config.episode_steps == 256 and pol.episode_steps == 256
     with pytest.raises(ValueError, match="horizon"):
         SteamConfig(horizon="whole")
     with pytest.raises(ValueError, match="parked_agents"):

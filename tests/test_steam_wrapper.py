@@ -97,7 +97,7 @@ def test_no_retracing_and_update_schedule(tasks, greedy):
 
 
 def test_vmap_over_episodes_equals_loop(tasks, greedy):
-    pol = wrap(greedy, SteamConfig(detect_swaps=True, max_points=32))
+    pol = wrap(greedy, SteamConfig(detect_swaps=True, max_points=32, episode_steps=ENV.max_episode_steps))
     keys = jax.random.split(jax.random.PRNGKey(2), len(tasks))
     batch = jax.tree.map(lambda *x: jnp.stack(x), *tasks)
     out = jax.jit(partial(runner.batch_rollout, ENV, pol, record=True))(pol.params, batch, keys)

@@ -20,7 +20,7 @@ CFG = EnvConfig("soft", "nothing", 20, 5)
 def setup():
     m = maps.benchmark_maps("mazes")
     specs = evaluation.make_specs({k: m[k] for k in list(m)[:2]}, [12], [0])
-    pol = wrap(make_greedy_policy(), SteamConfig())
+    pol = wrap(make_greedy_policy(), SteamConfig(episode_steps=CFG.max_episode_steps))
     return specs, pol
 
 

@@ -30,7 +30,7 @@ SCRIPT = textwrap.dedent(
     grid = maps.parse_map(maps.random_map(3, 10, 10, 0.25)).obstacles
     task = tasks.batch_tasks([tasks.sample_task(jax.random.PRNGKey(s), grid, 6) for s in range(2)])
     keys = jax.random.split(jax.random.PRNGKey(1), 2)
-    greedy = steam.wrap(registry.make_policy("greedy"), steam.SteamConfig())
+    greedy = steam.wrap(registry.make_policy("greedy"), steam.SteamConfig(episode_steps=cfg.max_episode_steps))
     out = jax.jit(lambda t, k: runner.batch_rollout(cfg, greedy, greedy.params, t, k, action_mode="sample",
                                                     record=True))(task, keys)
 

@@ -33,7 +33,8 @@ def toolbox_results():
         },
         "algorithms": {
             "greedy": {"name": "steam-jax", "policy": "greedy", "parallel_backend": "sequential"},
-            "greedy-STEAM": {"name": "steam-jax", "policy": "greedy", "steam": True, "parallel_backend": "sequential"},
+            "greedy-STEAM": {"name": "steam-jax", "policy": "greedy", "steam": True, "max_episode_steps": 24,
+                             "parallel_backend": "sequential"},
         },
         "results_views": {},
     }
@@ -50,7 +51,7 @@ def test_toolbox_and_steam_jax_give_identical_metrics(toolbox_results, alias, st
         from steam_jax.steam import SteamConfig
 
         steam_cfg = SteamConfig()
-    pol, filters = evaluation.build_arm("greedy", None, steam_cfg, None, 0)
+    pol, filters = evaluation.build_arm("greedy", None, steam_cfg, None, 0, env_config.max_episode_steps)
     ours = evaluation.evaluate(env_config, pol, pol.params, specs, algorithm=alias, progress=False, chunk_size=8)
     theirs = [r for r in toolbox_results if r["algorithm"] == alias]
     key = lambda r: (r["env_grid_search"]["map_name"], r["env_grid_search"]["num_agents"])  # noqa: E731

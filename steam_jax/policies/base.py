@@ -18,13 +18,13 @@ A policy is a pair of pure functions over ONE episode (vmap for batches), plus d
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 
-from steam_jax.types import Array, Observation, Params, PolicyState, PRNGKey
+from steam_jax.types import Array, Observation, Params, PolicyState, PRNGKey, Task
 
 InitFn = Callable[[Params, Observation, PRNGKey], PolicyState]
 ApplyFn = Callable[[Params, PolicyState, Observation, PRNGKey], tuple[Array, PolicyState]]
@@ -32,28 +32,54 @@ ApplyFn = Callable[[Params, PolicyState, Observation, PRNGKey], tuple[Array, Pol
 
 @dataclass(frozen=True)
 class Policy:
-    """A decentralised policy: ``init``/``apply`` pure functions and default ``params``.
+    """A decentralised policy: ``init``/``apply`` pure functions, default ``params`` and what the host
+    needs to know about it.
 
-    ``name`` is for reports. ``needs_fields`` says whether the runner must supply cost-to-go fields
-    (all built-in policies do). ``default_action_mode`` is how the policy is meant to act when the
-    caller does not say ('argmax' or 'sample'): MAPF-GPT samples (the official inference uses
-    ``do_sample=True`` at temperature 1), greedy, LaCAM replay and PRIMAL2 take the argmax. The
-    runner, ``evaluation.evaluate``, ``viz.render_episode``, eval configs and the CLI use it unless an
-    explicit ``action_mode`` is given; wrappers (STEAM, shields) keep the wrapped policy's default.
+    Attributes:
+      init: ``init(params, obs, key) -> state`` (a pytree), once per episode.
+      apply: ``apply(params, state, obs, key) -> (logits (N, 5) float32, state)``, once per step.
+      params: default params pytree (traced: a rollout compiled once serves any values).
+      name: for reports.
+      default_action_mode: how the policy acts when the caller names no mode ('argmax' or
+        'sample'): MAPF-GPT samples (the official inference uses ``do_sample=True`` at temperature
+        1); greedy, LaCAM replay and PRIMAL2 take the argmax. The runner, ``evaluation.evaluate``,
+        ``viz.render_episode``, eval configs and the CLI use it unless an explicit ``action_mode`` is
+        given; wrappers (STEAM, shields) keep the wrapped policy's default.
+      dtype: the network's compute dtype ('float32' / 'bfloat16'); None for a policy without a
+        network. Evaluation records it (``record["dtype"]``); wrappers keep it.
+      config: the static configuration the policy was built from, for reports and checks (e.g. a
+        ``MapfGptSettings`` for MAPF-GPT, a ``SteamConfig`` for a STEAM wrap); None if there is none.
+      inner: the wrapped policy, for wrappers (STEAM, ``shields.filtered_policy``); else None.
+      episode_steps: the episode length (``EnvConfig.max_episode_steps``) the policy is built for,
+        None for any. The runner and ``evaluation.evaluate`` refuse an env with another length (a
+        STEAM wrap with ``horizon='full'`` bounds its horizon by it).
+      episode_params: ``episode_params(task) -> params`` computed on the host per episode, before
+        the jitted rollout (a centralised planner's solution); the evaluation harness stacks them
+        with the tasks (``runner.batch_rollout(..., params_axis=0)``). None: params are shared.
+      check_params: ``check_params(params)`` raises ValueError naming an invalid value in concrete
+        (possibly batched) params; called on the host where params enter (``runner``'s host entry
+        points, ``evaluation.evaluate``, sweeps), never inside jit. None: no constraint.
     """
 
     init: InitFn
     apply: ApplyFn
     params: Any = None
     name: str = "policy"
-    needs_fields: bool = True
-    extras: dict = field(default_factory=dict)
     default_action_mode: str = "argmax"
+    dtype: str | None = None
+    config: Any = None
+    inner: Policy | None = None
+    episode_steps: int | None = None
+    episode_params: Callable[[Task], Params] | None = None
+    check_params: Callable[[Params], None] | None = None
 
     def __post_init__(self):
         if self.default_action_mode not in ACTION_MODES:
             raise ValueError(f"Policy {self.name!r}: default_action_mode must be one of {ACTION_MODES}, "
                              f"got {self.default_action_mode!r}")
+        if self.episode_steps is not None and (isinstance(self.episode_steps, bool) or not isinstance(
+                self.episode_steps, int) or self.episode_steps < 1):
+            raise ValueError(f"Policy {self.name!r}: episode_steps must be an int >= 1 or None, got {self.episode_steps!r}")
 
 
 #: the action selection modes of ``select_actions``

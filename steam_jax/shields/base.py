@@ -4,9 +4,10 @@ Like ``policies/base.py`` for policies, this module holds only the protocol, so 
 (``cs_pibt``, ``stall``) and their composition (``wrappers``) all import it and none imports another
 (``wrappers`` -> ``cs_pibt`` -> ``wrappers`` was an import circle).
 
-A filter is a pair of pure functions over ONE episode (vmap for batches)::
+A filter is a pair of pure functions over ONE episode (vmap for batches), with the same argument
+order as a policy's (``params, [state,] obs, ..., key``)::
 
-    fstate = filter.init(obs)                                              # once per episode
+    fstate = filter.init(fparams, obs, key)                                # once per episode
     actions, fstate = filter.apply(fparams, fstate, obs, logits, actions, key)
 
 It sees the observation, the policy's logits (N, 5) and the actions chosen so far (N,) int32, and
@@ -20,7 +21,7 @@ from typing import Any, Callable
 
 from steam_jax.types import Array, Observation, PRNGKey
 
-FilterInit = Callable[[Observation], Any]
+FilterInit = Callable[[Any, Observation, PRNGKey], Any]
 FilterApply = Callable[[Any, Any, Observation, Array, Array, PRNGKey], tuple[Array, Any]]
 
 
@@ -32,7 +33,7 @@ class ActionFilter:
     argument of ``jax.jit`` even though ``params`` holds arrays.
 
     Attributes:
-      init: ``init(obs) -> fstate`` (a pytree; per-episode memory such as stall counters).
+      init: ``init(fparams, obs, key) -> fstate`` (a pytree; per-episode memory such as stall counters).
       apply: ``apply(fparams, fstate, obs, logits (N, 5), actions (N,) int32, key) -> (actions, fstate)``.
       params: default ``fparams`` (traced numeric hyper-parameters; static options live in the closure).
       name: for reports.

@@ -225,6 +225,29 @@ def preference_orders(
     return order, fallback
 
 
+@struct.dataclass
+class _PIBTCarry:
+    """The state of :func:`_pibt`'s loop (agents by label, cells by flat id; field order = leaf order).
+
+    Attributes:
+      occ_nxt: (H*W,) int32, label that reserved the cell for the next step (-1 none).
+      q_to: (N,) int32, the agent's reserved next cell (-1 not planned yet, -2 inactive).
+      ptr: (N,) int32, next preference index to try.
+      stack: (N,) int32, labels on the emulated ``funcPIBT`` recursion stack.
+      on_stack: (N,) bool.
+      sp: () int32, stack size.
+      iterations: () int32, loop iterations so far.
+    """
+
+    occ_nxt: Array
+    q_to: Array
+    ptr: Array
+    stack: Array
+    on_stack: Array
+    sp: Array
+    iterations: Array
+
+
 def _pibt(
     order: Array,
     pref_cells: Array,
@@ -250,23 +273,23 @@ def _pibt(
     occ_now = occ_now.at[jnp.where(act_r, fc, num_cells)].set(labels, mode="drop")
     k5 = jnp.arange(NUM_ACTIONS, dtype=jnp.int32)
 
-    init = (
-        jnp.full((num_cells,), _NIL, jnp.int32),  # occ_nxt: label that reserved the cell
-        jnp.where(act_r, _NIL, _IDLE).astype(jnp.int32),  # q_to: reserved next cell
-        jnp.zeros((n,), jnp.int32),  # ptr: next preference index to try
-        jnp.zeros((n,), jnp.int32),  # stack of labels (recursion of funcPIBT)
-        jnp.zeros((n,), bool),  # on_stack
-        jnp.int32(0),  # sp: stack size
-        jnp.int32(0),  # iterations
+    init = _PIBTCarry(
+        occ_nxt=jnp.full((num_cells,), _NIL, jnp.int32),
+        q_to=jnp.where(act_r, _NIL, _IDLE).astype(jnp.int32),
+        ptr=jnp.zeros((n,), jnp.int32),
+        stack=jnp.zeros((n,), jnp.int32),
+        on_stack=jnp.zeros((n,), bool),
+        sp=jnp.int32(0),
+        iterations=jnp.int32(0),
     )
     max_iters = 2 * n
 
     def cond(c):
-        q_to, sp, it = c[1], c[5], c[6]
-        return ((sp > 0) | jnp.any(q_to == _NIL)) & (it < max_iters)
+        return ((c.sp > 0) | jnp.any(c.q_to == _NIL)) & (c.iterations < max_iters)
 
     def body(c):
-        occ_nxt, q_to, ptr, stack, on_stack, sp, it = c
+        occ_nxt, q_to, ptr, stack, on_stack, sp, it = (c.occ_nxt, c.q_to, c.ptr, c.stack, c.on_stack, c.sp,
+                                                       c.iterations)
 
         # Stack empty: the first unplanned agent in priority order becomes a root.
         need_root = sp == 0
@@ -306,10 +329,11 @@ def _pibt(
         on_stack = jnp.where(push & (labels == jv), True, on_stack)
         on_stack = on_stack & ~(is_i & ~found) & ~success
         sp = jnp.where(push, sp + 1, jnp.where(success, 0, sp - 1))
-        return occ_nxt, q_to, ptr, stack, on_stack, sp, it + 1
+        return _PIBTCarry(occ_nxt=occ_nxt, q_to=q_to, ptr=ptr, stack=stack, on_stack=on_stack, sp=sp,
+                          iterations=it + 1)
 
     out = lax.while_loop(cond, body, init)
-    q_to, iters = out[1], out[6]
+    q_to, iters = out.q_to, out.iterations
     nxt = jnp.zeros((n,), jnp.int32).at[order].set(q_to)
     unplanned = nxt == _NIL
     return nxt, iters, ~jnp.any(unplanned)
@@ -466,7 +490,8 @@ def make_cs_pibt(
     if not temperature > 0:
         raise ValueError(f"temperature must be > 0, got {temperature}")
 
-    def init(obs):
+    def init(fparams, obs, key):
+        del fparams, key
         n = obs.positions.shape[0]
         return CSPIBTState(
             eta=jnp.zeros((n,), jnp.int32),

@@ -1,7 +1,6 @@
 """Stall escape: an off-goal agent that has not moved for k steps takes a random valid move.
 
-The cheapest remedy for the head-on and queue deadlocks of agent-blind policies (see
-``/work/shared/specs/steam_prototype_findings.md``: "stall3" was the biggest single lever). Works with
+The cheapest remedy for the head-on and queue deadlocks of agent-blind policies. Works with
 or without the CS-PIBT shield; with the shield, put it *before* the shield in the filter tuple so the
 shield (ordering 'action') makes the random move collision-free.
 
@@ -79,7 +78,8 @@ def make_stall_escape(k: int = 3, prefer_free: bool = True):
     if int(k) != k or k < 1:
         raise ValueError(f"stall escape k must be an integer >= 1, got {k!r}")
 
-    def init(obs):
+    def init(fparams, obs, key):
+        del fparams, key
         n = obs.positions.shape[0]
         return StallState(
             prev_positions=jnp.full((n, 2), -1, jnp.int32),

@@ -331,14 +331,26 @@ def wrap(policy: Policy, steam_config: SteamConfig | None = None) -> Policy:
             logits = logits + emergent_correction(logits, counts, sparams.alpha)
         return logits, state.replace(inner=inner_state)
 
+    def check_params(params):
+        validate_params(params["steam"])
+        if inner.check_params is not None:
+            inner.check_params(params["inner"])
+
     return Policy(
         init=init,
         apply=apply,
         params={"inner": policy.params, "steam": make_params(cfg)},
         name=f"{policy.name}+steam",
-        needs_fields=True,
         default_action_mode=policy.default_action_mode,  # STEAM corrects logits; selection is the policy's
-        extras={**dict(policy.extras), "steam_config": cfg},
+        dtype=policy.dtype,
+        config=cfg,
+        inner=policy,
+        # horizon 'full' bounds its predictions by the episode it was configured for
+        episode_steps=cfg.episode_steps if cfg.full_horizon and cfg.needs_update else policy.episode_steps,
+        # a planner's per-episode params with the default STEAM params beside them
+        episode_params=None if policy.episode_params is None else (
+            lambda task: {"inner": policy.episode_params(task), "steam": make_params(cfg)}),
+        check_params=check_params,
     )
 
 

@@ -11,6 +11,8 @@ Under ``vmap`` over episodes the forward pass merges all episodes' agents into o
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import jax
 import jax.numpy as jnp
 
@@ -18,6 +20,7 @@ from steam_jax.policies.base import Policy
 from steam_jax.policies.mapf_gpt.model import (
     CONFIGS,
     DEFAULT_CHUNK_SIZE,
+    GPTConfig,
     NUM_ACTIONS,
     check_params,
     get_config,
@@ -25,6 +28,21 @@ from steam_jax.policies.mapf_gpt.model import (
     resolve_chunk_size,
 )
 from steam_jax.policies.mapf_gpt.tokenizer import NUM_HISTORY, VARIANTS, _tokenize
+
+
+@dataclass(frozen=True)
+class MapfGptSettings:
+    """What a MAPF-GPT policy was built with (its ``Policy.config``; the dtype is ``Policy.dtype``).
+
+    Attributes:
+      model: the network's ``GPTConfig``.
+      variant: tokenizer neighbour selection, 'inference' or 'training'.
+      chunk_size: sequences per forward chunk.
+    """
+
+    model: GPTConfig
+    variant: str
+    chunk_size: int
 
 
 def push_history(history, last_actions):
@@ -70,6 +88,6 @@ def make_mapf_gpt_policy(config, params, *, variant: str = "inference",
     known = [k for k, v in CONFIGS.items() if v == cfg]
     label = name or (f"mapf-gpt-{known[0]}" if known else f"mapf-gpt-{cfg.n_layer}L{cfg.n_head}H{cfg.n_embd}")
     # The official inference samples (do_sample=True, temperature 1): that is how MAPF-GPT is meant to act.
-    return Policy(init=init, apply=apply, params=params, name=label,
-                  extras={"config": cfg, "variant": variant, "chunk_size": chunk_size, "dtype": dtype},
+    return Policy(init=init, apply=apply, params=params, name=label, dtype=dtype,
+                  config=MapfGptSettings(model=cfg, variant=variant, chunk_size=chunk_size),
                   default_action_mode="sample")

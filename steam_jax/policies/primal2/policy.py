@@ -194,8 +194,7 @@ def make_primal2_policy(params, *, dtype: str = "float32", name: str = "primal2"
         state = state.replace(carry=carry)
         return to_pogema_logits(logits).astype(jnp.float32), state
 
-    return Policy(init=init, apply=apply, params=params, name=name, default_action_mode="argmax",
-                  extras={"dtype": dtype})
+    return Policy(init=init, apply=apply, params=params, name=name, default_action_mode="argmax", dtype=dtype)
 
 
 def load_primal2_policy(checkpoint: str | None = None, **kwargs) -> Policy:
