@@ -1,5 +1,5 @@
-"""One prepared device-machine session: imitation data on the CPU cores, a MAPF-GPT-2M run on the GPU,
-then the issue-14 evaluation grid. Sized for ~10 minutes of an H100 (16 cores); ``--tiny`` runs the
+"""One prepared accelerator session: imitation data on the CPU cores, a MAPF-GPT-2M run on the GPU,
+then the target cells of the benchmark. Sized for ~10 minutes of an H100 (16 cores); ``--tiny`` runs the
 same code path at toy size on a CPU (tests/test_gpu_train_script.py).
 
 Stages (each one resumable: rerunning the command continues where it stopped):
@@ -12,7 +12,7 @@ Stages (each one resumable: rerunning the command continues where it stopped):
    comes first (the cosine schedule is sized by ``--max-iters``: set it from a measured s/step, which
    ``summary.json`` reports); the data process is stopped afterwards;
 4. **export** of the policy to the official PyTorch format (``OUT/mapf-gpt-2M-steam-jax.pt``);
-5. **evaluation grid**: the issue's target cells (random-16/32, mazes-16/32, warehouse-64), model alone,
+5. **evaluation grid**: the target cells (random-16/32, mazes-16/32, warehouse-64), model alone,
    sampled actions, ``--eval-episodes`` per cell (first E benchmark maps with task seed 0; warehouse
    seeds 0..E-1), one JSON entry per finished cell in ``OUT/eval.json``.
 
@@ -28,7 +28,7 @@ tasks. Without pogema and without a bundle, ``--eval-source heldout`` evaluates 
 (seeds 3,000,000...) instead, and ``auto`` (default) picks that fallback by itself and says so in
 ``summary.json``. A bundle that does not hold every cell's episodes is refused before any data or training.
 
-Device command (the lead's; nothing here runs it; ``carry: [".device_tasks"]``)::
+On the accelerator machine (with ``.device_tasks`` copied along)::
 
     PYTHONUNBUFFERED=1 python experiments/device/gpu_train.py --out $OUT/run --train-minutes 5.5 \
         --data-budget 3000000 --max-iters 2000 --task-bundle .device_tasks/cells.npz 2>&1 | tee $OUT/log.txt
@@ -129,7 +129,7 @@ def _cell_specs(a, set_name, n):
 
 
 def _cells(a):
-    """The evaluation cells of this run: the toy grid under --tiny, else the issue's."""
+    """The evaluation cells of this run: the toy grid under --tiny, else the target cells."""
     return TINY_CELLS if a.tiny else CELLS
 
 

@@ -1,6 +1,6 @@
-"""One prepared device-machine session for PRIMAL2 (issue 11). Expert data is generated on the CPU
-cores while a warm-started PRIMAL2 run trains on the GPU. Then come issue 11's target cells: dense
-40x40 PRIMAL2 mazes with 32 and 64 agents, alone and +STEAM.
+"""One prepared accelerator session for PRIMAL2. Expert data is generated on the CPU cores while a
+warm-started PRIMAL2 run trains on the GPU. Then come the target cells: dense 40x40 PRIMAL2 mazes
+with 32 and 64 agents, alone and +STEAM.
 
 Sized for ~10 minutes of an H100 with 16 cores. ``--tiny`` runs the same code path at toy size on a
 CPU (tests/test_gpu_train_primal2_script.py).
@@ -8,7 +8,7 @@ CPU (tests/test_gpu_train_primal2_script.py).
 Stages. Rerunning the command continues where it stopped.
 
 1. **Validation data.** ``--val-budget`` agent-steps of ``data-primal2`` with map-seed offset 1, the
-   same config as ``/work/data/primal2-val``, made with all workers.
+   same config as the CPU run's validation set (``data/primal2-val``), made with all workers.
 2. **Training data**, in a background process: ``steam-jax data-primal2`` with ``--workers - 1``
    processes and the default config, the one the CPU dataset was made with.
    - ``--init-data DIR`` first copies an existing dataset of that config (the CPU run's 2.0M
@@ -25,9 +25,8 @@ Stages. Rerunning the command continues where it stopped.
 5. **Summary.** ``OUT/summary.json`` holds the device, samples, s/step, timings and the cells' CSR /
    ISR.
 
-Device run (the lead's; nothing here runs it). Copy the CPU datasets into the work tree first:
-``cp -r /work/data/primal2-train /work/data/primal2-val data/``. ``data/`` is git-ignored; pass
-``carry=["data/primal2-train", "data/primal2-val"]``. Then::
+On the accelerator machine, with the CPU datasets copied into the git-ignored ``data/`` of the work
+tree (``data/primal2-train``, ``data/primal2-val``)::
 
     PYTHONUNBUFFERED=1 python experiments/device/gpu_train_primal2.py --out $OUT/run --train-minutes 6 \
         --init-data data/primal2-train 2>&1 | tee $OUT/log.txt

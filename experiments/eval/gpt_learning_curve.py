@@ -1,4 +1,4 @@
-"""Closed-loop learning curve of MAPF-GPT checkpoints on held-out maps (issue 14).
+"""Closed-loop learning curve of MAPF-GPT checkpoints on held-out maps.
 
 Every checkpoint plays the *same* held-out episodes with the same keys as the DDG fine-tuning
 rounds (``steam_jax.train.ddg.evaluate_held_out``: maps from seed 3,000,000 on, never in any training set nor
@@ -8,8 +8,8 @@ benchmark maps are not used: this curve is what a checkpoint is *chosen* on, and
 what it is then reported on.
 
     python experiments/eval/gpt_learning_curve.py --out experiments/results/gpt_learning_curve.json \
-        --checkpoint 'shipped=checkpoints/mapf-gpt-3l128-cpu.msgpack' \
-        --checkpoint 'p3-06000=/work/runs/gpt3l128-p3/snapshots/step_06000.msgpack' ...
+        --checkpoint 'shipped=checkpoints/mapf-gpt-2l64-cpu.msgpack' \
+        --checkpoint 'p3-06000=runs/gpt2l64-p3/snapshots/step_06000.msgpack' ...
 
 ``--checkpoint NAME=PATH[@SAMPLES]``: SAMPLES (training samples seen) is taken from the name's
 trailing step (``...-STEP``, x batch 64) when not given, else left unknown. Each finished checkpoint is
@@ -174,7 +174,7 @@ def plot(doc: dict, names: list[str], path) -> None:
         a.set_ylabel(f"held-out {key}")
         a.grid(alpha=0.3)
     ax[0].legend(fontsize=8)
-    fig.suptitle("MAPF-GPT 3l128 closed loop on held-out maps (sampled, 128 steps)", fontsize=10)
+    fig.suptitle("MAPF-GPT closed loop on held-out maps (sampled, 128 steps)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 

@@ -1,4 +1,4 @@
-"""Benchmark table for a MAPF-GPT checkpoint's model card (issue 5) and its CS-PIBT rows (issue 7).
+"""Benchmark table for a MAPF-GPT checkpoint's model card, with STEAM and the CS-PIBT shield.
 
 Cells: benchmark random and mazes maps with 8/16/24/32/48/64 agents (first E maps, task seed 0) and
 the warehouse with 32..192 agents (seeds 0..E-1); soft collisions, on_target nothing, 128 steps,
@@ -13,9 +13,9 @@ count or action mode is refused. ``--time-budget`` stops before starting a cell 
 have passed; the tables then list only finished cells and the script names the missing ones.
 
     python experiments/eval/model_card_eval.py --episodes 4 --time-budget 5400
-    # issue 14's target cells first, model alone and + STEAM, 32 paired episodes, bf16 compute
+    # the target cells first, model alone and + STEAM, 32 paired episodes, bf16 compute
     python experiments/eval/model_card_eval.py --episodes 32 --cells random-16,random-32,mazes-16,mazes-32,warehouse-64 \
-        --arms model,model+STEAM --dtype bfloat16 --out experiments/results/model_card_targets_v1.json
+        --arms model,model+STEAM --dtype bfloat16 --out experiments/results/model_card_targets_2l64.json
 
 ``--cells`` / ``--arms`` restrict the plan (names as in the tables: ``set-agents``; arm aliases). The
 ``+STEAM - model`` column is the mean per-episode difference over the episodes both arms played
@@ -26,11 +26,12 @@ same setting with more episodes (episode k's task and key do not depend on the c
 earlier CSR / ISR over the episodes both played; ``--time-budget 0`` only
 renders the tables of what is there.
 
-    # v2's grid (issue 14): 16 episodes per cell, the 32-episode target cells reused, v1 beside it
-    python experiments/eval/model_card_eval.py --checkpoint checkpoints/mapf-gpt-3l128-cpu-v2.msgpack \
-        --episodes 16 --dtype bfloat16 --shield-cells all --reuse experiments/results/model_card_targets_v2.json \
-        --compare experiments/results/model_card_v1.json --compare experiments/results/model_card_targets_v1.json \
-        --out experiments/results/model_card_v2.json --md experiments/results/model_card_v2.md
+    # the default checkpoint's grid: 16 episodes per cell, the 32-episode target cells reused,
+    # an earlier checkpoint's model arm paired beside it
+    python experiments/eval/model_card_eval.py --checkpoint checkpoints/mapf-gpt-2l64-cpu.msgpack \
+        --episodes 16 --dtype bfloat16 --shield-cells all --reuse experiments/results/model_card_targets_2l64.json \
+        --compare experiments/results/model_card_v2.json --compare experiments/results/model_card_targets_v2.json \
+        --out experiments/results/model_card_2l64.json
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ HERE = Path(__file__).resolve().parent
 RESULTS = HERE.parent / "results"  # experiments/results: every script's outputs
 AGENTS = {"random": (8, 16, 24, 32, 48, 64), "mazes": (8, 16, 24, 32, 48, 64), "warehouse": (32, 64, 96, 128, 160, 192)}
 SHIELD_CELLS = {"mazes": (32, 48, 64), "warehouse": (96, 128, 192)}
-# Official MAPF-GPT-2M CSR, 128 episodes per cell (../shared/specs/mapf_gpt.md section 6).
+# Official MAPF-GPT-2M CSR, 128 episodes per cell (Andreychuk et al. 2025, github.com/CognitiveAISystems/MAPF-GPT).
 OFFICIAL_2M_CSR = {
     "random": (1, 1, 1, 1, 0.969, 0.820),
     "mazes": (0.922, 0.836, 0.727, 0.711, 0.539, 0.336),
@@ -135,7 +136,7 @@ def cell_key(r) -> tuple:
 
 def reuse_records(paths, setting: dict, have: set) -> list:
     """Cells finished by another run of the same checkpoint, action mode and dtype with at least as
-    many episodes (e.g. issue 14's 32-episode target cells) that ``have`` lacks: their records as
+    many episodes (e.g. 32-episode target cells) that ``have`` lacks: their records as
     they are. Episode k's task and key do not depend on the cell's episode count, so the first E
     episodes of a longer run are exactly this run's; the tables show each row's own count."""
     out = []

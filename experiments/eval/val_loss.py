@@ -1,4 +1,4 @@
-"""Validation cross-entropy and accuracy of MAPF-GPT checkpoints on one held-out set, paired (issue 14).
+"""Validation cross-entropy and accuracy of MAPF-GPT checkpoints on one held-out set, paired.
 
 Every checkpoint is scored on the *same* samples, so each row's difference against the baseline (the
 first ``--checkpoint``) is a paired one: mean per-sample difference in CE and in accuracy, with a 95% CI.
@@ -6,9 +6,9 @@ Samples of one trajectory are correlated, so the CI is by batch means over block
 consecutive samples (the set is written trajectory by trajectory), not over single samples, which would
 make it too narrow.
 
-    python experiments/eval/val_loss.py --val-dir /work/data/val \
+    python experiments/eval/val_loss.py --val-dir data/val \
         --checkpoint 2l64=checkpoints/mapf-gpt-2l64-cpu.msgpack \
-        --checkpoint v2=checkpoints/mapf-gpt-3l128-cpu-v2.msgpack
+        --checkpoint other=runs/other/policy.msgpack
 
 ``--checkpoint NAME=PATH``. ``--dtype float32`` (default) is what the model cards quote. ``--json OUT``
 also writes the rows (atomically).

@@ -1,4 +1,4 @@
-"""PRIMAL2 lifelong (``on_target='restart'``) throughput, alone and +STEAM (issue 11), resumable per cell.
+"""PRIMAL2 lifelong (``on_target='restart'``) throughput, alone and +STEAM, resumable per cell.
 
 PRIMAL2 was trained lifelong: an agent that reaches its goal gets the next one. This script measures
 that setting on the protocol's maps (``primal2_protocol.cell_specs``):
@@ -17,7 +17,7 @@ keys (``evaluation.evaluate``), so the STEAM column comes with a paired differen
 made with another setting is refused.
 
     python experiments/paper/primal2_lifelong.py --episodes 8
-    python experiments/paper/primal2_lifelong.py --policy greedy --episodes 1 --agents-mazes 4 --sets dense_mazes --out /tmp/l.json
+    python experiments/paper/primal2_lifelong.py --policy greedy --episodes 1 --agents-mazes 4 --sets dense_mazes --out lifelong.json
 """
 
 from __future__ import annotations

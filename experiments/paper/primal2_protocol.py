@@ -27,7 +27,7 @@ interrupted run resumes where it stopped; a file made with another setting is re
 stops starting new cells after that many seconds; the script then names the missing cells.
 
     python experiments/paper/primal2_protocol.py --episodes 8 --time-budget 36000
-    python experiments/paper/primal2_protocol.py --policy greedy --episodes 2 --agents 8,16 --out /tmp/p.json
+    python experiments/paper/primal2_protocol.py --policy greedy --episodes 2 --agents 8,16 --out protocol.json
 """
 
 from __future__ import annotations

@@ -13,14 +13,14 @@ set the finished arms and the finished episodes of the arm in progress are kept 
 ``<set>.partial.json`` (never mistaken for a result) until the set is complete, so an interrupted run
 resumes at the episode it stopped in (episode keys do not depend on chunking). The tables add the paired ``STEAM - w/o``
 difference (same map, agents and seed, hence the same task and PRNG key). Every number comes from this
-run; the paper's own numbers are quoted in RESULTS.md.
+run; the paper's own numbers are quoted in experiments/results/paper.md.
 
     python experiments/paper/run_paper.py --policy greedy --episodes 32
-    # the learned-policy counterpart (issue 14): MAPF-GPT v2, sampled, bf16, the paper's denser cells
-    python experiments/paper/run_paper.py --policy mapf-gpt --checkpoint checkpoints/mapf-gpt-3l128-cpu-v2.msgpack \
-        --dtype bfloat16 --sets random,mazes --episodes 32 --out-dir experiments/paper/results_mapf_gpt_v2
-    # ... and a paired table against an earlier run (per arm, over the episodes both played)
-    python experiments/paper/run_paper.py ... --compare v2=experiments/paper/results_mapf_gpt_v2
+    # the learned-policy counterpart: the default MAPF-GPT, sampled, bf16, the paper's denser cells,
+    # with a paired table against an earlier run (per arm, over the episodes both played)
+    python experiments/paper/run_paper.py --policy mapf-gpt --checkpoint checkpoints/mapf-gpt-2l64-cpu.msgpack \
+        --dtype bfloat16 --sets random,mazes --episodes 32 --chunk-size 1 --out-dir experiments/paper/results_mapf_gpt_2l64 \
+        --compare v2=experiments/paper/results_mapf_gpt_v2
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
-"""Does bf16 MAPF-GPT inference pick the same actions as float32? (issue 15)
+"""Does bf16 MAPF-GPT inference pick the same actions as float32? (studies/cpu_stack.md)
 
     python experiments/studies/bf16_agreement.py [--maps 4] [--agents 16] [--checkpoint PATH]
 
-Runs the shipped checkpoint (float32, argmax actions, so the episodes are deterministic) on the
+Runs a MAPF-GPT checkpoint (the package default unless ``--checkpoint``; float32, argmax actions, so the episodes are deterministic) on the
 first ``--maps`` benchmark mazes (``validation-mazes-seed-000..``, pogema task seed 0, 128 steps).
 At every step, on the very same tokens, it also runs each bf16 matmul form this stack can run
 (``bf16-out``, ``f32-out``, see model.py) and counts, over the active agents, how often the bf16 argmax

@@ -1,18 +1,18 @@
 #!/bin/bash
-# Issue 14: choose MAPF-GPT's size by closed-loop success, not validation loss. One data stream (data
+# Choose MAPF-GPT's size by closed-loop success, not validation loss. One data stream (data
 # seed 0), one schedule (2,400 steps of 64 = 153,600 samples, cosine 1e-3 -> 1e-4 after 30 warmup
 # steps, bf16), three shapes: 2l64, 3l128 (v1's shape) and the official 2M; and 2l64 again at 5x the
 # steps (equal CPU time to 3l128, see ARMS below). Then each finished model plays the held-out
 # closed-loop set of gpt_learning_curve.py (paired episodes and keys).
 #
-#   DATA=/work/data RUNS=/work/runs/size nice -n 10 experiments/studies/model_size_study.sh
+#   DATA=data RUNS=runs/size experiments/studies/model_size_study.sh
 #
 # Resumable at every stage: the data is kept, each training resumes exactly from its train_state
 # (--resume), the curve skips checkpoints it has already scored (sha256). Rerun the same command
 # after an interruption. STOP=N stops every training at step N (the 2l64x5 arm at 5N; the schedules
 # are unchanged).
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."  # the repository root
 DATA=${DATA:?set DATA (dataset directory, outside the repo)}
 RUNS=${RUNS:?set RUNS (run directory, outside the repo)}
 STOP=${STOP:-2400}
@@ -21,7 +21,7 @@ OUT=${OUT:-experiments/results/model_size.json}
 [ -f "$DATA/val/manifest.json" ] || python -m steam_jax.cli data --out "$DATA/val" --map-seed-offset 1000000 --budget 9000 --quiet
 # ARMS picks a subset by name (e.g. ARMS="2l64x5"). 2l64x5 is 2l64 at 5x the steps (its own cosine over
 # 12,000 steps = 768,000 samples, v2's count, the same data repeated ~4.8 times): 3l128's training CPU
-# time (a 2l64 step costs 1/5.1 of a 3l128 step, bench_train_step, session 15), so it compares the
+# time (a 2l64 step costs 1/5.1 of a 3l128 step, experiments/bench/network.py --parts gpt-train), so it compares the
 # shapes per CPU-hour, not per sample.
 ARMS=${ARMS:-2l64 3l128 2M 2l64x5}  # and 2l64v2, 2l64d2 (below), only by name
 for m in "2l64:2400:--n-layer 2 --n-head 2 --n-embd 64" "3l128:2400:--n-layer 3 --n-head 4 --n-embd 128" \
@@ -55,7 +55,7 @@ if [[ " $ARMS " == *" 2l64v2 "* ]]; then
   fi
 fi
 # 2l64d2: the small shape on 2x the *distinct* data, from scratch. Continuing 2l64v2 over the same 1.0M
-# samples to step 24,000 (session 17) lowered validation CE but not closed-loop success, so this arm asks
+# samples to step 24,000 lowered validation CE but not closed-loop success, so this arm asks
 # whether new samples do what repeated ones do not: 24,000 steps of 64 = 1,536,000 samples, all within
 # epoch 0 of DATA_V3 (v2's 129 shards grown to 258, 1,978,820 samples, map seeds 128..1159), one cosine
 # 1e-3 -> 1e-4. DATA_V3: `mkdir $DATA_V3 && ln $DATA_V2/* $DATA_V3/ && steam-jax data --out $DATA_V3

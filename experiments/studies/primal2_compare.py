@@ -1,4 +1,4 @@
-"""Paired closed-loop comparison of PRIMAL2 checkpoints on the protocol's dense mazes (issue 11).
+"""Paired closed-loop comparison of PRIMAL2 checkpoints on the protocol's dense mazes.
 
 Every checkpoint plays the same episodes with the same keys: ``primal2_protocol.cell_specs``
 (PRIMAL2 mazes, w = 40, map seeds 1000 + e), ``finish``, soft collisions, 256 steps, argmax, no

@@ -1,4 +1,4 @@
-"""Does STEAM beat CS-PIBT, and do they add up?  (issue 7)
+"""Does STEAM beat CS-PIBT, and do they add up? (studies/steam_vs_cs_pibt.md)
 
 Same episodes for every row: policy, +STEAM, +CS-PIBT, +CS-PIBT+STEAM, and the same four with the
 stall escape (K=3), on benchmark mazes (32/48/64 agents, first E maps, seed 0) and the warehouse

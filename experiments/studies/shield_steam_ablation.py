@@ -1,4 +1,4 @@
-"""Why does STEAM subtract on top of CS-PIBT for the shipped checkpoint on mazes?  (issue 7 follow-up)
+"""Why does STEAM subtract on top of CS-PIBT for a MAPF-GPT checkpoint on mazes? (studies/steam_vs_cs_pibt.md)
 
 The 4-episode model-card grid showed model+CS-PIBT+STEAM *below* model+CS-PIBT on mazes 48/64 agents
 (the opposite of the greedy policy). This script (a) re-measures both arms with more episodes and
@@ -36,7 +36,7 @@ from steam_jax.steam import SteamConfig  # noqa: E402
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE.parent / "results"  # experiments/results: every script's outputs
 # The 2026-12-15 arms ran STEAM's defaults of then: H = 16 and the 'enter' corrected field (pinned
-# here; issue 12 also deduplicated the cover's pairs and stopped the cover from choosing parked agents).
+# here; studies/steam_fidelity.md also deduplicated the cover's pairs and stopped the cover from choosing parked agents).
 OLD = SteamConfig(horizon=16, corrected_field="enter")
 ARMS = [  # (alias, STEAM config or None); the shield is on in every arm
     ("model+CS-PIBT", None),
@@ -46,7 +46,7 @@ ARMS = [  # (alias, STEAM config or None); the shield is on in every arm
     # No re-routing; the temporal module still delays only at the points a probe could not re-route
     # (the paper's split), so this arm is "temporal on residual points + emergent".
     ("model+CS-PIBT+STEAM-spatial", dataclasses.replace(OLD, spatial=False)),
-    # issue 12: the corrected field in its 'exit' form (a penalised cell is uphill), then with the
+    # studies/steam_fidelity.md: the corrected field in its 'exit' form (a penalised cell is uphill), then with the
     # paper's full-path horizon as well
     ("model+CS-PIBT+STEAM-exit", dataclasses.replace(OLD, corrected_field="exit")),
     ("model+CS-PIBT+STEAM-exit-full", dataclasses.replace(OLD, corrected_field="exit", horizon="full")),

@@ -1,4 +1,4 @@
-"""STEAM fidelity options (issue 12) measured with the greedy (argmax) policy, paired by episode.
+"""STEAM fidelity options (studies/steam_fidelity.md) measured with the greedy (argmax) policy, paired by episode.
 
 Each cell runs every chosen variant on the same episodes with the same per-episode PRNG key; the
 table reports mean ± 95% CI (normal approximation) and each variant's difference from the
@@ -19,7 +19,7 @@ Cells (as in experiments/studies/steam_ablation.py): ``bmaze-N`` = the first E b
 ``--action-mode argmax``; the per-episode keys are the same for every variant, so sampled runs stay
 paired. Its results are stored under keys prefixed with the policy, dtype and action mode.
 
-Variants: every key of VARIANTS (``greedy`` = no STEAM; ``old`` = the defaults before issue 12, H = 16
+Variants: every key of VARIANTS (``greedy`` = no STEAM; ``old`` = the defaults before that study, H = 16
 and the 'enter' field; the others change one option of ``old``, except ``STEAM*``).
 """
 
@@ -46,7 +46,7 @@ from steam_jax.evaluation import mean_ci, stack_tasks, task_for_spec  # noqa: E4
 from steam_jax.policies.greedy import make_greedy_policy  # noqa: E402
 from steam_jax.steam import SteamConfig, wrap  # noqa: E402
 
-BASE = SteamConfig(horizon=16, corrected_field="enter")  # the defaults before issue 12
+BASE = SteamConfig(horizon=16, corrected_field="enter")  # the defaults before the study
 VARIANTS = {
     "greedy": None,  # no STEAM (the name is historical: the base policy, whichever --policy is)
     "base": None,

@@ -1,4 +1,4 @@
-"""What does a re-routed agent's corrected cost-to-go look like to a policy that reads it? (issue 12)
+"""What does a re-routed agent's corrected cost-to-go look like to a policy that reads it? (studies/steam_fidelity.md)
 
 Replays greedy+STEAM episodes (the states an evaluation actually visits), recomputes the
 congestion-aware update at every update step for both forms of the corrected field

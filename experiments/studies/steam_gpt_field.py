@@ -1,5 +1,5 @@
-"""Issue 12, the open question of the shield study: does the 'exit' form of STEAM's corrected field
-stop spatial re-routing from costing the shipped MAPF-GPT checkpoint ISR on top of CS-PIBT?
+"""The open question of studies/steam_vs_cs_pibt.md: does the 'exit' form of STEAM's corrected field
+stop spatial re-routing from costing a MAPF-GPT checkpoint ISR on top of CS-PIBT?
 
 Arms (all with the CS-PIBT shield, sampled actions, STEAM otherwise at the paper's defaults):
 model+CS-PIBT; +STEAM with the old corrected field ('enter', H = 16); +STEAM 'exit' (H = 16);
