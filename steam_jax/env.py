@@ -29,7 +29,7 @@ Collision systems (verified step for step against pogema, see tests/test_env_par
 
 Implementation: one small-integer H x W grid per step (``_move``; uint8 up to 126 agents) holds the
 obstacles and the occupants, and the soft / block_both rules scatter their claims onto it; on CPU a
-step's cost is mostly these grid passes (experiments/bench_env_step.py, tests/test_env_collision_grid.py).
+step's cost is mostly these grid passes (experiments/bench/env_step.py, tests/test_env_collision_grid.py).
 
 Out-of-range actions inside jit are treated as wait (0) and flagged in ``StepInfo.invalid_action``;
 use ``check_actions`` on the host to reject them instead. Cells outside the (possibly padded)

@@ -5,7 +5,7 @@ seed)``, positions read from ``env.unwrapped.grid`` minus ``obs_radius``). Every
 ``validate_solution``. Reported per map set: solve rate within the time limit, SoC / sum of BFS
 distances (the lower bound, the in-run baseline), makespan, runtime, high-level nodes.
 
-Example (the full measurement of experiments/bench/expert.md):
+Example (the full measurement of experiments/results/expert.md):
 
     python experiments/bench/expert.py --maps random mazes --num-agents 32 --time-limit 10
 

@@ -26,11 +26,11 @@ arm / size / layout. A job that fails (e.g. out of memory) becomes a row with it
     python experiments/bench/scaling.py --episodes 8 --agents 8 --sizes 8 --layouts 1x1,2x1 --max-steps 16
     # the full table (hours on 2 cores)
     python experiments/bench/scaling.py --episodes 256,1024,4096 --agents 64 --sizes 20,64 \
-        --arms greedy,greedy-steam --layouts 1x1,2x1 --out experiments/bench/results/scaling.json
+        --arms greedy,greedy-steam --layouts 1x1,2x1 --out experiments/results/scaling.json
     python experiments/bench/scaling.py --episodes 256 --agents 64 --sizes 20,64 --arms sweep27 \
-        --layouts 1x1,2x1 --out experiments/bench/results/scaling_sweep.json
+        --layouts 1x1,2x1 --out experiments/results/scaling_sweep.json
     # memory per episode and the largest batch in 24 GiB, from those files
-    python experiments/bench/scaling.py --memory experiments/bench/results/scaling_*.json --budget-gib 24
+    python experiments/bench/scaling.py --memory experiments/results/scaling_*.json --budget-gib 24
 
 Children are this script with ``--child`` (one per process; ``--coordinator`` etc. as for
 ``steam-jax eval``), so a multi-node run can start them by hand too.

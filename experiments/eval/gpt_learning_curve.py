@@ -38,7 +38,7 @@ from steam_jax.policies.mapf_gpt.checkpoint import load_checkpoint
 from steam_jax.train.ddg import DDGConfig, evaluate_held_out
 
 FORMAT = "steam_jax.gpt_learning_curve"
-# The held-out set of the DDG run in experiments/results/ddg.md (its --eval-episodes 16).
+# The held-out set of the DDG run in experiments/studies/ddg.md (its --eval-episodes 16).
 HELD_OUT = DDGConfig(eval_episodes=16)
 EVAL_FIELDS = ("eval_episodes", "eval_agents", "eval_map_seed_offset", "eval_seed", "maze_fraction",
                "max_episode_steps", "action_mode", "temperature", "pad_to")

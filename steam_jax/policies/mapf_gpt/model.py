@@ -22,7 +22,7 @@ splits large batches into chunks inside the jitted function (``lax.map`` over ch
 to a multiple of the chunk) so 10k+ sequences never build one giant attention tensor.
 
 ``dtype='bfloat16'`` has two implementations (``bf16_dot``, static); docs/cpu_stack.md has the
-measurements (experiments/bench_cpu_stack.py):
+measurements (experiments/bench/network.py):
 
 * ``'f32-out'`` (the default): every matmul is bf16 x bf16 -> float32 (``preferred_element_type``);
   activations, LayerNorm, softmax and GELU stay float32, only the dot operands are rounded to bf16.
