@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from steam_jax import distributed
+from steam_jax import distributed, report
 from steam_jax import env as env_lib
 from steam_jax import runner
 from steam_jax.policies.base import resolve_action_mode
@@ -451,26 +451,13 @@ def summarize(results: Sequence[dict], keys: Sequence[str] = METRIC_KEYS, by: Se
     return rows
 
 
-def _fmt(k, mc):
-    m, c = mc
-    if k in ("CSR", "ISR", "avg_throughput"):
-        return f"{m:.3f}±{c:.3f}"
-    if k == "runtime_per_step":
-        return f"{m * 1e3:.3f}±{c * 1e3:.3f}"
-    if k == "agent_density":
-        return f"{m:.3f}±{c:.3f}"
-    return f"{m:.1f}±{c:.1f}"
+# Tables are rendered in one place, steam_jax.report; these names stay for the CLI.
+_fmt = report.format_value
 
 
 def format_table(rows, keys: Sequence[str] = METRIC_KEYS, by: Sequence[str] = ("num_agents",)) -> str:
-    """Markdown table of ``summarize`` rows (runtime_per_step in ms)."""
-    head = ["algorithm", *by, "episodes"] + [k + (" (ms)" if k == "runtime_per_step" else "") for k in keys]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in rows:
-        cells = [str(r["algorithm"]), *[str(r[b]) for b in by], str(r["episodes"])]
-        cells += [_fmt(k, r[k]) for k in keys]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    """Markdown table of ``summarize`` rows (runtime_per_step in ms): ``report.summary_table``."""
+    return report.summary_table(rows, keys, by)
 
 
 def write_json_atomic(path: str, obj) -> None:
