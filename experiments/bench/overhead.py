@@ -113,15 +113,15 @@ def steam_parts(args):
     if "agents" in args.parts:
         big = maps.random_map(1, 32, 32, 0.2)  # the warehouse cannot place 256 agents
         print("\n## STEAM cost vs agents (greedy, random 32x32 map, density 0.2, per env step)")
-        print("| agents | base ms/step | STEAM ms/step | extra ms/step | points found / update (mean) | unpaired / update "
-              "| overflow / update |")
-        print("|---|---|---|---|---|---|---|")
+        print("| agents | base ms/step | STEAM ms/step | ratio | extra ms/step | points found / update (mean) "
+              "| unpaired / update | overflow / update |")
+        print("|---|---|---|---|---|---|---|---|")
         for n in ([16, 64, 192] if args.quick else [16, 32, 64, 128, 192, 256]):
             t = task(big, n, env_cfg)
             (b, s), outs = time_pair(env_cfg, [greedy, wrap(greedy, cfg)], t, args.repeats)
             d = outs[1].policy_state.diag
             nu = max(int(d.num_updates), 1)
-            print(f"| {n} | {b*1e3:.3f} | {s*1e3:.3f} | {(s-b)*1e3:.3f} | {int(d.total_points)/nu:.1f} | "
+            print(f"| {n} | {b*1e3:.3f} | {s*1e3:.3f} | {s/b:.1f}x | {(s-b)*1e3:.3f} | {int(d.total_points)/nu:.1f} | "
                   f"{int(d.total_unpaired)/nu:.2f} | {int(d.total_overflow)/nu:.1f} |", flush=True)
 
     if "k" in args.parts:
