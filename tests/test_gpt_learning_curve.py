@@ -1,4 +1,5 @@
-"""experiments/eval/gpt_learning_curve.py: argument checks, resume rules (one tiny rollout for resuming mid-evaluation) and the paired column."""
+"""experiments/eval/gpt_learning_curve.py: argument checks, resume rules (one tiny rollout for resuming
+mid-evaluation) and the paired column."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""A small PyTorch MAPF-GPT written from /work/shared/specs/mapf_gpt.md section 1 (not the official code).
+"""A small PyTorch MAPF-GPT written from the architecture of MAPF-GPT (Andreychuk et al. 2025,
+github.com/CognitiveAISystems/MAPF-GPT), not the official code.
 
 Used by the parity tests and experiments/bench/mapf_gpt_vs_torch.py: random weights, saved in the official
 checkpoint layout (``{'model': state_dict with '_orig_mod.' keys, 'model_args': ...}``), converted
