@@ -190,9 +190,7 @@ def rollout(
     last_actions = jnp.full((n,), -1, jnp.int32)
     key, k_init = jax.random.split(key)
     obs0 = observation(state, fields, last_actions)
-    pstate = policy.init(params, obs0, k_init)
-    fstates = tuple(f.init(fp, obs0, jax.random.fold_in(k_init, k + 1))
-                    for k, (f, fp) in enumerate(zip(filters, filter_params)))
+    pstate, fstates = init_states(policy, params, filters, filter_params, obs0, k_init)
 
     traj_len = t_max + 1 if record else 0
     act_len = t_max if record else 0
@@ -210,15 +208,9 @@ def rollout(
 
     def body(c: RolloutCarry) -> RolloutCarry:
         state = c.env_state
-        key, k_pol, k_sel, k_fil = jax.random.split(c.key, 4)
         obs = observation(state, c.fields, c.last_actions)
-        logits, pstate = policy.apply(params, c.policy_state, obs, k_pol)
-        actions = select_actions(logits, k_sel, action_mode, temperature)
-        new_fstates = []
-        for f, fp, fs, kf in zip(filters, filter_params, c.filter_states,
-                                 jax.random.split(k_fil, max(len(filters), 1))):
-            actions, fs = f.apply(fp, fs, obs, logits, actions, kf)
-            new_fstates.append(fs)
+        actions, pstate, new_fstates, key = decide(policy, params, c.policy_state, filters, filter_params,
+                                                   c.filter_states, obs, c.key, action_mode, temperature)
         new_state, info = env.step(env_config, state, actions)
         fields = c.fields
         if env_config.on_target == "restart":
@@ -230,7 +222,7 @@ def rollout(
             act_buf = act_buf.at[state.step].set(actions)
             if tr_buf is not None:
                 tr_buf = jax.tree_util.tree_map(lambda b, x: b.at[state.step].set(x), tr_buf, trace(pstate))
-        return RolloutCarry(env_state=new_state, fields=fields, policy_state=pstate, filter_states=tuple(new_fstates),
+        return RolloutCarry(env_state=new_state, fields=fields, policy_state=pstate, filter_states=new_fstates,
                             last_actions=actions, key=key, accumulators=acc_states, positions=pos_buf,
                             actions=act_buf, trace=tr_buf)
 
@@ -253,6 +245,31 @@ def rollout(
         final_state=state, metrics=m, positions=positions_buf, actions=carry.actions, policy_state=carry.policy_state,
         trace=carry.trace,
     )
+
+
+def init_states(policy: Policy, params, filters, filter_params, obs: Observation, key: PRNGKey):
+    """The policy's and the filters' states at the start of an episode: ``(policy.init(params, obs,
+    key), (filters[k].init(filter_params[k], obs, fold_in(key, k + 1)), ...))``."""
+    pstate = policy.init(params, obs, key)
+    fstates = tuple(f.init(fp, obs, jax.random.fold_in(key, k + 1)) for k, (f, fp) in enumerate(zip(filters, filter_params)))
+    return pstate, fstates
+
+
+def decide(policy: Policy, params, pstate, filters, filter_params, fstates, obs: Observation, key: PRNGKey,
+           action_mode: str, temperature: float = 1.0):
+    """One step's actions: the policy's logits, action selection, then the filters in order.
+
+    ``key`` is split into the next step's key and this step's policy / selection / filter keys.
+    Returns ``(actions (N,) int32, policy state, filter states, next key)``; every driver of an
+    episode (``rollout``, ``toolbox``) uses it, so they share the key schedule."""
+    key, k_pol, k_sel, k_fil = jax.random.split(key, 4)
+    logits, pstate = policy.apply(params, pstate, obs, k_pol)
+    actions = select_actions(logits, k_sel, action_mode, temperature)
+    new_fstates = []
+    for f, fp, fs, kf in zip(filters, filter_params, fstates, jax.random.split(k_fil, max(len(filters), 1))):
+        actions, fs = f.apply(fp, fs, obs, logits, actions, kf)
+        new_fstates.append(fs)
+    return actions, pstate, tuple(new_fstates), key
 
 
 def _write_from(buf: Array, start: Array, row: Array) -> Array:

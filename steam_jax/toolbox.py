@@ -28,8 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from steam_jax import cost2go
-from steam_jax.policies.base import resolve_action_mode, select_actions
+from steam_jax import cost2go, runner
+from steam_jax.policies.base import resolve_action_mode
 from steam_jax.types import Observation
 
 
@@ -56,20 +56,14 @@ class SteamJaxAlgorithm:
         )
         # action_mode None (the default): the policy's own default (MAPF-GPT samples, greedy argmax)
         self.action_mode = resolve_action_mode(self.policy, cfg.action_mode)
-        self._init = jax.jit(self.policy.init)
+        self._fparams = tuple(f.params for f in self.filters)
+        self._init = jax.jit(lambda p, obs, k: runner.init_states(self.policy, p, self.filters, self._fparams, obs, k))
         self._step = jax.jit(self._step_fn)
         self.reset_states()
 
     def _step_fn(self, params, pstate, fstates, obs, key):
-        # Same key schedule as runner.rollout's loop body.
-        key, k_pol, k_sel, k_fil = jax.random.split(key, 4)
-        logits, pstate = self.policy.apply(params, pstate, obs, k_pol)
-        actions = select_actions(logits, k_sel, self.action_mode, self.cfg.temperature)
-        new_f = []
-        for f, fs, kf in zip(self.filters, fstates, jax.random.split(k_fil, max(len(self.filters), 1))):
-            actions, fs = f.apply(f.params, fs, obs, logits, actions, kf)
-            new_f.append(fs)
-        return actions, pstate, tuple(new_f), key
+        return runner.decide(self.policy, params, pstate, self.filters, self._fparams, fstates, obs, key,
+                             self.action_mode, self.cfg.temperature)  # runner.rollout's step and key schedule
 
     def reset_states(self):
         self._pstate = None
@@ -102,10 +96,7 @@ class SteamJaxAlgorithm:
         if self._pstate is None:
             key, k_init = jax.random.split(jax.random.PRNGKey(self.cfg.seed or 0))
             self._key = key
-            self._pstate = self._init(self.policy.params, obs, k_init)
-            # the runner's filter-init keys
-            self._fstates = tuple(f.init(f.params, obs, jax.random.fold_in(k_init, k + 1))
-                                  for k, f in enumerate(self.filters))
+            self._pstate, self._fstates = self._init(self.policy.params, obs, k_init)
         actions, self._pstate, self._fstates, self._key = self._step(
             self.policy.params, self._pstate, self._fstates, obs, self._key
         )
