@@ -7,7 +7,9 @@
   memory-bound (the whole batch's wavefront is streamed once per layer), see ``bfs_fields``.
 * ``weighted_distance_fields``: Bellman relaxation for per-agent vertex weights ``w(u)`` = cost of
   *entering* cell ``u``: ``J(g) = 0``, ``J(v) = min_u w(u) + J(u)`` over the 4 neighbours ``u`` of ``v``.
-  With ``w == 1`` it equals ``distance_fields``. Iterations = largest hop count of a shortest path.
+  With ``w == 1`` it equals ``distance_fields``. It starts from the unit BFS through the cells of
+  weight 1 (an upper bound, exact where the best path pays no other weight), so iterations = the
+  largest hop count from a cell to the last weighted cell of its best path.
 * ``shortest_path_rollout``: the deterministic path an agent follows downhill on its field.
 
 Sentinel: obstacle cells and cells that cannot reach the goal hold ``UNREACHABLE = +inf`` (float32).
@@ -88,6 +90,71 @@ def dilate4_packed(f: Array) -> Array:
     return vert | left_nbr | right_nbr
 
 
+def staged_while(step, items, alive: Array, shared=(), shrink: int = 4, stages: int = 2):
+    """``while any(alive): items, alive, shared = step(items, alive, shared)``, with the finished items
+    dropped from the work as they finish.
+
+    Args:
+      step: one iteration on M' items (any M' <= M): ``(items, alive, shared) -> same``. It must leave
+        a dead item unchanged and keep it dead (frontier exhausted, field converged, ...).
+      items: pytree of arrays with a leading item axis M (per-item operands included).
+      alive: (M,) bool.
+      shared: pytree carried by every stage (e.g. a layer counter common to all items).
+      shrink, stages: static; stage s < stages works on a buffer of ``M / shrink**s`` items, gathered
+        (alive first) once no more than that many are alive; the last stage runs until none is. Every
+        item sees exactly the iterations of the plain loop, so results are bit-identical to it; the
+        cost follows the live items instead of the slowest one. Each stage is one more loop to
+        compile, so few stages with a large shrink.
+    Returns:
+      (items, alive, shared) after the loop (``alive`` all False).
+    """
+    m = alive.shape[0]
+    sizes = [m]
+    while len(sizes) < stages and sizes[-1] > 1:
+        sizes.append(max(1, sizes[-1] // shrink))
+    sizes.append(0)
+
+    def run(items, alive, shared, stop_at):
+        return lax.while_loop(lambda c: jnp.sum(c[1], dtype=jnp.int32) > stop_at, lambda c: step(*c), (items, alive, shared))
+
+    items, alive, shared = run(items, alive, shared, sizes[1])
+    for size, nxt in zip(sizes[1:-1], sizes[2:]):
+        idx = jnp.argsort(~alive, stable=True)[:size]  # the live items first
+        sub, sub_alive, shared = run(jax.tree.map(lambda x: x[idx], items), alive[idx], shared, nxt)
+        items = jax.tree.map(lambda x, y: x.at[idx].set(y), items, sub)
+        alive = alive.at[idx].set(sub_alive)
+    return items, alive, shared
+
+
+def _bfs_planes(free: Array, front: Array, nbits: int, max_depth: int | None):
+    """The packed wavefront: (visited (N, H, Wp), distance bit planes (B, N, H, Wp)) from ``front``.
+
+    free: (1 or N, H, Wp) uint32 (one mask for all sources, or one per source); front: (N, H, Wp).
+    """
+    planes = jnp.zeros((nbits,) + front.shape, jnp.uint32)  # distance 0 at the sources: no bits set
+    bit = jnp.arange(nbits, dtype=jnp.uint32).reshape((nbits, 1, 1, 1))
+
+    def layer(k, front, visited, planes):
+        nf = dilate4_packed(front) & free & ~visited
+        ones = jnp.uint32(0) - ((jnp.uint32(k + 1) >> bit) & jnp.uint32(1))  # all-ones where bit b of k+1 is set
+        return nf, visited | nf, planes | (nf[None] & ones)
+
+    if max_depth is None:
+        def body(carry):
+            k, front, visited, planes = carry
+            return (k + 1, *layer(k, front, visited, planes))
+
+        _, _, visited, planes = lax.while_loop(lambda cr: jnp.any(cr[1] != 0), body, (jnp.int32(0), front, front, planes))
+    else:
+        _, visited, planes = lax.fori_loop(0, int(max_depth), lambda k, cr: layer(k, *cr), (front, front, planes))
+    return visited, planes
+
+
+def _planes_to_float(visited: Array, planes: Array, w: int) -> Array:
+    dist = sum(unpack_cols(planes[b], w) << jnp.uint32(b) for b in range(planes.shape[0]))
+    return jnp.where(unpack_cols(visited, w) != 0, dist.astype(jnp.float32), UNREACHABLE)
+
+
 def bfs_fields(obstacles: Array, sources: Array, max_depth: int | None = None) -> Array:
     """Unit-cost 4-connected BFS distance from each source cell (the shared engine).
 
@@ -105,29 +172,21 @@ def bfs_fields(obstacles: Array, sources: Array, max_depth: int | None = None) -
     against ~10 byte-wide operations per cell for a bool frontier with a float32 distance array.
     """
     h, w = obstacles.shape
-    n = sources.shape[0]
     deepest = h * w - 1 if max_depth is None else int(max_depth)
-    nbits = max(1, deepest.bit_length())
     free = pack_cols(~obstacles)[None]  # (1, H, Wp)
-    front = packed_onehot(n, h, free.shape[-1], sources) & free
-    planes = jnp.zeros((nbits,) + front.shape, jnp.uint32)  # distance 0 at the sources: no bits set
-    bit = jnp.arange(nbits, dtype=jnp.uint32).reshape((nbits, 1, 1, 1))
+    front = packed_onehot(sources.shape[0], h, free.shape[-1], sources) & free
+    visited, planes = _bfs_planes(free, front, max(1, deepest.bit_length()), max_depth)
+    return _planes_to_float(visited, planes, w)
 
-    def layer(k, front, visited, planes):
-        nf = dilate4_packed(front) & free & ~visited
-        ones = jnp.uint32(0) - ((jnp.uint32(k + 1) >> bit) & jnp.uint32(1))  # all-ones where bit b of k+1 is set
-        return nf, visited | nf, planes | (nf[None] & ones)
 
-    if max_depth is None:
-        def body(carry):
-            k, front, visited, planes = carry
-            return (k + 1, *layer(k, front, visited, planes))
-
-        _, _, visited, planes = lax.while_loop(lambda cr: jnp.any(cr[1] != 0), body, (jnp.int32(0), front, front, planes))
-    else:
-        _, visited, planes = lax.fori_loop(0, int(max_depth), lambda k, cr: layer(k, *cr), (front, front, planes))
-    dist = sum(unpack_cols(planes[b], w) << jnp.uint32(b) for b in range(nbits))
-    return jnp.where(unpack_cols(visited, w) != 0, dist.astype(jnp.float32), UNREACHABLE)
+def masked_bfs_fields(free: Array, sources: Array) -> Array:
+    """Unit BFS from ``sources[i]`` within its own cell mask ``free[i]``: (N, H, W) bool -> (N, H, W) float32
+    (``inf`` where not reached; a source outside its mask gives an all-``inf`` field)."""
+    n, h, w = free.shape
+    fp = pack_cols(free)
+    front = packed_onehot(n, h, fp.shape[-1], sources) & fp
+    visited, planes = _bfs_planes(fp, front, max(1, (h * w - 1).bit_length()), None)
+    return _planes_to_float(visited, planes, w)
 
 
 def distance_fields(obstacles: Array, goals: Array) -> Array:
@@ -143,7 +202,7 @@ def distance_fields(obstacles: Array, goals: Array) -> Array:
     return bfs_fields(obstacles, goals)
 
 
-def weighted_distance_fields(obstacles: Array, goals: Array, weights: Array) -> Array:
+def weighted_distance_fields(obstacles: Array, goals: Array, weights: Array, active: Array | None = None) -> Array:
     """Weighted cost-to-go under per-agent vertex weights (Bellman relaxation to a fixed point).
 
     Args:
@@ -151,27 +210,52 @@ def weighted_distance_fields(obstacles: Array, goals: Array, weights: Array) -> 
       goals: (N, 2) int32 (row, col).
       weights: (N, H, W) float32 > 0, cost of entering each cell (1 everywhere = unit BFS). Values on
         obstacles are ignored (obstacles are never entered).
+      active: optional (N,) bool; an inactive field is not computed and comes back all ``inf``.
     Returns:
       (N, H, W) float32 ``J(v) = min over paths v -> g of the sum of weights of the cells entered``
       (the start cell is not paid, the goal is); ``UNREACHABLE`` (+inf) for obstacles / other
       components.
+
+    The relaxation starts from an upper bound instead of +inf: the unit BFS from the goal through the
+    cells of weight exactly 1 (``masked_bfs_fields``; its hop counts are float sums of ones, so each
+    is the float cost of a real path). That bound is exact wherever the best path avoids every cell of
+    another weight, so only the cells whose best path pays a weight are still relaxed, for as many
+    iterations as their path has hops up to its last such cell. Relaxation from any bound between the
+    fixed point and the +inf start ends at the same fixed point, bit for bit (the updates are monotone
+    in float32 too), and converged fields stop costing (``staged_while``).
     """
+    n = goals.shape[0]
+    on = jnp.ones((n,), bool) if active is None else active
+    free = ~obstacles
+    goal = _goal_onehot(obstacles.shape, goals, free) & on[:, None, None]
+    w = jnp.where(free[None], weights.astype(jnp.float32), UNREACHABLE)
+    unit = free[None] & (w == 1.0) & on[:, None, None]
+    upper = masked_bfs_fields(unit, goals)  # all inf when the goal's own weight is not 1
+    dist0 = jnp.where(goal, 0.0, upper).astype(jnp.float32)
+
+    def step(items, alive, _):
+        dist, w = items
+        new = jnp.where(free[None], jnp.minimum(dist, _min4(w + dist)), UNREACHABLE)
+        return (new, w), jnp.any(new != dist, axis=(1, 2)), ()
+
+    (dist, _), _, _ = staged_while(step, (dist0, w), on)
+    return dist
+
+
+def weighted_distance_fields_reference(obstacles: Array, goals: Array, weights: Array) -> Array:
+    """The plain joint Jacobi relaxation from +inf (the definition ``weighted_distance_fields`` is
+    tested against, bit for bit)."""
     free = ~obstacles
     goal = _goal_onehot(obstacles.shape, goals, free)
     w = jnp.where(free[None], weights.astype(jnp.float32), UNREACHABLE)
     dist0 = jnp.where(goal, 0.0, UNREACHABLE).astype(jnp.float32)
 
-    def cond(carry):
-        return carry[1]
-
     def body(carry):
         dist, _ = carry
-        new = jnp.minimum(dist, _min4(w + dist))
-        new = jnp.where(free[None], new, UNREACHABLE)
+        new = jnp.where(free[None], jnp.minimum(dist, _min4(w + dist)), UNREACHABLE)
         return new, jnp.any(new < dist)
 
-    dist, _ = lax.while_loop(cond, body, (dist0, jnp.bool_(True)))
-    return dist
+    return lax.while_loop(lambda c: c[1], body, (dist0, jnp.bool_(True)))[0]
 
 
 def next_cells(obstacles: Array, positions: Array) -> Array:
@@ -222,6 +306,23 @@ def greedy_actions(fields: Array, obstacles: Array, positions: Array, weights: A
     return jnp.where(ok, best, 0)
 
 
+def greedy_successors(fields: Array, obstacles: Array) -> Array:
+    """The cell ``greedy_actions`` (unit weights) moves to from every cell, for every agent.
+
+    Returns (N, H * W) int32 flat cell ids (``row * W + col``); a cell where the agent would wait maps
+    to itself. Same costs and tie-break as ``greedy_actions``, on whole fields at once.
+    """
+    n, h, w = fields.shape
+    inf = jnp.array(jnp.inf, fields.dtype)
+    # action order up, down, left, right: the neighbour each action enters (+inf off the grid)
+    cost = jnp.stack([_shift(fields, dr, dc, inf) for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1))], 1) + 1.0
+    best = jnp.argmin(cost, axis=1)  # first minimiser = lowest action id
+    ok = (fields > 0) & jnp.isfinite(fields) & jnp.isfinite(jnp.min(cost, axis=1))
+    step = jnp.array([-w, w, -1, 1], jnp.int32)[best]
+    cells = jnp.arange(h * w, dtype=jnp.int32).reshape(h, w)
+    return jnp.where(ok, cells + step, cells).reshape(n, h * w)
+
+
 def shortest_path_rollout(
     fields: Array, obstacles: Array, positions: Array, horizon: int, weights: Array | None = None
 ) -> Array:
@@ -238,6 +339,20 @@ def shortest_path_rollout(
     Returns:
       (N, horizon + 1, 2) int32, ``out[:, 0] = positions``.
     """
+
+    if weights is None:  # one gather per step from the successor table
+        w = obstacles.shape[1]
+        succ = greedy_successors(fields, obstacles)
+        rows = jnp.arange(positions.shape[0])
+
+        def body_table(cell, _):
+            nxt = succ[rows, cell]
+            return nxt, nxt
+
+        start = positions[:, 0] * w + positions[:, 1]
+        _, flat = lax.scan(body_table, start, None, length=horizon)
+        flat = jnp.concatenate([start[None], flat], axis=0).T
+        return jnp.stack([flat // w, flat % w], axis=-1).astype(jnp.int32)
 
     def body(pos, _):
         a = greedy_actions(fields, obstacles, pos, weights)

@@ -230,3 +230,81 @@ def test_fields_vmap_over_episodes_equals_loop():
     batched = jax.vmap(cost2go.distance_fields)(jnp.asarray(obs), jnp.asarray(goals))
     for b in range(2):
         np.testing.assert_array_equal(np.asarray(batched[b]), np.asarray(cost2go.distance_fields(jnp.asarray(obs[b]), jnp.asarray(goals[b]))))
+
+
+def _penalty_scene(obst, rng, n, integer):
+    """Goals and sparse penalties like STEAM's: a few cells of weight 1 + D**2 per field (some on goals)."""
+    free = np.argwhere(~obst)
+    goals = free[rng.choice(len(free), size=n, replace=False)]
+    w = np.ones((n,) + obst.shape, np.float32)
+    for i in range(n):
+        cells = free[rng.choice(len(free), size=int(rng.integers(0, 6)), replace=False)]
+        d = rng.integers(0, 7, size=len(cells)).astype(np.float32)
+        w[i, cells[:, 0], cells[:, 1]] += d * d if integer else 0.37 * d * d + 0.013
+    w[0, goals[0][0], goals[0][1]] = 5.0  # a penalised goal: the warm start is empty for this field
+    return goals, w
+
+
+@pytest.mark.parametrize("integer", [True, False])
+@pytest.mark.parametrize("kind", ["random", "maze"])
+def test_weighted_fields_bit_identical_to_plain_jacobi(kind, integer):
+    from steam_jax import maps
+
+    text = maps.random_map(4, 24, 40, 0.3) if kind == "random" else maps.maze_map(2, 25, 41)
+    obst = maps.parse_map(text).obstacles
+    rng = np.random.default_rng(7 + integer)
+    goals, w = _penalty_scene(obst, rng, 12, integer)
+    args = (jnp.asarray(obst), jnp.asarray(goals, jnp.int32), jnp.asarray(w))
+    got = np.asarray(jax.jit(cost2go.weighted_distance_fields)(*args))
+    ref = np.asarray(jax.jit(cost2go.weighted_distance_fields_reference)(*args))
+    assert np.array_equal(got, ref)  # bit for bit, inf included
+    assert np.isfinite(got).any() and (got > np.asarray(cost2go.distance_fields(*args[:2]))).any()
+    active = jnp.asarray(np.arange(12) % 3 != 0)
+    part = np.asarray(jax.jit(cost2go.weighted_distance_fields)(*args, active))
+    assert np.array_equal(part[np.asarray(active)], ref[np.asarray(active)])
+    assert np.all(np.isinf(part[~np.asarray(active)]))
+
+
+def test_staged_while_equals_plain_loop():
+    # item i counts up to its own limit; shared counter = number of iterations of the plain loop
+    limits = jnp.asarray([0, 3, 17, 1, 9, 9, 40, 2, 5, 0, 33], jnp.int32)
+
+    def step(items, alive, k):
+        x, lim = items
+        x = jnp.where(alive, x + 1, x)
+        return (x, lim), x < lim, k + 1
+
+    for shrink in (2, 4, 100):
+        (x, _), alive, k = cost2go.staged_while(step, (jnp.zeros_like(limits), limits), limits > 0, jnp.int32(0), shrink)
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(limits))
+        assert not np.asarray(alive).any() and int(k) == 40
+
+
+def test_masked_bfs_fields_match_python_bfs():
+    rng = np.random.default_rng(11)
+    obst = rng.random((7, 35)) < 0.2
+    free = np.argwhere(~obst)
+    src = free[rng.choice(len(free), 5, replace=False)]
+    masks = np.stack([~obst & (rng.random(obst.shape) > 0.1) for _ in range(5)])
+    masks[0, src[0][0], src[0][1]] = False  # a source outside its mask: all inf
+    got = np.asarray(cost2go.masked_bfs_fields(jnp.asarray(masks), jnp.asarray(src, jnp.int32)))
+    for i in range(5):
+        np.testing.assert_array_equal(got[i], py_bfs(~masks[i], tuple(src[i])))
+
+
+def test_successor_table_rollout_equals_action_loop():
+    obst = SCENES[2][1].copy()
+    rng = np.random.default_rng(13)
+    free = np.argwhere(~obst)
+    idx = rng.choice(len(free), size=16, replace=False)
+    starts, goals = free[idx[:8]], free[idx[8:]]
+    goals[0] = starts[0]  # on its goal: waits
+    obst[tuple(goals[1])] = True  # an unreachable goal: all-inf field, waits
+    f = cost2go.distance_fields(jnp.asarray(obst), jnp.asarray(goals))
+    got = np.asarray(cost2go.shortest_path_rollout(f, jnp.asarray(obst), jnp.asarray(starts), 30))
+    pos, ref = jnp.asarray(starts), [np.asarray(starts)]
+    for _ in range(30):
+        pos = pos + jnp.asarray(MOVES_NP)[cost2go.greedy_actions(f, jnp.asarray(obst), pos)]
+        ref.append(np.asarray(pos))
+    np.testing.assert_array_equal(got, np.stack(ref, 1))
+    assert (got[0] == starts[0]).all() and (got[1] == starts[1]).all()

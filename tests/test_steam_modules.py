@@ -346,3 +346,63 @@ def test_congestion_points_match_brute_force():
         assert got == expect and int(pts.num_found) == len(expect)
         assert np.all(np.diff(np.asarray(pts.h)[v]) >= 0)
     assert len(expect) > 3
+
+
+def _probe_one_by_one(obstacles, fields, positions, goals, agents, cells, valid, penalty):
+    """The probe without de-duplication: every (agent, vertex) entry searched on its own."""
+    p, g = positions[agents], goals[agents]
+    j_here = fields[agents, p[:, 0], p[:, 1]]
+    ok = valid & jnp.isfinite(j_here) & ~jnp.all(p == cells, axis=-1)
+    bound = jnp.where(ok, j_here + penalty, 0.0)
+    d = jnp.stack([spatial.avoid_distance(obstacles, p[k:k + 1], g[k:k + 1], cells[k:k + 1], bound[k:k + 1])[0]
+                   for k in range(agents.shape[0])])
+    changed = ok & (d < j_here + penalty)
+    detour = jnp.where(changed, jnp.minimum(d, j_here + penalty) - j_here, penalty)
+    return changed, detour
+
+
+def _dense_obs(seed, size, n, steps=128):
+    from steam_jax import env, maps, runner, tasks
+
+    task = tasks.sample_task(jax.random.PRNGKey(seed), maps.random_map(seed, size, size, 0.3), n)
+    st = env.reset(env.EnvConfig(max_episode_steps=steps), task)
+    return runner.observation(st, cost2go.distance_fields(st.obstacles, st.goals), jnp.zeros((n,), jnp.int32))
+
+
+def test_probe_searches_each_pair_once_with_the_same_results():
+    obs = _dense_obs(3, 12, 24)
+    rng = np.random.default_rng(0)
+    agents = jnp.asarray(rng.integers(0, 24, 40), jnp.int32)
+    paths = paths_jit(obs.fields, obs.obstacles, obs.positions, 12)
+    cells = paths[agents, jnp.asarray(rng.integers(1, 8, 40))]  # vertices on the agents' own paths
+    agents, cells = jnp.concatenate([agents, agents[:10]]), jnp.concatenate([cells, cells[:10]])  # duplicates
+    valid = jnp.asarray(rng.random(50) < 0.85)
+    args = (obs.obstacles, obs.fields, obs.positions, obs.goals, agents, cells, valid, jnp.float32(1e4))
+    got = probe_jit(*args)
+    ref = _probe_one_by_one(*args)
+    for a, b in zip(got, ref):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.asarray(got[0]).any() and (np.asarray(got[1])[np.asarray(got[0])] > 0).any()
+
+
+def test_update_equals_the_plain_algorithms(monkeypatch):
+    """The whole congestion-aware update with the fast exact algorithms (warm-started staged fields,
+    successor-table prediction, packed sorts, de-duplicated staged probes) equals the plain ones."""
+    from steam_jax import ops
+    from steam_jax.steam import wrapper
+
+    obs = jax.tree.map(lambda *x: jnp.stack(x), *[_dense_obs(s, 14, 40) for s in (1, 2)])
+    cfg = SteamConfig(max_points=48, max_rerouted=24)
+    fn = jax.vmap(lambda o: congestion_update(cfg, make_params(cfg), o))
+    fast = jax.jit(fn)(obs)
+    assert int(fast["points"].num_found.min()) > 10 and int(fast["rerouted"].sum()) > 4
+
+    monkeypatch.setattr(cost2go, "weighted_distance_fields", lambda o, g, w, active=None: cost2go.weighted_distance_fields_reference(o, g, w))
+    monkeypatch.setattr(wrapper, "predict_paths", lambda f, o, p, h: cost2go.shortest_path_rollout(f, o, p, h, jnp.ones_like(f)))
+    monkeypatch.setattr(predict, "stable_argsort", lambda k, bound: jnp.argsort(k, axis=-1, stable=True))
+    monkeypatch.setattr(predict, "first_true", lambda m, size: jnp.nonzero(m, size=size, fill_value=0)[0])
+    monkeypatch.setattr(spatial, "probe", _probe_one_by_one)
+    plain = jax.jit(fn)(obs)
+    assert ops.first_true is not predict.first_true  # the plain forms were traced
+    for (path, a), (_, b) in zip(jax.tree_util.tree_leaves_with_path(fast), jax.tree_util.tree_leaves_with_path(plain)):
+        assert np.array_equal(np.asarray(a), np.asarray(b)), jax.tree_util.keystr(path)

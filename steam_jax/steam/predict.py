@@ -25,6 +25,7 @@ from flax import struct
 from jax import lax
 
 from steam_jax import cost2go
+from steam_jax.ops import first_true, stable_argsort
 from steam_jax.types import Array
 
 
@@ -70,12 +71,13 @@ def predict_paths(fields: Array, obstacles: Array, positions: Array, horizon: in
 GROUP = 4  # default window: agents sharing a (vertex, h) that are paired by the sorted-window scan
 
 
-def _window_pairs(keys: Array, ids: Array, group: int):
+def _window_pairs(keys: Array, ids: Array, group: int, bound: int | None = None):
     """Pairs of equal keys within ``group - 1`` positions of each other in sorted order.
 
-    keys, ids: (H, N). Returns (mask, a, b) each (H, N, group - 1): positions t and t + d (d >= 1).
+    keys, ids: (H, N); ``bound``: static, keys lie in ``[0, bound)`` (None: unknown).
+    Returns (mask, a, b) each (H, N, group - 1): positions t and t + d (d >= 1).
     """
-    order = jnp.argsort(keys, axis=1, stable=True)
+    order = stable_argsort(keys, bound)
     sk = jnp.take_along_axis(keys, order, axis=1)
     sid = jnp.take_along_axis(ids, order, axis=1)
     n = keys.shape[1]
@@ -127,6 +129,7 @@ def congestion_points(
     detect_swaps: bool = False,
     group: int = GROUP,
     h_limit: Array | None = None,
+    num_cells: int | None = None,
 ) -> CongestionPoints:
     """All pairwise congestion points of the predicted paths, earliest ``max_points`` kept.
 
@@ -145,17 +148,20 @@ def congestion_points(
       detect_swaps: static; also report edge swaps.
       group: static pairing window (>= 2).
       h_limit: optional traced int: offsets h > h_limit are ignored (they lie beyond the episode).
+      num_cells: static number of map cells (H_map * W_map), if known: cell ids lie below it, which
+        lets the per-offset sort run on packed keys (same order).
     """
     n, hp1, _ = paths.shape
     cid = paths[..., 0] * width + paths[..., 1]  # (N, H+1)
     big = jnp.iinfo(jnp.int32).max
     ids = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), (hp1 - 1, n))
-    sentinel = big - ids  # unique per agent: inactive agents never match
+    # unique per agent, so inactive agents never match; above every cell id when the map size is known
+    sentinel = big - ids if num_cells is None else num_cells + ids
     live = jnp.broadcast_to(active[None, :], (hp1 - 1, n))
     if h_limit is not None:
         live = live & (jnp.arange(1, hp1)[:, None] <= h_limit)
     cur = jnp.where(live, cid[:, 1:].T, sentinel)  # (H, N) cell at offset h = 1..H
-    m_v, a_v, b_v, sk = _window_pairs(cur, ids, group)
+    m_v, a_v, b_v, sk = _window_pairs(cur, ids, group, None if num_cells is None else num_cells + n)
     num_found = _num_equal_pairs(sk)
     kinds = [(m_v, a_v, b_v)]
     if detect_swaps:
@@ -192,7 +198,7 @@ def congestion_points(
     b_all = jnp.stack([k[2] for k in kinds], axis=1).reshape(-1)
     flat = mask.reshape(-1)
     per_h = len(kinds) * n * (group - 1)
-    (idx,) = jnp.nonzero(flat, size=max_points, fill_value=0)
+    idx = first_true(flat, max_points)
     num_paired = jnp.sum(flat, dtype=jnp.int32)
     valid = jnp.arange(max_points) < num_paired
     h = (idx // per_h + 1).astype(jnp.int32)

@@ -55,25 +55,25 @@ def avoid_distance(obstacles: Array, sources: Array, targets: Array, removed: Ar
     found0 = _packed_bit(src, targets)
     dist0 = jnp.where(found0, 0.0, jnp.inf).astype(jnp.float32)
 
-    def alive(front, found, k):
+    def alive(front, found, k, bound, tgt_blocked):
         nonempty = jnp.any(front != 0, axis=(1, 2))
         return ~found & nonempty & (k.astype(jnp.float32) < bound) & ~tgt_blocked
 
-    def cond(carry):
-        front, _, found, _, k = carry
-        return jnp.any(alive(front, found, k))
-
-    def body(carry):
-        front, visited, found, dist, k = carry
-        run = alive(front, found, k)
+    def step(items, run, k):
+        front, visited, found, dist, targets, bound, tgt_blocked = items
         nf = cost2go.dilate4_packed(front) & free & ~visited
         nf = jnp.where(run[:, None, None], nf, jnp.uint32(0))
         hit = _packed_bit(nf, targets)
         dist = jnp.where(hit & ~found, (k + 1).astype(jnp.float32), dist)
-        return nf, visited | nf, found | hit, dist, k + 1
+        found = found | hit
+        items = (nf, visited | nf, found, dist, targets, bound, tgt_blocked)
+        return items, alive(nf, found, k + 1, bound, tgt_blocked), k + 1
 
-    carry = (src, src | blocked, found0, dist0, jnp.int32(0))
-    _, _, found, dist, _ = lax.while_loop(cond, body, carry)
+    # Probes finish at different depths; finished ones drop out of the work (bit-identical).
+    k0 = jnp.int32(0)
+    items = (src, src | blocked, found0, dist0, targets, bound, tgt_blocked)
+    items, _, _ = cost2go.staged_while(step, items, alive(src, found0, k0, bound, tgt_blocked), k0)
+    found, dist = items[2], items[3]
     return jnp.where(found & ~tgt_blocked, dist, jnp.inf)
 
 
@@ -102,9 +102,19 @@ def probe(
     j_here = fields[agents, p[:, 0], p[:, 1]]
     at_v = jnp.all(p == cells, axis=-1)
     ok = valid & jnp.isfinite(j_here) & ~at_v
+    # A probe depends only on (agent, vertex): a pair that occurs several times (several partners
+    # at one cell, or one cell at several offsets) is searched once, by its first occurrence.
+    h, w = obstacles.shape
+    key = jnp.where(ok, agents * (h * w) + cells[:, 0] * w + cells[:, 1], jnp.iinfo(jnp.int32).max)
+    order = jnp.argsort(key, stable=True)
+    sk = key[order]
+    pos = jnp.arange(key.shape[0])
+    head = jnp.concatenate([jnp.ones((1,), bool), sk[1:] != sk[:-1]])
+    rep = jnp.zeros_like(order).at[order].set(order[lax.cummax(jnp.where(head, pos, 0))])
+    first = ok & (rep == pos)
     # BFS from p towards g: the hop count equals the cost of the cells entered (unit weights).
-    bound = jnp.where(ok, j_here + penalty, 0.0)
-    d_avoid = avoid_distance(obstacles, p, g, cells, bound)
+    bound = jnp.where(first, j_here + penalty, 0.0)
+    d_avoid = avoid_distance(obstacles, p, g, cells, bound)[rep]
     changed = ok & (d_avoid < j_here + penalty)
     j_hat = jnp.minimum(d_avoid, j_here + penalty)
     detour = jnp.where(changed, j_hat - j_here, penalty)
@@ -172,7 +182,7 @@ def corrected_fields(
     wanted = priority < big
     slot_ok = wanted[order]
     w = 1.0 + pen[order]
-    new = cost2go.weighted_distance_fields(obstacles, goals[order], w)
+    new = cost2go.weighted_distance_fields(obstacles, goals[order], w, active=slot_ok)
     if form == "exit":
         g = goals[order]
         pen_g = pen[order][jnp.arange(m), g[:, 0], g[:, 1]]

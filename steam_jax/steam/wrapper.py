@@ -169,7 +169,7 @@ def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) 
     if cfg.full_horizon:
         left = (cfg.episode_steps - obs.step).astype(jnp.int32)
         h_limit = jnp.where(left >= 1, left, horizon)
-    pts = congestion_points(paths, in_points, wm, k, cfg.detect_swaps, cfg.pair_group, h_limit)
+    pts = congestion_points(paths, in_points, wm, k, cfg.detect_swaps, cfg.pair_group, h_limit, hm * wm)
     out = {"points": pts, "paths": paths, "parked": parked}
 
     need_probe = cfg.spatial or cfg.temporal_points == "residual"

@@ -1,0 +1,234 @@
+"""STEAM's update cost, against the bare policy and against an earlier version of the package.
+
+    # side by side with a frozen copy of an earlier commit (``git worktree add BASE <rev>``)
+    python experiments/bench/steam_speed.py --cells scaling64,scaling20,sweep27 --episodes 32 \
+        --baseline-src BASE
+    # where the update's time goes (this version only)
+    python experiments/bench/steam_speed.py --profile --episodes 16
+
+Cells (greedy, argmax, soft collisions, ``--max-steps`` 128; E distinct random maps of density 0.3 with
+``tasks.sample_task`` tasks, as in ``scaling.py``):
+
+* ``scaling64``: 64 agents on 64x64; ``scaling20``: 64 agents on 20x20;
+* ``sweep27``: greedy + STEAM over alpha x gamma_time x gamma_dist = 3 x 3 x 3 settings of the 20x20 tasks,
+  one ``runner.sweep_rollout``.
+
+Each (cell, arm, source) runs in its own process (``PYTHONPATH`` = the source), so the baseline imports
+its own code; the rounds alternate between the sources so that a change in the machine's load hits both.
+Per call: one jitted ``runner.batch_rollout`` of all E episodes (compile excluded), wall and CPU seconds.
+The table prints the ratio of greedy + STEAM to greedy alone, and of the baseline to this version; the
+last column says whether every episode's metrics are identical between the two sources.
+
+``--profile``: the parts of one congestion-aware update (prediction, points, probes, corrected fields)
+on the first observation of the cell's episodes, vmapped over them, with the iterations the weighted
+relaxation needs per field against the batch maximum.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import subprocess
+import sys
+from functools import partial
+from pathlib import Path
+
+import _timing
+
+CELLS = {"scaling64": (64, 64), "scaling20": (20, 64), "sweep27": (20, 64)}
+
+
+def _tasks(episodes, size, agents):
+    import jax
+
+    from steam_jax import maps, tasks
+
+    batch, seed = [], 0
+    while len(batch) < episodes:  # E distinct tasks (a map whose components cannot hold N is skipped)
+        m = maps.random_map(seed, size, size, 0.3)
+        try:
+            batch.append(tasks.sample_task(jax.random.fold_in(jax.random.PRNGKey(1), seed), m, agents))
+        except ValueError:
+            pass
+        seed += 1
+    return tasks.batch_tasks(batch)
+
+
+def _child(a) -> None:
+    import jax
+    import numpy as np
+
+    from steam_jax import runner
+    from steam_jax.env import EnvConfig
+    from steam_jax.policies.greedy import make_greedy_policy
+    from steam_jax.steam import SteamConfig, wrap
+
+    size, agents = CELLS[a.cell]
+    cfg = EnvConfig("soft", "nothing", a.max_steps, 5)
+    tb = _tasks(a.episodes, size, agents)
+    keys = jax.random.split(jax.random.PRNGKey(0), a.episodes)
+    greedy = make_greedy_policy()
+    policy = greedy if a.arm == "greedy" else wrap(greedy, SteamConfig(episode_steps=a.max_steps))
+    if a.cell == "sweep27" and a.arm != "greedy":
+        from steam_jax import sweep
+
+        grid = {"alpha": [0.1, 0.3, 0.5], "gamma_time": [2.0, 4.0, 8.0], "gamma_dist": [2.0, 4.0, 8.0]}
+        params = sweep.make_param_grid(policy.params, grid)[0]
+        fn = jax.jit(lambda p, t, k: runner.sweep_rollout(cfg, policy, p, t, k).metrics)
+    else:
+        params = policy.params
+        fn = jax.jit(lambda p, t, k: runner.batch_rollout(cfg, policy, p, t, k).metrics)
+    t = _timing.measure({"run": lambda: fn(params, tb, keys)}, repeats=a.repeats)["run"]
+    metrics = jax.device_get(fn(params, tb, keys))
+    digest = {k: hashlib.sha256(np.ascontiguousarray(np.asarray(v)).tobytes()).hexdigest() for k, v in metrics.items()}
+    print(json.dumps({"compile_s": t.compile_s, "wall": t.wall_min, "cpu": t.cpu_min,
+                      "csr": float(np.mean(metrics["CSR"])), "digest": digest}))
+
+
+def _same(a: dict, b: dict) -> str:
+    """'yes' when every metric both versions report is identical in every episode."""
+    common = sorted(set(a) & set(b))
+    diff = [k for k in common if a[k] != b[k]]
+    return f"NO ({', '.join(diff)})" if diff else f"yes ({len(common)} metrics)"
+
+
+def _run_child(src, a, cell, arm) -> dict:
+    env = dict(os.environ, PYTHONPATH=os.path.abspath(src))
+    cmd = [sys.executable, __file__, "--child", "--cell", cell, "--arm", arm, "--episodes", str(a.episodes),
+           "--max-steps", str(a.max_steps), "--repeats", str(a.repeats)]
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=src)
+    if out.returncode != 0:
+        raise RuntimeError(f"{cell}/{arm} under {src} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _profile(a) -> None:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from jax import lax
+
+    from steam_jax import cost2go, env, runner
+    from steam_jax.steam import SteamConfig, make_params
+    from steam_jax.steam import predict, spatial
+    from steam_jax.steam.wrapper import congestion_update
+
+    for cell in a.cells:
+        size, n = CELLS[cell]
+        cfg = env.EnvConfig(max_episode_steps=a.max_steps)
+        tb = _tasks(a.episodes, size, n)
+
+        def obs_of(task):
+            st = env.reset(cfg, task)
+            return runner.observation(st, cost2go.distance_fields(st.obstacles, st.goals), jnp.zeros((n,), jnp.int32))
+
+        obs = jax.jit(jax.vmap(obs_of))(tb)
+        scfg = SteamConfig(episode_steps=a.max_steps)
+        sp = make_params(scfg)
+        u = jax.jit(jax.vmap(lambda o: congestion_update(scfg, sp, o)))(obs)
+        horizon = scfg.resolved_horizon((size, size))
+        m = min(n, scfg.max_points, scfg.max_rerouted)
+        big = jnp.iinfo(jnp.int32).max
+
+        def parts(o, u):
+            return {
+                "predict": lambda: predict.predict_paths(o.fields, o.obstacles, o.positions, horizon),
+                "points": lambda: predict.congestion_points(u["paths"], o.active, size, scfg.max_points, False,
+                                                            scfg.pair_group, jnp.int32(a.max_steps), size * size),
+                "probes": lambda: spatial.probe(o.obstacles, o.fields, o.positions, o.goals,
+                                                u["points"].agents.reshape(-1), u["points"].cells.reshape(-1, 2),
+                                                jnp.repeat(u["points"].valid, 2), sp.penalty),
+                "fields": lambda: spatial.corrected_fields(o.obstacles, o.goals, o.fields, u["penalties"],
+                                                           jnp.where(u["rerouted"], 0, big), m, scfg.corrected_field),
+            }
+
+        fns = {name: jax.jit(jax.vmap(lambda o, u, name=name: parts(o, u)[name]())) for name in parts(obs, u)}
+        fns["update"] = jax.jit(jax.vmap(lambda o: congestion_update(scfg, sp, o)))
+        calls = {k: (lambda f=f, k=k: f(obs) if k == "update" else f(obs, u)) for k, f in fns.items()}
+        t = _timing.measure(calls, repeats=a.repeats)
+
+        def iters(o, pen, rer):  # iterations to convergence per field, from +inf and warm-started
+            order = jnp.argsort(~rer, stable=True)[:m]
+            w = jnp.where(~o.obstacles[None], 1.0 + pen[order], jnp.inf)
+            goal = cost2go._goal_onehot(o.obstacles.shape, o.goals[order], ~o.obstacles)
+            warm = cost2go.masked_bfs_fields(~o.obstacles[None] & (w == 1.0), o.goals[order])
+            out = []
+            for d0 in (jnp.where(goal, 0.0, jnp.inf), jnp.where(goal, 0.0, warm)):
+                def body(c):
+                    d, it, last = c
+                    new = jnp.where(~o.obstacles[None], jnp.minimum(d, cost2go._min4(w + d)), jnp.inf)
+                    return new, it + 1, jnp.where(jnp.any(new < d, axis=(1, 2)), it + 1, last)
+                out.append(lax.while_loop(lambda c: jnp.any(c[2] == c[1]), body, (d0, 0, jnp.zeros((m,), jnp.int32)))[2])
+            return out[0], out[1], rer[order]
+
+        cold, warm, wanted = (np.asarray(x) for x in jax.jit(jax.vmap(iters))(obs, u["penalties"], u["rerouted"]))
+        found = np.asarray(u["points"].num_found)
+        print(f"\n## {cell}: {n} agents, {size}x{size}, {a.episodes} episodes, first update; CPU ms per update "
+              f"of the batch (min of {a.repeats})")
+        print("| part | CPU ms | wall ms | share of the update |")
+        print("|---|---|---|---|")
+        for k, v in t.items():
+            print(f"| {k} | {v.cpu_min * 1e3:.1f} | {v.wall_min * 1e3:.1f} | {_timing.ratio(v.cpu_min, t['update'].cpu_min, '{:.0%}')} |")
+        print(f"points found per episode: mean {found.mean():.0f}, max {found.max()}; re-routed agents: mean "
+              f"{wanted.sum(1).mean():.1f} of {m} field slots")
+        for name, it in (("from +inf", cold), ("warm-started", warm)):
+            w_it = it[wanted]
+            print(f"relaxation iterations {name}: batch max {it.max()}, per-episode max (mean) {it.max(1).mean():.1f}, "
+                  f"re-routed fields mean {w_it.mean() if w_it.size else 0:.1f}, share of re-routed fields needing > 8: "
+                  f"{(w_it > 8).mean() if w_it.size else 0:.2f}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cells", default="scaling64,scaling20", help="comma-separated, of " + ", ".join(CELLS))
+    ap.add_argument("--episodes", type=int, default=32)
+    ap.add_argument("--max-steps", type=int, default=128)
+    ap.add_argument("--repeats", type=int, default=2, help="timed calls per process (least disturbed kept)")
+    ap.add_argument("--rounds", type=int, default=1, help="alternating rounds of processes per source")
+    ap.add_argument("--baseline-src", help="root of a checkout of an earlier version to compare against")
+    ap.add_argument("--profile", action="store_true", help="the parts of one update (this version only)")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--cell", help=argparse.SUPPRESS)
+    ap.add_argument("--arm", help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.child:
+        _child(a)
+        return 0
+    a.cells = [c for c in a.cells.split(",") if c]
+    unknown = [c for c in a.cells if c not in CELLS]
+    if unknown:
+        ap.error(f"unknown cells {unknown}; expected some of {sorted(CELLS)}")
+    if a.baseline_src and not (Path(a.baseline_src) / "steam_jax" / "__init__.py").is_file():
+        ap.error(f"--baseline-src {a.baseline_src!r} holds no steam_jax package")
+    print(_timing.provenance("steam_speed", f"{a.episodes} episodes per cell, {a.max_steps} steps"))
+    if a.profile:
+        _profile(a)
+        return 0
+    here = str(Path(__file__).resolve().parents[2])
+    sources = {"this": here} | ({"baseline": a.baseline_src} if a.baseline_src else {})
+    print("| cell | arm | source | compile s | wall s | CPU s | / greedy (wall) | baseline / this (wall) | metrics identical |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for cell in a.cells:
+        res = {}
+        for _ in range(a.rounds):
+            for arm in ("greedy", "steam"):
+                for name, src in sources.items():
+                    r = _run_child(src, a, cell, arm)
+                    best = res.get((arm, name))
+                    res[(arm, name)] = r if best is None or r["wall"] < best["wall"] else {**best, "compile_s": r["compile_s"]}
+        for arm in ("greedy", "steam"):
+            for name in sources:
+                r = res[(arm, name)]
+                base = res.get((arm, "baseline"))
+                same = "n/a" if base is None or name == "baseline" else _same(base["digest"], r["digest"])
+                print(f"| {cell} | {arm if arm == 'greedy' else 'greedy + STEAM' + (' x 27' if cell == 'sweep27' else '')} | {name} "
+                      f"| {r['compile_s']:.1f} | {r['wall']:.2f} | {r['cpu']:.2f} "
+                      f"| {_timing.ratio(r['wall'], res[('greedy', name)]['wall'])} "
+                      f"| {_timing.ratio(base['wall'], r['wall']) if base and name != 'baseline' else ''} | {same} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
