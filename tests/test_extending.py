@@ -127,3 +127,25 @@ def test_toy_filter_runs_by_name_in_evaluation_and_the_cli(toys, tmp_path):
     out = tmp_path / "r.json"
     assert cli.main(["eval", *TINY, "--shield", "freeze", "--out", str(out)]) == 0
     assert all(r["metrics"]["moves"] == 0 for r in json.loads(out.read_text()))
+
+
+def test_installed_packages_join_through_entry_points(monkeypatch):
+    import importlib.metadata
+
+    from steam_jax._registry import Registry
+
+    reg = Registry("policy", "steam_jax.policies")
+    loaded = []
+
+    class EntryPoint:  # what importlib.metadata yields for `[project.entry-points."steam_jax.policies"]`
+        def load(self):
+            return lambda: (loaded.append(1), reg.add("from-a-package", "entry"))
+
+    monkeypatch.setattr(importlib.metadata, "entry_points",
+                        lambda group: [EntryPoint()] if group == "steam_jax.policies" else [])
+    reg.add("built-in", "entry")
+    assert reg.get("built-in") == "entry" and not loaded  # a known name scans no installed package
+    assert reg.get("from-a-package") == "entry" and reg.names() == ("built-in", "from-a-package")
+    assert loaded == [1]  # loaded once
+    with pytest.raises(ValueError, match=r"unknown policy 'nope'; expected one of \('built-in', 'from-a-package'\)"):
+        reg.get("nope")
