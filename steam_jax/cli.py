@@ -410,6 +410,10 @@ def cmd_sweep(args) -> int:
     print("| setting | episodes | CSR | ISR | SoC | makespan |\n|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['label']} | {r['episodes']} | " + " | ".join(evaluation._fmt(k, r[k]) for k in ("CSR", "ISR", "SoC", "makespan")) + " |")
+    from steam_jax import report
+
+    for line in report.steam_warnings(results):  # a setting whose STEAM dropped congestion points or corrections
+        print(line)
     best = sweep.best_setting(rows)
     print(f"best: {best['label']}  CSR {evaluation._fmt('CSR', best['CSR'])}  ISR {evaluation._fmt('ISR', best['ISR'])}  SoC {evaluation._fmt('SoC', best['SoC'])}")
     if args.out_dir:

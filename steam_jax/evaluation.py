@@ -262,6 +262,11 @@ def evaluate(
     ``metrics``; None = PRIMAL2's reward (``primal2_reward``, ``primal2_reward_stale``), which the
     tables show.
 
+    A policy whose state holds STEAM's diagnostics (``steam.find_diagnostics``) adds the
+    ``steam.COUNTERS`` to every record's ``metrics``: points found and kept, re-routes and delays
+    dropped, pairs never formed, each summed over the episode's updates (docs/steam.md,
+    "Diagnostics"). Records of other policies have none of these keys.
+
     Everything is validated before anything is compiled (ValueError): the policy against the env
     (``Policy.episode_steps``), ``params`` (``Policy.check_params``; a sweep's whole grid), the tasks.
     """
@@ -272,6 +277,8 @@ def evaluate(
         from steam_jax.policies.primal2.rewards import primal2_reward_accumulator
 
         accumulators = (primal2_reward_accumulator(),)
+    from steam_jax import steam
+
     filters = tuple(filters)
     runner.check_static(env_config, policy, filters, tuple(f.params for f in filters), tuple(accumulators))
     episode_params = policy.episode_params
@@ -357,6 +364,9 @@ def evaluate(
             jax.block_until_ready(out.metrics)
             wall = time.perf_counter() - t0
             m = distributed.to_host(out.metrics)  # all-gathered when the mesh spans processes
+            diag = steam.find_diagnostics(out.policy_state)
+            if diag is not None:  # STEAM's per-episode counters (steam.COUNTERS) join the metrics
+                m.update(distributed.to_host(steam.episode_counters(diag)))
             if sweep_labels is None:
                 m = {name: v[None] for name, v in m.items()}
             steps_max = max(float(np.max(m["steps"])), 1.0)
@@ -435,7 +445,8 @@ def paired_differences(arm: Sequence[dict], ref: Sequence[dict], keys: Sequence[
 
 
 def summarize(results: Sequence[dict], keys: Sequence[str] = METRIC_KEYS, by: Sequence[str] = ("num_agents",)):
-    """Group records by algorithm and ``by`` fields -> list of rows {algorithm, <by>..., episodes, key: (mean, ci)}."""
+    """Group records by algorithm and ``by`` fields -> list of rows {algorithm, <by>..., episodes, key: (mean, ci)};
+    a row of STEAM records also has ``steam_counters``, the ``steam.COUNTERS`` summed over its episodes."""
     groups: dict[tuple, list[dict]] = {}
     for r in results:
         g = (r["algorithm"],) + tuple(r["env_grid_search"][b] for b in by)
@@ -447,6 +458,9 @@ def summarize(results: Sequence[dict], keys: Sequence[str] = METRIC_KEYS, by: Se
         for k in keys:
             vals = [r["metrics"][k] for r in recs if k in r["metrics"]]
             row[k] = mean_ci(vals) if vals else (float("nan"), float("nan"))
+        steam_recs = [r for r in recs if "steam_points_found" in r["metrics"]]
+        if steam_recs:  # sums, for the table's warning when STEAM dropped anything (report.steam_warnings)
+            row["steam_counters"] = report.steam_counter_sums(steam_recs)
         rows.append(row)
     return rows
 

@@ -44,10 +44,69 @@ def markdown_table(head: Sequence[str], rows: Iterable[Sequence]) -> str:
 
 def summary_table(rows, keys: Sequence[str], by: Sequence[str] = ("num_agents",)) -> str:
     """The table of ``evaluation.summarize`` rows: algorithm, the ``by`` fields, episodes, one
-    ``format_value`` column per key (runtime_per_step in ms)."""
+    ``format_value`` column per key (runtime_per_step in ms); below it one ``steam_warnings`` line per
+    arm whose STEAM dropped anything."""
     head = ["algorithm", *by, "episodes"] + [k + (" (ms)" if k == "runtime_per_step" else "") for k in keys]
-    return markdown_table(head, ([r["algorithm"], *[r[b] for b in by], r["episodes"]] + [format_value(k, r[k]) for k in keys]
-                                 for r in rows))
+    table = markdown_table(head, ([r["algorithm"], *[r[b] for b in by], r["episodes"]] + [format_value(k, r[k]) for k in keys]
+                                  for r in rows))
+    warnings = _steam_warning_lines((r["algorithm"], r.get("num_agents"), r["episodes"], r["steam_counters"])
+                                    for r in rows if "steam_counters" in r)
+    return "\n".join([table, *warnings])
+
+
+def steam_warnings(records) -> list[str]:
+    """One warning line per algorithm whose evaluation records show STEAM dropping work: congestion
+    points beyond the ``max_points`` buffer, pairs never formed (``pair_group``), re-routes beyond
+    ``max_rerouted`` or delays beyond ``max_delayed`` (the ``steam.COUNTERS`` of the records' metrics,
+    summed over the arm's episodes). ``[]`` when nothing was dropped or no record has the counters
+    (arms without STEAM). Every table of evaluation records prints them below itself."""
+    return _steam_warning_lines((r["algorithm"], r["env_grid_search"].get("num_agents"), 1, r["metrics"])
+                                for r in records if "steam_points_found" in r["metrics"])
+
+
+def steam_counter_sums(records) -> dict[str, int]:
+    """The ``steam.COUNTERS`` summed over ``records`` (every one must carry them)."""
+    from steam_jax.steam.wrapper import COUNTERS
+
+    return {k: int(sum(r["metrics"][k] for r in records)) for k in COUNTERS}
+
+
+def _steam_drops(c) -> list[str]:
+    """What summed STEAM counters ``c`` say was dropped, in words (empty: nothing)."""
+    unformed = int(c["steam_pairs_unformed"])
+    cut = int(c["steam_points_found"]) - int(c["steam_points_kept"]) - unformed
+    out = []
+    if cut:
+        out.append(f"{cut} of {int(c['steam_points_found'])} congestion points (the K buffer was full: raise max_points)")
+    if unformed:
+        out.append(f"{unformed} pairs never formed (more than pair_group agents on one cell: raise pair_group)")
+    if c["steam_reroutes_dropped"]:
+        out.append(f"{int(c['steam_reroutes_dropped'])} re-routes (raise max_rerouted)")
+    if c["steam_delays_dropped"]:
+        out.append(f"{int(c['steam_delays_dropped'])} delays (raise max_delayed)")
+    return out
+
+
+def _steam_warning_lines(items) -> list[str]:
+    """``items``: (algorithm, agents or None, episodes, counters) per record or summary row."""
+    from steam_jax.steam.wrapper import COUNTERS
+
+    arms: dict[str, dict] = {}
+    for alg, agents, episodes, c in items:
+        a = arms.setdefault(alg, {"episodes": 0, "agents": set(), **{k: 0 for k in COUNTERS}})
+        a["episodes"] += episodes
+        for k in COUNTERS:
+            a[k] += int(c[k])
+        if agents is not None and _steam_drops(c):
+            a["agents"].add(agents)
+    lines = []
+    for alg, a in arms.items():
+        parts = _steam_drops(a)
+        if parts:
+            at = f"; at {', '.join(map(str, sorted(a['agents'])))} agents" if a["agents"] else ""
+            lines.append(f"WARNING: STEAM dropped {', '.join(parts)} in {alg} ({a['episodes']} episodes{at}); its "
+                         "corrections there were cut short by its fixed buffers (SteamConfig)")
+    return lines
 
 
 def paired_table(label_head: Sequence[str], rows: Iterable, pairs: Sequence[str], keys: Sequence[str], *,

@@ -64,7 +64,8 @@ def table(cells, sets, policy: str) -> str:
             else:
                 body.append([n, len(a), fmt(sa["avg_throughput"]), report.MISSING, report.MISSING, fmt(sa["primal2_reward"], 1),
                              report.MISSING, f"{1e3 * sa['runtime_per_step'][0]:.1f} / {report.MISSING}"])
-        lines += [f"### {s} (lifelong, restart)", "", report.markdown_table(head, body), ""]
+        recs = [r for c in cells if c["set"] == s for r in c["records"]]
+        lines += [f"### {s} (lifelong, restart)", "", report.markdown_table(head, body), *report.steam_warnings(recs), ""]
     return "\n".join(lines)
 
 

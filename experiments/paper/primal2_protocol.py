@@ -169,7 +169,8 @@ def tables(cells, sets, policy: str) -> str:
         body = [[r["num_agents"], r["algorithm"], r["episodes"], *[report.format_value(k, r[k]) for k in KEYS],
                  *[_paper_cell(s, r["num_agents"], r["algorithm"][len(policy):], k) for k in ("CSR", "makespan", "runtime", "reward")]]
                 for r in rows]
-        md += [f"### {s} (PRIMAL2 Table I beside ours)\n", report.markdown_table(head, body), "", paired_table(recs, s, policy), ""]
+        md += [f"### {s} (PRIMAL2 Table I beside ours)\n", report.markdown_table(head, body), *report.steam_warnings(recs), "",
+               paired_table(recs, s, policy), ""]
     return "\n".join(md)
 
 

@@ -191,7 +191,7 @@ def main(argv=None):
             by_alias.setdefault(r["algorithm"], []).append(r)
         base, steam_alias = args.policy, args.policy + "-STEAM"
         md.append(f"## {set_name} ({env_config.max_episode_steps} steps, {episodes} episodes per row)\n")
-        md.append(table(by_alias, base, steam_alias) + "\n")
+        md.append("\n".join([table(by_alias, base, steam_alias), *report.steam_warnings(results)]) + "\n")
         md.append("Paired, same episodes and keys (mean ± 95% CI):\n\n" + paired_table(results, base, steam_alias) + "\n")
         for name, d in compares:
             f = d / f"{set_name}.json"

@@ -56,6 +56,9 @@ class SteamDiagnostics:
       cover_size: () int32; cover_exact: () bool (False if the greedy fallback was used).
       delayed_overflow: () int32 cover members without a slot.
       total_rerouted, total_delayed: () int32 running sums of agents re-routed / delayed per update.
+      total_kept, total_rerouted_dropped, total_delayed_overflow: () int32 running sums of
+        ``sum(points.valid)``, ``rerouted_dropped`` and ``delayed_overflow`` (what ``episode_counters``
+        reports).
     """
 
     num_updates: Array
@@ -79,6 +82,9 @@ class SteamDiagnostics:
     delayed_overflow: Array
     total_rerouted: Array
     total_delayed: Array
+    total_kept: Array
+    total_rerouted_dropped: Array
+    total_delayed_overflow: Array
 
 
 @struct.dataclass
@@ -143,6 +149,9 @@ def _empty_diag(cfg: SteamConfig, n: int) -> SteamDiagnostics:
         delayed_overflow=zi,
         total_rerouted=zi,
         total_delayed=zi,
+        total_kept=zi,
+        total_rerouted_dropped=zi,
+        total_delayed_overflow=zi,
     )
 
 
@@ -234,6 +243,8 @@ def _apply_update(cfg: SteamConfig, sparams: SteamParams, state: SteamState, obs
     pts = u["points"]
     rerouted = u.get("rerouted", jnp.zeros((n,), bool))
     delayed = (u["slot"] >= 0) if cfg.temporal else jnp.zeros((n,), bool)
+    rerouted_dropped = u.get("rerouted_dropped", jnp.int32(0))
+    delayed_overflow = u["overflow"] if cfg.temporal else jnp.int32(0)
     diag = d.replace(
         num_updates=d.num_updates + 1,
         update_step=obs.step.astype(jnp.int32),
@@ -247,7 +258,7 @@ def _apply_update(cfg: SteamConfig, sparams: SteamParams, state: SteamState, obs
         point_agent=u["point_agent"].astype(jnp.int32),
         point_detour=u["point_detour"].astype(jnp.float32),
         rerouted=rerouted,
-        rerouted_dropped=u.get("rerouted_dropped", jnp.int32(0)),
+        rerouted_dropped=rerouted_dropped,
         delayed=delayed,
         delay_cell=u["cell"] if cfg.temporal else d.delay_cell,
         delay_h=jnp.where(delayed, u["h"], 0) if cfg.temporal else d.delay_h,
@@ -256,6 +267,9 @@ def _apply_update(cfg: SteamConfig, sparams: SteamParams, state: SteamState, obs
         delayed_overflow=u["overflow"] if cfg.temporal else d.delayed_overflow,
         total_rerouted=d.total_rerouted + jnp.sum(rerouted, dtype=jnp.int32),
         total_delayed=d.total_delayed + jnp.sum(delayed, dtype=jnp.int32),
+        total_kept=d.total_kept + jnp.sum(pts.valid, dtype=jnp.int32),
+        total_rerouted_dropped=d.total_rerouted_dropped + rerouted_dropped,
+        total_delayed_overflow=d.total_delayed_overflow + delayed_overflow,
     )
     return state.replace(
         next_update=(obs.step + cfg.update_interval).astype(jnp.int32),
@@ -369,6 +383,35 @@ def validate_params(sparams: SteamParams) -> None:
 def diagnostics(state: SteamState) -> SteamDiagnostics | None:
     """The diagnostics of a wrapped policy state (``rollout(...).policy_state``)."""
     return state.diag
+
+
+#: per-episode counters of an evaluation record (``episode_counters``), each summed over the updates
+COUNTERS = ("steam_points_found", "steam_points_kept", "steam_reroutes_dropped", "steam_delays_dropped",
+            "steam_pairs_unformed")
+
+
+def find_diagnostics(tree) -> SteamDiagnostics | None:
+    """The ``SteamDiagnostics`` inside a policy state pytree, however the STEAM wrap is nested (plain,
+    batched or swept: the leaves keep their leading axes); None when there is none (a policy without
+    STEAM, or STEAM with only the emergent module, which predicts nothing). With several (STEAM
+    wrapped twice) the outermost, first in pytree order."""
+    found = [x for x in jax.tree_util.tree_leaves(tree, is_leaf=lambda x: isinstance(x, SteamDiagnostics))
+             if isinstance(x, SteamDiagnostics)]
+    return found[0] if found else None
+
+
+def episode_counters(diag: SteamDiagnostics) -> dict[str, Array]:
+    """``COUNTERS`` of the episode(s) ``diag`` describes, summed over their updates: points found
+    (every pair), points kept (the K buffer's valid rows; ``found - kept - pairs_unformed`` points
+    were dropped because the buffer was full), re-routes dropped (``max_rerouted``), delays dropped
+    (cover members without one of the ``max_delayed`` slots) and pairs never formed (``pair_group``)."""
+    return {
+        "steam_points_found": diag.total_points,
+        "steam_points_kept": diag.total_kept,
+        "steam_reroutes_dropped": diag.total_rerouted_dropped,
+        "steam_delays_dropped": diag.total_delayed_overflow,
+        "steam_pairs_unformed": diag.total_unpaired,
+    }
 
 
 def penalty_map(diag: SteamDiagnostics, num_agents: int, shape) -> np.ndarray:

@@ -1,0 +1,137 @@
+"""STEAM's per-episode counters in evaluation records, and the tables' warning when STEAM dropped work.
+
+The counters (``steam.COUNTERS``) are sums over an episode's updates of what the diagnostics report
+per update; a hand scene with one update gives their values directly, an evaluated cell is checked
+against the per-update diagnostics traced step by step."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from steam_jax import cost2go, evaluation, maps, report, runner
+from steam_jax.env import EnvConfig
+from steam_jax.policies.greedy import make_greedy_policy
+from steam_jax.steam import COUNTERS, SteamConfig, episode_counters, find_diagnostics, wrap
+from steam_jax.types import Task
+
+
+def _task(obstacles, starts, goals):
+    return Task(obstacles=jnp.asarray(obstacles), starts=jnp.asarray(starts, jnp.int32),
+                goals=jnp.asarray(goals, jnp.int32)[:, None], map_shape=jnp.asarray(np.shape(obstacles), jnp.int32))
+
+
+def _one_update_counters(cfg, obstacles, starts, goals):
+    """Counters of a 3-step episode: one update (at step 0; the next would be at step 5)."""
+    pol = wrap(make_greedy_policy(), cfg)
+    out = jax.jit(lambda t, k: runner.rollout(EnvConfig("soft", "nothing", 3), pol, pol.params, t, k))(
+        _task(obstacles, starts, goals), jax.random.PRNGKey(0))
+    diag = find_diagnostics(out.policy_state)
+    assert int(diag.num_updates) == 1
+    return {k: int(v) for k, v in episode_counters(diag).items()}, diag
+
+
+def test_counters_of_one_update_by_hand():
+    # Open 5x5 grid, every goal the centre: agents 0-3 start next to it, 4 and 5 two cells away. At
+    # h = 1 agents 0-3 share the centre (6 pairs), at h = 2 all six do (15): 21 points. A window of
+    # pair_group = 4 forms 0+1+2+3+3+3 = 12 of the 15 at h = 2: 3 never formed, 18 formed, and a
+    # K = 10 buffer keeps 10 of them (8 dropped). With one delay slot, all cover members but one lose
+    # their delay (the cover of the K4 at h = 1 alone has 3 members).
+    cfg = SteamConfig(spatial=False, emergent=False, horizon=2, max_points=10, pair_group=4, max_delayed=1)
+    c, diag = _one_update_counters(cfg, np.zeros((5, 5), bool), [(1, 2), (3, 2), (2, 1), (2, 3), (0, 2), (2, 0)],
+                                   [(2, 2)] * 6)
+    assert int(diag.cover_size) >= 3
+    assert c == {"steam_points_found": 21, "steam_points_kept": 10, "steam_reroutes_dropped": 0,
+                 "steam_delays_dropped": int(diag.cover_size) - 1, "steam_pairs_unformed": 3}
+    rec = {"algorithm": "greedy+steam", "env_grid_search": {"num_agents": 6}, "metrics": c}
+    (line,) = report.steam_warnings([rec])
+    assert line.startswith("WARNING: STEAM dropped 8 of 21 congestion points")
+    assert "3 pairs never formed" in line and f"{c['steam_delays_dropped']} delays (raise max_delayed)" in line
+    assert "re-routes" not in line and "greedy+steam (1 episodes; at 6 agents)" in line
+
+    # Two re-routable agents (tests/test_steam_composition.py, TWIN) and a buffer for one field.
+    twin = np.array([[ch == "#" for ch in r] for r in ["...........", ".#.#...#.#.", "...........", "##.#####.##",
+                                                       "##.#####.##"]])
+    starts, goals = [(2, 0), (0, 2), (2, 10), (0, 8)], [(2, 4), (4, 2), (2, 6), (4, 8)]
+    c, _ = _one_update_counters(SteamConfig(temporal=False, emergent=False, max_points=8, max_rerouted=1, episode_steps=3), twin, starts, goals)
+    assert c["steam_reroutes_dropped"] == 1 and c["steam_points_found"] == c["steam_points_kept"] == 2
+    (line,) = report.steam_warnings([{"algorithm": "a", "env_grid_search": {"num_agents": 4}, "metrics": c}])
+    assert line.startswith("WARNING: STEAM dropped 1 re-routes (raise max_rerouted) in a")
+    c, _ = _one_update_counters(SteamConfig(temporal=False, emergent=False, max_points=8, episode_steps=3), twin, starts, goals)
+    assert c["steam_reroutes_dropped"] == 0
+    assert report.steam_warnings([{"algorithm": "a", "env_grid_search": {"num_agents": 4}, "metrics": c}]) == []
+
+
+CFG = EnvConfig("soft", "nothing", 24, 5)
+# small buffers, and every point sent to the cover, so that every kind of drop happens on this cell
+SMALL = SteamConfig(max_points=4, pair_group=2, max_rerouted=1, max_delayed=1, temporal_points="all", episode_steps=24)
+LARGE = SteamConfig(max_points=2048, pair_group=32, max_rerouted=64, max_delayed=32, episode_steps=24)
+
+
+@pytest.fixture(scope="module")
+def cell():
+    m = maps.benchmark_maps("mazes")
+    specs = evaluation.make_specs({k: m[k] for k in ["validation-mazes-seed-000"]}, [32], [0, 1])
+    return specs, [evaluation.task_for_spec(s, CFG) for s in specs]
+
+
+def _traced_sums(pol, task, key):
+    """The counters as sums over the updates of the per-step diagnostics of one episode."""
+    out = jax.jit(lambda t, k: runner.rollout(CFG, pol, pol.params, t, k, record=True, trace=lambda s: s.diag))(task, key)
+    tr = jax.device_get(out.trace)
+    new = np.diff(np.concatenate([[0], tr.num_updates])) > 0  # the steps at which an update ran
+    assert new.sum() == int(out.policy_state.diag.num_updates) >= 2
+    return {
+        "steam_points_found": int(tr.points.num_found[new].sum()),
+        "steam_points_kept": int(tr.points.valid[new].sum()),
+        "steam_reroutes_dropped": int(tr.rerouted_dropped[new].sum()),
+        "steam_delays_dropped": int(tr.delayed_overflow[new].sum()),
+        "steam_pairs_unformed": int(tr.unpaired[new].sum()),
+    }
+
+
+@pytest.mark.parametrize("cfg", [SMALL, LARGE], ids=["small-buffers", "large-buffers"])
+def test_evaluation_records_carry_the_episode_sums(cell, cfg):
+    specs, tasks = cell
+    pol = wrap(make_greedy_policy(), cfg)
+    recs = evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="greedy-STEAM", tasks=tasks, progress=False)
+    for k, (rec, task) in enumerate(zip(recs, tasks)):
+        got = {c: rec["metrics"][c] for c in COUNTERS}
+        assert got == _traced_sums(pol, task, jax.random.fold_in(jax.random.PRNGKey(0), k))
+        assert got["steam_points_found"] > 0
+    total = report.steam_counter_sums(recs)
+    table = evaluation.format_table(evaluation.summarize(recs, keys=("ISR",)), keys=("ISR",))
+    if cfg is SMALL:
+        assert all(total[c] > 0 for c in COUNTERS)
+        assert total["steam_points_found"] - total["steam_points_kept"] > total["steam_pairs_unformed"]
+        (line,) = report.steam_warnings(recs)
+        assert table.splitlines()[-1] == line
+        assert line.startswith("WARNING: STEAM dropped ") and "raise max_points" in line and "raise pair_group" in line
+        assert "raise max_rerouted" in line and "raise max_delayed" in line and "greedy-STEAM (2 episodes; at 32 agents)" in line
+    else:
+        assert total["steam_points_kept"] == total["steam_points_found"]
+        assert total["steam_reroutes_dropped"] == total["steam_delays_dropped"] == total["steam_pairs_unformed"] == 0
+        assert report.steam_warnings(recs) == [] and "WARNING" not in table
+
+
+def test_records_without_steam_have_no_counters(cell):
+    specs, tasks = cell
+    pol = make_greedy_policy()
+    recs = evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="greedy", tasks=tasks, progress=False)
+    assert not any(c in r["metrics"] for r in recs for c in COUNTERS)
+    assert report.steam_warnings(recs) == [] and "steam_counters" not in evaluation.summarize(recs)[0]
+    # emergent-only STEAM predicts nothing: no diagnostics, no counters
+    only = wrap(pol, SteamConfig(spatial=False, temporal=False))
+    assert find_diagnostics(jax.eval_shape(lambda: only.init(only.params, _obs(tasks[0]), jax.random.PRNGKey(0)))) is None
+
+
+def _obs(task):
+    from steam_jax.types import Observation
+
+    n = task.starts.shape[0]
+    goals = jnp.asarray(task.goals[:, 0])
+    return Observation(jnp.asarray(task.obstacles), jnp.asarray(task.starts), goals,
+                       cost2go.distance_fields(jnp.asarray(task.obstacles), goals), jnp.ones((n,), bool),
+                       jnp.full((n,), -1, jnp.int32), jnp.int32(0))
