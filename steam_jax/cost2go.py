@@ -315,7 +315,10 @@ def greedy_successors(fields: Array, obstacles: Array) -> Array:
     n, h, w = fields.shape
     inf = jnp.array(jnp.inf, fields.dtype)
     # action order up, down, left, right: the neighbour each action enters (+inf off the grid)
-    cost = jnp.stack([_shift(fields, dr, dc, inf) for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1))], 1) + 1.0
+    moves = ((-1, 0), (1, 0), (0, -1), (0, 1))
+    blocked = jnp.stack([_shift(obstacles, dr, dc, True) for dr, dc in moves])  # a move into a wall or off the map
+    cost = jnp.stack([_shift(fields, dr, dc, inf) for dr, dc in moves], 1) + 1.0
+    cost = jnp.where(blocked[None], inf, cost)
     best = jnp.argmin(cost, axis=1)  # first minimiser = lowest action id
     ok = (fields > 0) & jnp.isfinite(fields) & jnp.isfinite(jnp.min(cost, axis=1))
     step = jnp.array([-w, w, -1, 1], jnp.int32)[best]

@@ -308,3 +308,17 @@ def test_successor_table_rollout_equals_action_loop():
         ref.append(np.asarray(pos))
     np.testing.assert_array_equal(got, np.stack(ref, 1))
     assert (got[0] == starts[0]).all() and (got[1] == starts[1]).all()
+
+
+def test_successor_table_never_enters_a_wall_with_a_finite_value():
+    # fields that are finite on obstacles (e.g. padded or hand-made) must still not be entered
+    o = np.zeros((3, 4), bool)
+    o[1, 1] = True
+    f = np.array(cost2go.distance_fields(jnp.asarray(o), jnp.asarray([[2, 1]])))
+    f[0, 1, 1] = -5.0  # a finite (and attractive) value on the wall
+    got = np.asarray(cost2go.shortest_path_rollout(jnp.asarray(f), jnp.asarray(o), jnp.asarray([[0, 1]]), 3))[0]
+    pos, ref = jnp.asarray([[0, 1]]), [(0, 1)]
+    for _ in range(3):
+        pos = pos + jnp.asarray(MOVES_NP)[cost2go.greedy_actions(jnp.asarray(f), jnp.asarray(o), pos)]
+        ref.append(tuple(np.asarray(pos)[0]))
+    assert [tuple(x) for x in got] == ref and (1, 1) not in ref
