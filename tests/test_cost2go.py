@@ -229,7 +229,8 @@ def test_fields_vmap_over_episodes_equals_loop():
     goals = np.array([[[0, 0], [4, 4]], [[1, 1], [3, 2]]])
     batched = jax.vmap(cost2go.distance_fields)(jnp.asarray(obs), jnp.asarray(goals))
     for b in range(2):
-        np.testing.assert_array_equal(np.asarray(batched[b]), np.asarray(cost2go.distance_fields(jnp.asarray(obs[b]), jnp.asarray(goals[b]))))
+        single = cost2go.distance_fields(jnp.asarray(obs[b]), jnp.asarray(goals[b]))
+        np.testing.assert_array_equal(np.asarray(batched[b]), np.asarray(single))
 
 
 def _penalty_scene(obst, rng, n, integer):

@@ -342,7 +342,8 @@ def test_congestion_points_match_brute_force():
         expect = _brute_points(paths, active, swaps)
         pts = fn(paths, jnp.asarray(active), 8, 256, swaps)
         v = np.asarray(pts.valid)
-        got = {(int(a), int(b), int(h), bool(s)) for (a, b), h, s in zip(np.asarray(pts.agents)[v], np.asarray(pts.h)[v], np.asarray(pts.swap)[v])}
+        rows = zip(np.asarray(pts.agents)[v], np.asarray(pts.h)[v], np.asarray(pts.swap)[v])
+        got = {(int(a), int(b), int(h), bool(s)) for (a, b), h, s in rows}
         assert got == expect and int(pts.num_found) == len(expect)
         assert np.all(np.diff(np.asarray(pts.h)[v]) >= 0)
     assert len(expect) > 3
@@ -397,7 +398,8 @@ def test_update_equals_the_plain_algorithms(monkeypatch):
     fast = jax.jit(fn)(obs)
     assert int(fast["points"].num_found.min()) > 10 and int(fast["rerouted"].sum()) > 4
 
-    monkeypatch.setattr(cost2go, "weighted_distance_fields", lambda o, g, w, active=None: cost2go.weighted_distance_fields_reference(o, g, w))
+    plain_fields = cost2go.weighted_distance_fields_reference
+    monkeypatch.setattr(cost2go, "weighted_distance_fields", lambda o, g, w, active=None: plain_fields(o, g, w))
     monkeypatch.setattr(wrapper, "predict_paths", lambda f, o, p, h: cost2go.shortest_path_rollout(f, o, p, h, jnp.ones_like(f)))
     monkeypatch.setattr(predict, "stable_argsort", lambda k, bound: jnp.argsort(k, axis=-1, stable=True))
     monkeypatch.setattr(predict, "first_true", lambda m, size: jnp.nonzero(m, size=size, fill_value=0)[0])

@@ -1,6 +1,6 @@
 """MAPF-GPT tokenizer: hand-computed scenes and a slow plain-Python reference of the spec.
 
-The reference (``ref_tokenize``) restates /work/shared/specs/mapf_gpt.md section 2 literally, with
+The reference (``ref_tokenize``) restates the tokenizer of the official MAPF-GPT code literally, with
 the official generator's integer conventions: it works on a POGEMA-style *padded* grid (ring of
 obstacles, free-but-disconnected cells beyond, radius 5), runs its own Python BFS from each goal,
 uses 65535 as the "unreachable" cost like the C++ uint16 matrices, and orders neighbours by sorting

@@ -19,7 +19,7 @@ The result is always a vertex cover (of the edges with at least one allowed endp
 minimum one among the covers without forbidden vertices whenever ``exact`` is True (always true on
 forests, listed once or several times, and on graphs with at most ``exact_limit`` non-isolated
 vertices after step 0). The gap of the greedy
-fallback is measured against scipy's MILP in experiments/steam_ablation.py.
+fallback is measured against scipy's MILP in experiments/studies/steam_ablation.py.
 """
 
 from __future__ import annotations
@@ -105,7 +105,7 @@ def min_vertex_cover(
     local = jnp.full((num_nodes + 1,), exact_limit, jnp.int32).at[nodes].set(jnp.arange(exact_limit, dtype=jnp.int32))
     la, lb = local[edges[:, 0]], local[edges[:, 1]]  # (K,) local ids of alive edges' ends
     masks = jnp.arange(1 << exact_limit, dtype=jnp.int32)
-    bit = lambda l: ((masks[:, None] >> l[None, :]) & 1).astype(bool)  # noqa: E731
+    bit = lambda idx: ((masks[:, None] >> idx[None, :]) & 1).astype(bool)  # noqa: E731
     ok = jnp.all(bit(la) | bit(lb) | ~alive[None, :], axis=1)  # (2**L,)
     size = jnp.sum(((masks[:, None] >> jnp.arange(exact_limit)[None]) & 1), axis=1)
     best = jnp.argmin(jnp.where(ok, size, exact_limit + 1)).astype(jnp.int32)
