@@ -85,6 +85,7 @@ def _steam_config(args):
         tie_margin=args.steam_tie_margin,
         # horizon 'full' is bounded by the episode; the other issue-12 options keep SteamConfig's defaults
         episode_steps=getattr(args, "max_steps", 128),
+        on_target=getattr(args, "on_target", "nothing"),  # the env's: 'finish' removes predicted arrivals
         **{k: v for k, v in (("horizon", args.steam_horizon), ("parked_agents", args.steam_parked),
                              ("corrected_field", args.steam_field), ("pair_group", args.steam_pair_group))
            if v is not None},
@@ -107,10 +108,12 @@ def _filters(args):
     return make_filters(args.shield, args.stall_escape, args.collision)
 
 
-def _build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps=128, collision_system="soft", dtype=None):
+def _build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps=128, collision_system="soft", dtype=None,
+               on_target="nothing"):
     from steam_jax.evaluation import build_arm
 
-    return build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps, collision_system, dtype=dtype)
+    return build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps, collision_system, dtype=dtype,
+                     on_target=on_target)
 
 
 def cmd_eval_config(args) -> int:
@@ -145,7 +148,7 @@ def cmd_eval_config(args) -> int:
 
             steam_cfg = SteamConfig(**a.steam)
         arms.append((a, *_build_arm(a.policy, a.checkpoint, steam_cfg, a.shield, a.stall_escape, env_config.max_episode_steps,
-                                    env_config.collision_system, dtype=a.dtype)))
+                                    env_config.collision_system, dtype=a.dtype, on_target=env_config.on_target)))
     out_dir = args.out_dir
     if out_dir:
         ckpts = tuple(repr(_checkpoint_record(a.policy, a.checkpoint)) for a in cfg.algorithms)

@@ -184,8 +184,9 @@ def make_filters(shield, stall, collision_system: str = "soft"):
 
 
 def build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps: int = 128, collision_system: str = "soft",
-              dtype: str | None = None):
-    """(policy, filters) for one algorithm; STEAM wraps the base policy when steam_cfg is given.
+              dtype: str | None = None, on_target: str = "nothing"):
+    """(policy, filters) for one algorithm; STEAM wraps the base policy when steam_cfg is given, set
+    to the env's ``max_episode_steps`` (horizon 'full') and ``on_target``.
     ``dtype``: the network's compute dtype (``make_policy``; None = float32, refused for greedy/lacam)."""
     from steam_jax.policies.registry import make_policy
 
@@ -198,6 +199,8 @@ def build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_ste
         if steam_cfg.full_horizon and steam_cfg.episode_steps != max_episode_steps:
             # horizon='full' is bounded by the episode this arm runs (SteamConfig.episode_steps)
             steam_cfg = dataclasses.replace(steam_cfg, episode_steps=max_episode_steps)
+        if steam_cfg.on_target != on_target:  # the prediction removes arrivals as the env does
+            steam_cfg = dataclasses.replace(steam_cfg, on_target=on_target)
         pol = steam.wrap(pol, steam_cfg)
     return pol, make_filters(shield, stall, collision_system)
 
@@ -268,7 +271,7 @@ def evaluate(
     "Diagnostics"). Records of other policies have none of these keys.
 
     Everything is validated before anything is compiled (ValueError): the policy against the env
-    (``Policy.episode_steps``), ``params`` (``Policy.check_params``; a sweep's whole grid), the tasks.
+    (``Policy.episode_steps``, ``Policy.on_target``), ``params`` (``Policy.check_params``; a sweep's whole grid), the tasks.
     """
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")

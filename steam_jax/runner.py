@@ -168,9 +168,9 @@ def rollout(
       ``RolloutOutput`` of the episode.
 
     Bad input raises ValueError before anything is compiled: an env whose ``max_episode_steps``
-    differs from ``policy.episode_steps``, a wrong number of filter params, and, when the arguments
-    are concrete (called outside ``jit``), an invalid task (``env.check_task``) or params
-    (``policy.check_params``).
+    differs from ``policy.episode_steps`` (or ``on_target`` from ``policy.on_target``), a wrong
+    number of filter params, and, when the arguments are concrete (called outside ``jit``), an
+    invalid task (``env.check_task``) or params (``policy.check_params``).
     """
     action_mode = resolve_action_mode(policy, action_mode)
     if filter_params is None:
@@ -351,7 +351,7 @@ def _check_params(policy: Policy, params) -> None:
 
 def check_static(env_config, policy: Policy, filters=(), filter_params=(), accumulators=()) -> None:
     """The static half of a rollout's checks (valid under jit): the env config type, the policy's
-    ``episode_steps`` against the env's ``max_episode_steps``, filter params and accumulators."""
+    ``episode_steps`` and ``on_target`` against the env's, filter params and accumulators."""
     if not isinstance(env_config, env.EnvConfig):
         raise ValueError(f"env_config must be an env.EnvConfig, got {type(env_config).__name__}")
     if not isinstance(policy, Policy):
@@ -361,6 +361,11 @@ def check_static(env_config, policy: Policy, filters=(), filter_params=(), accum
             f"policy {policy.name!r} is built for episodes of {policy.episode_steps} steps, but the env runs "
             f"max_episode_steps={env_config.max_episode_steps}; build it for this env (a STEAM wrap: "
             f"SteamConfig(episode_steps={env_config.max_episode_steps}), as evaluation.build_arm does)")
+    if policy.on_target is not None and policy.on_target != env_config.on_target:
+        raise ValueError(
+            f"policy {policy.name!r} is built for on_target={policy.on_target!r}, but the env runs "
+            f"on_target={env_config.on_target!r}; build it for this env (a STEAM wrap: "
+            f"SteamConfig(on_target={env_config.on_target!r}), as evaluation.build_arm does)")
     if len(filter_params) != len(filters):
         raise ValueError(f"got {len(filters)} filters and {len(filter_params)} filter params; they must match")
     for a in accumulators:

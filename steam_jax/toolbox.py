@@ -52,7 +52,7 @@ class SteamJaxAlgorithm:
         self.cfg = cfg
         self.policy, self.filters = _build_arm(
             cfg.policy, cfg.checkpoint, steam_cfg, cfg.shield, cfg.stall_escape, cfg.max_episode_steps,
-            cfg.collision_system
+            cfg.collision_system, on_target=cfg.on_target,
         )
         # action_mode None (the default): the policy's own default (MAPF-GPT samples, greedy argmax)
         self.action_mode = resolve_action_mode(self.policy, cfg.action_mode)

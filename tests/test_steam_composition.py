@@ -584,3 +584,47 @@ def test_cli_and_build_arm_bound_the_full_horizon_by_the_episode():
         SteamConfig(corrected_field="both")
     with pytest.raises(ValueError, match="pair_group"):
         SteamConfig(pair_group=1)
+
+
+# ----------------------------------------------------------------- on_target='finish': arrivals leave the map
+# Corridor row 1 of a 3x9 map. Agent 0 (1,1) -> goal (1,3) arrives at h = 2; agent 1 (1,0) -> (1,8) passes
+# (1,3) at h = 3. Under 'nothing' agent 0 stays on its goal in the prediction: a point at ((1,3), h = 3).
+# Under 'finish' POGEMA removes agent 0 at the end of step 2, so agent 1 meets nobody. An agent still
+# holds its goal at the arrival offset itself: agent 2 (1,5) -> (1,3) arrives at h = 2 where agent 3
+# (1,1) -> (1,8) is at h = 2, a point under both rules.
+def test_finish_removes_predicted_arrivals():
+    pass_by = make_obs(CORRIDOR, [(1, 1), (1, 0)], [(1, 3), (1, 8)])
+    paths = predict.predict_paths(pass_by.fields, pass_by.obstacles, pass_by.positions, 10)
+    np.testing.assert_array_equal(predict.arrival_offsets(paths, pass_by.goals), [2, 8])
+    np.testing.assert_array_equal(predict.arrival_offsets(paths[:, :5], pass_by.goals), [2, 4])  # not within H = 4
+    meet = make_obs(CORRIDOR, [(1, 5), (1, 1)], [(1, 3), (1, 8)])
+    for on_target, found in (("nothing", 1), ("restart", 1), ("finish", 0)):
+        cfg = SteamConfig(spatial=False, emergent=False, max_points=8, on_target=on_target)
+        u = update_jit(cfg, make_params(cfg), pass_by)
+        assert int(u["points"].num_found) == found
+        if found:
+            assert int(u["points"].h[0]) == 3 and u["points"].cells[0, 0].tolist() == [1, 3]
+        v = update_jit(cfg, make_params(cfg), meet)
+        assert int(v["points"].num_found) == 1 and int(v["points"].h[0]) == 2
+        np.testing.assert_array_equal(v["points"].agents[0], [0, 1])
+        np.testing.assert_array_equal(v["points"].cells[0], [[1, 3], [1, 3]])
+
+
+def test_on_target_is_the_envs():
+    from steam_jax import env, evaluation, runner, tasks
+
+    with pytest.raises(ValueError, match="on_target"):
+        SteamConfig(on_target="vanish")
+    cfg = SteamConfig(on_target="finish", episode_steps=8)
+    pol = wrap(make_greedy_policy(), cfg)
+    assert pol.on_target == "finish"
+    task = tasks.make_task(CORRIDOR, [(1, 1), (1, 0)], [(1, 3), (1, 8)])
+    with pytest.raises(ValueError, match="on_target='finish'.*on_target='nothing'"):
+        runner.rollout(env.EnvConfig("soft", "nothing", 8), pol, pol.params, task, jax.random.PRNGKey(0))
+    assert wrap(make_greedy_policy(), SteamConfig(spatial=False, temporal=False)).on_target is None  # predicts nothing
+    with pytest.raises(ValueError, match="on_target"):
+        wrap(pol, SteamConfig(episode_steps=8))  # an inner wrap built for another rule
+    built, _ = evaluation.build_arm("greedy", None, SteamConfig(), None, 0, 8, on_target="finish")
+    assert built.config.on_target == built.on_target == "finish"
+    out = runner.rollout(env.EnvConfig("soft", "finish", 8), built, built.params, task, jax.random.PRNGKey(0))
+    assert float(out.metrics["ISR"]) == 1.0

@@ -55,7 +55,8 @@ def test_counters_of_one_update_by_hand():
     twin = np.array([[ch == "#" for ch in r] for r in ["...........", ".#.#...#.#.", "...........", "##.#####.##",
                                                        "##.#####.##"]])
     starts, goals = [(2, 0), (0, 2), (2, 10), (0, 8)], [(2, 4), (4, 2), (2, 6), (4, 8)]
-    c, _ = _one_update_counters(SteamConfig(temporal=False, emergent=False, max_points=8, max_rerouted=1, episode_steps=3), twin, starts, goals)
+    capped = SteamConfig(temporal=False, emergent=False, max_points=8, max_rerouted=1, episode_steps=3)
+    c, _ = _one_update_counters(capped, twin, starts, goals)
     assert c["steam_reroutes_dropped"] == 1 and c["steam_points_found"] == c["steam_points_kept"] == 2
     (line,) = report.steam_warnings([{"algorithm": "a", "env_grid_search": {"num_agents": 4}, "metrics": c}])
     assert line.startswith("WARNING: STEAM dropped 1 re-routes (raise max_rerouted) in a")

@@ -249,7 +249,7 @@ def run_setting(args, ckpt, on_target: str) -> dict:
 def run_cell(cfg, args, ckpt, set_name: str, n: int, alias: str, steam_on: bool, shield) -> dict:
     """One (set, agents, arm) cell: every arm of a set plays the same episodes with the same keys."""
     pol, filters = evaluation.build_arm(args.policy, ckpt, SteamConfig() if steam_on else None, shield, 0,
-                                        args.max_steps, "soft")
+                                        args.max_steps, "soft", on_target=cfg.on_target)
     t0 = time.time()
     res = evaluation.evaluate(cfg, pol, pol.params, cell_specs(set_name, n, args.episodes), algorithm=alias,
                               chunk_size=min(args.chunk_size, args.episodes), filters=filters, progress=False)

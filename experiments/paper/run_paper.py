@@ -167,7 +167,8 @@ def main(argv=None):
                 t0 = time.time()
                 pol, filters = evaluation.build_arm(a.policy, a.checkpoint, SteamConfig(**a.steam) if a.steam is not None else None,
                                                     a.shield, a.stall_escape, env_config.max_episode_steps,
-                                                    env_config.collision_system, dtype=a.dtype)
+                                                    env_config.collision_system, dtype=a.dtype,
+                                                    on_target=env_config.on_target)
                 # this arm's finished episodes (not `episodes`: that is the cell size the tables print)
                 arm_done = state["episodes"].setdefault(a.alias, {})
 

@@ -116,7 +116,7 @@ def main(argv=None):
                 m, wall = {k: np.asarray(v) for k, v in raw[rkey].items()}, float("nan")
             else:
                 cfg = VARIANTS[name]
-                pol = greedy if cfg is None else wrap(greedy, cfg)
+                pol = greedy if cfg is None else wrap(greedy, dataclasses.replace(cfg, on_target=args.on_target))
                 fn = jax.jit(partial(runner.batch_rollout, env_cfg, pol, action_mode=mode))
                 t0 = time.perf_counter()
                 out = fn(pol.params, tasks, keys)

@@ -24,6 +24,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
+from steam_jax.env import ON_TARGET_MODES
 from steam_jax.types import Array, Observation, Params, PolicyState, PRNGKey, Task
 
 InitFn = Callable[[Params, Observation, PRNGKey], PolicyState]
@@ -53,6 +54,8 @@ class Policy:
       episode_steps: the episode length (``EnvConfig.max_episode_steps``) the policy is built for,
         None for any. The runner and ``evaluation.evaluate`` refuse an env with another length (a
         STEAM wrap with ``horizon='full'`` bounds its horizon by it).
+      on_target: the env's ``on_target`` rule (``EnvConfig.on_target``) the policy is built for, None
+        for any; refused like ``episode_steps`` (a STEAM wrap predicts arrivals by it).
       episode_params: ``episode_params(task) -> params`` computed on the host per episode, before
         the jitted rollout (a centralised planner's solution); the evaluation harness stacks them
         with the tasks (``runner.batch_rollout(..., params_axis=0)``). None: params are shared.
@@ -70,6 +73,7 @@ class Policy:
     config: Any = None
     inner: Policy | None = None
     episode_steps: int | None = None
+    on_target: str | None = None
     episode_params: Callable[[Task], Params] | None = None
     check_params: Callable[[Params], None] | None = None
 
@@ -80,6 +84,8 @@ class Policy:
         if self.episode_steps is not None and (isinstance(self.episode_steps, bool) or not isinstance(
                 self.episode_steps, int) or self.episode_steps < 1):
             raise ValueError(f"Policy {self.name!r}: episode_steps must be an int >= 1 or None, got {self.episode_steps!r}")
+        if self.on_target is not None and self.on_target not in ON_TARGET_MODES:
+            raise ValueError(f"Policy {self.name!r}: on_target must be one of {ON_TARGET_MODES} or None, got {self.on_target!r}")
 
 
 #: the action selection modes of ``select_actions``

@@ -137,7 +137,7 @@ def filtered_policy(
     fparams = filter_params(filters)
     return Policy(init=init, apply=apply, params={"policy": policy.params, "filters": fparams},
                   name=name, default_action_mode=mode, dtype=policy.dtype, inner=policy,
-                  episode_steps=policy.episode_steps, check_params=check_params,
+                  episode_steps=policy.episode_steps, on_target=policy.on_target, check_params=check_params,
                   episode_params=None if policy.episode_params is None else (
                       lambda task: {"policy": policy.episode_params(task), "filters": fparams}))
 

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import jax.numpy as jnp
 from flax import struct
 
+from steam_jax.env import ON_TARGET_MODES
+
 _TEMPORAL_POINTS = ("residual", "all")
 _PHI = ("square", "linear")
 _PARKED = ("include", "exclude")
@@ -45,6 +47,12 @@ class SteamConfig:
         wrap a policy by hand for longer episodes: past this step the points are no longer cut by
         the remaining steps and H stays ``min(episode_steps, H_map * W_map - 1)``). Unused for an
         int horizon.
+      on_target: the env's ``on_target`` rule (``EnvConfig.on_target``; ``evaluation.build_arm`` and
+        the CLI set it, and the runner refuses an env with another one). Under 'finish' an agent
+        predicted to reach its goal at offset h occupies that cell at h and nothing after it, as
+        POGEMA removes it on arrival; under 'nothing' and 'restart' it stays on its goal in the
+        prediction (under 'restart' the next goal is not known to the agents). Unused without the
+        spatial and temporal modules.
       max_points: K, congestion points kept per update, earliest first (by offset h, then vertex
         before swap conflicts, then agent ids); the rest are counted in ``diagnostics.overflow``.
       pair_group: agents that share a (cell, h) are paired by a sorted-window scan over this many
@@ -91,6 +99,7 @@ class SteamConfig:
     emergent: bool = True
     horizon: int | str = "full"
     episode_steps: int = 128
+    on_target: str = "nothing"
     max_points: int = 128
     pair_group: int = 4
     parked_agents: str = "include"
@@ -186,6 +195,8 @@ def validate_config(cfg: SteamConfig) -> None:
         raise ValueError(f"SteamConfig.phi must be one of {_PHI}, got {cfg.phi!r}")
     if cfg.parked_agents not in _PARKED:
         raise ValueError(f"SteamConfig.parked_agents must be one of {_PARKED}, got {cfg.parked_agents!r}")
+    if cfg.on_target not in ON_TARGET_MODES:
+        raise ValueError(f"SteamConfig.on_target must be one of {ON_TARGET_MODES} (the env's rule), got {cfg.on_target!r}")
     if cfg.corrected_field not in _FIELD_FORMS:
         raise ValueError(f"SteamConfig.corrected_field must be one of {_FIELD_FORMS}, got {cfg.corrected_field!r}")
 

@@ -15,7 +15,8 @@ num_paired`` are pairs never formed because more than ``group`` agents share a (
 (edge, offset). At most ``K`` of the formed points are kept, earliest first: ordered by ``h``, then
 vertex before swap conflicts, then by cell; ``overflow = num_paired - K`` when positive. So
 ``sum(valid) + overflow + unpaired == num_found``.
-Inactive agents (finished under ``on_target='finish'``) occupy nothing and take part in no point.
+Inactive agents (finished under ``on_target='finish'``) occupy nothing and take part in no point, and
+under 'finish' an agent predicted to arrive at offset h occupies nothing after h (``arrival_offsets``).
 """
 
 from __future__ import annotations
@@ -66,6 +67,17 @@ class CongestionPoints:
 def predict_paths(fields: Array, obstacles: Array, positions: Array, horizon: int) -> Array:
     """(N, H + 1, 2) int32 predicted cells; ``out[:, 0] = positions`` (static unit weights)."""
     return cost2go.shortest_path_rollout(fields, obstacles, positions, horizon)
+
+
+def arrival_offsets(paths: Array, goals: Array) -> Array:
+    """(N,) int32: the first offset h >= 1 at which each predicted path stands on its goal, H when it
+    never does (an agent already on its goal stays there, so it arrives at h = 1).
+
+    Under ``on_target='finish'`` POGEMA removes an agent at the end of the step it reaches its goal:
+    it still holds the goal cell at that offset (another agent entering the cell then collides with
+    it) and nothing after it, so it is the last offset the agent occupies."""
+    at_goal = jnp.all(paths[:, 1:] == goals[:, None], axis=-1)  # (N, H)
+    return jnp.where(jnp.any(at_goal, axis=1), jnp.argmax(at_goal, axis=1) + 1, paths.shape[1] - 1).astype(jnp.int32)
 
 
 GROUP = 4  # default window: agents sharing a (vertex, h) that are paired by the sorted-window scan
@@ -130,6 +142,7 @@ def congestion_points(
     group: int = GROUP,
     h_limit: Array | None = None,
     num_cells: int | None = None,
+    until: Array | None = None,
 ) -> CongestionPoints:
     """All pairwise congestion points of the predicted paths, earliest ``max_points`` kept.
 
@@ -150,6 +163,8 @@ def congestion_points(
       h_limit: optional traced int: offsets h > h_limit are ignored (they lie beyond the episode).
       num_cells: static number of map cells (H_map * W_map), if known: cell ids lie below it, which
         lets the per-offset sort run on packed keys (same order).
+      until: optional (N,) int32, the last offset each agent occupies a cell (``arrival_offsets``
+        under ``on_target='finish'``); after it the agent takes part in no point.
     """
     n, hp1, _ = paths.shape
     cid = paths[..., 0] * width + paths[..., 1]  # (N, H+1)
@@ -160,6 +175,8 @@ def congestion_points(
     live = jnp.broadcast_to(active[None, :], (hp1 - 1, n))
     if h_limit is not None:
         live = live & (jnp.arange(1, hp1)[:, None] <= h_limit)
+    if until is not None:
+        live = live & (jnp.arange(1, hp1)[:, None] <= until[None, :])
     cur = jnp.where(live, cid[:, 1:].T, sentinel)  # (H, N) cell at offset h = 1..H
     m_v, a_v, b_v, sk = _window_pairs(cur, ids, group, None if num_cells is None else num_cells + n)
     num_found = _num_equal_pairs(sk)

@@ -32,7 +32,7 @@ from steam_jax.policies.base import Policy
 from steam_jax.steam import spatial as sp_mod
 from steam_jax.steam.config import SteamConfig, SteamParams, make_params
 from steam_jax.steam.emergent import density_counts, emergent_correction
-from steam_jax.steam.predict import CongestionPoints, congestion_points, predict_paths
+from steam_jax.steam.predict import CongestionPoints, arrival_offsets, congestion_points, predict_paths
 from steam_jax.steam.temporal import select_delayed, temporal_correction
 from steam_jax.types import Array, Observation
 
@@ -178,7 +178,9 @@ def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) 
     if cfg.full_horizon:
         left = (cfg.episode_steps - obs.step).astype(jnp.int32)
         h_limit = jnp.where(left >= 1, left, horizon)
-    pts = congestion_points(paths, in_points, wm, k, cfg.detect_swaps, cfg.pair_group, h_limit, hm * wm)
+    # 'finish': an agent predicted to arrive leaves the map at that offset, as in POGEMA
+    until = arrival_offsets(paths, obs.goals) if cfg.on_target == "finish" else None
+    pts = congestion_points(paths, in_points, wm, k, cfg.detect_swaps, cfg.pair_group, h_limit, hm * wm, until)
     out = {"points": pts, "paths": paths, "parked": parked}
 
     need_probe = cfg.spatial or cfg.temporal_points == "residual"
@@ -291,6 +293,9 @@ def wrap(policy: Policy, steam_config: SteamConfig | None = None) -> Policy:
     cfg = SteamConfig() if steam_config is None else steam_config
     if not isinstance(cfg, SteamConfig):
         raise ValueError(f"steam_config must be a SteamConfig, got {type(cfg).__name__}")
+    if cfg.needs_update and policy.on_target not in (None, cfg.on_target):
+        raise ValueError(f"policy {policy.name!r} is built for on_target={policy.on_target!r}, the STEAM config for "
+                         f"{cfg.on_target!r}; give SteamConfig(on_target={policy.on_target!r})")
     inner = policy
 
     def init(params, obs, key):
@@ -361,6 +366,8 @@ def wrap(policy: Policy, steam_config: SteamConfig | None = None) -> Policy:
         inner=policy,
         # horizon 'full' bounds its predictions by the episode it was configured for
         episode_steps=cfg.episode_steps if cfg.full_horizon and cfg.needs_update else policy.episode_steps,
+        # the prediction removes arrivals under 'finish' only, so the env's rule must be the config's
+        on_target=cfg.on_target if cfg.needs_update else policy.on_target,
         # a planner's per-episode params with the default STEAM params beside them
         episode_params=None if policy.episode_params is None else (
             lambda task: {"inner": policy.episode_params(task), "steam": make_params(cfg)}),
