@@ -111,7 +111,7 @@ def test_bf16_forward_matches_float32_on_reference_observations(params, observat
     maps, vec = observations
     n = maps.shape[0]
     out = {dt: net.network_apply(params, maps, vec, net.zero_carry(n), dtype=dt) for dt in ("float32", "bfloat16")}
-    (l32, v32, c32), (l16, v16, c16) = out["float32"], out["bfloat16"]
+    (l32, v32, _), (l16, v16, c16) = out["float32"], out["bfloat16"]
     assert l16.dtype == v16.dtype == c16[0].dtype == c16[1].dtype == jnp.float32
     scale = float(jnp.max(jnp.abs(l32)))
     err = float(jnp.max(jnp.abs(l16 - l32)))

@@ -189,8 +189,8 @@ def test_resumed_training_equals_uninterrupted(dataset, tmp_path):
     for x, y in zip(jax.tree_util.tree_leaves(a[2]), jax.tree_util.tree_leaves(b[2])):  # optimiser state
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert a[4] == b[4]  # data cursor
-    rows = [json.loads(l) for l in (tmp_path / "part" / tr.LOG_FILE).read_text().splitlines()]
-    rows_full = [json.loads(l) for l in (tmp_path / "full" / tr.LOG_FILE).read_text().splitlines()]
+    rows = [json.loads(line) for line in (tmp_path / "part" / tr.LOG_FILE).read_text().splitlines()]
+    rows_full = [json.loads(line) for line in (tmp_path / "full" / tr.LOG_FILE).read_text().splitlines()]
     assert [r["loss"] for r in rows] == [r["loss"] for r in rows_full]
     assert all(np.isfinite(r["loss"]) for r in rows)
     # the exported policy checkpoint loads as PRIMAL2 params
@@ -265,7 +265,7 @@ def test_validation_rows(dataset, tmp_path):
     cfg = tr.Primal2TrainConfig(**{**TRAIN, "lanes": _lanes_for(dataset), "max_steps": 1, "val_every_s": 1e9,
                                    "val_episodes": 2, "val_agents": 3, "val_world": 8, "val_max_steps": 5})
     tr.train(cfg, dataset[0], tmp_path / "v", val_dir=dataset[0], progress=False, plot=True)
-    rows = [json.loads(l) for l in (tmp_path / "v" / tr.LOG_FILE).read_text().splitlines()]
+    rows = [json.loads(line) for line in (tmp_path / "v" / tr.LOG_FILE).read_text().splitlines()]
     val = [r for r in rows if r["kind"] == "val"]
     assert len(val) == 1 and val[0]["step"] == 0
     v = val[0]

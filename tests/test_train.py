@@ -100,7 +100,7 @@ def test_resume_is_bit_identical(runs):
     assert ca["epoch"] == 2  # 40 samples, batch 16: the run crossed epoch boundaries
     for x, y in zip(jax.tree_util.tree_leaves((pa, oa)), jax.tree_util.tree_leaves((pb, ob))):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    rows = lambda d: [json.loads(l) for l in (root / d / "log.jsonl").read_text().splitlines()]
+    rows = lambda d: [json.loads(line) for line in (root / d / "log.jsonl").read_text().splitlines()]
     la = {r["step"]: r["loss"] for r in rows("a") if r["kind"] == "train"}
     lb = {r["step"]: r["loss"] for r in rows("b") if r["kind"] == "train"}
     assert la == lb and sorted(la) == [1, 2, 3, 4, 5, 6]
@@ -111,7 +111,7 @@ def test_run_outputs(runs):
     assert (root / "a" / "loss.png").stat().st_size > 1000
     pcfg, params = load_checkpoint(root / "a" / T.POLICY_FILE)
     assert pcfg == cfg.model_config()
-    val = [json.loads(l) for l in (root / "a" / "log.jsonl").read_text().splitlines() if '"val"' in l]
+    val = [json.loads(line) for line in (root / "a" / "log.jsonl").read_text().splitlines() if '"val"' in line]
     assert [r["step"] for r in val] == [0, 2, 4, 6]
     assert all(0.0 <= r["val_acc"] <= 1.0 and r["val_loss"] > 0 for r in val)
     assert straight["val_loss"] == val[-1]["val_loss"]

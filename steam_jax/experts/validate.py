@@ -64,7 +64,8 @@ def validate_solution(obstacles, starts, goals, paths) -> None:
     if (step > 1).any():
         t, a = (int(x[0]) for x in np.nonzero(step > 1))
         raise InvalidPlanError(
-            f"step {t}->{t + 1}: agent {a} jumps {tuple(paths[t, a].tolist())} -> {tuple(paths[t + 1, a].tolist())} (not a wait or a 4-neighbour move)"
+            f"step {t}->{t + 1}: agent {a} jumps {tuple(paths[t, a].tolist())} -> {tuple(paths[t + 1, a].tolist())} "
+            "(not a wait or a 4-neighbour move)"
         )
     flat = r.astype(np.int64) * w + c  # (T + 1, N)
     for t in range(flat.shape[0]):

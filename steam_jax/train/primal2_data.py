@@ -9,8 +9,9 @@ Episode ``j`` of a dataset (all choices from ``numpy.random.default_rng([map_see
 
 1. Map. With probability ``warehouse_fraction`` a warehouse (``maps.warehouse_map`` with random shelf
    layout, starts/goals on its ``@``/``$`` cells as in the benchmark); otherwise a PRIMAL2 maze as
-   PRIMAL2 trains on (spec 6.2): world size ``w ~ U{world_min..world_max}``, density parameter
-   ``d ~ U(density_min, density_max)``, wall components ``~ U{walls_min..walls_max}``. The maze is
+   PRIMAL2 trains on (Damani et al. 2021, github.com/marmotlab/PRIMAL2): world size
+   ``w ~ U{world_min..world_max}``, density parameter ``d ~ U(density_min, density_max)``, wall
+   components ``~ U{walls_min..walls_max}``. The maze is
    PRIMAL2's ``maze_generator`` (``maps.primal2_maze_map``) without its one-cell obstacle ring: side
    ``2 * (w // 2) + 1``. The ring changes no observation (out-of-map cells read as obstacles, hold
    no agent and no distance) and costs ~10 % more cells per map.
@@ -251,7 +252,8 @@ def pack_episodes(episodes: Sequence[dict], pad_to: int) -> dict:
         "action_offsets": np.r_[0, np.cumsum(nums.astype(np.int64) * lens)].astype(np.int64),
         "starts": np.concatenate([np.asarray(ep["starts"]) for ep in episodes]).astype(np.int16) if e else np.zeros((0, 2), np.int16),
         "goals": np.concatenate([np.asarray(ep["goals"]) for ep in episodes]).astype(np.int16) if e else np.zeros((0, 2), np.int16),
-        "actions": np.concatenate([np.asarray(ep["actions"]).reshape(-1) for ep in episodes]).astype(np.int8) if e else np.zeros(0, np.int8),
+        "actions": (np.concatenate([np.asarray(ep["actions"]).reshape(-1) for ep in episodes]).astype(np.int8)
+                    if e else np.zeros(0, np.int8)),
     }
     if e and all(with_labels):
         out["labels"] = np.concatenate([np.asarray(ep["labels"]).reshape(-1) for ep in episodes]).astype(np.int8)

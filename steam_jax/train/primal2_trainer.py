@@ -131,11 +131,11 @@ class Primal2TrainConfig(core.Config):
 
     def __post_init__(self):
         try:
-            lanes = tuple((int(n), int(l)) for n, l in self.lanes)
+            lanes = tuple((int(n), int(k)) for n, k in self.lanes)
         except (TypeError, ValueError):
             raise ValueError(f"Primal2TrainConfig: lanes must be ((num_agents, num_lanes), ...), got {self.lanes!r}") from None
         object.__setattr__(self, "lanes", lanes)
-        if not lanes or any(n < 1 or l < 1 for n, l in lanes):
+        if not lanes or any(n < 1 or k < 1 for n, k in lanes):
             raise ValueError(f"Primal2TrainConfig: lanes need positive agent and lane counts, got {lanes}")
         if len({n for n, _ in lanes}) != len(lanes):
             raise ValueError(f"Primal2TrainConfig: each agent count may appear once in lanes, got {lanes}")
@@ -158,7 +158,7 @@ class Primal2TrainConfig(core.Config):
 
     @property
     def sequences_per_step(self) -> int:
-        return sum(n * l for n, l in self.lanes)
+        return sum(n * num_lanes for n, num_lanes in self.lanes)
 
     def optim(self) -> core.Optim:
         """Nadam or Adam, ``lr * min(1, (step + 1) / warmup_steps) / sqrt(1 + lr_decay * step)``."""
@@ -399,7 +399,7 @@ class _Lanes:
         curs = {int(c["n"]): c for c in cursor["groups"]} if cursor else {}
         if cursor and set(curs) != {n for n, _ in cfg.lanes}:
             raise CheckpointMismatchError(f"checkpoint lane groups {sorted(curs)} differ from the config's {cfg.lanes}")
-        self.groups = [_Group(self.shards, cfg, n, l, curs.get(n)) for n, l in cfg.lanes]
+        self.groups = [_Group(self.shards, cfg, n, num_lanes, curs.get(n)) for n, num_lanes in cfg.lanes]
         self.pad = None
         self.states = []
         for g in self.groups:
