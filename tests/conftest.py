@@ -80,7 +80,7 @@ def load_experiment(rel: str, name: str):
 
 
 class Killed(Exception):
-    """A run killed where a session ends (tests of resuming)."""
+    """A run killed part-way (tests of resuming)."""
 
 
 def killed_after_first_chunk(fn):

@@ -1,5 +1,6 @@
-"""MAPF-GPT's bf16 matmul forms (model.py, issue 15): the bf16 x bf16 -> f32 einsum and its custom VJP
-against plain float32 math on the same bf16-rounded values, and both model forms against float32."""
+"""MAPF-GPT's bf16 matmul forms (steam_jax/policies/mapf_gpt/model.py): the bf16 x bf16 -> f32 einsum
+and its custom VJP against plain float32 math on the same bf16-rounded values, and both model forms
+against float32."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""experiments/device/gpu_train_primal2.py (the prepared PRIMAL2 device-session script) at toy size on the CPU:
+"""experiments/device/gpu_train_primal2.py (the prepared PRIMAL2 GPU-run script) at toy size on the CPU:
 the CPU dataset copied in and continued by a background data process, a warm start from the shipped
 checkpoint, the dense-maze cells alone and +STEAM written, and a rerun that resumes everything."""
 

@@ -1,4 +1,4 @@
-"""experiments/device/gpu_train.py (the prepared device-session script) at toy size on the CPU: data in a
+"""experiments/device/gpu_train.py (the prepared GPU-run script) at toy size on the CPU: data in a
 background process beside training, the trained policy exported, the evaluation grid written."""
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Project checkpoints (msgpack, no torch) and the PyTorch converter + logit parity.
 
 Weights are RANDOM: the PyTorch side is tests/torch_reference.py (our own module written from the
-spec), saved in the official checkpoint layout, converted, and compared with the Flax port.
+official model's code), saved in the official checkpoint layout, converted, and compared with the Flax port.
 """
 
 from __future__ import annotations

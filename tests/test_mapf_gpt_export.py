@@ -1,6 +1,6 @@
 """Export to the official MAPF-GPT PyTorch format (the inverse of the converter).
 
-The torch side is tests/torch_reference.py (our own module written from the spec, with the official
+The torch side is tests/torch_reference.py (our own module written from the official model, with the official
 state_dict key names and the tied head): the export must load into it with ``strict=True`` (the
 official loader uses ``strict=False``, which would hide a misnamed key) and give the same logits.
 """

@@ -1,5 +1,6 @@
 """MAPF-GPT Flax model and policy. All weights here are RANDOM (official init); no trained checkpoint
-is used. Architecture is checked against a float64 numpy restatement of the spec (section 1)."""
+is used. Architecture is checked against a float64 numpy restatement of the official model
+(Andreychuk et al. 2025, github.com/CognitiveAISystems/MAPF-GPT)."""
 
 from __future__ import annotations
 
@@ -44,7 +45,7 @@ def tiny_params():
 
 
 def np_forward(cfg, params, tokens, causal=False):
-    """float64 numpy restatement of the spec: full sequence through every block, head at pos 255."""
+    """float64 numpy restatement of the official model: full sequence through every block, head at pos 255."""
     p = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), params)
     d, nh = cfg.n_embd, cfg.n_head
     hd = d // nh
@@ -92,7 +93,7 @@ def test_named_configs_and_param_counts():
         GPTConfig(2, 3, 16)
 
 
-def test_forward_matches_numpy_spec(tiny_params):
+def test_forward_matches_numpy_restatement(tiny_params):
     toks = rand_tokens(0, 4)
     got = np.asarray(apply(TINY, tiny_params, toks))
     want = np_forward(TINY, tiny_params, toks)

@@ -1,5 +1,5 @@
 """experiments/eval/model_card_eval.py bookkeeping: the order of the plan, the shield-cell choice, importing
-cells from a run with more episodes (issue 14's 32-episode target cells), and resuming a cell mid-way
+cells from a run with more episodes (e.g. the 32-episode target cells), and resuming a cell mid-way
 (one tiny greedy cell is played for that)."""
 
 from __future__ import annotations
@@ -89,8 +89,8 @@ def test_shield_pairs_are_per_episode_differences_by_hand(card):
 
 
 def test_a_run_killed_mid_cell_resumes_from_its_last_episode(card, tmp_path, tiny_checkpoint, monkeypatch):
-    """A cell's finished episodes go to OUT.partial after every chunk, so a run stopped mid-cell (a
-    session's end) runs only the rest of it, and the cell then equals an uninterrupted run's."""
+    """A cell's finished episodes go to OUT.partial after every chunk, so a run stopped mid-cell (killed,
+    or out of time) runs only the rest of it, and the cell then equals an uninterrupted run's."""
     real = card.evaluation.evaluate
     argv = ["--checkpoint", str(tiny_checkpoint), "--episodes", "3", "--cells", "random-8", "--arms", "greedy",
             "--chunk-size", "1", "--out"]

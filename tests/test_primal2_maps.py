@@ -89,9 +89,10 @@ def test_structure_border_odd_cells_and_side():
         assert len(_raw(1, w, 4, 0.5).split("\n")) == side
 
 
-def test_realised_density_saturates_as_spec_8_1():
-    """Spec 8.1 (20 maps, w = 40, interior fraction): d 0.3 -> 0.28-0.32, d 0.8 -> 0.35-0.42, i.e. the
-    parameter's last 0.5 adds only a few percent. Checked per wall setting the PRIMAL2 plots use."""
+def test_realised_density_saturates_as_in_primal2():
+    """PRIMAL2's maze generator (github.com/marmotlab/PRIMAL2) saturates. Over 20 maps, w = 40, interior
+    fraction: d 0.3 -> 0.28-0.32, d 0.8 -> 0.35-0.42, i.e. the parameter's last 0.5 adds only a few
+    percent. Checked per wall setting the PRIMAL2 plots use."""
     for walls in (1, 10, 20):
         frac = {}
         for d in (0.3, 0.5, 0.8):

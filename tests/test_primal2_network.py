@@ -1,8 +1,9 @@
 """PRIMAL2 network, project checkpoint format and the official-TF1-checkpoint converter.
 
-* parity with the OFFICIAL graph: /work/shared/primal2-reference/network holds an official-layout TF1
-  checkpoint (random weights, noisy Adam slots / beta powers) and the official graph's outputs for 16
-  agents x 3 steps with carried LSTM state (needs the [tf] extra; skipped cleanly without it);
+* parity with the OFFICIAL graph: primal2-reference/network in the shared test data holds an
+  official-layout TF1 checkpoint (random weights, noisy Adam slots / beta powers) and the official
+  graph's outputs for 16 agents x 3 steps with carried LSTM state (needs the [tf] extra; skipped
+  cleanly without it);
 * parity with an independent float64 numpy forward pass written here from the raw arrays (no TF);
 * a checkpoint written by TensorFlow itself (tf.compat.v1 variables + Adam slots, Saver) round trip;
 * bad checkpoints (missing / extra / mis-shaped variables) are refused naming each offender.
@@ -72,7 +73,7 @@ def test_parameter_count_and_layout():
     assert want == got and len(convert.VARIABLES) == 24
 
 
-def test_initialisers_follow_the_spec():
+def test_initialisers_follow_the_official_network():
     p = jax.tree_util.tree_map(np.asarray, init_params(jax.random.PRNGKey(3)))
     np.testing.assert_allclose(np.linalg.norm(p["policy"]["kernel"], axis=0), 0.2, rtol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(p["value"]["kernel"], axis=0), 1.0, rtol=1e-5)
@@ -102,7 +103,7 @@ def test_bad_inputs_raise_before_compute(params):
 # ---------------------------------------------------------------- numpy float64 reference
 
 def _np_forward(p, maps, vectors, carry):
-    """Independent float64 forward pass of spec section 3 from the raw arrays."""
+    """Independent float64 forward pass of PRIMAL2's Ray_ACNet.py (github.com/marmotlab/PRIMAL2) from the raw arrays."""
     p = {k: {kk: np.asarray(vv, np.float64) for kk, vv in v.items()} for k, v in p.items()}
     relu = lambda x: np.maximum(x, 0)  # noqa: E731
     sig = lambda x: 1 / (1 + np.exp(-x))  # noqa: E731

@@ -95,8 +95,8 @@ def grid(rows):
     return np.array([[ch == "#" for ch in r] for r in rows])
 
 
-def _spec_map():
-    """Spec 2.9: two 4x7 rooms (cols 1-4 and 10-13, rows 1-7) joined by a corridor along row 4."""
+def _two_room_map():
+    """Two 4x7 rooms (cols 1-4 and 10-13, rows 1-7) joined by a corridor along row 4."""
     m = np.ones((9, 15), bool)
     m[1:8, 1:5] = False
     m[1:8, 10:14] = False
@@ -205,10 +205,10 @@ def test_history_window_is_30_entries():
     assert bool(history_last(st, p1)[1][0])
 
 
-# ---- spec 2.9 reference cases (blocking on the two-room map) --------------------------------
+# ---- hand-worked blocking cases on the two-room map ----------------------------------------
 
 # A, then B, with (B's last position or None when still); official goals are irrelevant here.
-_SPEC_CASES = {
+_TWO_ROOM_CASES = {
     # name: (A, A_last, B, B_last, cell checked, blocking, deltay)
     "B never moved": ((4, 3), None, (4, 7), None, (4, 5), 1, -6),
     "B moves toward A": ((4, 3), None, (4, 7), (4, 8), (4, 5), 1, -6),
@@ -218,25 +218,25 @@ _SPEC_CASES = {
 }
 
 
-@pytest.mark.parametrize("case", list(_SPEC_CASES))
-def test_spec_reference_cases(case):
-    a, a_last, b, b_last, cell, blk, dy = _SPEC_CASES[case]
+@pytest.mark.parametrize("case", list(_TWO_ROOM_CASES))
+def test_two_room_blocking_cases(case):
+    a, a_last, b, b_last, cell, blk, dy = _TWO_ROOM_CASES[case]
     pos = np.array([a, b])
     last = np.array([a if a_last is None else a_last, b if b_last is None else b_last])
     goals, ngoals = np.array([(7, 13), (1, 1)]), np.array([(1, 2), (2, 2)])
     kw = {}
     if case == "mirror":  # the entry point with explicit fields (same unit BFS) gives the same
-        kw = dict(fields=np.asarray(cost2go.distance_fields_jit(_spec_map(), goals)),
-                  next_fields=np.asarray(cost2go.distance_fields_jit(_spec_map(), ngoals)))
-    maps, _ = observe(_spec_map(), pos, goals, ngoals, last, np.all(last == pos, 1), **kw)
+        kw = dict(fields=np.asarray(cost2go.distance_fields_jit(_two_room_map(), goals)),
+                  next_fields=np.asarray(cost2go.distance_fields_jit(_two_room_map(), ngoals)))
+    maps, _ = observe(_two_room_map(), pos, goals, ngoals, last, np.all(last == pos, 1), **kw)
     m = np.asarray(maps)[0]
     assert nonzero(m[5]) == ({win(a, cell): blk} if blk else {})
     assert nonzero(m[6]) == {}
     assert nonzero(m[7]) == {win(a, cell): dy}
 
 
-def test_spec_corridor_tables():
-    t = _tables(_spec_map())
+def test_two_room_corridor_tables():
+    t = _tables(_two_room_map())
     w = TW
     # Seed (4,5) walks right first, so EndPoints = [(4,10), (4,4)]; Positions from (4,9) to (4,5).
     assert np.asarray(t.order)[4, 5:10].tolist() == [4, 3, 2, 1, 0]
@@ -520,7 +520,7 @@ def test_inactive_agents_are_invisible():
 
 
 def _good():
-    m = _spec_map()
+    m = _two_room_map()
     return dict(
         obstacles=m,
         positions=np.array([(4, 3), (4, 7)]),

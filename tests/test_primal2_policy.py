@@ -26,7 +26,7 @@ from steam_jax.types import MOVES_NP, Task
 
 HISTORY_LEN = 30
 REF_OBS = Path(__file__).resolve().parents[2] / "shared" / "primal2-reference" / "observations"
-#: PRIMAL2's action2dir (spec section 1): stay, right, down, left, up as (d_row, d_col)
+#: PRIMAL2's action2dir (github.com/marmotlab/PRIMAL2): stay, right, down, left, up as (d_row, d_col)
 PRIMAL2_DIRS = np.array([[0, 0], [0, 1], [1, 0], [0, -1], [-1, 0]])
 
 

@@ -1,4 +1,4 @@
-"""MAPF-GPT tokenizer: hand-computed scenes and a slow plain-Python reference of the spec.
+"""MAPF-GPT tokenizer: hand-computed scenes and a slow plain-Python reference of the official one.
 
 The reference (``ref_tokenize``) restates the tokenizer of the official MAPF-GPT code literally, with
 the official generator's integer conventions: it works on a POGEMA-style *padded* grid (ring of

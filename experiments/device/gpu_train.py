@@ -1,4 +1,4 @@
-"""One prepared accelerator session: imitation data on the CPU cores, a MAPF-GPT-2M run on the GPU,
+"""One prepared GPU run: imitation data on the CPU cores, a MAPF-GPT-2M run on the GPU,
 then the target cells of the benchmark. Sized for ~10 minutes of an H100 (16 cores); ``--tiny`` runs the
 same code path at toy size on a CPU (tests/test_gpu_train_script.py).
 
@@ -47,7 +47,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "experiments" / "device"))
 sys.path.insert(0, str(REPO / "experiments" / "eval"))  # model_card_eval: the benchmark cells
 
-from _device_session import data_beside, num_samples  # noqa: E402
+from _gpu_run import data_beside, num_samples  # noqa: E402
 
 CELLS = [("random", 16), ("random", 32), ("mazes", 16), ("mazes", 32), ("warehouse", 64)]
 TINY_CELLS = [("random", 4), ("mazes", 4)]

@@ -1,4 +1,4 @@
-"""One prepared accelerator session for PRIMAL2. Expert data is generated on the CPU cores while a
+"""One prepared GPU run for PRIMAL2. Expert data is generated on the CPU cores while a
 warm-started PRIMAL2 run trains on the GPU. Then come the target cells: dense 40x40 PRIMAL2 mazes
 with 32 and 64 agents, alone and +STEAM.
 
@@ -45,7 +45,7 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "experiments" / "device"))
 
-from _device_session import data_beside, num_samples  # noqa: E402
+from _gpu_run import data_beside, num_samples  # noqa: E402
 
 DEFAULT_INIT = REPO / "checkpoints" / "primal2-cpu.msgpack"
 # GPU lanes: 4 groups, 1,024 agent sequences x 16 steps = 16k samples per optimiser step (CPU: 1k).

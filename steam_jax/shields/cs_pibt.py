@@ -43,8 +43,8 @@ Preference orders (``ordering``, static):
 * ``'probs'``: all actions by decreasing probability (the deterministic mode of the public code).
 * ``'action'``: ``first_actions`` (the action the runner already selected, by argmax or by sampling)
   first, then the rest by decreasing probability. With sampled first actions this is the variant
-  "sample the first choice, order the rest by probability" (CS-PIBT as summarised in issue 7); with
-  argmax it equals ``'probs'``.
+  "sample the first choice, order the rest by probability" (the sampled CS-PIBT of Veerapaneni et
+  al. 2024); with argmax it equals ``'probs'``.
 * ``'sample'``: as ``'action'`` but the first action is sampled here from the probabilities with
   ``key``.
 * ``'gumbel'``: a full random order drawn without replacement in proportion to the probabilities

@@ -1,6 +1,7 @@
 """Imitation data for MAPF-GPT: instances -> expert (LaCAM) -> replay in the JAX env -> tokens.
 
-Pipeline (one *map* at a time, like the official generator's per-map files; spec mapf_gpt.md s.5):
+Pipeline (one *map* at a time, like the per-map files of MAPF-GPT's official generator; Andreychuk et
+al. 2025, github.com/CognitiveAISystems/MAPF-GPT):
 
 1. Instances: map ``j`` of the dataset is a maze (pogema-toolbox ``MazeRangeSettings`` 17..21 per side)
    or a random map (``MapRangeSettings`` 17..21, density 0.1..0.3), 90 % mazes by default, generated

@@ -468,7 +468,7 @@ def run_ddg(cfg: DDGConfig, run_dir, *, rounds: int, init_train_state=None, init
       cfg: the run's configuration (must equal the stored one when ``run_dir`` holds a run).
       rounds: finished fine-tuning rounds to reach (round 0, the start's evaluation, is extra).
       init_train_state: start from this training checkpoint (params, AdamW state, step), e.g.
-        ``checkpoints/mapf-gpt-3l128-cpu.train_state.msgpack``; or
+        ``checkpoints/mapf-gpt-2l64-cpu.train_state.msgpack``; or
       init_checkpoint: a policy checkpoint (params only, e.g. a converted official one) with
         ``train_config`` (a ``TrainConfig`` giving batch size, dtype, ...; fresh AdamW state, step 0).
       old_data: the base imitation dataset to mix in (its shard list is pinned at the first call).

@@ -1,4 +1,4 @@
-"""Shared pieces of the prepared device-session scripts (``gpu_train.py``, ``gpu_train_primal2.py``):
+"""Shared pieces of the prepared GPU-run scripts (``gpu_train.py``, ``gpu_train_primal2.py``):
 a data-generation process that runs beside training and is always stopped, and the data it has made."""
 
 from __future__ import annotations
