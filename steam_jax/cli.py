@@ -165,16 +165,22 @@ def cmd_eval_config(args) -> int:
                 raise ValueError(f"output directory {out_dir} holds results of another config (fingerprint {old[:12]}...); choose a new --out-dir")
         os.makedirs(out_dir, exist_ok=True)
         evaluation.write_json_atomic(marker, {"fingerprint": fp, "config": os.path.abspath(args.config)})
+    from steam_jax import steam
+
     plans = []  # (spec, policy, filters, partial run, records finished earlier), all checked before compute
     for a, pol, filters in arms:
         run, finished = None, None
         if out_dir:  # toolbox layout: eval_dir/<alias>.json, each complete or absent (chunks in .partial)
             final = os.path.join(out_dir, f"{a.alias}.json")
+            setting = steam.policy_record(pol, pol.params)  # the whole STEAM setting (None without STEAM)
             if args.resume and os.path.exists(final) and not resumable.partial_path(final).exists():
                 with open(final) as f:  # finished earlier under the same fingerprint
                     finished = json.load(f)
+                if setting is not None:  # and with the same STEAM setting, defaults included
+                    resumable.check_records(final, finished, "steam", setting)
             else:
-                run = resumable.PartialRun.open(final, {"fingerprint": fp, "alias": a.alias}, resume=args.resume)
+                key = {"fingerprint": fp, "alias": a.alias, **({"steam": setting} if setting is not None else {})}
+                run = resumable.PartialRun.open(final, key, resume=args.resume)
         plans.append((a, pol, filters, run, finished))
     results = []
     for a, pol, filters, run, finished in plans:
@@ -240,15 +246,16 @@ def _checkpoint_record(policy_name, checkpoint) -> dict | None:
     return None if checkpoint is None else {"path": str(checkpoint), "sha256": resumable.file_digest(checkpoint)}
 
 
-def _arm_config(alias, policy_name, checkpoint, pol, steam_cfg, shield, stall, action_mode, temperature, seed):
-    """What fixes an arm's results, as stored in a resumable run's partial file."""
-    from steam_jax import resumable
+def _arm_config(alias, policy_name, checkpoint, pol, shield, stall, action_mode, temperature, seed):
+    """What fixes an arm's results, as stored in a resumable run's partial file (STEAM: every
+    ``SteamConfig`` field and the traced values, ``steam.policy_record``)."""
+    from steam_jax import steam
     from steam_jax.policies.base import resolve_action_mode
 
     mode = resolve_action_mode(pol, action_mode)
     return {
         "alias": alias, "policy": policy_name, "checkpoint": _checkpoint_record(policy_name, checkpoint),
-        "steam": resumable.jsonable(steam_cfg), "shield": shield, "stall_escape": stall,
+        "steam": steam.policy_record(pol, pol.params), "shield": shield, "stall_escape": stall,
         "action_mode": mode, "temperature": temperature if mode == "sample" else None, "seed": seed,
         # the network's compute dtype (mapf-gpt / primal2 only): a bf16 run never resumes an f32 one
         **({"dtype": pol.dtype} if pol.dtype is not None else {}),
@@ -333,8 +340,8 @@ def cmd_eval(args) -> int:
             "command": "eval", "env": resumable.jsonable(env_config),
             "maps": [[k, resumable.text_digest(v)] for k, v in maps_.items()],
             "agents": args.agents or [16], "seeds": args.seeds,
-            "arms": [_arm_config(alias, args.policy, args.checkpoint, pol, sc, args.shield, args.stall_escape,
-                                 args.action_mode, args.temperature, args.seed) for alias, pol, sc in arms],
+            "arms": [_arm_config(alias, args.policy, args.checkpoint, pol, args.shield, args.stall_escape,
+                                 args.action_mode, args.temperature, args.seed) for alias, pol, _ in arms],
         }
         run = resumable.PartialRun.open(args.out, config, resume=args.resume)
         if run.num_done:

@@ -7,7 +7,8 @@ is ``runner.batch_rollout`` under one ``jax.jit`` per (num_agents, padded map sh
 Results use pogema-toolbox's layout: a list of
 ``{"metrics": {...}, "env_grid_search": {"map_name", "num_agents", "seed"}, "algorithm": alias}``, plus
 ``"action_mode"`` (and ``"temperature"`` when sampling; ``"dtype"``, the network's compute dtype, for
-mapf-gpt / primal2), which the toolbox's views ignore.
+mapf-gpt / primal2; ``"steam"``, the whole STEAM setting, for STEAM arms, whose ``metrics`` also hold
+``steam.COUNTERS``), which the toolbox's views ignore.
 
 Runtime: the compiled chunk is timed on the host after compilation (compile time excluded).
 ``runtime`` per episode = chunk wall time / episodes in the chunk (amortised), and
@@ -192,17 +193,22 @@ def build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_ste
 
     pol = make_policy(policy_name, checkpoint=checkpoint, max_episode_steps=max_episode_steps, dtype=dtype)
     if steam_cfg is not None:
-        import dataclasses
-
         from steam_jax import steam
 
-        if steam_cfg.full_horizon and steam_cfg.episode_steps != max_episode_steps:
-            # horizon='full' is bounded by the episode this arm runs (SteamConfig.episode_steps)
-            steam_cfg = dataclasses.replace(steam_cfg, episode_steps=max_episode_steps)
-        if steam_cfg.on_target != on_target:  # the prediction removes arrivals as the env does
-            steam_cfg = dataclasses.replace(steam_cfg, on_target=on_target)
-        pol = steam.wrap(pol, steam_cfg)
+        pol = steam.wrap(pol, arm_steam_config(steam_cfg, max_episode_steps, on_target))
     return pol, make_filters(shield, stall, collision_system)
+
+
+def arm_steam_config(steam_cfg, max_episode_steps: int, on_target: str):
+    """The ``SteamConfig`` ``build_arm`` wraps with: ``steam_cfg`` set to the env it runs, i.e. its
+    ``episode_steps`` (which bounds horizon 'full') and its ``on_target`` rule."""
+    import dataclasses
+
+    if steam_cfg.full_horizon and steam_cfg.episode_steps != max_episode_steps:
+        steam_cfg = dataclasses.replace(steam_cfg, episode_steps=max_episode_steps)
+    if steam_cfg.on_target != on_target:  # the prediction removes arrivals as the env does
+        steam_cfg = dataclasses.replace(steam_cfg, on_target=on_target)
+    return steam_cfg
 
 
 def _chunks(seq, size):
@@ -265,6 +271,8 @@ def evaluate(
     ``metrics``; None = PRIMAL2's reward (``primal2_reward``, ``primal2_reward_stale``), which the
     tables show.
 
+    A STEAM policy's records hold its whole setting (``record["steam"]``, ``steam.policy_record``:
+    every ``SteamConfig`` field and the traced ``SteamParams`` values of the record's sweep setting).
     A policy whose state holds STEAM's diagnostics (``steam.find_diagnostics``) adds the
     ``steam.COUNTERS`` to every record's ``metrics``: points found and kept, re-routes and delays
     dropped, pairs never formed, each summed over the episode's updates (docs/steam.md,
@@ -304,6 +312,8 @@ def evaluate(
                 raise ValueError(f"task {k} ({s.map_name!r}, seed {s.seed}): {e}") from None
     base_key = jax.random.PRNGKey(seed)
     labels = list(sweep_labels) if sweep_labels is not None else [""]
+    # the whole STEAM setting of each label, recorded with every record (None: no STEAM)
+    settings = [steam.policy_record(policy, params, li if sweep_labels is not None else None) for li in range(len(labels))]
     order: dict[int, list[int]] = {}
     for k, s in enumerate(specs):
         if all((li, k) in done for li in range(len(labels))):
@@ -388,6 +398,8 @@ def evaluate(
                     }
                     if dtype is not None:
                         rec["dtype"] = str(dtype)
+                    if settings[li] is not None:
+                        rec["steam"] = settings[li]
                     if action_mode == "sample":
                         rec["temperature"] = float(temperature)
                     results[li][k] = rec

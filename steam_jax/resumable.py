@@ -95,6 +95,18 @@ def _short(v) -> str:
     return s if len(s) <= 80 else s[:77] + "..."
 
 
+def check_records(path, records, key: str, expected) -> None:
+    """Refuse (``ValueError`` naming every differing field) a finished results file whose records
+    were written with another ``record[key]`` than ``expected`` (e.g. ``"steam"``, the whole STEAM
+    setting: a changed default is a changed setting)."""
+    for rec in records:
+        diff = config_diff({key: rec.get(key)}, {key: expected})
+        if diff:
+            more = f"; and {len(diff) - 6} more" if len(diff) > 6 else ""
+            raise ValueError(f"--resume: {path} was written with another setting; it differs in " + "; ".join(diff[:6])
+                             + more + f". Rerun with the stored settings, or move {path} away to run it again")
+
+
 class PartialRun:
     """The finished chunks of one evaluation bound for ``out`` (see the module docstring)."""
 

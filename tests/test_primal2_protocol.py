@@ -90,6 +90,14 @@ def test_a_rerun_resumes_the_finished_cells(proto, tmp_path, capsys):
     proto.main([*args, "--time-budget", "-1"])  # resumes: keeps the cell, starts none
     assert json.loads(out.read_text()) == first
     assert "Not run (time budget): dense_mazes-4 greedy+STEAM" in capsys.readouterr().out
+    # the whole STEAM setting of the +STEAM arms, as build_arm sets it for this env
+    setting = first["setting"]["steam"]
+    assert setting["config"]["on_target"] == "finish" and setting["config"]["episode_steps"] == 8
+    assert setting["config"]["max_points"] == 128 and setting["params"]["alpha"] == pytest.approx(0.3)
+    setting["config"]["max_delayed"] = 8  # as if the default had been 8 when the file was written
+    out.write_text(json.dumps(first))
+    with pytest.raises(SystemExit, match=r"steam\.config\.max_delayed: stored 8, requested 16"):
+        proto.main([*args, "--time-budget", "-1"])
 
 
 def test_lifelong_cells_are_paired_and_resume(tmp_path, capsys):

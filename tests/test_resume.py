@@ -113,3 +113,67 @@ def test_config_out_dir_resume_reuses_finished_algorithms(tmp_path, capsys):
     assert (out / "a.json").stat().st_mtime_ns == mtime  # finished earlier: reused, not rerun
     assert json.loads((out / "b.json").read_text())[0]["algorithm"] == "b"
     assert sorted(os.listdir(out)) == ["a.json", "b.json", "config_fingerprint.json"]
+
+
+def _interrupted(monkeypatch):
+    """Stands in for evaluation.evaluate: finishes one episode (handed to ``on_chunk``, with the
+    record's STEAM setting as evaluate writes it), then the run is killed."""
+    from steam_jax import evaluation, steam
+
+    def evaluate(env_config, pol, params, specs, *, algorithm, on_chunk=None, **kw):
+        rec = {"algorithm": algorithm, "metrics": {}, "steam": steam.policy_record(pol, params)}
+        if on_chunk:
+            on_chunk({(0, 0): rec})
+        raise KeyboardInterrupt("killed")
+
+    monkeypatch.setattr(evaluation, "evaluate", evaluate)
+
+
+STEAM_ARGS = ["eval", "--generator", "random", "--size", "8", "--num-maps", "1", "--agents", "2", "--seeds", "0:1",
+              "--max-steps", "12", "--steam", "--quiet"]
+
+
+def test_resume_refuses_another_steam_setting(tmp_path, capsys, monkeypatch):
+    """The partial file holds every SteamConfig field and traced value: a changed flag, or a default
+    that changed since the run was interrupted, is refused naming the field."""
+    out = tmp_path / "res.json"
+    _interrupted(monkeypatch)
+    with pytest.raises(KeyboardInterrupt):
+        cli.main([*STEAM_ARGS, "--out", str(out)])
+    part = resumable.partial_path(out)
+    stored = json.loads(part.read_text())
+    setting = stored["config"]["arms"][0]["steam"]
+    assert setting["config"]["max_points"] == 128 and setting["config"]["episode_steps"] == 12
+    assert setting["config"]["on_target"] == "nothing" and set(setting["params"]) >= {"alpha", "penalty", "eps"}
+    assert cli.main([*STEAM_ARGS, "--steam-max-points", "64", "--out", str(out), "--resume"]) == 2
+    assert "arms[0].steam.config.max_points: stored 128, requested 64" in capsys.readouterr().err
+    setting["config"]["pair_group"] = 3  # as if the default had been 3 when the run was interrupted
+    setting["params"]["alpha"] = 0.5
+    part.write_text(json.dumps(stored))
+    assert cli.main([*STEAM_ARGS, "--out", str(out), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "arms[0].steam.config.pair_group: stored 3, requested 4" in err
+    assert "arms[0].steam.params.alpha: stored 0.5, requested 0.30000001192092896" in err
+
+
+def test_config_resume_refuses_a_finished_file_of_another_steam_setting(tmp_path, capsys, monkeypatch):
+    from steam_jax import evaluation, steam
+
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("maps: {generator: random, size: 8, count: 1}\nenvironment:\n  max_episode_steps: 6\n"
+                   "  num_agents: 2\nalgorithms:\n  s: {name: greedy, steam: {alpha: 0.5}}\n")
+    out = tmp_path / "out"
+
+    def evaluate(env_config, pol, params, specs, *, algorithm, **kw):
+        return [{"algorithm": algorithm, "env_grid_search": {"num_agents": 2}, "metrics": {"CSR": 1.0, "ISR": 1.0},
+                 "steam": steam.policy_record(pol, params)}]
+
+    monkeypatch.setattr(evaluation, "evaluate", evaluate)
+    assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--quiet"]) == 0
+    recs = json.loads((out / "s.json").read_text())
+    assert recs[0]["steam"]["config"]["alpha"] == 0.5 and recs[0]["steam"]["config"]["episode_steps"] == 6
+    assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--quiet", "--resume"]) == 0  # same: reused
+    recs[0]["steam"]["config"]["max_rerouted"] = 32  # a default that has changed since
+    (out / "s.json").write_text(json.dumps(recs))
+    assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--quiet", "--resume"]) == 2
+    assert "steam.config.max_rerouted: stored 32, requested 64" in capsys.readouterr().err

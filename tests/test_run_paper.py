@@ -113,3 +113,25 @@ def test_compare_pairs_per_arm_over_the_episodes_both_played(paper, tmp_path, mo
     for arm in ("greedy", "greedy-STEAM"):
         for n in (64, 96):
             assert f"| {arm} | {n} | 1 | +0.000 ± 0.000 | +0.125 ± 0.000 | +0.000 ± 0.000 | +0.000 ± 0.000 |" in md
+
+
+def test_a_partial_set_of_another_steam_setting_is_refused(paper, tmp_path, monkeypatch):
+    """The tag holds each STEAM arm's whole setting (every SteamConfig field, the traced values): a
+    partial set written under another one is refused naming the field, not resumed or overwritten."""
+    monkeypatch.setattr(paper.viz, "plot_vs_agents", lambda *a, **k: None)
+    argv = ["--policy", "greedy", "--sets", "random", "--episodes", "1", "--out-dir", str(tmp_path)]
+    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate([], kill_on="greedy-STEAM", kill_after=1))
+    with pytest.raises(KeyboardInterrupt):
+        paper.main(argv)
+    path = tmp_path / "random.partial.json"
+    part = json.loads(path.read_text())
+    setting = part["tag"]["steam"]["greedy-STEAM"]
+    assert setting["config"]["episode_steps"] == 128 and setting["config"]["on_target"] == "nothing"
+    assert setting["params"]["gamma_time"] == 4.0
+    setting["config"]["max_points"] = 64  # as if the default had been 64 when the run was interrupted
+    path.write_text(json.dumps(part))
+    calls = []
+    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate(calls))
+    with pytest.raises(SystemExit, match=r"steam\.greedy-STEAM\.config\.max_points: stored 64, requested 128"):
+        paper.main(argv)
+    assert calls == [] and json.loads(path.read_text()) == part

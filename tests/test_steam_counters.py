@@ -14,7 +14,7 @@ import pytest
 from steam_jax import cost2go, evaluation, maps, report, runner
 from steam_jax.env import EnvConfig
 from steam_jax.policies.greedy import make_greedy_policy
-from steam_jax.steam import COUNTERS, SteamConfig, episode_counters, find_diagnostics, wrap
+from steam_jax.steam import COUNTERS, SteamConfig, config_record, episode_counters, find_diagnostics, policy_record, wrap
 from steam_jax.types import Task
 
 
@@ -99,6 +99,7 @@ def test_evaluation_records_carry_the_episode_sums(cell, cfg):
     pol = wrap(make_greedy_policy(), cfg)
     recs = evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="greedy-STEAM", tasks=tasks, progress=False)
     for k, (rec, task) in enumerate(zip(recs, tasks)):
+        assert rec["steam"] == config_record(cfg)  # the whole setting, traced values included
         got = {c: rec["metrics"][c] for c in COUNTERS}
         assert got == _traced_sums(pol, task, jax.random.fold_in(jax.random.PRNGKey(0), k))
         assert got["steam_points_found"] > 0
@@ -123,6 +124,7 @@ def test_records_without_steam_have_no_counters(cell):
     recs = evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="greedy", tasks=tasks, progress=False)
     assert not any(c in r["metrics"] for r in recs for c in COUNTERS)
     assert report.steam_warnings(recs) == [] and "steam_counters" not in evaluation.summarize(recs)[0]
+    assert not any("steam" in r for r in recs)
     # emergent-only STEAM predicts nothing: no diagnostics, no counters
     only = wrap(pol, SteamConfig(spatial=False, temporal=False))
     assert find_diagnostics(jax.eval_shape(lambda: only.init(only.params, _obs(tasks[0]), jax.random.PRNGKey(0)))) is None
@@ -136,3 +138,22 @@ def _obs(task):
     return Observation(jnp.asarray(task.obstacles), jnp.asarray(task.starts), goals,
                        cost2go.distance_fields(jnp.asarray(task.obstacles), goals), jnp.ones((n,), bool),
                        jnp.full((n,), -1, jnp.int32), jnp.int32(0))
+
+
+def test_policy_record_holds_every_field_and_the_traced_values():
+    import dataclasses
+
+    from steam_jax import sweep
+    from steam_jax.shields import filtered_policy
+
+    cfg = SteamConfig(max_points=32, on_target="finish")
+    pol = wrap(make_greedy_policy(), cfg)
+    rec = policy_record(pol, pol.params)
+    assert rec["config"] == {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+    assert rec["params"] == {"alpha": float(np.float32(0.3)), "gamma_time": 4.0, "gamma_dist": 4.0, "penalty": 1e4,
+                             "phi_scale": 1.0, "tie_margin": 0.0, "eps": float(np.float32(1e-3))}
+    grid, labels, _ = sweep.make_param_grid(pol.params, {"alpha": [0.0, 1.0]})
+    assert policy_record(pol, grid, 1)["params"]["alpha"] == 1.0 and policy_record(pol, grid, 0)["params"]["alpha"] == 0.0
+    wrapped = filtered_policy(pol, [])
+    assert policy_record(wrapped, wrapped.params) == rec  # found however nested
+    assert policy_record(make_greedy_policy(), None) is None

@@ -23,7 +23,8 @@ and stale; docs/primal2.md "Reward metrics"). Tables give mean +- 95% CI, with t
 beside them.
 
 Each finished (set, agents, arm) cell is one entry of ``--out``, written at once (atomically), so an
-interrupted run resumes where it stopped; a file made with another setting is refused. ``--time-budget``
+interrupted run resumes where it stopped; a file made with another setting (the whole STEAM setting,
+every ``SteamConfig`` field and traced value, included) is refused, naming what differs. ``--time-budget``
 stops starting new cells after that many seconds; the script then names the missing cells.
 
     python experiments/paper/primal2_protocol.py --episodes 8 --time-budget 36000
@@ -39,7 +40,7 @@ import json
 import time
 from pathlib import Path
 
-from steam_jax import evaluation, maps, report, resumable
+from steam_jax import evaluation, maps, report, resumable, steam
 from steam_jax.env import EnvConfig
 from steam_jax.steam import SteamConfig
 
@@ -138,12 +139,14 @@ def _checkpoint_for(policy: str, checkpoint: str | None) -> str | None:
 
 
 def load_cells(out: Path, setting: dict) -> list:
-    """Finished cells of an earlier (partial) run; a file made with another setting is refused."""
+    """Finished cells of an earlier (partial) run; a file made with another setting is refused, naming
+    every field that differs (the STEAM setting's included)."""
     if not out.exists():
         return []
     data = json.loads(out.read_text())
-    if data.get("setting") != setting:
-        raise SystemExit(f"{out} was made with {data.get('setting')}, not {setting}; pass another --out")
+    diff = resumable.config_diff(data.get("setting"), setting)
+    if diff:
+        raise SystemExit(f"{out} was made with another setting; it differs in " + "; ".join(diff) + "; pass another --out")
     return data["cells"]
 
 
@@ -238,11 +241,12 @@ def parse_counts(text: str, flag: str) -> tuple:
 
 def run_setting(args, ckpt, on_target: str) -> dict:
     """The setting a results file is tied to, as the file stores it (tuples become lists), so a rerun
-    matches its own file."""
+    matches its own file; ``steam`` is the whole STEAM setting of the +STEAM arms (``run_cell``)."""
     return json.loads(json.dumps({
         "policy": args.policy, "checkpoint": Path(ckpt).name if ckpt else None, "sha256": resumable.file_digest(ckpt) if ckpt else None,
         "episodes": args.episodes, "env": {"collision_system": "soft", "on_target": on_target, "max_episode_steps": args.max_steps},
-        "maze": {**MAZE, "first_seed": MAZE_FIRST_SEED}, "warehouse": "wfi_warehouse", "steam": "SteamConfig() defaults",
+        "maze": {**MAZE, "first_seed": MAZE_FIRST_SEED}, "warehouse": "wfi_warehouse",
+        "steam": steam.config_record(evaluation.arm_steam_config(SteamConfig(), args.max_steps, on_target)),
     }))
 
 

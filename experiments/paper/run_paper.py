@@ -8,10 +8,11 @@ steps) on the same episodes, then write
 * results/<set>.png            success rate / makespan / SoC vs agents (paper Fig. 3 style);
 * results/paper_tables.md      Table-I-style comparison (mean ± 95% CI) and the agent-density table.
 
-A set whose results file exists for the same (policy, episodes, checkpoint, dtype) is reused; inside a
-set the finished arms and the finished episodes of the arm in progress are kept in
-``<set>.partial.json`` (never mistaken for a result) until the set is complete, so an interrupted run
-resumes at the episode it stopped in (episode keys do not depend on chunking). The tables add the paired ``STEAM - w/o``
+A set whose results file exists for the same (policy, episodes, checkpoint, dtype, whole STEAM setting:
+every ``SteamConfig`` field and traced value) is reused; inside a set the finished arms and the finished
+episodes of the arm in progress are kept in ``<set>.partial.json`` (never mistaken for a result) until
+the set is complete, so an interrupted run resumes at the episode it stopped in (episode keys do not
+depend on chunking); a partial file of another setting is refused, naming what differs. The tables add the paired ``STEAM - w/o``
 difference (same map, agents and seed, hence the same task and PRNG key). Every number comes from this
 run; the paper's own numbers are quoted in experiments/results/paper.md.
 
@@ -34,7 +35,7 @@ from pathlib import Path
 
 import yaml
 
-from steam_jax import eval_config, evaluation, report, resumable, viz
+from steam_jax import eval_config, evaluation, report, resumable, steam, viz
 from steam_jax.env import EnvConfig
 from steam_jax.steam import SteamConfig
 
@@ -146,6 +147,10 @@ def main(argv=None):
             tag["sha256"] = resumable.file_digest(args.checkpoint)
         if args.dtype not in (None, "float32"):  # greedy / float32 files made before the flag stay reusable
             tag["dtype"] = args.dtype
+        # every STEAM arm's whole setting (SteamConfig fields and traced values), as its build_arm sets it
+        tag["steam"] = {a.alias: steam.config_record(evaluation.arm_steam_config(
+            SteamConfig(**a.steam), env_config.max_episode_steps, env_config.on_target)) for a in cfg.algorithms if a.steam is not None}
+        tag = json.loads(json.dumps(tag))  # as the files store it
         results = None
         if path.exists():
             old = json.loads(path.read_text())
@@ -157,8 +162,13 @@ def main(argv=None):
             # saved after every chunk), live in <set>.partial.json until the whole set is done.
             partial = path.with_suffix(".partial.json")
             state = {"tag": tag, "wall_seconds": 0.0, "results": [], "episodes": {}}
-            if partial.exists() and json.loads(partial.read_text()).get("tag") == tag:
-                state = {"episodes": {}, **json.loads(partial.read_text())}
+            if partial.exists():  # an interrupted run resumes only under its own setting
+                stored = json.loads(partial.read_text())
+                diff = resumable.config_diff(stored.get("tag"), tag)
+                if diff:
+                    raise SystemExit(f"{partial} holds an interrupted run with another setting; it differs in "
+                                     + "; ".join(diff) + f"; rerun with those settings, or delete {partial} to start over")
+                state = {"episodes": {}, **stored}
             results = state["results"]
             for a in cfg.algorithms:
                 if any(r["algorithm"] == a.alias for r in results):

@@ -221,3 +221,16 @@ def make_params(cfg: SteamConfig, **overrides) -> SteamParams:
 
     replace(cfg, **{k: float(v) for k, v in values.items()})
     return SteamParams(**{k: jnp.float32(v) for k, v in values.items()})
+
+
+def config_record(cfg: SteamConfig, params: SteamParams | None = None) -> dict:
+    """The whole STEAM setting in JSON form, as result files store it and resuming compares it:
+    ``{"config": every SteamConfig field, "params": the traced SteamParams values}`` (``params``
+    default: the config's own, ``make_params(cfg)``; one setting, i.e. scalar leaves)."""
+    from dataclasses import fields
+
+    import numpy as np
+
+    params = make_params(cfg) if params is None else params
+    return {"config": {f.name: getattr(cfg, f.name) for f in fields(cfg)},
+            "params": {f.name: float(np.asarray(getattr(params, f.name))) for f in fields(params)}}

@@ -30,7 +30,7 @@ from jax import lax
 
 from steam_jax.policies.base import Policy
 from steam_jax.steam import spatial as sp_mod
-from steam_jax.steam.config import SteamConfig, SteamParams, make_params
+from steam_jax.steam.config import SteamConfig, SteamParams, config_record, make_params
 from steam_jax.steam.emergent import density_counts, emergent_correction
 from steam_jax.steam.predict import CongestionPoints, arrival_offsets, congestion_points, predict_paths
 from steam_jax.steam.temporal import select_delayed, temporal_correction
@@ -405,6 +405,23 @@ def find_diagnostics(tree) -> SteamDiagnostics | None:
     found = [x for x in jax.tree_util.tree_leaves(tree, is_leaf=lambda x: isinstance(x, SteamDiagnostics))
              if isinstance(x, SteamDiagnostics)]
     return found[0] if found else None
+
+
+def policy_record(policy: Policy, params, setting: int | None = None) -> dict | None:
+    """``config_record`` of the STEAM wrap inside ``policy`` (itself or any ``inner`` policy) with the
+    traced values found in ``params`` (its ``SteamParams``, however nested; ``setting``: the index
+    into a sweep grid's leading axis). None for a policy without STEAM."""
+    p = policy
+    while p is not None and not isinstance(p.config, SteamConfig):
+        p = p.inner
+    if p is None:
+        return None
+    found = [x for x in jax.tree_util.tree_leaves(params, is_leaf=lambda x: isinstance(x, SteamParams))
+             if isinstance(x, SteamParams)]
+    sparams = found[0] if found else None
+    if sparams is not None and setting is not None:
+        sparams = jax.tree_util.tree_map(lambda x: np.asarray(x)[setting], sparams)
+    return config_record(p.config, sparams)
 
 
 def episode_counters(diag: SteamDiagnostics) -> dict[str, Array]:
