@@ -162,7 +162,8 @@ def cmd_eval_config(args) -> int:
             with open(marker) as f:
                 old = json.load(f).get("fingerprint")
             if old != fp:
-                raise ValueError(f"output directory {out_dir} holds results of another config (fingerprint {old[:12]}...); choose a new --out-dir")
+                raise ValueError(f"output directory {out_dir} holds results of another config (fingerprint {old[:12]}...); "
+                                 "choose a new --out-dir")
         os.makedirs(out_dir, exist_ok=True)
         evaluation.write_json_atomic(marker, {"fingerprint": fp, "config": os.path.abspath(args.config)})
     from steam_jax import steam
@@ -419,18 +420,21 @@ def cmd_sweep(args) -> int:
     print(f"{len(settings)} settings x {len(specs)} episodes in one compiled function; mean ± 95% CI")
     print("| setting | episodes | CSR | ISR | SoC | makespan |\n|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['label']} | {r['episodes']} | " + " | ".join(evaluation._fmt(k, r[k]) for k in ("CSR", "ISR", "SoC", "makespan")) + " |")
+        cells = " | ".join(evaluation._fmt(k, r[k]) for k in ("CSR", "ISR", "SoC", "makespan"))
+        print(f"| {r['label']} | {r['episodes']} | {cells} |")
     from steam_jax import report
 
     for line in report.steam_warnings(results):  # a setting whose STEAM dropped congestion points or corrections
         print(line)
     best = sweep.best_setting(rows)
-    print(f"best: {best['label']}  CSR {evaluation._fmt('CSR', best['CSR'])}  ISR {evaluation._fmt('ISR', best['ISR'])}  SoC {evaluation._fmt('SoC', best['SoC'])}")
+    scores = "  ".join(f"{k} {evaluation._fmt(k, best[k])}" for k in ("CSR", "ISR", "SoC"))
+    print(f"best: {best['label']}  {scores}")
     if args.out_dir:
         os.makedirs(args.out_dir, exist_ok=True)
         evaluation.write_json_atomic(os.path.join(args.out_dir, "sweep_results.json"), results)
         summary = [{k: v for k, v in r.items()} for r in rows]
-        evaluation.write_json_atomic(os.path.join(args.out_dir, "sweep_summary.json"), {"rows": summary, "best": best, "action_mode": results[0]["action_mode"]})
+        evaluation.write_json_atomic(os.path.join(args.out_dir, "sweep_summary.json"),
+                                     {"rows": summary, "best": best, "action_mode": results[0]["action_mode"]})
         sweep.plot_heatmaps(rows, "alpha", "gamma_time", os.path.join(args.out_dir, "sweep_heatmap.png"),
                             title=f"{alias}: {len(specs)} episodes per cell")
         print(f"wrote {args.out_dir}/sweep_results.json, sweep_summary.json, sweep_heatmap.png")

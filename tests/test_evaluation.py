@@ -45,7 +45,8 @@ def _metrics(records):
 
 def test_results_layout_matches_pogema_toolbox(greedy_results, specs):
     assert len(greedy_results) == len(specs) == 13
-    for r, s in zip(sorted(greedy_results, key=lambda r: str(r["env_grid_search"])), sorted(specs, key=lambda s: str({"map_name": s.map_name, "num_agents": s.num_agents, "seed": s.seed}))):
+    spec_key = lambda s: str({"map_name": s.map_name, "num_agents": s.num_agents, "seed": s.seed})  # noqa: E731
+    for r, s in zip(sorted(greedy_results, key=lambda r: str(r["env_grid_search"])), sorted(specs, key=spec_key)):
         # the toolbox's three keys, plus the action selection used (ignored by the toolbox's views)
         assert set(r) == {"metrics", "env_grid_search", "algorithm", "action_mode", "temperature"}
         assert r["action_mode"] == "sample" and r["temperature"] == 1.0

@@ -57,8 +57,8 @@ def worker(a) -> dict:
     gcfg = GPTConfig(n_layer=2, n_head=2, n_embd=64)
     arms = {
         "greedy": (greedy, ()),
-        "greedy+STEAM": (steam.wrap(greedy, steam.SteamConfig()), ()),
-        "greedy+STEAM+CS-PIBT": (steam.wrap(greedy, steam.SteamConfig()), (make_cs_pibt("soft"),)),
+        "greedy+STEAM": (steam.wrap(greedy, steam.SteamConfig(episode_steps=a.steps)), ()),
+        "greedy+STEAM+CS-PIBT": (steam.wrap(greedy, steam.SteamConfig(episode_steps=a.steps)), (make_cs_pibt("soft"),)),
         "mapf-gpt-2l64": (make_mapf_gpt_policy(gcfg, init_params(gcfg, jax.random.PRNGKey(0))), ()),
     }
     out = {}
