@@ -43,9 +43,9 @@ def test_policy_computes_at_the_dtype_asked_for(tiny_checkpoint):
     assert set(dots32) == {(("float32", "float32"), "float32")}
     assert set(dots16) == {(("bfloat16", "bfloat16"), "float32")}
     # the resume record keeps the dtype, so a bf16 run never continues an f32 one
-    arm = cli._arm_config("a", "mapf-gpt", str(tiny_checkpoint), bf16, None, None, 0, None, 1.0, 0)
+    arm = cli._arm_config("a", "mapf-gpt", str(tiny_checkpoint), bf16, None, 0, None, 1.0, 0)
     assert arm["dtype"] == "bfloat16"
-    assert "dtype" not in cli._arm_config("g", "greedy", None, make_policy("greedy"), None, None, 0, None, 1.0, 0)
+    assert "dtype" not in cli._arm_config("g", "greedy", None, make_policy("greedy"), None, 0, None, 1.0, 0)
     with pytest.raises(ValueError, match="unknown dtype 'float16'"):
         make_policy("mapf-gpt", checkpoint=str(tiny_checkpoint), dtype="float16")
 
