@@ -28,7 +28,7 @@ RULES: list[tuple[str, re.Pattern, object]] = [
     ("CI run number", re.compile(r"\bCI(?:'s)? runs? #?\d+|\brun #\d+", re.I), None),
     ("nice level", re.compile(r"\bnice(?: -n)? ?-?\d+\b|\bnice-\d+\b"), None),
     ("load of other jobs", re.compile(r"\bbackground (?:\w+ )?jobs?\b"
-                                      r"|\bbeside (?:a|the|other|another|two)\b[^.\n]{0,40}?\bjobs?\b", re.I), None),
+                                      r"|\bbeside (?:a|the|other|another|two)\b[^.\n]{0,40}?\b(?:jobs?|runs)\b", re.I), None),
     ("who did what", re.compile(r"\bthe lead(?:'s| engineer)?\b|\bhelpers? (?:session|agent)s?\b", re.I), None),
     ("absolute machine path", re.compile(r"(?<![\w.~-])/(?:work|root|tmp)/"), lambda p: not p.startswith("tests/")),
     ("reference outside the repository", re.compile(r"\.\./shared\b"), lambda p: not p.startswith("tests/")),

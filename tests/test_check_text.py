@@ -35,6 +35,7 @@ def ct():
     ("quiet (nice-19 jobs beside)", "nice level"),
     ("measured beside a background job", "other jobs"),
     ("run beside the lifelong evaluation and a DDG job", "other jobs"),
+    ("timed beside the scaling runs", "other jobs"),
     ("CLI flags (wired by the lead)", "who did what"),
     ("--data /work/data/train", "absolute machine path"),
     ("python x.py --out /tmp/p.json", "absolute machine path"),
