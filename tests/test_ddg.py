@@ -35,7 +35,8 @@ def _corridor_rollout(cfg):
 
 
 def test_forced_deadlock_yields_expert_labels_from_the_failure_point():
-    cfg = ddg.DDGConfig(max_episode_steps=16, window=4, min_gain=0, label_steps=0, time_limit=5.0)
+    cfg = ddg.DDGConfig(max_episode_steps=16, window=4, min_gain=0, label_steps=0, time_limit=5.0,
+                        detector="progress")
     roll = _corridor_rollout(cfg)
     pos = roll["positions"][0]
     # greedy: both step towards each other twice, then push against each other forever
@@ -69,6 +70,50 @@ def test_forced_deadlock_yields_expert_labels_from_the_failure_point():
     ft, fl, _ = data_lib.filter_map_samples(raw_tok, raw_lab)
     np.testing.assert_array_equal(tokens, ft)
     np.testing.assert_array_equal(labels, fl)
+
+
+def test_gap_rule_starts_the_expert_where_the_policy_lost_most():
+    """MAPF-GPT-DDG's rule on the corridor: greedy walks two steps each (t = 0..2), then jams."""
+    cfg = ddg.DDGConfig(max_episode_steps=16, window=4, min_gain=3, label_steps=0, time_limit=5.0)
+    roll = _corridor_rollout(cfg)
+    inst = [("corridor", CORRIDOR, STARTS, GOALS)]
+    tokens, labels, records = ddg.collect_failures(cfg, inst, roll)
+    rec = records[0]
+    # optimal sums of costs, by hand: from the starts one agent waits in the pocket (1, 2) while the other
+    # passes, 7 + 5 = 12; from the jam (0, 2) / (0, 3) agent 0 ducks in and out, 5 + 3 = 8.
+    assert rec["expert_costs"] == [12, 8, 8, 8, 8]  # probes at t = 0, 4, 8, 12, 16
+    # losses: window [0, 4) spent 8 and brought the expert's cost 12 -> 8 (loss 4); each later window
+    # spent 8 for nothing (loss 8). The first of the worst starts at t = 4.
+    assert (rec["failure"], rec["t"], rec["delta"], rec["involved"]) == ("degraded", 4, 8.0, [0, 1])
+    assert rec["kept"] and rec["samples"] == len(labels) > 0
+    paths, status, _ = collect._solve_job((CORRIDOR, roll["positions"][0][4], GOALS, 5.0, 0, cfg.pad_to, 0))
+    raw_tok, raw_lab = data_lib.trajectory_samples(CORRIDOR, paths, GOALS, pad_to=cfg.pad_to,
+                                                   prefix_actions=roll["actions"][0][:4])
+    ft, fl, _ = data_lib.filter_map_samples(raw_tok, raw_lab)
+    np.testing.assert_array_equal(tokens, ft)
+    np.testing.assert_array_equal(labels, fl)
+    # a loss below min_gain is no failure
+    _, labels, records = ddg.collect_failures(dataclasses.replace(cfg, min_gain=9), inst, roll)
+    assert records[0]["failure"] == "none" and records[0]["t"] == -1 and len(labels) == 0
+
+
+def test_worst_window_by_hand():
+    from steam_jax.train.ddg import detect
+
+    goals = np.array([[0, 3], [0, 0]])
+    # agent 0 walks (0, 0) -> (0, 3) in 3 steps; agent 1 leaves its goal at t = 1 and is back at t = 5
+    pos = np.array([[[0, t if t <= 3 else 3], [0, 0 if t in (0, 5, 6) else 1]] for t in range(7)])
+    unf = detect.unfinished(pos, goals, 6)
+    np.testing.assert_array_equal(unf.sum(axis=0), [3, 5])  # agent 1: off its goal until its last arrival at t = 5
+    assert detect.plan_cost(pos, goals) == 8
+    times = detect.probe_times(6, 4)
+    assert times == [0, 4, 6]
+    # expert costs from t = 0 (3: agent 1 never leaves) and t = 4 (1: agent 1 one step away); 0 at the goals
+    t, delta, deltas = detect.worst_window(unf, times, [3, 1, 0])
+    np.testing.assert_array_equal(deltas, [7 + 1 - 3, 1 + 0 - 1])  # windows spent 3 + 4 and 0 + 1
+    assert (t, delta) == (0, 5.0)
+    with pytest.raises(ValueError, match="one expert cost per probe"):
+        detect.worst_window(unf, times, [3, 1])
 
 
 def test_label_steps_keep_the_first_steps_of_every_agent():
@@ -339,3 +384,10 @@ def test_rollout_dtype_is_checked_and_a_run_stored_before_it_resumes_as_float32(
     assert out["completed_round"] == 2
     with pytest.raises(ValueError, match="rollout_dtype: run 'float32' vs requested 'bfloat16'"):
         ddg.run_ddg(dataclasses.replace(CFG, rollout_dtype="bfloat16"), old, rounds=2, **kw)
+    # ... and one that predates the detector ran the progress rule
+    for k in ("detector", "probe_refine_iters", "label_refine_iters"):
+        del meta["ddg_config"][k]
+    (old / "ddg.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="detector: run 'progress' vs requested 'gap'"):
+        ddg.run_ddg(dataclasses.replace(CFG, detector="gap"), old, rounds=2, **kw)
+    assert ddg.run_ddg(dataclasses.replace(CFG, detector="progress"), old, rounds=2, **kw)["completed_round"] == 2

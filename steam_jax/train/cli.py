@@ -20,7 +20,8 @@ import sys
 DTYPES = ("bfloat16", "float32")
 #: the choices of a config field, by name (the same in every config that has it)
 CHOICES = {"dtype": DTYPES, "rollout_dtype": DTYPES, "optimizer": ("nadam", "adam"), "action_mode": ("argmax", "sample"),
-           "replay_on_target": ("finish", "nothing"), "val_on_target": ("nothing", "finish")}
+           "replay_on_target": ("finish", "nothing"), "val_on_target": ("nothing", "finish"),
+           "detector": ("gap", "progress")}
 _TYPES = {"int": int, "float": float, "str": str}
 
 
@@ -210,8 +211,12 @@ FINETUNE_HELP = {
     "map_seed_offset": "training map j uses generator seed OFFSET + j (>= 128, disjoint from the held-out maps)",
     "max_episode_steps": "episode length of rollouts and evaluation",
     "action_mode": "how the policy acts in rollouts and evaluation (sample = the official protocol)",
-    "window": "k: steps without cost-to-go progress that make a stall or a deadlock",
-    "min_gain": "solved episodes: keep a failure only if the policy needed this many more steps than the expert",
+    "detector": "failure points: gap = the window the policy lost most over against the expert (MAPF-GPT-DDG); "
+                "progress = the first window without cost-to-go progress",
+    "window": "k: steps between expert probes (gap) or without progress (progress)",
+    "min_gain": "gap: least loss (sum-of-costs steps) of a kept failure; progress: for solved episodes, least extra steps",
+    "probe_refine_iters": "gap: LNS iterations on LaCAM's plan when the expert's cost is probed",
+    "label_refine_iters": "LNS iterations on the labelled plan (0 = LaCAM's first plan, as the imitation data)",
     "time_limit": "expert (LaCAM) seconds per failure",
     "label_steps": "expert steps labelled from each failure point (0 = the whole plan; DDG uses 32)",
     "workers": "expert processes",
@@ -233,9 +238,10 @@ def _ddg_config(args):
     from pathlib import Path
 
     from steam_jax.train.ddg import DDGConfig
+    from steam_jax.train.ddg.rounds import stored_config
 
     meta = Path(args.out) / "ddg.json"
-    base = json.loads(meta.read_text())["ddg_config"] if meta.is_file() else DDGConfig().to_dict()
+    base = stored_config(json.loads(meta.read_text())) if meta.is_file() else DDGConfig().to_dict()
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(DDGConfig) if getattr(args, f.name) is not None}
     return DDGConfig.from_dict({**base, **given})
 

@@ -131,8 +131,10 @@ def _grid(obstacles, pad_to: int | None) -> np.ndarray:
     return grid if pad_to is None else pad_obstacles(grid, (pad_to, pad_to))
 
 
-def solve_instance(obstacles, starts, goals, *, time_limit: float = 10.0, seed: int = 0, pad_to: int | None = None):
-    """Expert plan, replayed and checked in the JAX env.
+def solve_instance(obstacles, starts, goals, *, time_limit: float = 10.0, seed: int = 0, pad_to: int | None = None,
+                   refine_iters: int = 0):
+    """Expert plan, replayed and checked in the JAX env. ``refine_iters`` > 0: that many LNS iterations
+    on LaCAM's first plan (``experts.solve(refine=True)``); 0 = the first plan, as the imitation data.
 
     Returns:
       paths (T + 1, N, 2) int32 with T the makespan (the episode ends when all agents are on goals).
@@ -142,7 +144,8 @@ def solve_instance(obstacles, starts, goals, *, time_limit: float = 10.0, seed: 
     """
     from steam_jax import experts
 
-    sol = experts.solve(obstacles, starts, goals, time_limit=time_limit, seed=seed)
+    sol = experts.solve(obstacles, starts, goals, time_limit=time_limit, seed=seed, refine=refine_iters > 0,
+                        refine_iters=refine_iters or None)
     paths = np.asarray(sol.paths, np.int32)
     experts.validate_solution(obstacles, starts, goals, paths)  # no vertex / swap conflicts, unit moves
     experts.replay_in_env(_grid(obstacles, pad_to), starts, goals, paths)  # raises if a move is blocked or one misses

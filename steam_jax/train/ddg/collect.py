@@ -20,7 +20,7 @@ import numpy as np
 
 from steam_jax.train import data as data_lib
 from steam_jax.train import shards
-from steam_jax.train.ddg.detect import KINDS, detect_by_agents
+from steam_jax.train.ddg.detect import KINDS, detect_by_agents, plan_cost, probe_times, unfinished, worst_window
 
 if TYPE_CHECKING:
     from steam_jax.train.ddg.rounds import DDGConfig
@@ -127,15 +127,74 @@ def _solve_job(args):
     """Expert plan from a failure state (module level: runs in worker processes)."""
     from steam_jax.experts import InvalidPlanError, NoSolutionError
 
-    grid, starts, goals, time_limit, seed, pad_to = args
+    grid, starts, goals, time_limit, seed, pad_to, *rest = args
     t0 = time.time()
     try:
-        paths = data_lib.solve_instance(grid, starts, goals, time_limit=time_limit, seed=seed, pad_to=pad_to)
+        paths = data_lib.solve_instance(grid, starts, goals, time_limit=time_limit, seed=seed, pad_to=pad_to,
+                                        refine_iters=rest[0] if rest else 0)
         return paths, "solved", time.time() - t0
     except NoSolutionError as e:
         return None, f"unsolved ({e.reason})", time.time() - t0
     except InvalidPlanError as e:
         return None, f"invalid ({e})", time.time() - t0
+
+
+def _cost_job(args):
+    """The expert's sum of costs from a recorded state (NaN if it finds no plan; worker processes)."""
+    from steam_jax import experts
+
+    grid, state, goals, time_limit, seed, refine_iters = args
+    try:
+        sol = experts.solve(grid, state, goals, time_limit=time_limit, seed=seed, refine=refine_iters > 0,
+                            refine_iters=refine_iters or None)
+    except experts.NoSolutionError:
+        return float("nan")
+    return float(plan_cost(np.asarray(sol.paths), goals))
+
+
+def _pool_map(cfg: DDGConfig, fn, jobs: list) -> list:
+    """``[fn(j) for j in jobs]``, in ``cfg.workers`` processes when there are several (order kept)."""
+    import multiprocessing as mp
+
+    if cfg.workers > 1 and len(jobs) > 1:
+        with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs))) as pool:
+            return pool.map(fn, jobs)
+    return [fn(j) for j in jobs]
+
+
+def gap_failures(cfg: DDGConfig, instances, rollout: dict) -> list[dict]:
+    """MAPF-GPT-DDG's failure points: per episode, the expert's cost from the recorded state every
+    ``cfg.window`` steps (LaCAM + ``cfg.probe_refine_iters`` LNS iterations) and the window the policy
+    lost most over (``detect.worst_window``); kept when it lost at least ``cfg.min_gain`` (``degraded``),
+    else ``none``. Windows next to a state the expert could not solve are skipped.
+    -> one dict per episode: ``kind``, ``t``, ``delta``, ``agents`` (unfinished at ``t``), ``solved``."""
+    jobs, where, per = [], [], []
+    for i, (_, grid, _, goals) in enumerate(instances):
+        steps = int(rollout["steps"][i])
+        pos = rollout["positions"][i]
+        solved = bool(np.all(pos[steps] == goals))
+        times = probe_times(steps, cfg.window)
+        per.append((steps, solved, times))
+        for j, t in enumerate(times):
+            if not (solved and t == steps):
+                jobs.append((grid, pos[t], goals, cfg.time_limit, cfg.expert_seed, cfg.probe_refine_iters))
+                where.append((i, j))
+    costs = [np.zeros(len(times)) for _, _, times in per]
+    for (i, j), c in zip(where, _pool_map(cfg, _cost_job, jobs)):
+        costs[i][j] = c
+    out = []
+    for i, (steps, solved, times) in enumerate(per):
+        unf = unfinished(rollout["positions"][i], instances[i][3], steps)
+        _, _, deltas = worst_window(unf, times, costs[i])
+        deltas = np.where(np.isnan(deltas), -np.inf, deltas)
+        j = int(np.argmax(deltas))
+        delta = float(deltas[j])
+        hit = delta >= max(cfg.min_gain, 1)
+        t = times[j] if hit else -1
+        out.append({"kind": "degraded" if hit else "none", "t": t, "delta": delta, "solved": solved,
+                    "agents": unf[t] if hit else np.zeros(unf.shape[1], bool),
+                    "expert_costs": [None if np.isnan(c) else int(c) for c in costs[i]]})
+    return out
 
 
 def failure_samples(grid, paths, goals, prefix_actions, *, pad_to, label_steps: int):
@@ -164,14 +223,17 @@ def collect_failures(cfg: DDGConfig, instances, rollout: dict, *, progress: bool
       ``(tokens, labels, records)``: the round's samples (unshuffled, episode order) and one record per
       episode (failure kind / step / agents, expert outcome, samples kept).
     """
-    import multiprocessing as mp
-
     from steam_jax.maps import pad_obstacles
 
     b = len(instances)
-    obst = np.stack([pad_obstacles(g, (cfg.pad_to, cfg.pad_to)) for _, g, _, _ in instances])
-    det = detect_by_agents(obst, rollout["positions"], [gl for *_, gl in instances], rollout["steps"],
-                            window=cfg.window)
+    if cfg.detector == "gap":
+        gap = gap_failures(cfg, instances, rollout)
+        det = {"t": [g["t"] for g in gap], "kind": [KINDS.index(g["kind"]) for g in gap],
+               "solved": [g["solved"] for g in gap], "agents": [g["agents"] for g in gap]}
+    else:
+        obst = np.stack([pad_obstacles(g, (cfg.pad_to, cfg.pad_to)) for _, g, _, _ in instances])
+        det = detect_by_agents(obst, rollout["positions"], [gl for *_, gl in instances], rollout["steps"],
+                               window=cfg.window)
     records, jobs = [], []
     for i, (name, grid, _, goals) in enumerate(instances):
         t, kind = int(det["t"][i]), KINDS[int(det["kind"][i])]
@@ -180,16 +242,15 @@ def collect_failures(cfg: DDGConfig, instances, rollout: dict, *, progress: bool
                "involved": np.flatnonzero(det["agents"][i]).tolist()}
         if kind == "deadlock":
             rec["pair"] = det["pair"][i].tolist()
+        if cfg.detector == "gap":
+            rec["delta"], rec["expert_costs"] = gap[i]["delta"], gap[i]["expert_costs"]
         records.append(rec)
         if kind != "none":
-            jobs.append((i, (grid, rollout["positions"][i][t], goals, cfg.time_limit, cfg.expert_seed, cfg.pad_to)))
+            jobs.append((i, (grid, rollout["positions"][i][t], goals, cfg.time_limit, cfg.expert_seed, cfg.pad_to,
+                             cfg.label_refine_iters)))
     if progress:
         print(f"  {b} episodes: " + ", ".join(f"{k} {sum(r['failure'] == k for r in records)}" for k in KINDS), flush=True)
-    if cfg.workers > 1 and len(jobs) > 1:
-        with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs))) as pool:
-            results = pool.map(_solve_job, [a for _, a in jobs])  # order kept: deterministic
-    else:
-        results = [_solve_job(a) for _, a in jobs]
+    results = _pool_map(cfg, _solve_job, [a for _, a in jobs])
     toks, labs = [], []
     for (i, _), (paths, status, secs) in zip(jobs, results):
         rec, t, goals = records[i], records[i]["t"], instances[i][3]
@@ -197,7 +258,7 @@ def collect_failures(cfg: DDGConfig, instances, rollout: dict, *, progress: bool
         if paths is None:
             continue
         rec["expert_makespan"] = int(len(paths) - 1)
-        if rec["solved"]:
+        if rec["solved"] and cfg.detector != "gap":  # the gap rule has already measured the loss
             gain = (rec["steps"] - t) - rec["expert_makespan"]
             rec["gain"] = int(gain)
             if gain < cfg.min_gain:

@@ -6,8 +6,12 @@
 * an **unsolved episode** with neither: the step where the summed cost-to-go was lowest (the closest
   the policy came to the goal configuration).
 
-The failure point is the window's *start* ``t``; the earliest one per episode counts. Used by MAPF-GPT's
-fine-tuning rounds (``ddg.rounds``) and PRIMAL2's recovery data (``primal2_recovery``).
+The failure point is the window's *start* ``t``; the earliest one per episode counts. Used by PRIMAL2's
+recovery data (``primal2_recovery``) and by MAPF-GPT's fine-tuning rounds with ``detector='progress'``.
+
+MAPF-GPT-DDG's own rule (``detector='gap'``, :func:`worst_window`) compares the policy with the expert
+instead: the expert plans from the recorded state every ``window`` steps, and the failure point is the
+start of the window over which the policy's cost grew most against the expert's.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-KINDS = ("none", "deadlock", "stall", "unsolved")
+KINDS = ("none", "deadlock", "stall", "unsolved", "degraded")
 
 
 def _detect_one(obstacles, positions, goals, steps, window: int):
@@ -105,3 +109,49 @@ def detect_by_agents(obstacles, positions: list, goals: list, steps, *, window: 
                 out[k][i] = d[k][row]
             out["pair"][i], out["agents"][i] = d["pair"][row], d["agents"][row]
     return out
+
+
+# ----------------------------------------------------------------------------- DDG's cost-gap rule
+
+
+def unfinished(positions, goals, steps: int) -> np.ndarray:
+    """(steps, N) bool: agent ``i`` has not yet reached its goal for the last time at step ``t`` (it is
+    off its goal at ``t`` or at some later recorded step). Summed, it is the sum of costs; its sum over
+    ``[t, t + k)`` is what the policy spent in that window."""
+    pos = np.asarray(positions)[: steps + 1]
+    at = np.all(pos == np.asarray(goals)[None], axis=-1)  # (steps + 1, N)
+    done_from = np.flip(np.logical_and.accumulate(np.flip(at, 0), axis=0), 0)  # at goal from t on
+    return ~done_from[:steps]
+
+
+def plan_cost(paths, goals) -> int:
+    """Sum of costs of a plan ``paths`` (T + 1, N, 2): every agent's last arrival at its goal."""
+    return int(unfinished(paths, goals, len(paths) - 1).sum())
+
+
+def probe_times(steps: int, window: int) -> list[int]:
+    """The states the expert plans from: ``0, k, 2k, ...`` before ``steps``, then ``steps``."""
+    return list(range(0, int(steps), int(window))) + [int(steps)]
+
+
+def worst_window(unfinished_steps: np.ndarray, times: list[int], expert_costs: list[float]):
+    """MAPF-GPT-DDG's failure point: the window ``[t_j, t_j+1)`` of :func:`probe_times` that lost most.
+
+    Its loss is the policy's cost over the window plus the expert's cost from where the policy arrived
+    minus the expert's cost from where the window began,
+    ``delta_j = sum(unfinished[t_j:t_j+1]) + C(t_j+1) - C(t_j)``: zero when the policy moved as well as
+    the expert would have, positive by the steps it wasted (up to the expert's suboptimality).
+
+    Args:
+      unfinished_steps: (steps, N) from :func:`unfinished`; times: :func:`probe_times`;
+      expert_costs: the expert's sum of costs from each probed state (0 for a state on the goals).
+    Returns:
+      ``(t, delta, deltas)``: the start of the worst window (the earliest of equals), its loss, all losses.
+    """
+    per_step = np.asarray(unfinished_steps).sum(axis=1)
+    c = np.asarray(expert_costs, np.float64)
+    if len(c) != len(times) or len(times) < 2:
+        raise ValueError(f"need one expert cost per probe time (>= 2), got {len(c)} for {len(times)}")
+    deltas = np.array([per_step[a:b].sum() for a, b in zip(times[:-1], times[1:])]) + c[1:] - c[:-1]
+    j = int(np.argmax(deltas))
+    return int(times[j]), float(deltas[j]), deltas

@@ -81,9 +81,18 @@ class DDGConfig(core.Config):
       action_mode, temperature: how the policy acts ('sample' at T=1 is the official protocol).
       rollout_seed: PRNG seed of the training rollouts (per round and episode).
       rollout_chunk: episodes per jitted rollout call.
-      window: steps without progress that make a stall / deadlock (k).
-      min_gain: for episodes the policy solved, keep a failure only if the policy took at least this
-        many more steps than the expert's makespan from the failure point.
+      detector: how failure points are found. ``'gap'`` (MAPF-GPT-DDG's rule,
+        ``collect.gap_failures``): the expert's cost from the recorded state every ``window`` steps; the
+        failure point starts the window over which the policy lost most against it, kept when it lost
+        at least ``min_gain``. ``'progress'``: the first window of ``window`` steps without cost-to-go
+        progress (``detect.detect_failures``); runs stored before the field existed used it.
+      window: k, steps between the expert's probes (``gap``) or without progress (``progress``).
+      min_gain: ``gap``: the least loss (sum-of-costs steps) of a kept failure; ``progress``: for
+        episodes the policy solved, keep a failure only if the policy took at least this many more
+        steps than the expert's makespan from the failure point.
+      probe_refine_iters: ``gap``: LNS iterations on LaCAM's plan when the expert's cost is probed.
+      label_refine_iters: LNS iterations on the labelled plan (0 = LaCAM's first plan, as the
+        imitation data).
       time_limit, expert_seed: LaCAM time limit (s) and seed per failure.
       label_steps: expert steps turned into samples from the failure point (0 = the whole plan).
       workers: expert processes (does not change the result).
@@ -110,8 +119,11 @@ class DDGConfig(core.Config):
     temperature: float = 1.0
     rollout_seed: int = 0
     rollout_chunk: int = 16
+    detector: str = "gap"
     window: int = 16
     min_gain: int = 3
+    probe_refine_iters: int = 50
+    label_refine_iters: int = 0
     time_limit: float = 10.0
     expert_seed: int = 0
     label_steps: int = 32
@@ -142,6 +154,10 @@ class DDGConfig(core.Config):
             raise ValueError(f"DDGConfig.window={self.window} must be < max_episode_steps={self.max_episode_steps}")
         if self.action_mode not in ("argmax", "sample"):
             raise ValueError(f"DDGConfig.action_mode must be 'argmax' or 'sample', got {self.action_mode!r}")
+        if self.detector not in ("gap", "progress"):
+            raise ValueError(f"DDGConfig.detector must be 'gap' or 'progress', got {self.detector!r}")
+        if self.probe_refine_iters < 0 or self.label_refine_iters < 0:
+            raise ValueError("DDGConfig: probe_refine_iters and label_refine_iters must be >= 0")
         if self.rollout_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"DDGConfig.rollout_dtype must be 'float32' or 'bfloat16', got {self.rollout_dtype!r}")
         if not self.temperature > 0:
@@ -278,6 +294,15 @@ def _check_seed_ranges(cfg: DDGConfig, rounds: int, old: dict | None) -> None:
                          f"{held[0]}..{held[1] - 1}: the evaluation would not be held out")
 
 
+#: fields added after runs were stored, with the value those runs ran with
+_ADDED_FIELDS = {"rollout_dtype": "float32", "detector": "progress", "probe_refine_iters": 50, "label_refine_iters": 0}
+
+
+def stored_config(meta: dict) -> dict:
+    """The ``DDGConfig`` dict of a stored run's ``ddg.json`` (fields it predates at the values it ran with)."""
+    return {**_ADDED_FIELDS, **meta["ddg_config"]}
+
+
 def _init_run(run: _Run, cfg: DDGConfig, *, init_train_state, init_checkpoint, train_config, old_data,
               rounds: int, ckpt_every_s):
     """Create ``ddg.json`` + the initial train state on the first call; check them on later calls.
@@ -289,7 +314,7 @@ def _init_run(run: _Run, cfg: DDGConfig, *, init_train_state, init_checkpoint, t
         meta = _read_json(run.meta_path)
         if meta.get("format") != RUN_FORMAT:
             raise ValueError(f"{run.meta_path} is not a steam_jax DDG run")
-        stored = {"rollout_dtype": "float32", **meta["ddg_config"]}  # runs from before the field ran float32
+        stored = stored_config(meta)
         diff = core.config_diff(stored, cfg.to_dict(), _RESUME_FREE, label="run")
         if diff:
             raise ValueError(f"{run.dir} holds a DDG run with another config: " + "; ".join(diff))
