@@ -14,10 +14,10 @@ tuples: the official ``randint(x, x + 1)`` and ``uniform(x, x)`` are still calle
 same either way.
 
 What is shared with ``_toolbox_generators.maze_obstacles`` (pogema-toolbox's port of the same
-generator) is the idea only: the toolbox uses ``numpy.random.Generator``, renormalises its direction
+generator) is the walker's candidate cells (``maze_steps``) and the idea: the toolbox uses ``numpy.random.Generator``, renormalises its direction
 weights and keeps the previous direction after a failed first step, while PRIMAL2 draws the first
 step with ``randint`` until one succeeds and then uses fixed probabilities with ``choice``. No draw
-can be reused, so the two stay separate functions.
+can be reused, so the two walks stay separate functions.
 
 Do not "simplify" the draws: ``randint`` for the seed cell (column first), ``randint`` for an undirected
 step, ``choice(n, p)`` for a directed one, with ``p`` computed by the same float expression.
@@ -105,6 +105,22 @@ class Primal2MazeGenerator:
         return _maze(rng, world_size, world_size, density, self.num_components, self.go_straight)
 
 
+def maze_steps(x: int, y: int, shape) -> list[tuple[int, int]]:
+    """The (row, col) cells a maze walker at column ``x``, row ``y`` of a bordered ``shape`` grid may
+    step to (two cells away, inside the border), in the order left, right, up, down: the order fixes
+    which index a draw picks, here and in ``_toolbox_generators``."""
+    out = []
+    if x > 1:
+        out.append((y, x - 2))
+    if x < shape[1] - 2:
+        out.append((y, x + 2))
+    if y > 1:
+        out.append((y - 2, x))
+    if y < shape[0] - 2:
+        out.append((y + 2, x))
+    return out
+
+
 def _maze(rng: np.random.RandomState, h: int, w: int, total_density: float, num_components: int,
           go_straight: float) -> np.ndarray:
     """The official inner ``maze(h, w, total_density)`` on ``rng``: (S_h, S_w) bool, True = obstacle."""
@@ -121,16 +137,7 @@ def _maze(rng: np.random.RandomState, h: int, w: int, total_density: float, num_
         z[y][x] = True
         last_dir = None  # the official 0: no successful step yet
         for _ in range(num_components):
-            # Candidate order left, right, up, down: it fixes which index a draw picks.
-            nbrs = []
-            if x > 1:
-                nbrs.append((y, x - 2))
-            if x < shape[1] - 2:
-                nbrs.append((y, x + 2))
-            if y > 1:
-                nbrs.append((y - 2, x))
-            if y < shape[0] - 2:
-                nbrs.append((y + 2, x))
+            nbrs = maze_steps(x, y, shape)
             if not nbrs:  # cannot happen on S >= 3, kept so the loop mirrors the official guard
                 continue
             if last_dir is None:

@@ -20,24 +20,35 @@ from __future__ import annotations
 
 import numpy as np
 
+from steam_jax._primal2_generators import maze_steps
 
-def map_range_sample(
-    seed: int,
-    width_min: int = 17,
-    width_max: int = 21,
-    height_min: int = 17,
-    height_max: int = 21,
-    obstacle_density_min: float = 0.1,
-    obstacle_density_max: float = 0.3,
-) -> dict:
-    """``MapRangeSettings(...).sample(seed)``: width, height, obstacle_density of a random map."""
+
+#: ``MapRangeSettings()``'s inclusive ranges, in the order of its draws
+MAP_RANGES = {"width": (17, 21), "height": (17, 21), "obstacle_density": (0.1, 0.3)}
+#: ``MazeRangeSettings()``'s inclusive ranges, in the order of its draws
+MAZE_RANGES = {"width": (5, 9), "height": (5, 9), "obstacle_density": (0.0, 1.0), "wall_components": (1, 8),
+               "go_straight": (0.75, 0.85)}
+_INTEGER = ("width", "height", "wall_components")  # the settings' int fields: rng.integers, the rest rng.uniform
+
+
+def _range_sample(seed: int, defaults: dict, ranges: dict) -> dict:
+    """The settings' ``sample(seed)``: one draw per range in the order of ``defaults`` (``ranges``,
+    ``name=(min, max)``, override some), then the seed."""
+    unknown = set(ranges) - set(defaults)
+    if unknown:
+        raise ValueError(f"unknown ranges {sorted(unknown)}; known: {list(defaults)}")
     rng = np.random.default_rng(seed)
-    return {
-        "width": rng.integers(width_min, width_max + 1),
-        "height": rng.integers(height_min, height_max + 1),
-        "obstacle_density": rng.uniform(obstacle_density_min, obstacle_density_max),
-        "seed": seed,
-    }
+    out = {}
+    for name in defaults:
+        lo, hi = ranges.get(name, defaults[name])
+        out[name] = rng.integers(lo, hi + 1) if name in _INTEGER else rng.uniform(lo, hi)
+    return {**out, "seed": seed}
+
+
+def map_range_sample(seed: int, **ranges) -> dict:
+    """``MapRangeSettings(...).sample(seed)``: width, height, obstacle_density of a random map (the
+    keyword arguments of ``random_obstacles``); ``ranges`` override ``MAP_RANGES``."""
+    return _range_sample(seed, MAP_RANGES, ranges)
 
 
 def random_obstacles(seed: int, width: int, height: int, obstacle_density: float) -> np.ndarray:
@@ -59,52 +70,17 @@ def random_obstacles(seed: int, width: int, height: int, obstacle_density: float
     return np.array(grid, dtype=bool).reshape(int(height), int(width))
 
 
-def maze_range_sample(
-    seed: int,
-    width_min: int = 5,
-    width_max: int = 9,
-    height_min: int = 5,
-    height_max: int = 9,
-    obstacle_density_min: float = 0.0,
-    obstacle_density_max: float = 1.0,
-    wall_components_min: int = 1,
-    wall_components_max: int = 8,
-    go_straight_min: float = 0.75,
-    go_straight_max: float = 0.85,
-) -> dict:
-    """``MazeRangeSettings(...).sample(seed)``: the keyword arguments of ``maze_obstacles``."""
-    rng = np.random.default_rng(seed)
-    width = rng.integers(width_min, width_max + 1)
-    height = rng.integers(height_min, height_max + 1)
-    obstacle_density = rng.uniform(obstacle_density_min, obstacle_density_max)
-    wall_components = rng.integers(wall_components_min, wall_components_max + 1)
-    go_straight = rng.uniform(go_straight_min, go_straight_max)
-    return {
-        "width": width,
-        "height": height,
-        "obstacle_density": obstacle_density,
-        "wall_components": wall_components,
-        "go_straight": go_straight,
-        "seed": seed,
-    }
+def maze_range_sample(seed: int, **ranges) -> dict:
+    """``MazeRangeSettings(...).sample(seed)``: the keyword arguments of ``maze_obstacles``; ``ranges``
+    override ``MAZE_RANGES``."""
+    return _range_sample(seed, MAZE_RANGES, ranges)
 
 
 def _select_random_neighbor(x, y, maze_shape, rng, last_direction, go_straight):
     """``MazeGenerator.select_random_neighbor``: a random cell two steps away (x = column)."""
-    coords = []
-    probs = []
     straight = (y + last_direction[0], x + last_direction[1])
-    # Candidate order left, right, up, down, as in the toolbox (it fixes which index rng.choice picks).
-    if x > 1:
-        coords.append((y, x - 2))
-    if x < maze_shape[1] - 2:
-        coords.append((y, x + 2))
-    if y > 1:
-        coords.append((y - 2, x))
-    if y < maze_shape[0] - 2:
-        coords.append((y + 2, x))
-    for c in coords:
-        probs.append(go_straight if c == straight else (1 - go_straight))
+    coords = maze_steps(x, y, maze_shape)
+    probs = [go_straight if c == straight else (1 - go_straight) for c in coords]
     if not coords:
         return None, None, last_direction
     if all(p == go_straight for p in probs):
@@ -152,3 +128,13 @@ def maze_obstacles(
                 grid[next_y + (y - next_y) // 2, next_x + (x - next_x) // 2] = True
                 x, y = next_x, next_y
     return grid[1:-1, 1:-1]
+
+
+def benchmark_obstacles(kind: str, seed: int) -> np.ndarray:
+    """A map of the MAPF-GPT benchmark's generators from ``seed``: ``'random'`` (``MapRangeSettings()``)
+    or ``'maze'`` (``MazeRangeSettings`` with sides 17..21); (H, W) bool, True = obstacle."""
+    if kind == "maze":
+        return maze_obstacles(**maze_range_sample(seed, width=(17, 21), height=(17, 21)))
+    if kind == "random":
+        return random_obstacles(**map_range_sample(seed))
+    raise ValueError(f"kind must be 'random' or 'maze', got {kind!r}")

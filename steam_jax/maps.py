@@ -565,19 +565,10 @@ def _set_name(name: str) -> str:
 
 @functools.lru_cache(maxsize=None)
 def _benchmark_items(which: str) -> tuple[tuple[str, str], ...]:
-    if which == "random":
-        items = []
-        for seed in range(128):
-            st = _tb.map_range_sample(seed)  # MapRangeSettings() defaults: 17..21, density 0.1..0.3
-            grid = _tb.random_obstacles(st["seed"], st["width"], st["height"], st["obstacle_density"])
-            items.append((f"validation-random-seed-{seed:03d}", _grid_to_str(grid)))
-        return tuple(items)
-    if which == "mazes":
-        items = []
-        for seed in range(128):
-            st = _tb.maze_range_sample(seed, width_min=17, width_max=21, height_min=17, height_max=21)
-            items.append((f"validation-mazes-seed-{seed:03d}", _grid_to_str(_tb.maze_obstacles(**st))))
-        return tuple(items)
+    if which in ("random", "mazes"):
+        kind = {"random": "random", "mazes": "maze"}[which]
+        return tuple((f"validation-{which}-seed-{seed:03d}", _grid_to_str(_tb.benchmark_obstacles(kind, seed)))
+                     for seed in range(128))
     return (("wfi_warehouse", warehouse_map()),)
 
 

@@ -306,13 +306,27 @@ def test_maze_map_equals_benchmark_mazes_from_their_settings():
 
     bench = maps.benchmark_maps("mazes")
     for seed in range(16):
-        st = tb.maze_range_sample(seed, width_min=17, width_max=21, height_min=17, height_max=21)
+        st = tb.maze_range_sample(seed, width=(17, 21), height=(17, 21))
         ref = bench[f"validation-mazes-seed-{seed:03d}"]
         args = (st["obstacle_density"], st["wall_components"], st["go_straight"])
         h_odd, w_odd = 2 * (st["height"] // 2) + 1, 2 * (st["width"] // 2) + 1
         assert maps.maze_map(seed, h_odd, w_odd, *args) == ref
         cropped = "\n".join(r[: st["width"]] for r in ref.split("\n")[: st["height"]])
         assert maps.maze_map(seed, st["height"], st["width"], *args) == cropped
+
+
+def test_range_samples_draw_in_the_settings_order():
+    from steam_jax import _toolbox_generators as tb
+
+    rng = np.random.default_rng(7)  # MazeRangeSettings.sample: width, height, density, walls, straight
+    want = {"width": rng.integers(17, 22), "height": rng.integers(17, 22), "obstacle_density": rng.uniform(0.0, 1.0),
+            "wall_components": rng.integers(1, 9), "go_straight": rng.uniform(0.75, 0.85), "seed": 7}
+    assert tb.maze_range_sample(7, height=(17, 21), width=(17, 21)) == want  # keyword order changes no draw
+    assert list(tb.map_range_sample(3)) == ["width", "height", "obstacle_density", "seed"]
+    with pytest.raises(ValueError, match="unknown ranges"):
+        tb.map_range_sample(0, walls=(1, 2))
+    with pytest.raises(ValueError, match="kind"):
+        tb.benchmark_obstacles("warehouse", 0)
 
 
 def test_maze_map_errors():

@@ -100,13 +100,9 @@ def map_kind(cfg: DataConfig, map_index: int) -> str:
 
 @functools.lru_cache(maxsize=64)
 def _map_grid(kind: str, seed: int) -> np.ndarray:
-    from steam_jax import _toolbox_generators as tb
+    from steam_jax._toolbox_generators import benchmark_obstacles
 
-    if kind == "maze":
-        st = tb.maze_range_sample(seed, width_min=17, width_max=21, height_min=17, height_max=21)
-        return tb.maze_obstacles(**st)
-    st = tb.map_range_sample(seed)
-    return tb.random_obstacles(st["seed"], st["width"], st["height"], st["obstacle_density"])
+    return benchmark_obstacles(kind, seed)  # the benchmark's generators, from seeds it does not use
 
 
 def instance_for(cfg: DataConfig, map_index: int, num_agents: int, task_seed: int = 0):
