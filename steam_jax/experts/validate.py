@@ -7,6 +7,8 @@
 * :func:`replay_in_env` steps ``steam_jax.env`` (soft collisions, ``on_target='nothing'``) with those
   actions and checks that no move is ever blocked and that every agent ends on its goal. The env is
   imported lazily, so this module works without JAX being initialised.
+* :func:`checked_solve` is ``solve`` followed by both checks (the expert step of every imitation
+  dataset); :func:`plan_outcome` names how such a call ended, as the datasets count it.
 """
 
 from __future__ import annotations
@@ -181,3 +183,35 @@ def replay_in_env(obstacles, starts, goals, paths) -> dict:
         a = int(np.argmax(off))
         raise InvalidPlanError(f"after replay agent {a} is at {tuple(pos[a].tolist())}, not on its goal {tuple(goals[a].tolist())}")
     return {"steps": t_len, "positions": pos}
+
+
+def checked_solve(obstacles, starts, goals, *, refine_iters: int = 0, pad_to: int | None = None, **solve_kw):
+    """``solve`` (``refine_iters`` > 0: that many LNS iterations on LaCAM's first plan; 0: the first
+    plan), then :func:`validate_solution` and :func:`replay_in_env` on the map padded with obstacles
+    to ``pad_to x pad_to`` (no move changes; every map of a dataset then shares one compiled replay).
+
+    Returns the ``Solution``. Raises ``NoSolutionError`` (no plan) or :class:`InvalidPlanError`.
+    """
+    from steam_jax.experts.lacam import solve
+    from steam_jax.maps import pad_obstacles
+
+    sol = solve(obstacles, starts, goals, refine=refine_iters > 0, refine_iters=refine_iters or None, **solve_kw)
+    paths = np.asarray(sol.paths, np.int32)
+    validate_solution(obstacles, starts, goals, paths)  # no vertex / swap conflicts, unit moves
+    grid = np.asarray(obstacles, bool)
+    replay_in_env(grid if pad_to is None else pad_obstacles(grid, (pad_to, pad_to)), starts, goals, paths)
+    return sol
+
+
+def plan_outcome(fn, *args, **kwargs):
+    """``(fn(*args, **kwargs), "solved")``, or ``(None, "unsolved")`` when it raised ``NoSolutionError``
+    and ``(None, "invalid")`` when it raised :class:`InvalidPlanError`: an expert call's outcome, as
+    the imitation datasets count it."""
+    from steam_jax.experts.lacam import NoSolutionError
+
+    try:
+        return fn(*args, **kwargs), "solved"
+    except NoSolutionError:
+        return None, "unsolved"
+    except InvalidPlanError:
+        return None, "invalid"

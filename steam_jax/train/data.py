@@ -138,14 +138,11 @@ def solve_instance(obstacles, starts, goals, *, time_limit: float = 10.0, seed: 
       experts.NoSolutionError: the expert found no plan; experts.InvalidPlanError: the plan is invalid or
         the env disagrees with it.
     """
-    from steam_jax import experts
+    from steam_jax.experts import checked_solve
 
-    sol = experts.solve(obstacles, starts, goals, time_limit=time_limit, seed=seed, refine=refine_iters > 0,
-                        refine_iters=refine_iters or None)
-    paths = np.asarray(sol.paths, np.int32)
-    experts.validate_solution(obstacles, starts, goals, paths)  # no vertex / swap conflicts, unit moves
-    experts.replay_in_env(_grid(obstacles, pad_to), starts, goals, paths)  # raises if a move is blocked or one misses
-    return paths
+    sol = checked_solve(obstacles, starts, goals, time_limit=time_limit, seed=seed, refine_iters=refine_iters,
+                        pad_to=pad_to)
+    return np.asarray(sol.paths, np.int32)
 
 
 # ----------------------------------------------------------------------------- samples
@@ -300,7 +297,7 @@ def write_shard(path, tokens: np.ndarray, labels: np.ndarray, stats: dict) -> Pa
 
 def generate_shard(cfg: DataConfig, index: int, out_dir) -> dict:
     """Build shard ``index`` (maps ``index * maps_per_shard ...``) and write it atomically; returns its stats."""
-    from steam_jax.experts import InvalidPlanError, NoSolutionError
+    from steam_jax.experts import plan_outcome
 
     t0 = time.time()
     toks, labs = [], []
@@ -313,16 +310,11 @@ def generate_shard(cfg: DataConfig, index: int, out_dir) -> dict:
             for s in range(cfg.tasks_per_map):
                 name, kind, grid, starts, goals = instance_for(cfg, m, n, s)
                 stats["instances"] += 1
-                try:
-                    paths = solve_instance(grid, starts, goals, time_limit=cfg.time_limit,
-                                           seed=cfg.expert_seed, pad_to=cfg.pad_to)
-                except NoSolutionError:
-                    stats["unsolved"] += 1
+                paths, outcome = plan_outcome(solve_instance, grid, starts, goals, time_limit=cfg.time_limit,
+                                              seed=cfg.expert_seed, pad_to=cfg.pad_to)
+                stats[outcome] += 1
+                if paths is None:
                     continue
-                except InvalidPlanError:
-                    stats["invalid"] += 1
-                    continue
-                stats["solved"] += 1
                 t, lb = trajectory_samples(grid, paths, goals, pad_to=cfg.pad_to)
                 map_tok.append(t)
                 map_lab.append(lb)

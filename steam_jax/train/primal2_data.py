@@ -205,15 +205,9 @@ def solve_episode(cfg: Primal2DataConfig, obstacles, starts, goals):
     Raises ``experts.NoSolutionError`` / ``experts.InvalidPlanError`` (the caller counts them)."""
     from steam_jax import experts
 
-    sol = experts.solve(obstacles, starts, goals, time_limit=cfg.time_limit, seed=cfg.expert_seed,
-                        refine=cfg.refine_iters > 0, refine_iters=cfg.refine_iters or None, portfolio=0)
-    paths = np.asarray(sol.paths, np.int32)
-    experts.validate_solution(obstacles, starts, goals, paths)
-    from steam_jax.maps import pad_obstacles
-
-    # every move happens and everyone arrives; padded so that all maps share one compiled replay
-    experts.replay_in_env(pad_obstacles(obstacles, (cfg.pad_to, cfg.pad_to)), starts, goals, paths)
-    actions = experts.plan_to_actions(paths).astype(np.int8)
+    sol = experts.checked_solve(obstacles, starts, goals, time_limit=cfg.time_limit, seed=cfg.expert_seed,
+                                refine_iters=cfg.refine_iters, pad_to=cfg.pad_to, portfolio=0)
+    actions = experts.plan_to_actions(np.asarray(sol.paths, np.int32)).astype(np.int8)
     return actions, {"soc": int(sol.soc), "makespan": int(sol.makespan), "lower_bound": int(sol.lower_bound),
                      "solve_s": round(float(sol.runtime), 3)}
 
@@ -266,7 +260,7 @@ def write_shard(path, episodes: Sequence[dict], pad_to: int, stats: dict) -> Pat
 
 def generate_shard(cfg: Primal2DataConfig, index: int, out_dir) -> dict:
     """Build shard ``index`` (episode seeds ``index * episodes_per_shard ...``), write it, return its stats."""
-    from steam_jax.experts import InvalidPlanError, NoSolutionError
+    from steam_jax.experts import plan_outcome
 
     t0 = time.time()
     episodes, metas = [], []
@@ -276,14 +270,11 @@ def generate_shard(cfg: Primal2DataConfig, index: int, out_dir) -> dict:
         if obstacles is None:
             stats["skipped"] += 1
             continue
-        try:
-            actions, info = solve_episode(cfg, obstacles, starts, goals)
-        except NoSolutionError:
-            stats["unsolved"] += 1
+        solved, outcome = plan_outcome(solve_episode, cfg, obstacles, starts, goals)
+        if solved is None:
+            stats[outcome] += 1
             continue
-        except InvalidPlanError:
-            stats["invalid"] += 1
-            continue
+        actions, info = solved
         episodes.append({"obstacles": obstacles, "starts": starts, "goals": goals, "actions": actions})
         metas.append({**meta, **info})
         stats["episodes"] += 1

@@ -107,7 +107,7 @@ def collect_shard(params, rcfg: RecoveryConfig, index: int) -> tuple[list[dict],
 
     from steam_jax import tasks as tasks_lib
     from steam_jax.env import EnvConfig
-    from steam_jax.experts import InvalidPlanError, NoSolutionError
+    from steam_jax.experts import plan_outcome
     from steam_jax.maps import pad_obstacles
     from steam_jax.policies.primal2 import make_primal2_policy
     from steam_jax.train import ddg
@@ -144,17 +144,12 @@ def collect_shard(params, rcfg: RecoveryConfig, index: int) -> tuple[list[dict],
         t = _distinct_step(roll["positions"][i], t)
         rec["t"] = t
         starts = np.asarray(roll["positions"][i][t], np.int32)
-        try:
-            actions, info = pdata.solve_episode(cfg, obst, starts, goals)
-        except NoSolutionError:
-            stats["unsolved"] += 1
-            rec["expert"] = "unsolved"
+        solved, rec["expert"] = plan_outcome(pdata.solve_episode, cfg, obst, starts, goals)
+        if solved is None:
+            stats[rec["expert"]] += 1
             continue
-        except InvalidPlanError:
-            stats["invalid"] += 1
-            rec["expert"] = "invalid"
-            continue
-        rec.update(expert="solved", expert_makespan=info["makespan"])
+        actions, info = solved
+        rec["expert_makespan"] = info["makespan"]
         if rec["policy_solved"] and (rec["policy_steps"] - t) - info["makespan"] < rcfg.min_gain:
             rec["kept"] = False
             continue
