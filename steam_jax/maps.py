@@ -611,6 +611,49 @@ def benchmark_eval_config(name: str) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------------
+# Input checks (host side, before anything is jitted)
+# ---------------------------------------------------------------------------------------------------
+
+
+def as_obstacles(obstacles) -> np.ndarray:
+    """A non-empty (H, W) grid of bool or 0/1 (True = obstacle) as bool; else a ValueError."""
+    obs = np.asarray(obstacles)
+    if obs.ndim != 2 or obs.size == 0:
+        raise ValueError(f"obstacles must be a non-empty (H, W) array, got shape {obs.shape}")
+    if obs.dtype != bool:
+        if not np.isin(obs, (0, 1)).all():
+            raise ValueError("obstacles must be bool (True = obstacle) or 0/1")
+        obs = obs.astype(bool)
+    return obs
+
+
+def integer_cells(name: str, cells) -> np.ndarray:
+    """``cells`` as int64, refused (ValueError naming ``name``) unless every value is a whole number."""
+    a = np.asarray(cells)
+    if a.size and not np.issubdtype(a.dtype, np.integer):
+        f = np.asarray(a, np.float64)
+        if not (np.isfinite(f).all() and (f == np.round(f)).all()):
+            raise ValueError(f"{name} must hold integer (row, col) cells")
+    return a.astype(np.int64)
+
+
+def check_cells(obstacles: np.ndarray, cells: np.ndarray, name: str, *, label=None, free: bool = True) -> None:
+    """Integer cells (..., 2) lie inside the (H, W) map and, with ``free``, not on an obstacle; else a
+    ValueError naming the first bad one as ``label(k)`` (k: its flat index; default ``name[k]``)."""
+    h, w = obstacles.shape
+    flat = np.asarray(cells).reshape(-1, 2)
+    who = label or (lambda k: f"{name}[{k}]")
+    outside = (flat[:, 0] < 0) | (flat[:, 0] >= h) | (flat[:, 1] < 0) | (flat[:, 1] >= w)
+    if outside.any():
+        k = int(np.argmax(outside))
+        raise ValueError(f"{who(k)} = {flat[k].tolist()} is outside the {h}x{w} map")
+    blocked = obstacles[flat[:, 0], flat[:, 1]] if free else np.zeros(len(flat), bool)
+    if blocked.any():
+        k = int(np.argmax(blocked))
+        raise ValueError(f"{who(k)} = {flat[k].tolist()} is on an obstacle")
+
+
+# ---------------------------------------------------------------------------------------------------
 # Padding
 # ---------------------------------------------------------------------------------------------------
 

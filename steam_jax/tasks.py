@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import ndimage
 
-from steam_jax.maps import MapSpec, pad_obstacles, parse_map
+from steam_jax.maps import MapSpec, as_obstacles, check_cells, integer_cells, pad_obstacles, parse_map
 from steam_jax.types import Task
 
 __all__ = ["make_task", "sample_task", "sample_goal_sequence", "batch_tasks", "task_capacity", "components",
@@ -34,16 +34,7 @@ def components(obstacles) -> np.ndarray:
 
 
 def _as_obstacles(obstacles) -> np.ndarray:
-    if isinstance(obstacles, MapSpec):
-        return obstacles.obstacles
-    obs = np.asarray(obstacles)
-    if obs.ndim != 2 or obs.size == 0:
-        raise ValueError(f"obstacles must be a non-empty (H, W) array, got shape {obs.shape}")
-    if obs.dtype != bool:
-        if not np.all((obs == 0) | (obs == 1)):
-            raise ValueError("obstacles must be bool or 0/1")
-        obs = obs.astype(bool)
-    return obs
+    return obstacles.obstacles if isinstance(obstacles, MapSpec) else as_obstacles(obstacles)
 
 
 def _as_spec(map_spec_or_obstacles) -> MapSpec:
@@ -57,16 +48,7 @@ def _as_spec(map_spec_or_obstacles) -> MapSpec:
 
 def _check_cells(obstacles: np.ndarray, cells: np.ndarray, what: str):
     """cells (..., 2): inside the map and on free cells, else ValueError naming the first bad one."""
-    h, w = obstacles.shape
-    flat = cells.reshape(-1, 2)
-    inside = (flat[:, 0] >= 0) & (flat[:, 0] < h) & (flat[:, 1] >= 0) & (flat[:, 1] < w)
-    if not inside.all():
-        i = int(np.argmin(inside))
-        raise ValueError(f"{what} {_index_name(cells, i)} = {flat[i].tolist()} is outside the {h}x{w} map")
-    blocked = obstacles[flat[:, 0], flat[:, 1]]
-    if blocked.any():
-        i = int(np.argmax(blocked))
-        raise ValueError(f"{what} {_index_name(cells, i)} = {flat[i].tolist()} is on an obstacle")
+    check_cells(obstacles, cells, what, label=lambda i: f"{what} {_index_name(cells, i)}")
 
 
 def _index_name(cells: np.ndarray, flat_index: int) -> str:
@@ -101,12 +83,8 @@ def make_task(obstacles, starts, goals, *, check_reachable: bool = True) -> Task
         starts, duplicate (first) goals, unreachable goal.
     """
     obs = _as_obstacles(obstacles)
-    starts = np.asarray(starts)
-    goals = np.asarray(goals)
-    for name, a in (("starts", starts), ("goals", goals)):
-        if a.size and not np.issubdtype(a.dtype, np.integer):
-            if not np.all(np.mod(a, 1) == 0):
-                raise ValueError(f"{name} must hold integer (row, col) cells")
+    starts = integer_cells("starts", starts)
+    goals = integer_cells("goals", goals)
     if starts.ndim != 2 or starts.shape[1] != 2 or starts.shape[0] == 0:
         raise ValueError(f"starts must be (N, 2) with N >= 1, got shape {starts.shape}")
     if goals.ndim == 2:

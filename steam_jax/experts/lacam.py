@@ -35,6 +35,7 @@ import numpy as np
 from steam_jax.experts._grid import UNREACHED, build_graph, distance_tables
 from steam_jax.experts.pibt import PibtWork
 from steam_jax.experts.refine import refine_plan
+from steam_jax.maps import as_obstacles, check_cells, integer_cells
 
 
 class NoSolutionError(RuntimeError):
@@ -101,31 +102,15 @@ class _HNode:
 
 
 def _check_inputs(obstacles, starts, goals, time_limit):
-    obstacles = np.asarray(obstacles)
-    if obstacles.ndim != 2 or obstacles.shape[0] < 1 or obstacles.shape[1] < 1:
-        raise ValueError(f"obstacles must be a non-empty (H, W) array, got shape {obstacles.shape}")
-    if obstacles.dtype != bool:
-        if not np.isin(obstacles, (0, 1)).all():
-            raise ValueError("obstacles must be boolean (True = obstacle) or 0/1")
-        obstacles = obstacles.astype(bool)
+    obstacles = as_obstacles(obstacles)
     h, w = obstacles.shape
     out = []
     for name, arr in (("starts", starts), ("goals", goals)):
         a = np.asarray(arr)
         if a.ndim != 2 or a.shape[1] != 2 or a.shape[0] < 1:
             raise ValueError(f"{name} must have shape (N, 2) with N >= 1, got {a.shape}")
-        if not np.issubdtype(a.dtype, np.integer):
-            if not np.all(np.asarray(a, float) == np.round(np.asarray(a, float))):
-                raise ValueError(f"{name} must hold integer (row, col) cells")
-        a = a.astype(np.int64)
-        bad = (a[:, 0] < 0) | (a[:, 0] >= h) | (a[:, 1] < 0) | (a[:, 1] >= w)
-        if bad.any():
-            k = int(np.argmax(bad))
-            raise ValueError(f"{name}[{k}] = {tuple(a[k].tolist())} lies outside the {h}x{w} grid")
-        on_obs = obstacles[a[:, 0], a[:, 1]]
-        if on_obs.any():
-            k = int(np.argmax(on_obs))
-            raise ValueError(f"{name}[{k}] = {tuple(a[k].tolist())} is on an obstacle")
+        a = integer_cells(name, a)
+        check_cells(obstacles, a, name)
         flat = a[:, 0] * w + a[:, 1]
         uniq, first, counts = np.unique(flat, return_index=True, return_counts=True)
         if (counts > 1).any():

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from steam_jax import cost2go
+from steam_jax.maps import as_obstacles, check_cells, integer_cells
 from steam_jax.policies.primal2.corridors import CorridorTables, corridor_tables
 from steam_jax.types import Array
 
@@ -358,24 +359,13 @@ def _observe_jit(obstacles, positions, goals, next_goals, last_positions, still,
     return observe_from_tables(tables, obstacles, positions, goals, last_positions, still, fields, next_fields)
 
 
-def _as_cells(name, x, n, h, w, obstacles, free_required=True):
+def _as_cells(name, x, n, obstacles, free_required=True):
     a = np.asarray(x)
     if a.ndim != 2 or a.shape[1] != 2 or (n is not None and a.shape[0] != n):
         want = f"({n}, 2)" if n is not None else "(N, 2)"
         raise ValueError(f"{name} must have shape {want}, got {a.shape}")
-    if a.size and not np.issubdtype(a.dtype, np.integer):
-        if not np.all(np.asarray(a, np.float64) == np.round(np.asarray(a, np.float64))):
-            raise ValueError(f"{name} must hold integer cells (row, col)")
-    a = a.astype(np.int64)
-    off = (a[:, 0] < 0) | (a[:, 0] >= h) | (a[:, 1] < 0) | (a[:, 1] >= w)
-    if off.any():
-        k = int(np.argmax(off))
-        raise ValueError(f"{name}[{k}] = {tuple(a[k].tolist())} is off the {h}x{w} map")
-    if free_required:
-        blocked = obstacles[a[:, 0], a[:, 1]]
-        if blocked.any():
-            k = int(np.argmax(blocked))
-            raise ValueError(f"{name}[{k}] = {tuple(a[k].tolist())} is an obstacle cell")
+    a = integer_cells(name, a)
+    check_cells(obstacles, a, name, free=free_required)
     return a.astype(np.int32)
 
 
@@ -409,24 +399,18 @@ def observe(obstacles, positions, goals, next_goals, last_positions, still, fiel
     Raises:
       ValueError naming the first problem found, before anything is computed.
     """
-    obst = np.asarray(obstacles)
-    if obst.ndim != 2 or 0 in obst.shape:
-        raise ValueError(f"obstacles must be a non-empty (H, W) grid, got shape {obst.shape}")
-    if obst.dtype != bool:
-        if not np.isin(obst, (0, 1)).all():
-            raise ValueError("obstacles must be bool (or 0/1)")
-        obst = obst.astype(bool)
+    obst = as_obstacles(obstacles)
     h, w = obst.shape
-    pos = _as_cells("positions", positions, None, h, w, obst)
+    pos = _as_cells("positions", positions, None, obst)
     n = pos.shape[0]
     if n == 0:
         raise ValueError("positions must hold at least one agent")
     flat = pos[:, 0].astype(np.int64) * w + pos[:, 1]
     if len(np.unique(flat)) != n:
         raise ValueError("positions must be distinct cells (agents cannot share a cell)")
-    gl = _as_cells("goals", goals, n, h, w, obst)
-    ng = _as_cells("next_goals", next_goals, n, h, w, obst)
-    last = _as_cells("last_positions", last_positions, n, h, w, obst)
+    gl = _as_cells("goals", goals, n, obst)
+    ng = _as_cells("next_goals", next_goals, n, obst)
+    last = _as_cells("last_positions", last_positions, n, obst)
     st = np.asarray(still)
     if st.shape != (n,):
         raise ValueError(f"still must have shape ({n},), got {st.shape}")
