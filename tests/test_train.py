@@ -165,3 +165,15 @@ def test_cli_parsers(tmp_path):
     a = p.parse_args(["data", "--out", "x", "--budget", "10", "--map-seed-offset", "5"])
     assert a.func is cli.cmd_data
     assert cli.cmd_data(a) == 2  # seed offset inside the benchmark range is refused
+
+
+@pytest.mark.parametrize("change, match", [
+    ({"micro_batch": 0}, r"TrainConfig.micro_batch must be >= 1, got 0"),
+    ({"batch_size": 12}, "multiple of micro_batch=8"),
+    ({"dtype": "float16"}, r"TrainConfig.dtype must be one of \('bfloat16', 'float32'\)"),
+    ({"warmup_iters": 6}, "warmup_iters < max_iters"),
+    ({"log_every": 0}, "log_every"),
+])
+def test_bad_train_config(change, match):
+    with pytest.raises(ValueError, match=match):
+        T.TrainConfig(**{**TINY, **change})

@@ -34,6 +34,7 @@ from typing import Sequence
 
 import numpy as np
 
+from steam_jax._checks import check_at_least, check_positive, check_range, counts
 from steam_jax.train import shards
 from steam_jax.train.core import Config
 
@@ -73,20 +74,29 @@ class DataConfig(Config):
     shuffle_seed: int = 0
 
     def __post_init__(self):
-        object.__setattr__(self, "agents", tuple(int(a) for a in self.agents))
-        if self.maps_per_shard < 1 or self.tasks_per_map < 1:
-            raise ValueError("DataConfig: maps_per_shard and tasks_per_map must be >= 1")
-        if not 0.0 <= self.maze_fraction <= 1.0:
-            raise ValueError(f"DataConfig: maze_fraction must be in [0, 1], got {self.maze_fraction}")
-        if not self.agents or min(self.agents) < 1:
-            raise ValueError(f"DataConfig: agents must be positive counts, got {self.agents}")
-        if self.map_seed_offset < 128:
-            raise ValueError(f"DataConfig: map_seed_offset={self.map_seed_offset} overlaps the benchmark "
-                             "validation seeds 0..127; use 128 or more")
-        if self.time_limit <= 0:
-            raise ValueError("DataConfig: time_limit must be > 0")
-        if self.pad_to < 21:
-            raise ValueError("DataConfig: pad_to must be >= 21 (largest generated side)")
+        counts(self, "agents")
+        check_at_least(self, 1, ("maps_per_shard", "tasks_per_map"))
+        check_positive(self, ("time_limit",))
+        check_maps(self)
+
+
+#: the MAPF-GPT benchmark's validation maps are generator seeds 0..127
+BENCHMARK_SEEDS = 128
+#: the largest side the MAPF-GPT map generators make (17..21)
+MAX_SIDE = 21
+
+
+def check_maps(cfg, offsets: tuple = ("map_seed_offset",)) -> None:
+    """The map fields of a config that makes MAPF-GPT maps (``DataConfig``, DDG's run): ``maze_fraction``
+    in [0, 1], ``pad_to`` >= ``MAX_SIDE`` and each seed offset of ``offsets`` >= ``BENCHMARK_SEEDS``
+    (no map of the benchmark's validation sets)."""
+    check_range(cfg, "maze_fraction", 0.0, 1.0)
+    for k in offsets:
+        if getattr(cfg, k) < BENCHMARK_SEEDS:
+            raise ValueError(f"{type(cfg).__name__}.{k}={getattr(cfg, k)} overlaps the benchmark's map seeds "
+                             f"0..{BENCHMARK_SEEDS - 1}; use {BENCHMARK_SEEDS} or more")
+    if cfg.pad_to < MAX_SIDE:
+        raise ValueError(f"{type(cfg).__name__}.pad_to must be >= {MAX_SIDE} (largest generated side)")
 
 
 # ----------------------------------------------------------------------------- instances

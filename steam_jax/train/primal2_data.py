@@ -60,6 +60,7 @@ from typing import Sequence
 
 import numpy as np
 
+from steam_jax._checks import check_at_least, check_positive, check_range, check_span, counts
 from steam_jax.train import shards
 from steam_jax.train.core import Config
 
@@ -108,26 +109,15 @@ class Primal2DataConfig(Config):
     pad_to: int = 61
 
     def __post_init__(self):
-        object.__setattr__(self, "agents", tuple(sorted({int(a) for a in self.agents})))
-        if self.episodes_per_shard < 1:
-            raise ValueError("Primal2DataConfig: episodes_per_shard must be >= 1")
-        if not 2 <= self.world_min <= self.world_max:
-            raise ValueError(f"Primal2DataConfig: need 2 <= world_min <= world_max, got {self.world_min}..{self.world_max}")
-        if not 0.0 <= self.density_min <= self.density_max <= 1.0:
-            raise ValueError(f"Primal2DataConfig: need 0 <= density_min <= density_max <= 1, got "
-                             f"{self.density_min}..{self.density_max}")
-        if not 1 <= self.walls_min <= self.walls_max:
-            raise ValueError(f"Primal2DataConfig: need 1 <= walls_min <= walls_max, got {self.walls_min}..{self.walls_max}")
-        if not 0.0 <= self.warehouse_fraction <= 1.0:
-            raise ValueError(f"Primal2DataConfig: warehouse_fraction must be in [0, 1], got {self.warehouse_fraction}")
-        if not self.agents or self.agents[0] < 1:
-            raise ValueError(f"Primal2DataConfig: agents must be positive counts, got {self.agents}")
-        if not 0.0 < self.max_agent_fraction <= 0.5:
-            raise ValueError(f"Primal2DataConfig: max_agent_fraction must be in (0, 0.5], got {self.max_agent_fraction}")
-        if self.map_seed_offset < 0:
-            raise ValueError("Primal2DataConfig: map_seed_offset must be >= 0")
-        if self.time_limit <= 0 or self.refine_iters < 0:
-            raise ValueError("Primal2DataConfig: time_limit must be > 0 and refine_iters >= 0")
+        counts(self, "agents", distinct_sorted=True)
+        check_at_least(self, 1, ("episodes_per_shard",))
+        check_span(self, "world_min", "world_max", 2)
+        check_span(self, "density_min", "density_max", 0.0, 1.0)
+        check_span(self, "walls_min", "walls_max", 1)
+        check_range(self, "warehouse_fraction", 0.0, 1.0)
+        check_range(self, "max_agent_fraction", 0.0, 0.5, low_open=True)
+        check_at_least(self, 0, ("map_seed_offset", "refine_iters"))
+        check_positive(self, ("time_limit",))
         side = 2 * (self.world_max // 2) + 1
         if self.warehouse_fraction > 0:
             side = max(side, WAREHOUSE_MAX_SIDE)

@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from steam_jax._checks import check_at_least, check_choice
 from steam_jax.resumable import file_digest
 from steam_jax.train import primal2_data as pdata
 from steam_jax.train import shards
@@ -81,10 +82,10 @@ class RecoveryConfig:
         if self.max_steps < 2 or not 1 <= self.window < self.max_steps:
             raise ValueError(f"RecoveryConfig: need max_steps >= 2 and 1 <= window < max_steps, got "
                              f"{self.max_steps}, {self.window}")
-        if self.min_gain < 0 or self.chunk < 1 or self.dtype not in ("float32", "bfloat16"):
-            raise ValueError("RecoveryConfig: min_gain >= 0, chunk >= 1, dtype float32|bfloat16")
-        if self.anchor not in ("start", "end"):
-            raise ValueError(f"RecoveryConfig: anchor must be 'start' or 'end', got {self.anchor!r}")
+        check_at_least(self, 0, ("min_gain",))
+        check_at_least(self, 1, ("chunk",))
+        check_choice(self, "dtype", ("float32", "bfloat16"))
+        check_choice(self, "anchor", ("start", "end"))
 
     def to_dict(self) -> dict:
         return {"data": self.data.to_dict(), "max_steps": self.max_steps, "window": self.window,

@@ -68,6 +68,7 @@ import numpy as np
 from flax import struct
 from jax import lax
 
+from steam_jax._checks import check_at_least, check_choice, check_positive
 from steam_jax.train import core
 from steam_jax.train import primal2_data as data_lib
 # the run files, the optimiser and its schedule are the core's, re-exported with the error type as this module's API
@@ -139,22 +140,14 @@ class Primal2TrainConfig(core.Config):
             raise ValueError(f"Primal2TrainConfig: lanes need positive agent and lane counts, got {lanes}")
         if len({n for n, _ in lanes}) != len(lanes):
             raise ValueError(f"Primal2TrainConfig: each agent count may appear once in lanes, got {lanes}")
-        if self.chunk_len < 1 or self.max_steps < 1 or self.warmup_steps < 0:
-            raise ValueError("Primal2TrainConfig: need chunk_len >= 1, max_steps >= 1, warmup_steps >= 0")
-        if self.replay_on_target not in ("finish", "nothing"):
-            raise ValueError(f"Primal2TrainConfig: replay_on_target must be 'finish' or 'nothing', got {self.replay_on_target!r}")
-        if self.optimizer not in ("nadam", "adam"):
-            raise ValueError(f"Primal2TrainConfig: optimizer must be 'nadam' or 'adam', got {self.optimizer!r}")
-        if not self.lr > 0 or self.lr_decay < 0 or not self.grad_clip > 0:
-            raise ValueError("Primal2TrainConfig: need lr > 0, lr_decay >= 0, grad_clip > 0")
-        if self.dtype not in ("float32", "bfloat16"):
-            raise ValueError(f"Primal2TrainConfig: dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
-        if self.val_episodes < 1 or self.val_agents < 1 or self.val_max_steps < 1 or self.val_world < 6:
-            raise ValueError("Primal2TrainConfig: need val_episodes, val_agents, val_max_steps >= 1 and val_world >= 6")
-        if self.val_on_target not in ("nothing", "finish"):
-            raise ValueError(f"Primal2TrainConfig: val_on_target must be 'nothing' or 'finish', got {self.val_on_target!r}")
-        if self.log_every < 1:
-            raise ValueError("Primal2TrainConfig: log_every must be >= 1")
+        check_at_least(self, 1, ("chunk_len", "max_steps", "val_episodes", "val_agents", "val_max_steps", "log_every"))
+        check_at_least(self, 0, ("warmup_steps", "lr_decay"))
+        check_at_least(self, 6, ("val_world",))
+        check_positive(self, ("lr", "grad_clip"))
+        check_choice(self, "replay_on_target", ("finish", "nothing"))
+        check_choice(self, "optimizer", ("nadam", "adam"))
+        check_choice(self, "dtype", ("float32", "bfloat16"))
+        check_choice(self, "val_on_target", ("nothing", "finish"))
 
     @property
     def sequences_per_step(self) -> int:

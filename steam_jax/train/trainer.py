@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from steam_jax._checks import check_at_least, check_choice
 from steam_jax.policies.mapf_gpt.model import GPTConfig, check_params, init_params, make_module
 from steam_jax.train import core
 from steam_jax.train import data as data_lib
@@ -83,13 +84,14 @@ class TrainConfig(core.Config):
     log_every: int = 1
 
     def __post_init__(self):
-        if self.batch_size % self.micro_batch or self.micro_batch < 1:
-            raise ValueError(f"TrainConfig: batch_size={self.batch_size} must be a positive multiple of "
+        check_at_least(self, 1, ("batch_size", "micro_batch", "max_iters", "log_every"))
+        check_at_least(self, 0, ("warmup_iters",))
+        if self.batch_size % self.micro_batch:
+            raise ValueError(f"TrainConfig: batch_size={self.batch_size} must be a multiple of "
                              f"micro_batch={self.micro_batch}")
-        if self.dtype not in ("bfloat16", "float32"):
-            raise ValueError(f"TrainConfig: dtype must be 'bfloat16' or 'float32', got {self.dtype!r}")
-        if self.max_iters < 1 or self.warmup_iters < 0 or self.warmup_iters >= self.max_iters:
-            raise ValueError("TrainConfig: need 0 <= warmup_iters < max_iters")
+        check_choice(self, "dtype", ("bfloat16", "float32"))
+        if self.warmup_iters >= self.max_iters:
+            raise ValueError("TrainConfig: need warmup_iters < max_iters")
         self.model_config()  # validates the sizes
 
     def model_config(self) -> GPTConfig:
