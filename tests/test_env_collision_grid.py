@@ -31,10 +31,15 @@ warnings.filterwarnings("ignore")
 
 # ---------------------------------------------------------------- reference: the int32 two-grid code
 
-def _ref_priority(free_t, t_flat, p_flat, active, is_move, hw):
+def _occupants(p_flat, active, hw):
+    """n, the agent ids and each cell's active occupant (n where none)."""
     n = p_flat.shape[0]
     idx = jnp.arange(n, dtype=jnp.int32)
-    occ = jnp.full((hw,), n, jnp.int32).at[jnp.where(active, p_flat, hw)].set(idx, mode="drop")
+    return n, idx, jnp.full((hw,), n, jnp.int32).at[jnp.where(active, p_flat, hw)].set(idx, mode="drop")
+
+
+def _ref_priority(free_t, t_flat, p_flat, active, is_move, hw):
+    n, idx, occ = _occupants(p_flat, active, hw)
     base = active & is_move & free_t
     k = occ[t_flat]
     kk = jnp.minimum(k, n - 1)
@@ -60,9 +65,7 @@ def _ref_block_both(free_t, t_flat, p_flat, active, is_move, hw):
 
 
 def _ref_soft(free_t, t_flat, p_flat, active, is_move, hw):
-    n = p_flat.shape[0]
-    idx = jnp.arange(n, dtype=jnp.int32)
-    occ = jnp.full((hw,), n, jnp.int32).at[jnp.where(active, p_flat, hw)].set(idx, mode="drop")
+    n, idx, occ = _occupants(p_flat, active, hw)
     mover0 = active & is_move & free_t
     j = occ[t_flat]
     has_j = mover0 & (j < n)
