@@ -15,7 +15,9 @@ docs/mapf_gpt.md):
 
 Only position 255 feeds the output, so the last block computes its query, attention output and MLP
 for that position alone (keys/values still come from all 256 positions). This is the same function,
-up to float rounding, and saves ~1/n_layer of the work.
+up to float rounding, and saves ~1/n_layer of the work. Attention runs head-major with the scale on
+q and the softmax normalised after ``p @ v`` (:func:`_attend`): the same math, ~2x faster on XLA:CPU
+than the head-interleaved form it replaced; float32 logits stay within 1e-5 of the official model.
 
 Public entry point: :func:`apply` ``(config, params, tokens (B, 256) int32) -> (B, 67) float32``, which
 splits large batches into chunks inside the jitted function (``lax.map`` over chunks, the batch padded
@@ -32,8 +34,9 @@ measurements (experiments/bench/network.py):
   AVX512-BF16 (through XNNPACK: ``--xla_cpu_use_xnnpack=false`` loses most of the gain).
   jaxlib 0.7.1's XLA:CPU has no fast bf16 x bf16 -> f32 dot (its forward runs at or below the
   float32 rate, so float32 is the fast inference there), yet its train step is still the fastest
-  of the three forms. Every dot is written as a canonical (batched) matmul: both XLA:CPU versions
-  reject some other bf16 x bf16 -> f32 layouts at run time.
+  of the three forms. On an AVX2-only CPU (no AVX512-BF16 / AMX) bf16 is slower than float32.
+  Every dot is written as a canonical (batched) matmul: both XLA:CPU versions reject some other
+  bf16 x bf16 -> f32 layouts at run time.
 * ``'bf16-out'``: the dots take and give bf16 (flax ``Dense(dtype=bfloat16)``): the earlier form,
   kept selectable; slower than 'f32-out' on both stacks.
 """
@@ -208,6 +211,26 @@ def _dense(features, name, dtype, std, f32_out=False):
                     kernel_init=nn.initializers.normal(stddev=std))
 
 
+def _attend(q, k, v, dot, act):
+    """Softmax attention on head-major ``(b, h, t, c)`` q, k, v; -> ``(b, h, tq, c)`` float32.
+
+    Every matmul is a canonical batched dot (``dot(spec, a, b)``): XLA:CPU runs the head-interleaved
+    layout ``bqhc,bkhc->bhqk`` 1.6x slower at the 2M shape (experiments/results/mapf_gpt.md), and
+    both jaxlibs reject some bf16 x bf16 -> f32 forms of it. Two cheaper rewrites of the same math:
+    the ``1/sqrt(hd)`` scale goes on q (``tq x hd`` products instead of ``tq x t``), and the softmax
+    is normalised after ``p @ v`` (``tq x hd`` divisions instead of ``tq x t``). ``act``: the dtype
+    handed to the second dot (the scores' exponentials are float32).
+    """
+    s = dot("zyqc,zykc->zyqk", q * (1.0 / math.sqrt(q.shape[-1])), k).astype(jnp.float32)
+    e = jnp.exp(s - lax.stop_gradient(s.max(axis=-1, keepdims=True)))
+    y = dot("zyqk,zykc->zyqc", e.astype(act), v).astype(jnp.float32)
+    return y / e.sum(axis=-1, keepdims=True)
+
+
+def _plain_einsum(spec, a, b):
+    return jnp.einsum(spec, a, b)
+
+
 class _Attention(nn.Module):
     """Fused-qkv, bias-free, non-causal, unmasked multi-head self-attention (torch ``attn``)."""
 
@@ -223,29 +246,13 @@ class _Attention(nn.Module):
         b, t, _ = h.shape
         f32o = self.f32_out
         qkv = _dense(3 * d, "c_attn", self.dtype, 0.02, f32o)(h)  # Flax kernel (d, 3d) = torch weight.T
-        if f32o:
-            # head-major (b, h, t, c) so every attention matmul is a canonical batched dot
-            qkv = qkv.reshape(b, t, 3, nh, hd).transpose(2, 0, 3, 1, 4)
-            q, k, v = qkv[0], qkv[1], qkv[2]
-            if self.last_only:
-                q = q[:, :, -1:]
-            s = _einsum_bf16_f32("zyqc,zykc->zyqk", q, k) / math.sqrt(hd)
-            p = jax.nn.softmax(s, axis=-1)  # float32
-            y = _einsum_bf16_f32("zyqk,zykc->zyqc", p, v)
-            y = y.transpose(0, 2, 1, 3).reshape(b, q.shape[2], d)
-            return _dense(d, "c_proj", self.dtype, 0.02 / math.sqrt(2 * cfg.n_layer), f32o)(y)
-        q, k, v = jnp.split(qkv, 3, axis=-1)  # q, k, v in that order
-        if self.last_only:
-            q = q[:, -1:]
-        tq = q.shape[1]
-        q = q.reshape(b, tq, nh, hd)
-        k = k.reshape(b, t, nh, hd)
-        v = v.reshape(b, t, nh, hd)
-        # float32, or bf16-out: products come out in the compute dtype.
-        s = jnp.einsum("bqhc,bkhc->bhqk", q, k).astype(jnp.float32) / math.sqrt(hd)
-        p = jax.nn.softmax(s, axis=-1).astype(self.dtype)  # softmax in float32
-        y = jnp.einsum("bhqk,bkhc->bqhc", p, v).reshape(b, tq, d)
-        return _dense(d, "c_proj", self.dtype, 0.02 / math.sqrt(2 * cfg.n_layer))(y)
+        qkv = qkv.reshape(b, t, 3, nh, hd)  # q, k, v in that order; head h = channels [h*hd, (h+1)*hd)
+        q = qkv[:, -1:, 0] if self.last_only else qkv[:, :, 0]
+        q, k, v = (a.transpose(0, 2, 1, 3) for a in (q, qkv[:, :, 1], qkv[:, :, 2]))  # head-major
+        act = jnp.float32 if f32o else self.dtype
+        y = _attend(q, k, v, _einsum_bf16_f32 if f32o else _plain_einsum, act)
+        y = y.transpose(0, 2, 1, 3).reshape(b, q.shape[2], d).astype(act)
+        return _dense(d, "c_proj", self.dtype, 0.02 / math.sqrt(2 * cfg.n_layer), f32o)(y)
 
 
 class Block(nn.Module):
