@@ -45,7 +45,7 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "experiments" / "device"))
 
-from _gpu_run import data_beside, num_samples  # noqa: E402
+from _gpu_run import data_beside, median_step_s, num_samples, run_dirs, timed, write_summary  # noqa: E402
 
 DEFAULT_INIT = REPO / "checkpoints" / "primal2-cpu.msgpack"
 # GPU lanes: 4 groups, 1,024 agent sequences x 16 steps = 16k samples per optimiser step (CPU: 1k).
@@ -140,50 +140,39 @@ def _seed_data(a, train_dir: Path) -> str | None:
 
 def main(argv=None) -> int:
     a = _args(argv)
-    from steam_jax._io import atomic_write_json
     from steam_jax.train import primal2_trainer as tr
     from steam_jax.train.primal2_data import generate_dataset
 
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out, train_dir, val_dir, run_dir = run_dirs(a.out)
     t_all = time.time()
     timings = {}
-    train_dir, val_dir, run_dir = out / "data_train", out / "data_val", out / "train"
+    with timed(timings, "val_data_s"):
+        generate_dataset(val_dir, _data_config(a, True), budget=a.val_budget, workers=a.workers, progress=False)
+        seeded = _seed_data(a, train_dir)
 
-    t0 = time.time()
-    generate_dataset(val_dir, _data_config(a, True), budget=a.val_budget, workers=a.workers, progress=False)
-    seeded = _seed_data(a, train_dir)
-    timings["val_data_s"] = round(time.time() - t0, 1)
-
-    t0 = time.time()
     with data_beside(_data_cmd(a, _data_config(a, False), train_dir), train_dir, out / "data_train.log",
-                     min_samples=a.min_samples):
-        timings["data_wait_s"] = round(time.time() - t0, 1)
+                     min_samples=a.min_samples, timings=timings):
         cfg = _train_config(a)
-        t0 = time.time()
-        resume = (run_dir / tr.STATE_FILE).is_file()
-        summary = tr.train(cfg, train_dir, run_dir, val_dir=val_dir, resume=resume,
-                           init_from=None if resume else a.init_from, time_budget_s=a.train_minutes * 60,
-                           progress=True, plot=True)
-        timings["train_s"] = round(time.time() - t0, 1)
-    rows = [json.loads(x) for x in (run_dir / tr.LOG_FILE).read_text().splitlines() if x.strip()]
-    step_s = [r["step_s"] for r in rows if r.get("kind") == "train"][1:]  # the first row includes compilation
+        with timed(timings, "train_s"):
+            resume = (run_dir / tr.STATE_FILE).is_file()
+            summary = tr.train(cfg, train_dir, run_dir, val_dir=val_dir, resume=resume,
+                               init_from=None if resume else a.init_from, time_budget_s=a.train_minutes * 60,
+                               progress=True, plot=True)
     policy = run_dir / tr.POLICY_FILE
 
-    t0 = time.time()
-    sys.path.insert(0, str(REPO / "experiments" / "paper"))
-    import primal2_protocol
+    with timed(timings, "eval_s"):
+        sys.path.insert(0, str(REPO / "experiments" / "paper"))
+        import primal2_protocol
 
-    eval_json = out / "eval.json"
-    if eval_json.is_file():  # cells of another policy (training went on after them): keep them aside
-        from steam_jax.resumable import file_digest
+        eval_json = out / "eval.json"
+        if eval_json.is_file():  # cells of another policy (training went on after them): keep them aside
+            from steam_jax.resumable import file_digest
 
-        if json.loads(eval_json.read_text()).get("setting", {}).get("sha256") != file_digest(policy):
-            eval_json.replace(out / f"eval.{int(time.time())}.json")
-    primal2_protocol.main(["--checkpoint", str(policy), "--sets", "dense_mazes", "--agents", a.eval_agents,
-                           "--episodes", str(a.eval_episodes), "--shield-cells", "none", "--out", str(eval_json),
-                           "--chunk-size", str(a.eval_episodes), *(["--max-steps", "16"] if a.tiny else [])])
-    timings["eval_s"] = round(time.time() - t0, 1)
+            if json.loads(eval_json.read_text()).get("setting", {}).get("sha256") != file_digest(policy):
+                eval_json.replace(out / f"eval.{int(time.time())}.json")
+        primal2_protocol.main(["--checkpoint", str(policy), "--sets", "dense_mazes", "--agents", a.eval_agents,
+                               "--episodes", str(a.eval_episodes), "--shield-cells", "none", "--out", str(eval_json),
+                               "--chunk-size", str(a.eval_episodes), *(["--max-steps", "16"] if a.tiny else [])])
     timings["total_s"] = round(time.time() - t_all, 1)
     from steam_jax import evaluation
 
@@ -195,19 +184,11 @@ def main(argv=None) -> int:
             "ISR": list(evaluation.mean_ci([r["metrics"]["ISR"] for r in recs])), "wall_s": c["wall_s"]}
     import jax
 
-    result = {"device": str(jax.devices()[0]), "train_samples_available": num_samples(train_dir),
-              "val_samples": num_samples(val_dir), "init_data": seeded, "init_from": a.init_from, "resumed": resume,
-              "train": summary, "train_config": cfg.to_dict(),
-              "s_per_step_median": float(sorted(step_s)[len(step_s) // 2]) if step_s else None,
-              "policy": str(policy), "eval": cells, "timings": timings}
-    atomic_write_json(out / "summary.json", result)
-    from steam_jax import report
-
-    print(report.markdown_table(["cell", "episodes", "CSR", "ISR"],
-                                ([k, v["episodes"], report.format_value("CSR", v["CSR"]), report.format_value("ISR", v["ISR"])]
-                                 for k, v in cells.items())))
-    print(json.dumps({k: result[k] for k in ("device", "train_samples_available", "s_per_step_median", "timings")}))
-    return 0
+    return write_summary(out, {
+        "device": str(jax.devices()[0]), "train_samples_available": num_samples(train_dir),
+        "val_samples": num_samples(val_dir), "init_data": seeded, "init_from": a.init_from, "resumed": resume,
+        "train": summary, "train_config": cfg.to_dict(), "s_per_step_median": median_step_s(run_dir / tr.LOG_FILE),
+        "policy": str(policy), "eval": cells, "timings": timings})
 
 
 if __name__ == "__main__":
