@@ -275,6 +275,12 @@ class Block(nn.Module):
         return x + m(_ln("ln_2")(x).astype(act)).astype(jnp.float32)
 
 
+def _gelu(x):
+    """Exact (erf) GELU in torch's own form ``x/2 (1 + erf(x/sqrt 2))``; ``jax.nn.gelu``'s erfc form
+    is the same function within float32 rounding and 2.6x slower on XLA:CPU."""
+    return x * 0.5 * (1.0 + lax.erf(x * (1.0 / math.sqrt(2.0))))
+
+
 class _Mlp(nn.Module):
     d: int
     dtype: Any
@@ -284,7 +290,7 @@ class _Mlp(nn.Module):
     @nn.compact
     def __call__(self, h):
         h = _dense(4 * self.d, "c_fc", self.dtype, 0.02, self.f32_out)(h)
-        h = nn.gelu(h, approximate=False)  # exact erf GELU like torch nn.GELU()
+        h = _gelu(h)
         return _dense(self.d, "c_proj", self.dtype, self.std_proj, self.f32_out)(h)
 
 
