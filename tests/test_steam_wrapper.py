@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from functools import partial
 
 import chex
@@ -94,6 +95,41 @@ def test_no_retracing_and_update_schedule(tasks, greedy):
     # updates at steps 0, 5, 10
     assert updates == [1, 1, 1, 1, 1, 2, 2, 2, 2, 2, 3, 3]
     assert int(pstate.diag.update_step) == 10 and int(pstate.next_update) == 15
+
+
+def _computations(hlo: str) -> dict[str, list[str]]:
+    """Compiled HLO text -> {computation name: its instruction lines}."""
+    out, name = {}, None
+    for line in hlo.splitlines():
+        head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if head and not line.startswith(" "):
+            name = head.group(1)
+            out[name] = []
+        elif name is not None and line.startswith(" "):
+            out[name].append(line)
+    return out
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_the_update_stays_inside_its_loop_in_the_compiled_program(tasks, greedy, batched):
+    """The update runs only on the steps where an episode is due. Its loops (BFS, relaxation) must stay
+    in the body of the at-most-once loop that guards it: XLA's loop-invariant code motion once hoisted
+    the parts that read only the observation beside the guard, so the whole update ran every step."""
+    pol = wrap(greedy, SteamConfig(max_points=32, episode_steps=ENV.max_episode_steps))
+    key = jax.random.PRNGKey(0)
+    if batched:
+        batch = jax.tree.map(lambda *x: jnp.stack(x), *tasks[:2])
+        fn = jax.jit(lambda p, t, k: runner.batch_rollout(ENV, pol, p, t, k).metrics)
+        args = (pol.params, batch, jax.random.split(key, 2))
+    else:
+        fn = jax.jit(lambda p, t, k: runner.rollout(ENV, pol, p, t, k).metrics)
+        args = (pol.params, tasks[0], key)
+    comps = _computations(fn.lower(*args).compile().as_text())
+    loops = {c: [ln for ln in lines if " while(" in ln] for c, lines in comps.items()}
+    holders = {c for c, ws in loops.items() if any("steam_update" in ln for ln in ws)}
+    assert holders, "no loop of the update in the program (its name scope moved?)"
+    for c in holders:  # beside an update loop there is no loop of the episode (env, guard, episode)
+        assert all("steam_update" in ln for ln in loops[c]), f"an update loop was hoisted into {c}"
 
 
 def test_vmap_over_episodes_equals_loop(tasks, greedy):

@@ -324,9 +324,13 @@ def wrap(policy: Policy, steam_config: SteamConfig | None = None) -> Policy:
             due = obs.step >= state.next_update
 
             # A while_loop that runs at most once: under vmap it is skipped when no episode is due.
+            # Most of the update reads only obs, which the loop does not change, so XLA would hoist
+            # it out of the loop and run it on every step; the barrier ties it to the carry.
             def body(c):
                 _, st = c
-                return jnp.zeros_like(due), _apply_update(cfg, sparams, st, obs)
+                st, o = lax.optimization_barrier((st, obs))
+                with jax.named_scope("steam_update"):  # the name tests find in the compiled program
+                    return jnp.zeros_like(due), _apply_update(cfg, sparams, st, o)
 
             _, state = lax.while_loop(lambda c: c[0], body, (due, state))
 
