@@ -49,7 +49,7 @@ def main(argv=None) -> None:
     gpt = sj.make_policy("mapf-gpt", checkpoint=str(converted))  # samples its actions, as the official inference
     records = []
     for policy in (gpt, sj.wrap(gpt, sj.SteamConfig(episode_steps=steps))):
-        records += sj.evaluate(cfg, policy, policy.params, specs, algorithm=policy.name, progress=False)
+        records += sj.evaluate_policy(cfg, policy, policy.params, specs, algorithm=policy.name, progress=False)
     keys = ("CSR", "ISR", "SoC")
     print(sj.format_table(sj.summarize(records, keys=keys), keys=keys))
 

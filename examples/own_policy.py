@@ -45,23 +45,23 @@ def main(argv=None) -> None:
     a = p.parse_args(argv)
     num_maps, agents, steps = (2, 4, 32) if a.tiny else (8, 32, 128)
 
-    # by name for make_policy, evaluate's helpers, eval configs and `steam-jax eval --policy`
+    # by name for make_policy, evaluation plans, eval configs and `steam-jax eval --policy`
     sj.register_policy("polite-greedy", make_polite_greedy, description="example: greedy that avoids occupied cells")
 
     cfg = sj.EnvConfig(max_episode_steps=steps)
     maps = {f"random-{s}": sj.random_map(s, 16, 16, 0.2) for s in range(num_maps)}
     specs = sj.make_specs(maps, agents=[agents], seeds=[0])
-    base = sj.make_policy("polite-greedy", courtesy=2.0)
-    records = []
-    for policy in (base, sj.wrap(base, sj.SteamConfig(episode_steps=steps))):  # STEAM sees only the protocol
-        records += sj.evaluate(cfg, policy, policy.params, specs, algorithm=policy.name, progress=False)
+    # a plan names it with its builder's option, alone and wrapped with STEAM (STEAM sees only the protocol)
+    arms = (sj.Arm("polite-greedy", "polite-greedy", options={"courtesy": 2.0}),
+            sj.Arm("polite-greedy+steam", "polite-greedy", options={"courtesy": 2.0}, steam=sj.SteamConfig()))
+    records = sj.evaluate(sj.EvalPlan(cfg, specs, arms), progress=False)
     keys = ("CSR", "ISR", "SoC")
     print(sj.format_table(sj.summarize(records, keys=keys), keys=keys))
 
     # the command line takes it too, in this process (or from an installed package's entry point)
     cli.main(["eval", "--generator", "random", "--size", "16", "--density", "0.2", "--num-maps", str(num_maps),
-              "--agents", str(agents), "--max-steps", str(steps), "--policy", "polite-greedy", "--compare-steam",
-              "--quiet"])
+              "--agents", str(agents), "--max-steps", str(steps), "--policy", "polite-greedy", "--policy-option",
+              "courtesy=2.0", "--compare-steam", "--quiet"])
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ def main(argv=None) -> None:
         base = sj.make_policy(name, max_episode_steps=steps)
         for policy in (base, sj.wrap(base, sj.SteamConfig(episode_steps=steps))):
             # one jitted, vmapped rollout per chunk of episodes; records in pogema-toolbox's layout
-            records += sj.evaluate(cfg, policy, policy.params, specs, algorithm=policy.name, progress=False)
+            records += sj.evaluate_policy(cfg, policy, policy.params, specs, algorithm=policy.name, progress=False)
     keys = ("CSR", "ISR", "SoC", "makespan")
     print(f"{len(specs)} episodes per algorithm, {agents} agents, {steps} steps; mean ± 95% CI")
     print(sj.format_table(sj.summarize(records, keys=keys), keys=keys))

@@ -23,14 +23,13 @@ def main(argv=None) -> None:
     cfg = sj.EnvConfig(max_episode_steps=steps)
     maps = {f"random-{s}": sj.random_map(s, 16, 16, 0.2) for s in range(num_maps)}
     specs = sj.make_specs(maps, agents=[agents], seeds=[0])
-    policy = sj.wrap(sj.make_policy("greedy"), sj.SteamConfig(episode_steps=steps))
-    # params with a leading axis P (the Cartesian product of the grid) and one label per setting
-    params, labels, settings = sj.make_param_grid(policy.params, grid)
-    records = sj.evaluate(cfg, policy, params, specs, algorithm="greedy-STEAM", sweep_labels=labels, progress=False)
+    # one arm: greedy + STEAM, its traced params swept over the Cartesian product of the grid
+    arm = sj.Arm("greedy-STEAM", "greedy", steam=sj.SteamConfig(), sweep=grid)
+    records = sj.evaluate(sj.EvalPlan(cfg, specs, (arm,)), progress=False)
 
     keys = ("CSR", "ISR", "SoC")
     rows = sj.summarize(records, keys=keys)  # one row per setting ('greedy-STEAM[alpha=..,gamma_time=..]')
-    print(f"{len(settings)} settings x {len(specs)} episodes in one compiled function; mean ± 95% CI")
+    print(f"{len(rows)} settings x {len(specs)} episodes in one compiled function; mean ± 95% CI")
     print(sj.format_table(rows, keys=keys))
     best = max(rows, key=lambda r: (r["CSR"][0], r["ISR"][0], -r["SoC"][0]))
     print(f"best: {best['algorithm']}")

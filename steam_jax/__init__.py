@@ -72,17 +72,21 @@ _EXPORTS = {
     "RolloutOutput": ("steam_jax.runner", "RolloutOutput"),
     "Accumulator": ("steam_jax.metrics", "Accumulator"),
     # evaluation and sweeps (host harness)
-    "EpisodeSpec": ("steam_jax.evaluation", "EpisodeSpec"),
-    "make_specs": ("steam_jax.evaluation", "make_specs"),
+    "EpisodeSpec": ("steam_jax.eval_plan", "EpisodeSpec"),
+    "make_specs": ("steam_jax.eval_plan", "make_specs"),
     "task_for_spec": ("steam_jax.evaluation", "task_for_spec"),
+    "EvalPlan": ("steam_jax.eval_plan", "EvalPlan"),
+    "Arm": ("steam_jax.eval_plan", "Arm"),
+    "prepare": ("steam_jax.evaluation", "prepare"),
     "evaluate": ("steam_jax.evaluation", "evaluate"),
+    "evaluate_policy": ("steam_jax.evaluation", "evaluate_policy"),
     "summarize": ("steam_jax.evaluation", "summarize"),
     "format_table": ("steam_jax.evaluation", "format_table"),
     "make_param_grid": ("steam_jax.sweep", "make_param_grid"),
 }
 
 #: subpackages and modules reachable as attributes (``steam_jax.steam.diagnostics`` ...)
-_SUBMODULES = ("cost2go", "env", "evaluation", "maps", "metrics", "policies", "runner", "shields", "steam",
+_SUBMODULES = ("cost2go", "env", "eval_plan", "evaluation", "maps", "metrics", "policies", "runner", "shields", "steam",
                "sweep", "tasks", "types")
 
 __all__ = sorted(_EXPORTS) + ["__version__"]

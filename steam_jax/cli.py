@@ -102,28 +102,41 @@ def _horizon_arg(text: str):
         raise argparse.ArgumentTypeError(f"expected an int or 'full', got {text!r}") from None
 
 
-def _filters(args):
-    from steam_jax.evaluation import make_filters
+def _policy_option(text: str):
+    """``--policy-option KEY=VALUE``: the value read as a YAML scalar (2.0, true, null, a string)."""
+    import yaml
 
-    return make_filters(args.shield, args.stall_escape, args.collision)
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        return key.strip(), yaml.safe_load(value)
+    except yaml.YAMLError as e:
+        raise argparse.ArgumentTypeError(f"{text!r}: the value is not a YAML scalar ({e})") from None
 
 
-def _build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps=128, collision_system="soft", dtype=None,
-               on_target="nothing"):
-    from steam_jax.evaluation import build_arm
+def _arm(args, alias: str, steam_cfg=None, sweep=()):
+    """One arm from the policy, filter and action flags (``--policy``, ``--policy-option``, ...)."""
+    from steam_jax.eval_plan import Arm
 
-    return build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps, collision_system, dtype=dtype,
-                     on_target=on_target)
+    return Arm(alias, policy=args.policy, options=dict(args.policy_option or ()), checkpoint=args.checkpoint,
+               dtype=args.dtype, steam=steam_cfg, sweep=sweep, shield=args.shield, stall_escape=args.stall_escape,
+               action_mode=args.action_mode, temperature=args.temperature, seed=args.seed)
+
+
+def _plan(args, arms):
+    """The plan of the flags: env, maps x ``--agents`` x ``--seeds``, ``arms``, ``--chunk-size``."""
+    from steam_jax.env import EnvConfig
+    from steam_jax.eval_plan import EvalPlan, make_specs
+
+    env_config = EnvConfig(args.collision, args.on_target, args.max_steps, args.obs_radius)
+    specs = make_specs(_select_maps(args), args.agents or [16], args.seeds)
+    return EvalPlan(env_config, specs, tuple(arms), chunk_size=args.chunk_size)
 
 
 def cmd_eval_config(args) -> int:
     """``steam-jax eval --config FILE.yaml``: every algorithm of a toolbox-style config."""
-    import hashlib
-    import json
-    import os
-
     from steam_jax import distributed, eval_config, evaluation, resumable
-    from steam_jax.env import EnvConfig
 
     if distributed.is_multi_process():  # every process raises this, so the job shuts down normally
         raise distributed.JobMismatchError("eval --config runs on one process; a multi-process job takes the "
@@ -133,73 +146,20 @@ def cmd_eval_config(args) -> int:
     if getattr(args, "dtype", None) is not None:  # not silently dropped: a config sets it per algorithm
         raise ValueError("--dtype applies to a single-policy eval; with --config give each network policy's "
                          "compute dtype in the YAML (algorithms.<alias>.dtype: bfloat16)")
+    if args.policy_option:
+        raise ValueError("--policy-option applies to a single-policy eval; with --config give each algorithm's "
+                         "builder options in the YAML (algorithms.<alias>.options: {key: value})")
     if args.resume and not args.out_dir:
         raise ValueError("--resume needs --out-dir (the interrupted run's directory)")
     _check_out(args.out_dir, directory=True, what="--out-dir")
-    cfg = eval_config.load_config(args.config)
-    env_config = EnvConfig(**cfg.env)
-    maps_ = eval_config.select_maps(eval_config.resolve_maps(cfg.maps_source), cfg.map_patterns)
-    specs = evaluation.make_specs(maps_, cfg.num_agents, cfg.seeds)
-    arms = []
-    for a in cfg.algorithms:  # build (and validate) everything before any compute
-        steam_cfg = None
-        if a.steam is not None:
-            from steam_jax.steam import SteamConfig
-
-            steam_cfg = SteamConfig(**a.steam)
-        arms.append((a, *_build_arm(a.policy, a.checkpoint, steam_cfg, a.shield, a.stall_escape, env_config.max_episode_steps,
-                                    env_config.collision_system, dtype=a.dtype, on_target=env_config.on_target)))
-    out_dir = args.out_dir
-    if out_dir:
-        ckpts = tuple(repr(_checkpoint_record(a.policy, a.checkpoint)) for a in cfg.algorithms)
-        key = (cfg.env, cfg.maps_source, cfg.num_agents, cfg.seeds, cfg.map_patterns, cfg.algorithms, ckpts)
-        extra = tuple(a.fingerprint_extra() for a in cfg.algorithms)
-        if any(extra):  # only then, so a directory made before the dtype key keeps its fingerprint
-            key += (extra,)
-        fp = hashlib.sha256(repr(key).encode()).hexdigest()
-        marker = os.path.join(out_dir, "config_fingerprint.json")
-        if os.path.exists(marker):
-            with open(marker) as f:
-                old = json.load(f).get("fingerprint")
-            if old != fp:
-                raise ValueError(f"output directory {out_dir} holds results of another config (fingerprint {old[:12]}...); "
-                                 "choose a new --out-dir")
-        os.makedirs(out_dir, exist_ok=True)
-        evaluation.write_json_atomic(marker, {"fingerprint": fp, "config": os.path.abspath(args.config)})
-    from steam_jax import steam
-
-    plans = []  # (spec, policy, filters, partial run, records finished earlier), all checked before compute
-    for a, pol, filters in arms:
-        run, finished = None, None
-        if out_dir:  # toolbox layout: eval_dir/<alias>.json, each complete or absent (chunks in .partial)
-            final = os.path.join(out_dir, f"{a.alias}.json")
-            setting = steam.policy_record(pol, pol.params)  # the whole STEAM setting (None without STEAM)
-            if args.resume and os.path.exists(final) and not resumable.partial_path(final).exists():
-                with open(final) as f:  # finished earlier under the same fingerprint
-                    finished = json.load(f)
-                if setting is not None:  # and with the same STEAM setting, defaults included
-                    resumable.check_records(final, finished, "steam", setting)
-            else:
-                key = {"fingerprint": fp, "alias": a.alias, **({"steam": setting} if setting is not None else {})}
-                run = resumable.PartialRun.open(final, key, resume=args.resume)
-        plans.append((a, pol, filters, run, finished))
-    results = []
-    for a, pol, filters, run, finished in plans:
-        if finished is not None:
-            results += finished
-            continue
-        res = evaluation.evaluate(
-            env_config, pol, pol.params, specs, algorithm=a.alias, seed=a.seed,
-            chunk_size=args.chunk_size if a.chunk_size is None else a.chunk_size,
-            filters=filters, action_mode=a.action_mode, temperature=a.temperature, progress=not args.quiet,
-            devices=_devices(args), done=run.done(a.alias) if run else None,
-            on_chunk=(lambda new, al=a.alias, r=run: r.add(al, new)) if run else None,
-        )
-        if run is not None:
-            run.finish(res)
-        results += res
-    keys = evaluation.table_keys(env_config.on_target, [a.policy for a in cfg.algorithms])
-    print(f"{len(specs)} episodes per algorithm; mean ± 95% CI")
+    plan = eval_config.load_plan(args.config, chunk_size=args.chunk_size)
+    prepared = evaluation.prepare(plan)  # everything validated and built before any compute
+    run = None
+    if args.out_dir:  # toolbox layout: out_dir/<alias>.json, each complete or absent (chunks in .partial)
+        run = resumable.RunDir.open(args.out_dir, prepared.record, resume=args.resume, source=args.config)
+    results = evaluation.evaluate(prepared, run=run, progress=not args.quiet, devices=_devices(args))
+    keys = evaluation.table_keys(plan.env.on_target, [a.policy for a in plan.arms])
+    print(f"{len(plan.specs)} episodes per algorithm; mean ± 95% CI")
     print(evaluation.format_table(evaluation.summarize(results, keys=keys), keys=keys))
     return 0
 
@@ -237,56 +197,18 @@ def _check_out(path, directory: bool = False, what: str = "--out") -> None:
         check_writable(path, directory=directory, what=what)
 
 
-def _checkpoint_record(policy_name, checkpoint) -> dict | None:
-    """The checkpoint an arm loads (its policy's default when none is given) by path and content, so a
-    resumed run whose default changed, or whose file was replaced under the same name, is refused."""
-    from steam_jax import resumable
-    from steam_jax.policies.registry import default_checkpoint
-
-    checkpoint = default_checkpoint(policy_name) if checkpoint is None else checkpoint
-    return None if checkpoint is None else {"path": str(checkpoint), "sha256": resumable.file_digest(checkpoint)}
-
-
-def _arm_config(alias, policy_name, checkpoint, pol, shield, stall, action_mode, temperature, seed):
-    """What fixes an arm's results, as stored in a resumable run's partial file (STEAM: every
-    ``SteamConfig`` field and the traced values, ``steam.policy_record``)."""
-    from steam_jax import steam
-    from steam_jax.policies.base import resolve_action_mode
-
-    mode = resolve_action_mode(pol, action_mode)
-    return {
-        "alias": alias, "policy": policy_name, "checkpoint": _checkpoint_record(policy_name, checkpoint),
-        "steam": steam.policy_record(pol, pol.params), "shield": shield, "stall_escape": stall,
-        "action_mode": mode, "temperature": temperature if mode == "sample" else None, "seed": seed,
-        # the network's compute dtype (mapf-gpt / primal2 only): a bf16 run never resumes an f32 one
-        **({"dtype": pol.dtype} if pol.dtype is not None else {}),
-    }
-
-
-def _agree(args, maps_) -> None:
+def _agree(args, plan) -> None:
     """In a multi-process job, stop every process (JobMismatchError) unless all parsed the same
-    arguments and loaded the same maps and checkpoint; a no-op on one process."""
-    from steam_jax import distributed, resumable
+    arguments and built the same episodes (maps by content) and checkpoints; a no-op on one process."""
+    from steam_jax import distributed
+    from steam_jax.eval_plan import checkpoint_record, episodes_record
 
     if not distributed.is_multi_process():
         return
     named = {"--" + k.replace("_", "-"): v for k, v in vars(args).items() if k not in ("process_id", "func")}
-    named["maps"] = [[k, resumable.text_digest(v)] for k, v in maps_.items()]
-    named["checkpoint"] = _checkpoint_record(args.policy, args.checkpoint)
+    named["maps"] = episodes_record(plan.specs)["maps"]
+    named["checkpoint"] = checkpoint_record(args.policy, args.checkpoint)
     distributed.check_same(named)
-
-
-def _done(run, alias):
-    """A resumed run's finished records. In a multi-process job only process 0 holds the partial
-    file; the others learn which episodes it has (their records stay None) so every process runs
-    the same chunks."""
-    from steam_jax import distributed
-
-    if not distributed.is_multi_process():
-        return run.done(alias) if run else None
-    have = run.done(alias) if run else {}
-    pairs = distributed.broadcast_pairs(sorted(have))
-    return have if distributed.is_main() else dict.fromkeys(pairs)
 
 
 def _worker_done() -> int:
@@ -302,81 +224,41 @@ def cmd_eval(args) -> int:
     if args.config:
         return cmd_eval_config(args)
     from steam_jax import distributed, evaluation, resumable
-    from steam_jax.env import EnvConfig
-    from steam_jax.policies.registry import make_policy
 
     if args.resume and not args.out:
         raise ValueError("--resume needs --out (the interrupted run's results file)")
     main_proc = distributed.is_main()  # in a multi-process job only process 0 prints and writes
     if main_proc:
         _check_out(args.out)
-
-    env_config = EnvConfig(
-        collision_system=args.collision,
-        on_target=args.on_target,
-        max_episode_steps=args.max_steps,
-        obs_radius=args.obs_radius,
-    )
-    maps_ = _select_maps(args)
-    specs = evaluation.make_specs(maps_, args.agents or [16], args.seeds)
-    base = make_policy(args.policy, checkpoint=args.checkpoint, max_episode_steps=args.max_steps, dtype=args.dtype)
-    filters = _filters(args)
     suffix = ("+" + args.shield if args.shield not in (None, "none") else "") + (
         f"+stall{args.stall_escape}" if args.stall_escape else ""
     )
     arms = []
-    if args.steam or args.compare_steam:
-        from steam_jax import steam
-
-        steam_policy = steam.wrap(base, _steam_config(args))
     if not args.steam or args.compare_steam:
-        arms.append((args.policy + suffix, base, None))
+        arms.append(_arm(args, args.policy + suffix))
     if args.steam or args.compare_steam:
-        arms.append((args.policy + "-STEAM" + suffix, steam_policy, _steam_config(args)))
-
-    _agree(args, maps_)  # a multi-process job: same settings on every process, before any compile
+        arms.append(_arm(args, args.policy + "-STEAM" + suffix, _steam_config(args)))
+    plan = _plan(args, arms)
+    _agree(args, plan)  # a multi-process job: same settings on every process, before any compile
+    prepared = evaluation.prepare(plan)  # everything validated and built before any compute
     run = None
     if args.out and main_proc:  # finished chunks go to OUT.partial; --resume continues from it
-        config = {
-            "command": "eval", "env": resumable.jsonable(env_config),
-            "maps": [[k, resumable.text_digest(v)] for k, v in maps_.items()],
-            "agents": args.agents or [16], "seeds": args.seeds,
-            "arms": [_arm_config(alias, args.policy, args.checkpoint, pol, args.shield, args.stall_escape,
-                                 args.action_mode, args.temperature, args.seed) for alias, pol, _ in arms],
-        }
-        run = resumable.PartialRun.open(args.out, config, resume=args.resume)
+        run = resumable.PartialRun.open(args.out, prepared.record, resume=args.resume)
         if run.num_done:
             print(f"resuming: {run.num_done} finished episode records in {run.path}")
-    results = []
-    for alias, pol, _ in arms:
-        results += evaluation.evaluate(
-            env_config,
-            pol,
-            pol.params,
-            specs,
-            algorithm=alias,
-            seed=args.seed,
-            chunk_size=args.chunk_size,
-            filters=filters,
-            action_mode=args.action_mode,
-            temperature=args.temperature,
-            progress=not args.quiet and main_proc,
-            devices=_devices(args),
-            done=_done(run, alias),
-            on_chunk=(lambda new, a=alias: run.add(a, new)) if run else None,
-        )
+    results = evaluation.evaluate(prepared, run=run, progress=not args.quiet and main_proc, devices=_devices(args))
     if not main_proc:
         return _worker_done()
+    env_config = plan.env
     keys = evaluation.table_keys(env_config.on_target, [args.policy])
     rows = evaluation.summarize(results, keys=keys)
     print(
-        f"{len(specs)} episodes per algorithm; {env_config.collision_system} collisions, on_target="
+        f"{len(plan.specs)} episodes per algorithm; {env_config.collision_system} collisions, on_target="
         f"{env_config.on_target}, {env_config.max_episode_steps} steps; {results[0]['action_mode']} actions; "
         + (f"{results[0]['dtype']} compute; " if "dtype" in results[0] else "") + "mean ± 95% CI"
     )
     print(evaluation.format_table(rows, keys=keys))
     if run is not None:
-        run.finish(results)
         print(f"wrote {len(results)} episode records to {args.out}")
     return 0
 
@@ -391,29 +273,21 @@ def _floats(text: str) -> list[float]:
 def cmd_sweep(args) -> int:
     import os
 
-    from steam_jax import distributed, evaluation, steam, sweep
-    from steam_jax.env import EnvConfig
-    from steam_jax.policies.registry import make_policy
+    from steam_jax import distributed, evaluation, sweep
 
     main_proc = distributed.is_main()  # in a multi-process job only process 0 prints and writes
     if main_proc:
         _check_out(args.out_dir, directory=True, what="--out-dir")
-    env_config = EnvConfig(args.collision, args.on_target, args.max_steps, args.obs_radius)
-    maps_ = _select_maps(args)
-    specs = evaluation.make_specs(maps_, args.agents or [16], args.seeds)
-    wrapped = steam.wrap(make_policy(args.policy, checkpoint=args.checkpoint, max_episode_steps=args.max_steps,
-                                     dtype=args.dtype), _steam_config(args))
     grid = {"alpha": args.alpha, "gamma_time": args.gamma_time}
     if args.gamma_dist is not None:
         grid["gamma_dist"] = args.gamma_dist
-    params, labels, settings = sweep.make_param_grid(wrapped.params, grid)
+    labels, settings = sweep.grid_settings(grid)
     alias = args.policy + "-STEAM"
-    _agree(args, maps_)
-    results = evaluation.evaluate(
-        env_config, wrapped, params, specs, algorithm=alias, seed=args.seed, chunk_size=args.chunk_size,
-        filters=_filters(args), action_mode=args.action_mode, temperature=args.temperature,
-        progress=not args.quiet and main_proc, sweep_labels=labels, devices=_devices(args),
-    )
+    plan = _plan(args, [_arm(args, alias, _steam_config(args), sweep=grid)])
+    specs = plan.specs
+    _agree(args, plan)
+    prepared = evaluation.prepare(plan)  # everything validated and built before any compute
+    results = evaluation.evaluate(prepared, progress=not args.quiet and main_proc, devices=_devices(args))
     if not main_proc:
         return _worker_done()
     rows = sweep.summarize_settings(results, labels, settings, alias)
@@ -455,11 +329,8 @@ def cmd_render(args) -> int:
     name = next(iter(maps_))
     spec = evaluation.EpisodeSpec(name, maps_[name], (args.agents or [16])[0], args.seeds[0])
     task = evaluation.task_for_spec(spec, env_config)
-    pol, filters = _build_arm(args.policy, args.checkpoint, _steam_config(args) if args.steam else None, args.shield,
-                              args.stall_escape, args.max_steps, args.collision, dtype=args.dtype)
-    from steam_jax.policies.base import resolve_action_mode
-
-    mode = resolve_action_mode(pol, args.action_mode)
+    arm = evaluation.build_arm(_arm(args, args.policy, _steam_config(args) if args.steam else None), env_config)
+    pol, filters, mode = arm.policy, arm.filters, arm.action_mode
     shield = "+" + args.shield if args.shield not in (None, "none") else ""
     title = (f"{name}, {spec.num_agents} agents, seed {spec.seed}, {args.policy}{'-STEAM' if args.steam else ''}"
              f"{shield}, {mode} actions")
@@ -634,6 +505,9 @@ def _add_common(e) -> None:
     e.add_argument("--policy", default="greedy", choices=_policy_names(),
                    help="the policy to run (default: %(default)s)")
     e.add_argument("--checkpoint", help="MAPF-GPT or PRIMAL2 checkpoint (project format); default: the shipped one")
+    e.add_argument("--policy-option", type=_policy_option, action="append", default=None, metavar="KEY=VALUE",
+                   help="a keyword of the policy's builder, e.g. beta=1.5 for greedy (repeatable; the value is read "
+                        "as YAML)")
     e.add_argument("--dtype", default=None, choices=["float32", "bfloat16"],
                    help="MAPF-GPT / PRIMAL2 network compute dtype (default float32; bfloat16 = bf16 x bf16 -> f32 "
                         "matmuls, docs/cpu_stack.md); refused for greedy / lacam")

@@ -1,4 +1,5 @@
-"""Evaluation configs in the pogema-toolbox YAML style, validated before any compute.
+"""Evaluation configs in the pogema-toolbox YAML style, validated before any compute; a config is one
+``eval_plan.EvalPlan`` (``load_plan``), the same object the ``eval`` flags build for the same settings.
 
 A config has an ``environment`` block (scalars or ``{grid_search: [...]}`` for ``num_agents``,
 ``map_name`` and ``seed``), an ``algorithms`` block (alias -> settings) and an optional ``maps`` source.
@@ -26,6 +27,7 @@ Example::
       gpt-shield: {name: mapf-gpt, checkpoint: checkpoints/x.msgpack, shield: cs-pibt, stall_escape: 3}
       gpt-argmax: {name: mapf-gpt, action_mode: argmax}   # default: the policy's own (mapf-gpt samples)
       gpt-small-chunks: {name: mapf-gpt, chunk_size: 8}   # episodes per jitted call (default --chunk-size)
+      mine: {name: my-policy, options: {courtesy: 2.0}}  # a registered policy, with its builder's keywords
 """
 
 from __future__ import annotations
@@ -38,37 +40,17 @@ from typing import Any
 import numpy as np
 import yaml
 
+from steam_jax.env import EnvConfig
+from steam_jax.eval_plan import Arm, EvalPlan, make_specs
 from steam_jax.policies import registry
 
 ENV_KEYS = {"on_target", "collision_system", "max_episode_steps", "obs_radius", "seed", "num_agents", "map_name"}
 ENV_IGNORED = {"name", "with_animation", "observation_type"}  # toolbox-only; observation is always MAPF
 ALGO_KEYS = {"name", "checkpoint", "path_to_weights", "steam", "shield", "stall_escape", "action_mode", "temperature", "seed", "chunk_size",
-             "dtype"}
+             "dtype", "options"}
 ALGO_IGNORED = {"parallel_backend", "num_process", "device"}
 STEAM_KEYS = {"alpha", "gamma_time", "gamma_dist", "update_interval", "spatial", "temporal", "emergent"}
 TOP_KEYS = {"environment", "algorithms", "maps", "results_views"}
-
-
-@dataclass(frozen=True)
-class AlgorithmSpec:
-    alias: str
-    policy: str
-    checkpoint: str | None = None
-    steam: dict | None = None
-    shield: str | None = None
-    stall_escape: int = 0
-    action_mode: str | None = None  # None: the policy's default (mapf-gpt samples, greedy/lacam argmax)
-    temperature: float = 1.0
-    seed: int = 0
-    # Episodes per jitted call (None: --chunk-size). Results do not depend on it (episode keys are
-    # fold_in(seed, k) whatever the chunking), so it is left out of repr/eq: the --out-dir fingerprint.
-    chunk_size: int | None = field(default=None, repr=False, compare=False)
-    # The network's compute dtype (None: float32). Kept out of repr so an --out-dir made before the key
-    # existed keeps its fingerprint; ``fingerprint_extra`` adds it there when set.
-    dtype: str | None = field(default=None, repr=False)
-
-    def fingerprint_extra(self) -> tuple:
-        return () if self.dtype is None else (("dtype", self.dtype),)
 
 
 @dataclass(frozen=True)
@@ -78,7 +60,7 @@ class EvalConfig:
     num_agents: tuple[int, ...]
     seeds: tuple[int, ...]
     map_patterns: tuple[str, ...]
-    algorithms: tuple[AlgorithmSpec, ...] = field(default_factory=tuple)
+    algorithms: tuple[Arm, ...] = field(default_factory=tuple)
 
 
 def _grid(block: dict, key: str, kind: type, default):
@@ -175,12 +157,25 @@ def parse_config(data: dict, base_dir: str | Path = ".") -> EvalConfig:
         ckpt = a.get("checkpoint", a.get("path_to_weights"))
         if ckpt is not None:
             ckpt = str((Path(base_dir) / ckpt).resolve())
+        options = a.get("options") or {}
+        if not isinstance(options, dict):
+            raise ValueError(f"algorithms.{alias}.options must be a mapping of the policy builder's keywords, "
+                             f"got {options!r}")
+        steam_cfg = None
+        if st is not None:
+            from steam_jax.steam import SteamConfig
+
+            try:
+                steam_cfg = SteamConfig(**st)
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"algorithms.{alias}.steam: {e}") from None
         algos.append(
-            AlgorithmSpec(
+            Arm(
                 alias=alias,
                 policy=policy,
+                options=options,
                 checkpoint=ckpt,
-                steam=st,
+                steam=steam_cfg,
                 shield=a.get("shield"),
                 stall_escape=int(a.get("stall_escape", 0)),
                 action_mode=mode,
@@ -193,6 +188,19 @@ def parse_config(data: dict, base_dir: str | Path = ".") -> EvalConfig:
     if not algos:
         raise ValueError("the config lists no algorithms")
     return EvalConfig(env, maps_source, num_agents, seeds, patterns, tuple(algos))
+
+
+def to_plan(cfg: EvalConfig, *, chunk_size: int = 64) -> EvalPlan:
+    """The config's plan: its env, the maps it selects x agents x seeds (``make_specs``), its arms;
+    ``chunk_size`` (``--chunk-size``) for arms without their own."""
+    maps = select_maps(resolve_maps(cfg.maps_source), cfg.map_patterns)
+    return EvalPlan(EnvConfig(**cfg.env), make_specs(maps, cfg.num_agents, cfg.seeds), cfg.algorithms,
+                    chunk_size=chunk_size)
+
+
+def load_plan(path: str | Path, *, chunk_size: int = 64) -> EvalPlan:
+    """``to_plan`` of the config file at ``path``."""
+    return to_plan(load_config(path), chunk_size=chunk_size)
 
 
 def load_config(path: str | Path) -> EvalConfig:

@@ -1,8 +1,12 @@
-"""Batched evaluation: episode specs -> exact POGEMA tasks -> one jitted vmapped rollout per chunk.
+"""Batched evaluation: a plan (``eval_plan.EvalPlan``) -> exact POGEMA tasks -> one jitted vmapped
+rollout per chunk.
 
-Host code only at the edges: building tasks (through ``pogema_bridge``, so every task is exactly the one
-pogema 1.4.0 / pogema-toolbox would create), chunking, timing, and writing results. The rollout itself
-is ``runner.batch_rollout`` under one ``jax.jit`` per (num_agents, padded map shape, chunk size).
+``prepare(plan)`` validates and builds a plan before anything is compiled; ``evaluate(plan)`` runs
+it, resuming through a ``resumable`` run; ``evaluate_policy`` runs a policy object you built yourself
+through the same checks and rollouts. Host code only at the edges: building tasks (through
+``pogema_bridge``, so every task is exactly the one pogema 1.4.0 / pogema-toolbox would create),
+chunking, timing, and writing results. The rollout itself is ``runner.batch_rollout`` under one
+``jax.jit`` per (num_agents, padded map shape, chunk size).
 
 Results use pogema-toolbox's layout: a list of
 ``{"metrics": {...}, "env_grid_search": {"map_name", "num_agents", "seed"}, "algorithm": alias}``, plus
@@ -21,7 +25,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +34,8 @@ import numpy as np
 from steam_jax import distributed, report
 from steam_jax import env as env_lib
 from steam_jax import runner
+from steam_jax.eval_plan import (  # EpisodeSpec, make_specs: evaluation's names too
+    Arm, EpisodeSpec, EvalPlan, arm_steam_config, check_plan, make_specs, plan_record)  # noqa: F401
 from steam_jax.policies.base import resolve_action_mode
 from steam_jax.types import Task
 
@@ -50,26 +56,6 @@ def table_keys(on_target: str, policies: Sequence[str]) -> tuple[str, ...]:
     if "primal2" in policies:
         return keys
     return tuple(k for k in keys if not k.startswith("primal2_reward"))
-
-
-@dataclass(frozen=True)
-class EpisodeSpec:
-    """One evaluation episode: a named map string, an agent count and a task seed."""
-
-    map_name: str
-    map_str: str
-    num_agents: int
-    seed: int
-
-
-def make_specs(maps: dict[str, str], agents: Iterable[int], seeds: Iterable[int]) -> list[EpisodeSpec]:
-    """Cartesian grid (pogema-toolbox ``grid_search`` order: maps x agents x seeds)."""
-    agents, seeds = list(agents), list(seeds)
-    if not maps:
-        raise ValueError("no maps selected (check --maps / --map-names)")
-    if not agents or any(int(a) < 1 for a in agents):
-        raise ValueError(f"agent counts must be positive integers, got {agents}")
-    return [EpisodeSpec(name, m, int(a), int(s)) for name, m in maps.items() for a in agents for s in seeds]
 
 
 def task_for_spec(spec: EpisodeSpec, env_config: env_lib.EnvConfig) -> Task:
@@ -184,136 +170,233 @@ def make_filters(shield, stall, collision_system: str = "soft"):
     return tuple(shields.make_filters(shield, stall or None, collision_system=collision_system))
 
 
-def build_arm(policy_name, checkpoint, steam_cfg, shield, stall, max_episode_steps: int = 128, collision_system: str = "soft",
-              dtype: str | None = None, on_target: str = "nothing"):
-    """(policy, filters) for one algorithm; STEAM wraps the base policy when steam_cfg is given, set
-    to the env's ``max_episode_steps`` (horizon 'full') and ``on_target``.
-    ``dtype``: the network's compute dtype (``make_policy``; None = float32, refused for greedy/lacam)."""
+@dataclass(frozen=True)
+class BuiltArm:
+    """An arm ready to run (``build_arm``): the policy, its params (a sweep grid's: leading axis P,
+    one ``labels`` entry per setting), the filters and the resolved action selection."""
+
+    alias: str
+    policy: Any
+    params: Any
+    filters: tuple = ()
+    action_mode: str = "argmax"
+    temperature: float = 1.0
+    seed: int = 0
+    labels: tuple[str, ...] | None = None
+
+
+def build_arm(arm: Arm, env_config: env_lib.EnvConfig) -> BuiltArm:
+    """The policy (``make_policy(arm.policy, **arm.options)``; wrapped with STEAM set to the env's
+    ``max_episode_steps`` and ``on_target`` when ``arm.steam`` is given; its params swept over
+    ``arm.sweep``) and the filters of one arm. A builder's ValueError is re-raised naming the arm."""
     from steam_jax.policies.registry import make_policy
 
-    pol = make_policy(policy_name, checkpoint=checkpoint, max_episode_steps=max_episode_steps, dtype=dtype)
-    if steam_cfg is not None:
-        from steam_jax import steam
+    try:
+        pol = make_policy(arm.policy, checkpoint=arm.checkpoint, dtype=arm.dtype,
+                          max_episode_steps=env_config.max_episode_steps, **dict(arm.options))
+        if arm.steam is not None:
+            from steam_jax import steam
 
-        pol = steam.wrap(pol, arm_steam_config(steam_cfg, max_episode_steps, on_target))
-    return pol, make_filters(shield, stall, collision_system)
+            pol = steam.wrap(pol, arm_steam_config(arm.steam, env_config.max_episode_steps, env_config.on_target))
+        params, labels = pol.params, None
+        if arm.sweep:
+            from steam_jax import sweep
 
-
-def arm_steam_config(steam_cfg, max_episode_steps: int, on_target: str):
-    """The ``SteamConfig`` ``build_arm`` wraps with: ``steam_cfg`` set to the env it runs, i.e. its
-    ``episode_steps`` (which bounds horizon 'full') and its ``on_target`` rule."""
-    import dataclasses
-
-    if steam_cfg.full_horizon and steam_cfg.episode_steps != max_episode_steps:
-        steam_cfg = dataclasses.replace(steam_cfg, episode_steps=max_episode_steps)
-    if steam_cfg.on_target != on_target:  # the prediction removes arrivals as the env does
-        steam_cfg = dataclasses.replace(steam_cfg, on_target=on_target)
-    return steam_cfg
-
-
-def _chunks(seq, size):
-    for i in range(0, len(seq), size):
-        yield seq[i : i + size]
+            params, labels, _ = sweep.make_param_grid(pol.params, dict(arm.sweep))
+        mode = resolve_action_mode(pol, arm.action_mode)
+        filters = make_filters(arm.shield, arm.stall_escape, env_config.collision_system)
+    except ValueError as e:
+        if type(e) is not ValueError:  # e.g. MissingCheckpointError: its own message says it all
+            raise
+        raise ValueError(f"arm {arm.alias!r}: {e}") from None
+    return BuiltArm(arm.alias, pol, params, filters, mode, float(arm.temperature), int(arm.seed),
+                    None if labels is None else tuple(labels))
 
 
-def evaluate(
-    env_config: env_lib.EnvConfig,
-    policy,
-    params,
-    specs: Sequence[EpisodeSpec],
-    *,
-    algorithm: str,
-    seed: int = 0,
-    chunk_size: int = 64,
-    filters: Sequence[Any] = (),
-    action_mode: str | None = None,
-    temperature: float = 1.0,
-    progress: bool = True,
-    devices: Sequence[Any] | None = None,
-    mesh: Any | None = None,
-    sweep_labels: Sequence[str] | None = None,
-    done: dict[tuple[int, int], dict] | None = None,
-    on_chunk: Callable[[dict[tuple[int, int], dict]], None] | None = None,
-    tasks: Sequence[Task] | None = None,
-    accumulators: Sequence[Any] | None = None,
-) -> list[dict]:
-    """Evaluate ``policy`` on every spec; returns pogema-toolbox result records (one per episode).
+def _check_arm(env_config, arm: BuiltArm, accumulators) -> None:
+    """The built arm against the env, before anything is compiled (ValueError)."""
+    policy = arm.policy
+    runner.check_static(env_config, policy, arm.filters, tuple(f.params for f in arm.filters), tuple(accumulators))
+    if policy.episode_params is not None and arm.labels is not None:
+        raise ValueError(f"policy {policy.name!r} has per-episode params and cannot be swept")
+    if policy.episode_params is None and policy.check_params is not None:
+        policy.check_params(arm.params)
+
+
+def _check_tasks(env_config, specs, tasks) -> list[Task]:
+    """``tasks`` (one per spec, checked against it and the env), or every spec's pogema task."""
+    if tasks is None:
+        return [task_for_spec(s, env_config) for s in specs]  # validates everything before any jit
+    tasks = list(tasks)
+    if len(tasks) != len(specs):
+        raise ValueError(f"got {len(tasks)} tasks for {len(specs)} episode specs")
+    for k, (s, t) in enumerate(zip(specs, tasks)):
+        if t.starts.shape[0] != s.num_agents:
+            raise ValueError(f"task {k} has {t.starts.shape[0]} agents, its spec ({s.map_name!r}, seed {s.seed}) "
+                             f"{s.num_agents}")
+        try:
+            env_lib.check_task(env_config, t)
+        except ValueError as e:
+            raise ValueError(f"task {k} ({s.map_name!r}, seed {s.seed}): {e}") from None
+    return tasks
+
+
+def _default_accumulators(accumulators):
+    if accumulators is not None:
+        return tuple(accumulators)
+    from steam_jax.policies.primal2.rewards import primal2_reward_accumulator
+
+    return (primal2_reward_accumulator(),)
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """A validated, built plan (``prepare``): what ``evaluate`` runs and ``record`` (``plan_record``)
+    is what a resumable run stores."""
+
+    plan: EvalPlan
+    arms: tuple[BuiltArm, ...]
+    tasks: tuple
+    accumulators: tuple
+    record: dict
+
+
+def prepare(plan: EvalPlan, *, tasks: Sequence[Task] | None = None, accumulators: Sequence[Any] | None = None) -> Prepared:
+    """The one validation of a plan, before anything is compiled (ValueError naming the problem):
+    its data (``check_plan``), every arm built (``build_arm``) and checked against the env (the
+    policy's ``episode_steps`` / ``on_target``, ``check_params`` of its params, a sweep's whole grid),
+    and the tasks: ``tasks`` (one per spec, made beforehand, e.g. ``load_task_bundle`` where pogema is
+    not installed) or ``task_for_spec`` of every spec.
+
+    ``accumulators``: per-step metrics (``metrics.Accumulator``) whose values join every record's
+    ``metrics``; None = PRIMAL2's reward (``primal2_reward``, ``primal2_reward_stale``)."""
+    check_plan(plan)
+    accumulators = _default_accumulators(accumulators)
+    arms = tuple(build_arm(a, plan.env) for a in plan.arms)
+    for a in arms:
+        _check_arm(plan.env, a, accumulators)
+    tasks = tuple(_check_tasks(plan.env, plan.specs, tasks))
+    return Prepared(plan, arms, tasks, accumulators, plan_record(plan, [a.policy for a in arms]))
+
+
+def evaluate(plan: EvalPlan | Prepared, *, run=None, progress: bool = True, devices: Sequence[Any] | None = None,
+             mesh: Any | None = None, tasks: Sequence[Task] | None = None,
+             accumulators: Sequence[Any] | None = None) -> list[dict]:
+    """Run every arm of ``plan`` on every episode; returns pogema-toolbox result records, arm by arm
+    (one per episode, per sweep setting).
+
+    ``plan``: an ``EvalPlan`` (validated and built by ``prepare`` first, with ``tasks`` and
+    ``accumulators``) or one ``prepare`` returned.
 
     Episodes are grouped by agent count (one compiled function per group: maps padded to the group's
-    largest shape), split into chunks of ``chunk_size`` (a progress bar advances per chunk). The PRNG
-    key of episode k is ``fold_in(PRNGKey(seed), k)`` with k its index in ``specs``, so results do not
-    depend on chunking or on the number of devices.
+    largest shape), split into chunks of the arm's chunk size (a progress bar advances per chunk).
+    The PRNG key of episode k is ``fold_in(PRNGKey(arm.seed), k)`` with k its index in
+    ``plan.specs``, so results depend neither on chunking nor on the number of devices.
 
     ``devices``: shard each chunk's episode axis over these devices (``jax.sharding.NamedSharding``
     on a 1-D mesh); the chunk is padded to a multiple of their number. ``None`` = default device.
     ``mesh``: instead of ``devices``, a ``jax.sharding.Mesh`` (episodes split over all its axes). Either
     may span the processes of a ``jax.distributed`` job (``steam_jax.distributed``): every process then
-    calls ``evaluate`` with the same arguments, supplies its devices' shards, and every process gets all
-    records (the caller writes them on process 0 only).
+    calls ``evaluate`` with the same plan, supplies its devices' shards, and every process gets all
+    records (give ``run`` on process 0 only: it alone writes).
 
-    ``sweep_labels``: ``params`` carries a leading axis of P hyper-parameter settings and the whole
-    grid runs in one compiled function (``runner.sweep_rollout``); record ``algorithm`` is
-    ``algorithm + sweep_labels[p]``.
+    ``run``: where finished work is kept (``resumable.PartialRun.open(out, prepared.record, ...)`` for
+    one results file, ``resumable.RunDir.open(...)`` for one file per arm): an arm it holds as finished
+    is read back, episodes it holds are not run again (their records take their place, so the list
+    equals an uninterrupted run's), every chunk is added to it, every arm's records are handed to it
+    when the arm is complete, and all records at the end (``run.finish``).
 
-    ``action_mode``: 'argmax' or 'sample'; None = the policy's ``default_action_mode``. Every record
-    says which was used (``record["action_mode"]``, plus ``record["temperature"]`` when sampling), and
-    a policy with a compute dtype (``policy.dtype``) its dtype (``record["dtype"]``).
+    Records: ``{"metrics", "env_grid_search": {map_name, num_agents, seed}, "algorithm": alias (+ the
+    sweep label), "action_mode"}`` plus ``"temperature"`` when sampling, ``"dtype"`` for a policy with
+    a compute dtype and ``"steam"`` (``steam.policy_record``: every ``SteamConfig`` field and the
+    traced values of the record's setting) for a STEAM arm, whose ``metrics`` also hold
+    ``steam.COUNTERS`` when its state carries STEAM's diagnostics (docs/steam.md, "Diagnostics")."""
+    if not isinstance(plan, Prepared):
+        plan = prepare(plan, tasks=tasks, accumulators=accumulators)
+    elif tasks is not None or accumulators is not None:
+        raise ValueError("give tasks / accumulators to prepare, not with a prepared plan")
+    if run is not None and not distributed.is_main():
+        raise ValueError("in a multi-process job only process 0 keeps the run (it alone writes)")
+    mesh = _mesh(devices, mesh)
+    finished = {a.alias: run.finished(a.alias) for a in plan.arms} if run is not None else {}
+    skip = {a.alias for a in plan.arms if finished.get(a.alias) is not None}
+    if distributed.is_multi_process():  # every process skips the arms process 0 has finished
+        skip = {plan.arms[i].alias for i, _ in distributed.broadcast_pairs(
+            [(i, 0) for i, a in enumerate(plan.arms) if a.alias in skip])}
+    results = []
+    for spec_arm, arm in zip(plan.plan.arms, plan.arms):
+        if arm.alias in skip:
+            results += finished.get(arm.alias) or []
+            continue
+        chunk = plan.plan.chunk_size if spec_arm.chunk_size is None else spec_arm.chunk_size
+        recs = run_arm(plan.plan.env, arm, plan.plan.specs, plan.tasks, chunk_size=chunk,
+                       accumulators=plan.accumulators, progress=progress, mesh=mesh, done=_done(run, arm.alias),
+                       on_chunk=(lambda new, a=arm.alias: run.add(a, new)) if run is not None else None)
+        if run is not None:
+            run.arm_done(arm.alias, recs)
+        results += recs
+    if run is not None:
+        run.finish(results)
+    return results
 
-    Resuming (``steam_jax.resumable``): ``done`` maps (label index, spec index) to records finished
-    earlier; those episodes are not run again and their records take their place in the returned
-    list, so it equals an uninterrupted run's (episode keys do not depend on chunking).
-    ``on_chunk(new)`` is called after every chunk with that chunk's records keyed the same way.
 
-    ``tasks``: the tasks of ``specs``, one each, made beforehand (``load_task_bundle`` where pogema is
-    not installed); default ``task_for_spec`` of every spec. Each must have the spec's agent count.
+def _mesh(devices, mesh):
+    """The mesh ``devices`` (more than one) make, or ``mesh``; None: the default device."""
+    if mesh is not None and devices is not None:
+        raise ValueError("give devices or mesh, not both")
+    if mesh is None and devices is not None and len(devices) > 1:
+        return distributed.episode_mesh(devices)
+    return mesh
 
-    ``accumulators``: per-step metrics (``metrics.Accumulator``) whose values join every record's
-    ``metrics``; None = PRIMAL2's reward (``primal2_reward``, ``primal2_reward_stale``), which the
-    tables show.
 
-    A STEAM policy's records hold its whole setting (``record["steam"]``, ``steam.policy_record``:
-    every ``SteamConfig`` field and the traced ``SteamParams`` values of the record's sweep setting).
-    A policy whose state holds STEAM's diagnostics (``steam.find_diagnostics``) adds the
-    ``steam.COUNTERS`` to every record's ``metrics``: points found and kept, re-routes and delays
-    dropped, pairs never formed, each summed over the episode's updates (docs/steam.md,
-    "Diagnostics"). Records of other policies have none of these keys.
+def _done(run, alias):
+    """A resumed run's finished records. In a multi-process job only process 0 holds the run; the
+    others learn which episodes it has (their records stay None) so every process runs the same chunks."""
+    have = run.done(alias) if run is not None else {}
+    if not distributed.is_multi_process():
+        return have
+    pairs = distributed.broadcast_pairs(sorted(have))
+    return have if distributed.is_main() else dict.fromkeys(pairs)
 
-    Everything is validated before anything is compiled (ValueError): the policy against the env
-    (``Policy.episode_steps``, ``Policy.on_target``), ``params`` (``Policy.check_params``; a sweep's whole grid), the tasks.
-    """
+
+def evaluate_policy(env_config: env_lib.EnvConfig, policy, params, specs: Sequence[EpisodeSpec], *, algorithm: str,
+                    seed: int = 0, chunk_size: int = 64, filters: Sequence[Any] = (), action_mode: str | None = None,
+                    temperature: float = 1.0, sweep_labels: Sequence[str] | None = None,
+                    tasks: Sequence[Task] | None = None, accumulators: Sequence[Any] | None = None,
+                    progress: bool = True, devices: Sequence[Any] | None = None, mesh: Any | None = None,
+                    done: dict[tuple[int, int], dict] | None = None,
+                    on_chunk: Callable[[dict[tuple[int, int], dict]], None] | None = None) -> list[dict]:
+    """A policy object you built yourself (registered or not) on ``specs``: one arm of ``evaluate``,
+    checked the same way before anything is compiled, with the same records.
+
+    ``params``: the policy's params, or with ``sweep_labels`` a grid of P settings on a leading axis
+    (``sweep.make_param_grid``), run in one compiled function, record ``algorithm`` + label.
+    ``done`` maps (label index, spec index) to records finished earlier (not run again);
+    ``on_chunk(new)`` gets every chunk's records keyed the same way (``resumable.PartialRun``)."""
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-    action_mode = resolve_action_mode(policy, action_mode)
-    if accumulators is None:
-        from steam_jax.policies.primal2.rewards import primal2_reward_accumulator
+    arm = BuiltArm(algorithm, policy, params, tuple(filters), resolve_action_mode(policy, action_mode),
+                   float(temperature), int(seed), None if sweep_labels is None else tuple(sweep_labels))
+    accumulators = _default_accumulators(accumulators)
+    _check_arm(env_config, arm, accumulators)
+    tasks = _check_tasks(env_config, specs, tasks)
+    return run_arm(env_config, arm, list(specs), tasks, chunk_size=chunk_size, accumulators=accumulators,
+                   progress=progress, mesh=_mesh(devices, mesh), done=done, on_chunk=on_chunk)
 
-        accumulators = (primal2_reward_accumulator(),)
+
+def run_arm(env_config, arm: BuiltArm, specs, tasks, *, chunk_size: int, accumulators, progress: bool = True,
+            mesh=None, done=None, on_chunk=None) -> list[dict]:
+    """The rollouts of one checked arm (``evaluate`` / ``evaluate_policy`` check first): chunked jitted
+    batches, timed after compilation; ``done`` / ``on_chunk`` as in ``evaluate_policy``."""
     from steam_jax import steam
 
-    filters = tuple(filters)
-    runner.check_static(env_config, policy, filters, tuple(f.params for f in filters), tuple(accumulators))
+    policy, params, labels_given = arm.policy, arm.params, arm.labels
     episode_params = policy.episode_params
-    if episode_params is None and policy.check_params is not None:
-        policy.check_params(params)
     done = dict(done or {})
-    if tasks is None:
-        tasks = [task_for_spec(s, env_config) for s in specs]  # validates everything before any jit
-    else:
-        tasks = list(tasks)
-        if len(tasks) != len(specs):
-            raise ValueError(f"got {len(tasks)} tasks for {len(specs)} episode specs")
-        for k, (s, t) in enumerate(zip(specs, tasks)):
-            if t.starts.shape[0] != s.num_agents:
-                raise ValueError(f"task {k} has {t.starts.shape[0]} agents, its spec ({s.map_name!r}, seed {s.seed}) "
-                                 f"{s.num_agents}")
-            try:
-                env_lib.check_task(env_config, t)
-            except ValueError as e:
-                raise ValueError(f"task {k} ({s.map_name!r}, seed {s.seed}): {e}") from None
-    base_key = jax.random.PRNGKey(seed)
-    labels = list(sweep_labels) if sweep_labels is not None else [""]
+    base_key = jax.random.PRNGKey(arm.seed)
+    labels = list(labels_given) if labels_given is not None else [""]
     # the whole STEAM setting of each label, recorded with every record (None: no STEAM)
-    settings = [steam.policy_record(policy, params, li if sweep_labels is not None else None) for li in range(len(labels))]
+    settings = [steam.policy_record(policy, params, li if labels_given is not None else None) for li in range(len(labels))]
     order: dict[int, list[int]] = {}
     for k, s in enumerate(specs):
         if all((li, k) in done for li in range(len(labels))):
@@ -322,10 +405,6 @@ def evaluate(
 
     sharding = None
     ndev = 1
-    if mesh is not None and devices is not None:
-        raise ValueError("give devices or mesh, not both")
-    if mesh is None and devices is not None and len(devices) > 1:
-        mesh = distributed.episode_mesh(devices)
     if mesh is not None:
         ndev = mesh.size
         sharding = distributed.episode_sharding(mesh)
@@ -338,20 +417,19 @@ def evaluate(
         from tqdm import tqdm
 
         n_left = sum(len(v) for v in order.values())
-        bar = tqdm(total=len(specs), initial=len(specs) - n_left, desc=f"eval {algorithm}", unit="ep", leave=False)
-    kw = dict(filters=filters, action_mode=action_mode, temperature=temperature, accumulators=tuple(accumulators))
+        bar = tqdm(total=len(specs), initial=len(specs) - n_left, desc=f"eval {arm.alias}", unit="ep", leave=False)
+    kw = dict(filters=arm.filters, action_mode=arm.action_mode, temperature=arm.temperature,
+              accumulators=tuple(accumulators))
     dtype = policy.dtype  # network compute dtype; None for greedy / lacam
-    if episode_params is not None and sweep_labels is not None:
-        raise ValueError(f"policy {policy.name!r} has per-episode params and cannot be swept")
     if episode_params is not None:  # host-side per-episode params (e.g. a planner's solution)
         fn = runner.make_batch_rollout_fn(env_config, policy, params_axis=0, **kw)
-    elif sweep_labels is None:
+    elif labels_given is None:
         fn = runner.make_batch_rollout_fn(env_config, policy, **kw)
     else:
         fn = jax.jit(lambda p, t, k: runner.sweep_rollout(env_config, policy, p, t, k, **kw))
     if mesh is not None:  # each device runs its own episodes, no collective inside the loop
         fn = distributed.over_episodes(fn, mesh, params_per_episode=episode_params is not None,
-                                       sweep=sweep_labels is not None)
+                                       sweep=labels_given is not None)
     compiled_cache: dict[str, Any] = {}
     for n_agents, idx in order.items():
         group_shape = tuple(int(max(tasks[k].obstacles.shape[i] for k in idx)) for i in (0, 1))
@@ -380,7 +458,7 @@ def evaluate(
             diag = steam.find_diagnostics(out.policy_state)
             if diag is not None:  # STEAM's per-episode counters (steam.COUNTERS) join the metrics
                 m.update(distributed.to_host(steam.episode_counters(diag)))
-            if sweep_labels is None:
+            if labels_given is None:
                 m = {name: v[None] for name, v in m.items()}
             steps_max = max(float(np.max(m["steps"])), 1.0)
             chunk_records = {}
@@ -393,15 +471,15 @@ def evaluate(
                     rec = {
                         "metrics": rec_m,
                         "env_grid_search": {"map_name": spec.map_name, "num_agents": spec.num_agents, "seed": spec.seed},
-                        "algorithm": algorithm + label,
-                        "action_mode": action_mode,
+                        "algorithm": arm.alias + label,
+                        "action_mode": arm.action_mode,
                     }
                     if dtype is not None:
                         rec["dtype"] = str(dtype)
                     if settings[li] is not None:
                         rec["steam"] = settings[li]
-                    if action_mode == "sample":
-                        rec["temperature"] = float(temperature)
+                    if arm.action_mode == "sample":
+                        rec["temperature"] = float(arm.temperature)
                     results[li][k] = rec
                     chunk_records[(li, k)] = rec
             if on_chunk is not None:
@@ -411,6 +489,11 @@ def evaluate(
     if bar is not None:
         bar.close()
     return [r for per_label in results for r in per_label if r is not None]
+
+
+def _chunks(seq, size):
+    for i in range(0, len(seq), size):
+        yield seq[i : i + size]
 
 
 def _py(x):

@@ -1,4 +1,6 @@
-"""Resumable evaluation: a long ``steam-jax eval --out FILE`` can be stopped and resumed.
+"""Resumable evaluation: a long ``steam-jax eval --out FILE`` (or ``--config --out-dir DIR``, or a
+paper script) can be stopped and resumed; a run is keyed on its plan's record
+(``eval_plan.plan_record``), and ``evaluation.evaluate(plan, run=...)`` keeps its finished work here.
 
 While the run is going, ``FILE.partial`` (beside ``FILE``) holds every finished chunk::
 
@@ -15,6 +17,11 @@ is written only when every arm is complete, then ``FILE.partial`` is removed.
 is ``fold_in(PRNGKey(seed), k)`` whatever the chunking, so the final file equals an uninterrupted
 run's episode for episode (only the measured ``runtime`` fields differ). Without ``--resume`` an
 existing ``FILE.partial`` is an error, so an interrupted run is never overwritten by accident.
+
+``RunDir`` is the pogema-toolbox directory layout (``DIR/<alias>.json`` per arm, each complete or
+absent, an arm in progress in its own ``DIR/<alias>.json.partial``); ``DIR/config_fingerprint.json``
+keeps the plan's record, so a directory of another plan is refused naming the fields, and a finished
+arm is read back on ``--resume``.
 """
 
 from __future__ import annotations
@@ -95,34 +102,24 @@ def _short(v) -> str:
     return s if len(s) <= 80 else s[:77] + "..."
 
 
-def check_records(path, records, key: str, expected) -> None:
-    """Refuse (``ValueError`` naming every differing field) a finished results file whose records
-    were written with another ``record[key]`` than ``expected`` (e.g. ``"steam"``, the whole STEAM
-    setting: a changed default is a changed setting)."""
-    for rec in records:
-        diff = config_diff({key: rec.get(key)}, {key: expected})
-        if diff:
-            more = f"; and {len(diff) - 6} more" if len(diff) > 6 else ""
-            raise ValueError(f"--resume: {path} was written with another setting; it differs in " + "; ".join(diff[:6])
-                             + more + f". Rerun with the stored settings, or move {path} away to run it again")
-
-
 class PartialRun:
     """The finished chunks of one evaluation bound for ``out`` (see the module docstring)."""
 
-    def __init__(self, out, config: dict, arms: dict[str, dict] | None = None):
+    def __init__(self, out, config: dict, arms: dict[str, dict] | None = None, wrap=None):
         self.out = Path(out)
         self.path = partial_path(out)
         self.config = jsonable(config)
         self.arms: dict[str, dict[tuple[int, int], dict]] = arms or {}
+        self.wrap = wrap  # records -> the complete file's content (None: the records themselves)
 
     @classmethod
-    def open(cls, out, config: dict, *, resume: bool) -> "PartialRun":
+    def open(cls, out, config: dict, *, resume: bool, wrap=None) -> "PartialRun":
         """Start (or, with ``resume``, continue) a run. Raises ``ValueError`` before any compute when
-        a partial file exists without ``resume``, is unreadable, or holds another config."""
+        a partial file exists without ``resume``, is unreadable, or holds another config.
+        ``wrap(records)``: what ``finish`` writes to ``out`` (default the records, pogema-toolbox's layout)."""
         path = partial_path(out)
         if not path.exists():
-            return cls(out, config)
+            return cls(out, config, wrap=wrap)
         if not resume:
             raise ValueError(
                 f"{path} holds the finished chunks of an interrupted run for {out}; pass --resume to "
@@ -143,7 +140,7 @@ class PartialRun:
                 + f". Rerun with the stored settings, or delete {path} to start over"
             )
         arms = {alias: {(int(li), int(k)): rec for li, k, rec in rows} for alias, rows in data["arms"].items()}
-        return cls(out, data["config"], arms)
+        return cls(out, data["config"], arms, wrap=wrap)
 
     @property
     def num_done(self) -> int:
@@ -175,8 +172,79 @@ class PartialRun:
         }
         atomic_write_json(self.path, payload, indent=None)
 
+    def finished(self, alias: str) -> list[dict] | None:
+        """An arm complete on its own (never, in one results file: it is written when all are)."""
+        return None
+
+    def arm_done(self, alias: str, records: list[dict]) -> None:
+        """An arm is complete; its records stay in the partial file until ``finish``."""
+
     def finish(self, results: list[dict]) -> None:
         """Write the complete results file (atomically), then drop the partial file."""
-        atomic_write_json(self.out, results)
+        atomic_write_json(self.out, results if self.wrap is None else self.wrap(results))
         if self.path.exists():
             os.unlink(self.path)
+
+
+#: the plan record of a ``RunDir``
+MANIFEST = "config_fingerprint.json"
+
+
+def record_digest(config) -> str:
+    """sha256 of a record's JSON form (sorted keys): its fingerprint."""
+    return hashlib.sha256(json.dumps(jsonable(config), sort_keys=True).encode()).hexdigest()
+
+
+class RunDir:
+    """One complete-or-absent ``DIR/<alias>.json`` per arm (see the module docstring)."""
+
+    def __init__(self, out_dir, config: dict, runs: dict[str, PartialRun], resume: bool):
+        self.dir = Path(out_dir)
+        self.config = jsonable(config)
+        self.runs = runs
+        self.resume = resume
+
+    @classmethod
+    def open(cls, out_dir, config: dict, *, resume: bool, source=None) -> "RunDir":
+        """Check ``DIR`` before any compute (ValueError): a manifest of another plan, naming every
+        field that differs, or an arm's partial file without ``resume``; then write the manifest
+        (``source``: the config file the plan came from, for the reader)."""
+        out_dir = Path(out_dir)
+        marker = out_dir / MANIFEST
+        if marker.exists():
+            try:
+                stored = json.loads(marker.read_text()).get("plan")
+            except (OSError, json.JSONDecodeError, AttributeError) as e:
+                raise ValueError(f"{marker} is unreadable ({e}); choose a new --out-dir") from None
+            diff = ["the stored record predates plan records"] if stored is None else config_diff(stored, config)
+            if diff:
+                raise ValueError(f"output directory {out_dir} holds results of another config; it differs in "
+                                 + "; ".join(diff[:8]) + (f"; and {len(diff) - 8} more" if len(diff) > 8 else "")
+                                 + ". Choose a new --out-dir")
+        config = jsonable(config)
+        runs = {a["alias"]: PartialRun.open(out_dir / f"{a['alias']}.json", config, resume=resume) for a in config["arms"]}
+        out_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(marker, {"fingerprint": record_digest(config), "plan": config,
+                                   **({"config": str(Path(source).resolve())} if source is not None else {})})
+        return cls(out_dir, config, runs, resume)
+
+    def finished(self, alias: str) -> list[dict] | None:
+        """With ``resume``: the records of an arm whose file is complete (under this plan: the manifest)."""
+        run = self.runs[alias]
+        if self.resume and run.out.exists() and not run.path.exists():
+            with open(run.out) as f:
+                return json.load(f)
+        return None
+
+    def done(self, alias: str) -> dict[tuple[int, int], dict]:
+        return self.runs[alias].done(alias)
+
+    def add(self, alias: str, new: dict[tuple[int, int], dict]) -> None:
+        self.runs[alias].add(alias, new)
+
+    def arm_done(self, alias: str, records: list[dict]) -> None:
+        """Write ``DIR/<alias>.json`` (atomically) and drop the arm's partial file."""
+        self.runs[alias].finish(records)
+
+    def finish(self, results: list[dict]) -> None:
+        """Every arm is written already."""

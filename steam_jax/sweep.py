@@ -2,13 +2,15 @@
 
 ``make_param_grid`` turns value lists for ``alpha``, ``gamma_time``, ``gamma_dist`` (any traced
 ``SteamParams`` field) into a params pytree with a leading axis P (the Cartesian product) plus a label
-per setting; ``evaluation.evaluate(..., sweep_labels=labels)`` runs it as ``runner.sweep_rollout``.
+per setting; an ``eval_plan.Arm(sweep=grid)`` (``steam-jax sweep``) or ``evaluation.evaluate_policy(...,
+sweep_labels=labels)`` runs it as ``runner.sweep_rollout``.
 ``best_setting`` picks the winner (highest mean CSR, then ISR, then lowest SoC) and ``plot_heatmaps``
 draws success-rate and SoC heatmaps over two of the swept axes.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from typing import Sequence
 
@@ -19,28 +21,39 @@ import numpy as np
 from steam_jax.evaluation import mean_ci
 
 
-def make_param_grid(params: dict, grid: dict[str, Sequence[float]]):
-    """params: a wrapped policy's params ``{'inner', 'steam'}``; grid: field -> values.
-
-    Returns (stacked params with leading axis P, list of labels, list of {field: value}).
-    """
+def grid_settings(grid: dict[str, Sequence[float]], fields: Sequence[str] | None = None):
+    """The Cartesian product of ``grid`` (field -> values), checked: -> (labels, [{field: value}]).
+    ``fields``: the names a grid may sweep (default: ``SteamParams``'s)."""
     if not grid:
         raise ValueError("a sweep needs at least one swept hyper-parameter")
-    steam_p = params["steam"]
+    if fields is None:
+        from steam_jax.steam import SteamParams
+
+        fields = [f.name for f in dataclasses.fields(SteamParams)]
     names = list(grid)
     for n in names:
-        if not hasattr(steam_p, n):
+        if n not in fields:
             raise ValueError(f"unknown STEAM hyper-parameter {n!r} in the sweep grid")
         vals = list(grid[n])
         if not vals or any(not np.isfinite(v) or v < 0 for v in vals):
             raise ValueError(f"sweep values for {n} must be a non-empty list of finite numbers >= 0, got {vals}")
     settings = [dict(zip(names, combo)) for combo in itertools.product(*(list(grid[n]) for n in names))]
+    labels = ["[" + ",".join(f"{k}={v:g}" for k, v in s.items()) + "]" for s in settings]
+    return labels, settings
+
+
+def make_param_grid(params: dict, grid: dict[str, Sequence[float]]):
+    """params: a wrapped policy's params ``{'inner', 'steam'}``; grid: field -> values.
+
+    Returns (stacked params with leading axis P, list of labels, list of {field: value}).
+    """
+    steam_p = params["steam"]
+    labels, settings = grid_settings(grid, [f.name for f in dataclasses.fields(steam_p)])
     per = [
         {"inner": params["inner"], "steam": steam_p.replace(**{k: jnp.float32(v) for k, v in s.items()})}
         for s in settings
     ]
     stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *per)
-    labels = ["[" + ",".join(f"{k}={v:g}" for k, v in s.items()) + "]" for s in settings]
     return stacked, labels, settings
 
 

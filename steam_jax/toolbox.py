@@ -29,7 +29,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from steam_jax import cost2go, runner
-from steam_jax.policies.base import resolve_action_mode
 from steam_jax.types import Observation
 
 
@@ -37,7 +36,9 @@ class SteamJaxAlgorithm:
     """A toolbox algorithm (``act(observations) -> actions``, ``reset_states()``)."""
 
     def __init__(self, cfg):
-        from steam_jax.evaluation import build_arm as _build_arm
+        from steam_jax.env import EnvConfig
+        from steam_jax.eval_plan import Arm
+        from steam_jax.evaluation import build_arm
 
         steam_cfg = None
         if cfg.steam:
@@ -50,12 +51,11 @@ class SteamJaxAlgorithm:
                 update_interval=cfg.steam_interval,
             )
         self.cfg = cfg
-        self.policy, self.filters = _build_arm(
-            cfg.policy, cfg.checkpoint, steam_cfg, cfg.shield, cfg.stall_escape, cfg.max_episode_steps,
-            cfg.collision_system, on_target=cfg.on_target,
-        )
         # action_mode None (the default): the policy's own default (MAPF-GPT samples, greedy argmax)
-        self.action_mode = resolve_action_mode(self.policy, cfg.action_mode)
+        arm = build_arm(Arm(cfg.policy, cfg.policy, checkpoint=cfg.checkpoint, steam=steam_cfg, shield=cfg.shield,
+                            stall_escape=cfg.stall_escape, action_mode=cfg.action_mode, temperature=cfg.temperature),
+                        EnvConfig(cfg.collision_system, cfg.on_target, cfg.max_episode_steps, cfg.obs_radius))
+        self.policy, self.filters, self.action_mode = arm.policy, arm.filters, arm.action_mode
         self._fparams = tuple(f.params for f in self.filters)
         self._init = jax.jit(lambda p, obs, k: runner.init_states(self.policy, p, self.filters, self._fparams, obs, k))
         self._step = jax.jit(self._step_fn)

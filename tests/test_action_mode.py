@@ -67,8 +67,8 @@ def test_evaluate_records_the_mode_and_override_wins():
     pol = _sampling_greedy()
     specs = evaluation.make_specs({"m": MAP}, [4], [0, 1])
     kw = dict(algorithm="g", progress=False, chunk_size=2)
-    default = evaluation.evaluate(CFG, pol, pol.params, specs, temperature=2.0, **kw)
-    argmax = evaluation.evaluate(CFG, pol, pol.params, specs, action_mode="argmax", **kw)
+    default = evaluation.evaluate_policy(CFG, pol, pol.params, specs, temperature=2.0, **kw)
+    argmax = evaluation.evaluate_policy(CFG, pol, pol.params, specs, action_mode="argmax", **kw)
     assert [r["action_mode"] for r in default] == ["sample"] * 2
     assert [r["temperature"] for r in default] == [2.0] * 2
     assert [r["action_mode"] for r in argmax] == ["argmax"] * 2 and "temperature" not in argmax[0]

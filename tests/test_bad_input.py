@@ -69,10 +69,10 @@ def test_negative_steam_params_are_refused_where_they_enter(task, no_compile):
         runner.make_batch_rollout_fn(CFG, pol)(bad, batch, keys)
     specs = evaluation.make_specs({"m": maps.random_map(1, 6, 6, 0.2)}, [3], [0])
     with pytest.raises(ValueError, match="alpha"):
-        evaluation.evaluate(CFG, pol, bad, specs, algorithm="x", progress=False)
+        evaluation.evaluate_policy(CFG, pol, bad, specs, algorithm="x", progress=False)
     grid, labels, _ = sweep.make_param_grid(bad, {"gamma_time": [0.0, 4.0]})  # alpha rides along unswept
     with pytest.raises(ValueError, match="alpha"):
-        evaluation.evaluate(CFG, pol, grid, specs, algorithm="x", sweep_labels=labels, progress=False)
+        evaluation.evaluate_policy(CFG, pol, grid, specs, algorithm="x", sweep_labels=labels, progress=False)
     with pytest.raises(ValueError, match="alpha"):
         runner.sweep_rollout(CFG, pol, grid, batch, keys)
 
@@ -98,12 +98,12 @@ def test_steam_built_for_another_episode_length_is_refused(task, no_compile):
         jax.jit(lambda p, t, k: runner.rollout(CFG, pol, p, t, k))(pol.params, task, jax.random.PRNGKey(0))
     specs = evaluation.make_specs({"m": maps.random_map(1, 6, 6, 0.2)}, [3], [0])
     with pytest.raises(ValueError, match="built for episodes of 128 steps"):
-        evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="x", progress=False)
+        evaluation.evaluate_policy(CFG, pol, pol.params, specs, algorithm="x", progress=False)
     # an int horizon, or STEAM without prediction (emergent only), does not depend on the episode length
     for cfg in (steam.SteamConfig(horizon=6), steam.SteamConfig(spatial=False, temporal=False)):
         assert steam.wrap(make_greedy_policy(), cfg).episode_steps is None
     # build_arm matches it to the env, as the CLI does
-    arm, _ = evaluation.build_arm("greedy", None, steam.SteamConfig(), None, 0, CFG.max_episode_steps)
+    arm = evaluation.build_arm(evaluation.Arm("g", "greedy", steam=steam.SteamConfig()), CFG).policy
     assert arm.episode_steps == CFG.max_episode_steps
 
 

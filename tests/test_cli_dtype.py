@@ -10,6 +10,7 @@ import pytest
 
 from steam_jax import cli, evaluation, maps, runner, viz
 from steam_jax.env import EnvConfig
+from steam_jax.eval_plan import Arm, arm_record
 from steam_jax.policies.registry import make_policy
 
 from jaxpr_walk import primitives  # tests/ helper
@@ -43,9 +44,10 @@ def test_policy_computes_at_the_dtype_asked_for(tiny_checkpoint):
     assert set(dots32) == {(("float32", "float32"), "float32")}
     assert set(dots16) == {(("bfloat16", "bfloat16"), "float32")}
     # the resume record keeps the dtype, so a bf16 run never continues an f32 one
-    arm = cli._arm_config("a", "mapf-gpt", str(tiny_checkpoint), bf16, None, 0, None, 1.0, 0)
+    arm = arm_record(Arm("a", "mapf-gpt", checkpoint=str(tiny_checkpoint), dtype="bfloat16"), bf16)
     assert arm["dtype"] == "bfloat16"
-    assert "dtype" not in cli._arm_config("g", "greedy", None, make_policy("greedy"), None, 0, None, 1.0, 0)
+    assert arm_record(Arm("a", "mapf-gpt", checkpoint=str(tiny_checkpoint)), f32)["dtype"] == "float32"
+    assert "dtype" not in arm_record(Arm("g", "greedy"), make_policy("greedy"))
     with pytest.raises(ValueError, match="unknown dtype 'float16'"):
         make_policy("mapf-gpt", checkpoint=str(tiny_checkpoint), dtype="float16")
 

@@ -36,7 +36,7 @@ SAMPLED = dict(action_mode="sample", filters=evaluation.make_filters("cs-pibt", 
 @pytest.fixture(scope="module")
 def greedy_results(specs):
     pol = make_greedy_policy()
-    return evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="greedy", chunk_size=4, progress=False, **SAMPLED)
+    return evaluation.evaluate_policy(CFG, pol, pol.params, specs, algorithm="greedy", chunk_size=4, progress=False, **SAMPLED)
 
 
 def _metrics(records):
@@ -59,7 +59,7 @@ def test_results_layout_matches_pogema_toolbox(greedy_results, specs):
 
 def test_chunking_does_not_change_results(greedy_results, specs):
     pol = make_greedy_policy()
-    other = evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="greedy", chunk_size=5, progress=False, **SAMPLED)
+    other = evaluation.evaluate_policy(CFG, pol, pol.params, specs, algorithm="greedy", chunk_size=5, progress=False, **SAMPLED)
     assert [r["env_grid_search"] for r in other] == [r["env_grid_search"] for r in greedy_results]
     assert _metrics(other) == _metrics(greedy_results)  # every metric of every episode
     # ...and the keys are really used: the repeated task (another episode key) ran differently
@@ -112,8 +112,8 @@ def test_multi_device_results_identical_to_one_device(tmp_path):
         cfg = EnvConfig("soft", "nothing", 16, 5)
         kw = dict(algorithm="g", chunk_size=4, progress=False, action_mode="sample",
                   filters=evaluation.make_filters("cs-pibt", 2))
-        one = evaluation.evaluate(cfg, pol, pol.params, specs, **kw)
-        four = evaluation.evaluate(cfg, pol, pol.params, specs, devices=jax.devices(), **kw)
+        one = evaluation.evaluate_policy(cfg, pol, pol.params, specs, **kw)
+        four = evaluation.evaluate_policy(cfg, pol, pol.params, specs, devices=jax.devices(), **kw)
         strip = lambda rs: [{k: v for k, v in r["metrics"].items() if not k.startswith("runtime")} for r in rs]
         print(json.dumps([strip(one) == strip(four), len(one)]))
         """
@@ -185,7 +185,8 @@ def test_out_dir_of_another_config_is_rejected(tmp_path, capsys):
     assert json.loads((out / "g.json").read_text())[0]["env_grid_search"]["num_agents"] == 2
     before = sorted(os.listdir(out))
     assert cli.main(["eval", "--config", str(cfg_b), "--out-dir", str(out), "--quiet"]) == 2
-    assert "holds results of another config" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "holds results of another config" in err and "agents: stored [2], requested [3]" in err
     assert sorted(os.listdir(out)) == before
 
 
@@ -235,7 +236,7 @@ def test_task_bundle_evaluates_exactly_as_pogema_tasks(tmp_path, greedy_results,
     monkeypatch.setattr(evaluation, "task_for_spec", _no_pogema)  # as on a machine without pogema
     tasks = evaluation.load_task_bundle(path, some, CFG)
     pol = make_greedy_policy()
-    got = evaluation.evaluate(CFG, pol, pol.params, some, algorithm="greedy", chunk_size=4, progress=False,
+    got = evaluation.evaluate_policy(CFG, pol, pol.params, some, algorithm="greedy", chunk_size=4, progress=False,
                               tasks=tasks, **SAMPLED)
     assert [r["env_grid_search"] for r in got] == [r["env_grid_search"] for r in greedy_results[:2]]
     assert _metrics(got) == _metrics(greedy_results[:2])
@@ -259,6 +260,6 @@ def test_task_bundle_refuses_what_it_does_not_hold(tmp_path, specs):
     pol = make_greedy_policy()
     tasks = evaluation.load_task_bundle(path, specs[:2], CFG)
     with pytest.raises(ValueError, match="got 1 tasks for 2 episode specs"):
-        evaluation.evaluate(CFG, pol, pol.params, specs[:2], tasks=tasks[:1], algorithm="greedy", progress=False)
+        evaluation.evaluate_policy(CFG, pol, pol.params, specs[:2], tasks=tasks[:1], algorithm="greedy", progress=False)
     with pytest.raises(ValueError, match="task 0 has 6 agents"):
-        evaluation.evaluate(CFG, pol, pol.params, [specs[2]], tasks=tasks[:1], algorithm="greedy", progress=False)
+        evaluation.evaluate_policy(CFG, pol, pol.params, [specs[2]], tasks=tasks[:1], algorithm="greedy", progress=False)

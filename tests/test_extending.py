@@ -84,8 +84,7 @@ def test_toy_accumulator_appears_in_metrics():
 
 def test_toy_accumulator_joins_evaluation_records():
     specs = evaluation.make_specs({"m": maps.random_map(0, 8, 8, 0.2)}, [3], [0, 1])
-    pol, filters = evaluation.build_arm("greedy", None, None, None, 0, CFG.max_episode_steps)
-    recs = evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="g", progress=False,
+    recs = evaluation.evaluate(evaluation.EvalPlan(CFG, specs, (evaluation.Arm("g", "greedy"),)), progress=False,
                                accumulators=(on_goal_steps(),))
     for r in recs:
         assert r["metrics"]["on_goal_steps"] >= r["metrics"]["ISR"] * 3  # an arrival counts at least once
@@ -95,9 +94,10 @@ def test_toy_accumulator_joins_evaluation_records():
 def test_toy_policy_runs_through_evaluation_and_the_cli_by_name(toys, tmp_path):
     assert "lazy-greedy" in registry.names()
     specs = evaluation.make_specs({"m": maps.random_map(0, 8, 8, 0.2)}, [3], [0, 1])
-    pol, filters = evaluation.build_arm("lazy-greedy", None, None, None, 0, CFG.max_episode_steps)
+    arm = evaluation.build_arm(evaluation.Arm("lazy", "lazy-greedy"), CFG)
+    pol, filters = arm.policy, arm.filters
     assert pol.name == "lazy-greedy" and filters == ()
-    recs = evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="lazy", progress=False)
+    recs = evaluation.evaluate_policy(CFG, pol, pol.params, specs, algorithm="lazy", progress=False)
     # the records are the policy's own episodes
     tasks = evaluation.stack_tasks([evaluation.task_for_spec(s, CFG) for s in specs])
     keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(0), k) for k in range(len(specs))])
@@ -118,9 +118,10 @@ def test_toy_policy_runs_through_evaluation_and_the_cli_by_name(toys, tmp_path):
 def test_toy_filter_runs_by_name_in_evaluation_and_the_cli(toys, tmp_path):
     assert "freeze" in shields.filter_names()
     specs = evaluation.make_specs({"m": maps.random_map(0, 8, 8, 0.2)}, [3], [0, 1])
-    pol, filters = evaluation.build_arm("greedy", None, None, "freeze", 0, CFG.max_episode_steps)
+    arm = evaluation.build_arm(evaluation.Arm("g", "greedy", shield="freeze"), CFG)
+    pol, filters = arm.policy, arm.filters
     assert [f.name for f in filters] == ["freeze"]
-    recs = evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="g", filters=filters, progress=False)
+    recs = evaluation.evaluate_policy(CFG, pol, pol.params, specs, algorithm="g", filters=filters, progress=False)
     for r in recs:  # nothing moves, so no pogema task (starts off their goals) is solved
         assert r["metrics"]["moves"] == 0 and r["metrics"]["CSR"] == 0.0 and r["metrics"]["steps"] == 12
 
@@ -149,3 +150,34 @@ def test_installed_packages_join_through_entry_points(monkeypatch):
     assert loaded == [1]  # loaded once
     with pytest.raises(ValueError, match=r"unknown policy 'nope'; expected one of \('built-in', 'from-a-package'\)"):
         reg.get("nope")
+
+
+def test_toy_policy_runs_through_eval_config_with_its_option(toys, tmp_path, capsys, monkeypatch):
+    """The registered toy's builder option reaches it from a config (``options:``) and from the flags
+    (``--policy-option``): the same plan arm, the same episodes; another option is another plan."""
+    cfg = tmp_path / "c.yaml"
+    body = ("maps: {generator: random, size: 8, count: 1}\nenvironment: {num_agents: 3, max_episode_steps: 12, "
+            "seed: {grid_search: [0, 1]}}\nalgorithms:\n  every: {name: lazy-greedy, options: {period: 1}}\n"
+            "  once: {name: lazy-greedy, options: {period: 1000}}\n")
+    cfg.write_text(body)
+    out = tmp_path / "out"
+    assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--quiet"]) == 0
+    every, once = (json.loads((out / f"{a}.json").read_text()) for a in ("every", "once"))
+    # period 1000 in 12 steps: greedy at step 0 only, so at most one move per agent
+    assert all(r["metrics"]["moves"] <= 3 for r in once) and sum(r["metrics"]["moves"] for r in every) > 6
+    flags = tmp_path / "f.json"
+    assert cli.main(["eval", *TINY, "--policy", "lazy-greedy", "--policy-option", "period=1000", "--out", str(flags)]) == 0
+    strip = lambda recs: [{k: v for k, v in r["metrics"].items() if not k.startswith("runtime")} for r in recs]  # noqa: E731
+    assert strip(json.loads(flags.read_text())) == strip(once)  # the same maps, tasks and keys
+    # the record holds the option: a resume with another one is refused naming it, before any compute
+    monkeypatch.setattr(evaluation, "run_arm", lambda *a, **k: pytest.fail("computed before the refusal"))
+    cfg.write_text(body.replace("period: 1000", "period: 999"))
+    assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--resume", "--quiet"]) == 2
+    assert "arms[1].options.period: stored 1000, requested 999" in capsys.readouterr().err
+    for bad, msg in (("{name: lazy-greedy, options: {perod: 2}}", "arm 'once': policy 'lazy-greedy' takes no option(s) ['perod']"),
+                     ("{name: lazy-greedy, options: [period, 2]}", "algorithms.once.options must be a mapping"),
+                     ("{name: lazy-greedy, options: {period: {a: 1}}}", "option period={'a': 1} is not a string")):
+        cfg.write_text(body.replace("{name: lazy-greedy, options: {period: 1000}}", bad))
+        assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(tmp_path / "o2"), "--quiet"]) == 2
+        assert msg in capsys.readouterr().err
+    assert not (tmp_path / "o2").exists()

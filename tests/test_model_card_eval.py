@@ -91,11 +91,11 @@ def test_shield_pairs_are_per_episode_differences_by_hand(card):
 def test_a_run_killed_mid_cell_resumes_from_its_last_episode(card, tmp_path, tiny_checkpoint, monkeypatch):
     """A cell's finished episodes go to OUT.partial after every chunk, so a run stopped mid-cell (killed,
     or out of time) runs only the rest of it, and the cell then equals an uninterrupted run's."""
-    real = card.evaluation.evaluate
+    real = card.evaluation.evaluate_policy
     argv = ["--checkpoint", str(tiny_checkpoint), "--episodes", "3", "--cells", "random-8", "--arms", "greedy",
             "--chunk-size", "1", "--out"]
     out, ref = tmp_path / "card.json", tmp_path / "ref.json"
-    monkeypatch.setattr(card.evaluation, "evaluate", killed_after_first_chunk(real))
+    monkeypatch.setattr(card.evaluation, "evaluate_policy", killed_after_first_chunk(real))
     with pytest.raises(Killed):
         card.main(argv + [str(out)])
     partial = card.resumable.partial_path(out)
@@ -103,7 +103,7 @@ def test_a_run_killed_mid_cell_resumes_from_its_last_episode(card, tmp_path, tin
     assert [len(v) for v in json.loads(partial.read_text())["arms"].values()] == [1]
 
     seen = []
-    monkeypatch.setattr(card.evaluation, "evaluate", counting_done(real, seen))
+    monkeypatch.setattr(card.evaluation, "evaluate_policy", counting_done(real, seen))
     card.main(argv + [str(out)])
     card.main(argv + [str(ref)])
     assert seen == [1, 0] and not partial.exists()

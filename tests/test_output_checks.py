@@ -157,7 +157,10 @@ def test_config_out_dir_fingerprint_covers_the_default_checkpoint(tiny_checkpoin
 # ----------------------------------------------------------------------------- eval config chunk_size
 
 
-def test_config_chunk_size_is_validated_and_kept_out_of_the_fingerprint():
+def test_config_chunk_size_is_validated_and_kept_out_of_the_plan_record():
+    from steam_jax.eval_plan import arm_record
+    from steam_jax.policies.registry import make_policy
+
     def algo(**kw):
         return eval_config.parse_config({"algorithms": {"g": {"name": "greedy", **kw}}}).algorithms[0]
 
@@ -165,19 +168,21 @@ def test_config_chunk_size_is_validated_and_kept_out_of_the_fingerprint():
         with pytest.raises(ValueError, match=r"algorithms\.g\.chunk_size .* integer >= 1"):
             algo(chunk_size=bad)
     assert algo(chunk_size=8).chunk_size == 8 and algo().chunk_size is None
-    # results do not depend on chunking, so neither does an --out-dir's fingerprint (the repr)
-    assert repr(algo(chunk_size=8)) == repr(algo()) and algo(chunk_size=8) == algo()
+    # results do not depend on chunking, so neither does the arm (the record a resumed run compares)
+    greedy = make_policy("greedy")
+    assert algo(chunk_size=8) == algo() and arm_record(algo(chunk_size=8), greedy) == arm_record(algo(), greedy)
+    assert "chunk_size" not in arm_record(algo(chunk_size=8), greedy)
 
 
 def test_config_chunk_size_reaches_evaluate(tmp_path, monkeypatch, capsys):
     seen = []
-    real = evaluation.evaluate
+    real = evaluation.run_arm
 
-    def spy(*args, chunk_size, **kwargs):
-        seen.append((kwargs["algorithm"], chunk_size))
-        return real(*args, chunk_size=chunk_size, **kwargs)
+    def spy(env_config, arm, *args, chunk_size, **kwargs):
+        seen.append((arm.alias, chunk_size))
+        return real(env_config, arm, *args, chunk_size=chunk_size, **kwargs)
 
-    monkeypatch.setattr(evaluation, "evaluate", spy)
+    monkeypatch.setattr(evaluation, "run_arm", spy)
     cfg = tmp_path / "c.yaml"
     cfg.write_text("maps: {generator: random, size: 8, count: 1}\n"
                    "environment: {num_agents: 2, max_episode_steps: 4, seed: {grid_search: [0, 1, 2]}}\n"

@@ -16,7 +16,7 @@ def test_lacam_plans_replay_to_success():
     m = maps.benchmark_maps("random")
     specs = evaluation.make_specs({k: m[k] for k in list(m)[:2]}, [12], [0])
     pol = make_policy("lacam", max_episode_steps=cfg.max_episode_steps)
-    res = evaluation.evaluate(cfg, pol, pol.params, specs, algorithm="lacam", progress=False)
+    res = evaluation.evaluate_policy(cfg, pol, pol.params, specs, algorithm="lacam", progress=False)
     assert pol.episode_params.failures == []
     for spec, r in zip(specs, res):
         task = evaluation.task_for_spec(spec, cfg)

@@ -66,10 +66,10 @@ def test_finish_metrics(proto):
 
 
 def test_resume_refuses_other_settings_and_writes_nothing_without_cells(proto, tmp_path, capsys):
-    out = tmp_path / "p.json"
-    out.write_text(json.dumps({"setting": {"policy": "other"}, "cells": []}))
-    with pytest.raises(SystemExit, match="was made with"):
-        proto.main(["--policy", "greedy", "--episodes", "2", "--out", str(out)])
+    out = tmp_path / "p.json"  # a cell this run asks for again, stored without (or under another) plan record
+    out.write_text(json.dumps({"cells": [{"set": "dense_mazes", "num_agents": 4, "algorithm": "greedy", "records": []}]}))
+    with pytest.raises(SystemExit, match="was made with another setting; its cell dense_mazes-4 greedy differs"):
+        proto.main(["--policy", "greedy", "--episodes", "2", "--agents", "4", "--out", str(out)])
     fresh = tmp_path / "q.json"
     proto.main(["--policy", "greedy", "--episodes", "2", "--agents", "4", "--time-budget", "-1", "--out", str(fresh)])
     assert not fresh.exists()  # no cell finished: no file that could look like results
@@ -90,13 +90,14 @@ def test_a_rerun_resumes_the_finished_cells(proto, tmp_path, capsys):
     proto.main([*args, "--time-budget", "-1"])  # resumes: keeps the cell, starts none
     assert json.loads(out.read_text()) == first
     assert "Not run (time budget): dense_mazes-4 greedy+STEAM" in capsys.readouterr().out
-    # the whole STEAM setting of the +STEAM arms, as build_arm sets it for this env
-    setting = first["setting"]["steam"]
-    assert setting["config"]["on_target"] == "finish" and setting["config"]["episode_steps"] == 8
-    assert setting["config"]["max_points"] == 128 and setting["params"]["alpha"] == pytest.approx(0.3)
-    setting["config"]["max_delayed"] = 8  # as if the default had been 8 when the file was written
+    # each cell keeps its plan record: the env and episodes, the arm's whole setting
+    plan = first["cells"][0]["plan"]
+    assert plan["env"]["on_target"] == "finish" and plan["env"]["max_episode_steps"] == 8
+    assert [m for m, _ in plan["maps"]] == ["primal2-maze-40-seed-1000"] and (plan["agents"], plan["seeds"]) == ([4], [0])
+    assert plan["arms"][0]["steam"] is None
+    plan["env"]["max_episode_steps"] = 16  # as if the cell had been run with --max-steps 16
     out.write_text(json.dumps(first))
-    with pytest.raises(SystemExit, match=r"steam\.config\.max_delayed: stored 8, requested 16"):
+    with pytest.raises(SystemExit, match=r"env\.max_episode_steps: stored 16, requested 8"):
         proto.main([*args, "--time-budget", "-1"])
 
 
@@ -109,7 +110,9 @@ def test_lifelong_cells_are_paired_and_resume(tmp_path, capsys):
             "--max-steps", "12", "--out", str(out)]
     life.main(args)
     data = json.loads(out.read_text())
-    assert data["setting"]["env"]["on_target"] == "restart"
+    assert {c["plan"]["env"]["on_target"] for c in data["cells"]} == {"restart"}
+    steam = {c["algorithm"]: c["plan"]["arms"][0]["steam"] for c in data["cells"]}
+    assert steam["greedy"] is None and steam["greedy+STEAM"]["config"]["on_target"] == "restart"
     a, b = ({c["algorithm"]: c["records"][0] for c in data["cells"]}[k] for k in ("greedy", "greedy+STEAM"))
     assert a["env_grid_search"]["map_name"] == b["env_grid_search"]["map_name"] and a["env_grid_search"]["seed"] == 0
     diff = b["metrics"]["avg_throughput"] - a["metrics"]["avg_throughput"]

@@ -104,9 +104,10 @@ def test_config_out_dir_resume_reuses_finished_algorithms(tmp_path, capsys):
     assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--quiet"]) == 0
     mtime = (out / "a.json").stat().st_mtime_ns
     os.unlink(out / "b.json")
-    # an interrupted b: its partial file is what --resume continues from
-    resumable.PartialRun(out / "b.json", {"fingerprint": json.loads((out / "config_fingerprint.json").read_text())["fingerprint"],
-                                         "alias": "b"}).add("b", {})
+    # an interrupted b: its partial file (keyed on the plan's record, as the manifest) is what --resume continues from
+    plan = json.loads((out / "config_fingerprint.json").read_text())["plan"]
+    assert [a["alias"] for a in plan["arms"]] == ["a", "b"] and plan["arms"][1]["stall_escape"] == 2
+    resumable.PartialRun(out / "b.json", plan).add("b", {})
     assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--quiet"]) == 2
     assert "pass --resume" in capsys.readouterr().err
     assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--quiet", "--resume"]) == 0
@@ -116,17 +117,17 @@ def test_config_out_dir_resume_reuses_finished_algorithms(tmp_path, capsys):
 
 
 def _interrupted(monkeypatch):
-    """Stands in for evaluation.evaluate: finishes one episode (handed to ``on_chunk``, with the
-    record's STEAM setting as evaluate writes it), then the run is killed."""
+    """Stands in for evaluation.run_arm: finishes one episode (handed to ``on_chunk``, with the
+    record's STEAM setting as it writes it), then the run is killed."""
     from steam_jax import evaluation, steam
 
-    def evaluate(env_config, pol, params, specs, *, algorithm, on_chunk=None, **kw):
-        rec = {"algorithm": algorithm, "metrics": {}, "steam": steam.policy_record(pol, params)}
+    def run_arm(env_config, arm, specs, tasks, *, on_chunk=None, **kw):
+        rec = {"algorithm": arm.alias, "metrics": {}, "steam": steam.policy_record(arm.policy, arm.params)}
         if on_chunk:
             on_chunk({(0, 0): rec})
         raise KeyboardInterrupt("killed")
 
-    monkeypatch.setattr(evaluation, "evaluate", evaluate)
+    monkeypatch.setattr(evaluation, "run_arm", run_arm)
 
 
 STEAM_ARGS = ["eval", "--generator", "random", "--size", "8", "--num-maps", "1", "--agents", "2", "--seeds", "0:1",
@@ -156,7 +157,9 @@ def test_resume_refuses_another_steam_setting(tmp_path, capsys, monkeypatch):
     assert "arms[0].steam.params.alpha: stored 0.5, requested 0.30000001192092896" in err
 
 
-def test_config_resume_refuses_a_finished_file_of_another_steam_setting(tmp_path, capsys, monkeypatch):
+def test_config_resume_refuses_a_directory_of_another_steam_setting(tmp_path, capsys, monkeypatch):
+    """The directory's manifest holds the plan's record, every SteamConfig field included: a finished
+    arm is read back only under the same setting, a default changed since is refused naming it."""
     from steam_jax import evaluation, steam
 
     cfg = tmp_path / "c.yaml"
@@ -164,16 +167,23 @@ def test_config_resume_refuses_a_finished_file_of_another_steam_setting(tmp_path
                    "  num_agents: 2\nalgorithms:\n  s: {name: greedy, steam: {alpha: 0.5}}\n")
     out = tmp_path / "out"
 
-    def evaluate(env_config, pol, params, specs, *, algorithm, **kw):
-        return [{"algorithm": algorithm, "env_grid_search": {"num_agents": 2}, "metrics": {"CSR": 1.0, "ISR": 1.0},
-                 "steam": steam.policy_record(pol, params)}]
+    calls = []
 
-    monkeypatch.setattr(evaluation, "evaluate", evaluate)
+    def run_arm(env_config, arm, specs, tasks, **kw):
+        calls.append(arm.alias)
+        return [{"algorithm": arm.alias, "env_grid_search": {"num_agents": 2}, "metrics": {"CSR": 1.0, "ISR": 1.0},
+                 "steam": steam.policy_record(arm.policy, arm.params)}]
+
+    monkeypatch.setattr(evaluation, "run_arm", run_arm)
     assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--quiet"]) == 0
     recs = json.loads((out / "s.json").read_text())
     assert recs[0]["steam"]["config"]["alpha"] == 0.5 and recs[0]["steam"]["config"]["episode_steps"] == 6
     assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--quiet", "--resume"]) == 0  # same: reused
-    recs[0]["steam"]["config"]["max_rerouted"] = 32  # a default that has changed since
-    (out / "s.json").write_text(json.dumps(recs))
+    assert calls == ["s"]
+    marker = out / "config_fingerprint.json"
+    manifest = json.loads(marker.read_text())
+    manifest["plan"]["arms"][0]["steam"]["config"]["max_rerouted"] = 32  # a default that has changed since
+    marker.write_text(json.dumps(manifest))
     assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--quiet", "--resume"]) == 2
-    assert "steam.config.max_rerouted: stored 32, requested 64" in capsys.readouterr().err
+    assert "arms[0].steam.config.max_rerouted: stored 32, requested 64" in capsys.readouterr().err
+    assert calls == ["s"] and json.loads((out / "s.json").read_text()) == recs

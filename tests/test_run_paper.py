@@ -17,9 +17,10 @@ def paper():
 
 
 def _fake_evaluate(calls, kill_on=None, kill_after=0, isr_shift=0.0):
-    """Stands in for evaluation.evaluate: honours ``done`` / ``on_chunk`` (one episode per chunk) and,
+    """Stands in for evaluation.run_arm: honours ``done`` / ``on_chunk`` (one episode per chunk) and,
     for ``kill_on``, is killed after ``kill_after`` new episodes."""
-    def evaluate(env_config, pol, params, specs, *, algorithm, done=None, on_chunk=None, **kw):
+    def run_arm(env_config, arm, specs, tasks, *, done=None, on_chunk=None, **kw):
+        algorithm = arm.alias
         steam = algorithm.endswith("-STEAM")
         out = []
         for k, s in enumerate(specs):
@@ -36,7 +37,7 @@ def _fake_evaluate(calls, kill_on=None, kill_after=0, isr_shift=0.0):
                 on_chunk({(0, k): rec})
             out.append(rec)
         return out
-    return evaluate
+    return run_arm
 
 
 def test_killed_set_resumes_at_its_arm_and_tables_pair_episodes(paper, tmp_path, monkeypatch):
@@ -44,21 +45,22 @@ def test_killed_set_resumes_at_its_arm_and_tables_pair_episodes(paper, tmp_path,
     argv = ["--policy", "greedy", "--sets", "random", "--episodes", "2", "--out-dir", str(tmp_path)]
     calls = []
     # killed after 3 of the STEAM arm's 4 episodes (2 per agent count)
-    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate(calls, kill_on="greedy-STEAM", kill_after=3))
+    monkeypatch.setattr(paper.evaluation, "run_arm", _fake_evaluate(calls, kill_on="greedy-STEAM", kill_after=3))
     with pytest.raises(KeyboardInterrupt):
         paper.main(argv)
     assert calls == ["greedy"] * 4 + ["greedy-STEAM"] * 3
     assert not (tmp_path / "random.json").exists()  # nothing that looks complete
-    part = json.loads((tmp_path / "random.partial.json").read_text())
-    assert [r["algorithm"] for r in part["results"]] == ["greedy"] * 4 and len(part["episodes"]["greedy-STEAM"]) == 3
+    part = json.loads((tmp_path / "random.json.partial").read_text())
+    assert {a: len(v) for a, v in part["arms"].items()} == {"greedy": 4, "greedy-STEAM": 3}
 
     calls.clear()
-    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate(calls))
+    monkeypatch.setattr(paper.evaluation, "run_arm", _fake_evaluate(calls))
     paper.main(argv)
     assert calls == ["greedy-STEAM"]  # the finished arm and the 3 finished episodes are reused, not rerun
-    assert not (tmp_path / "random.partial.json").exists()
+    assert not (tmp_path / "random.json.partial").exists()
     data = json.loads((tmp_path / "random.json").read_text())
-    assert sorted({r["algorithm"] for r in data["results"]}) == ["greedy", "greedy-STEAM"] and "episodes" not in data
+    assert sorted({r["algorithm"] for r in data["results"]}) == ["greedy", "greedy-STEAM"]
+    assert data["plan"] == part["config"]  # the plan record the set was run under
     assert len(data["results"]) == 8
     md = (tmp_path / "paper_tables.md").read_text()
     # 2 episodes per agent count (64, 96), paired: CSR +1, ISR +0.25, SoC -10 on every episode
@@ -72,7 +74,7 @@ def test_killed_set_resumes_at_its_arm_and_tables_pair_episodes(paper, tmp_path,
 
 
 def test_dtype_is_refused_for_greedy_before_compute(paper, tmp_path, monkeypatch):
-    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate([], kill_on="greedy"))
+    monkeypatch.setattr(paper.evaluation, "run_arm", _fake_evaluate([], kill_on="greedy"))
     with pytest.raises(SystemExit, match="has no network"):
         paper.main(["--policy", "greedy", "--dtype", "bfloat16", "--sets", "random", "--out-dir", str(tmp_path)])
     with pytest.raises(SystemExit, match="unknown set"):
@@ -88,7 +90,7 @@ def test_checkpoint_path_is_the_callers_and_checked_first(paper, tmp_path, monke
     cfg = paper.load("random", "mapf-gpt", "c.msgpack", "bfloat16")
     assert {a.checkpoint for a in cfg.algorithms} == {str(tmp_path / "c.msgpack")}
     assert {a.dtype for a in cfg.algorithms} == {"bfloat16"}
-    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate([], kill_on="mapf-gpt"))
+    monkeypatch.setattr(paper.evaluation, "run_arm", _fake_evaluate([], kill_on="mapf-gpt"))
     with pytest.raises(SystemExit, match="no such file"):
         paper.main(["--policy", "mapf-gpt", "--checkpoint", "gone.msgpack", "--out-dir", str(tmp_path / "o")])
     assert not (tmp_path / "o").exists()
@@ -96,10 +98,10 @@ def test_checkpoint_path_is_the_callers_and_checked_first(paper, tmp_path, monke
 
 def test_compare_pairs_per_arm_over_the_episodes_both_played(paper, tmp_path, monkeypatch):
     monkeypatch.setattr(paper.viz, "plot_vs_agents", lambda *a, **k: None)
-    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate([]))
+    monkeypatch.setattr(paper.evaluation, "run_arm", _fake_evaluate([]))
     paper.main(["--policy", "greedy", "--sets", "random", "--episodes", "1", "--out-dir", str(tmp_path / "old")])
     # the new run: 2 episodes per agent count (the old one has 1), ISR 0.125 higher on every episode
-    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate([], isr_shift=0.125))
+    monkeypatch.setattr(paper.evaluation, "run_arm", _fake_evaluate([], isr_shift=0.125))
     with pytest.raises(SystemExit, match="NAME=DIR"):
         paper.main(["--policy", "greedy", "--sets", "random", "--out-dir", str(tmp_path / "new"), "--compare", "old"])
     with pytest.raises(SystemExit, match="no directory"):
@@ -116,22 +118,22 @@ def test_compare_pairs_per_arm_over_the_episodes_both_played(paper, tmp_path, mo
 
 
 def test_a_partial_set_of_another_steam_setting_is_refused(paper, tmp_path, monkeypatch):
-    """The tag holds each STEAM arm's whole setting (every SteamConfig field, the traced values): a
-    partial set written under another one is refused naming the field, not resumed or overwritten."""
+    """The plan record holds each STEAM arm's whole setting (every SteamConfig field, the traced values):
+    a partial set written under another one is refused naming the field, not resumed or overwritten."""
     monkeypatch.setattr(paper.viz, "plot_vs_agents", lambda *a, **k: None)
     argv = ["--policy", "greedy", "--sets", "random", "--episodes", "1", "--out-dir", str(tmp_path)]
-    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate([], kill_on="greedy-STEAM", kill_after=1))
+    monkeypatch.setattr(paper.evaluation, "run_arm", _fake_evaluate([], kill_on="greedy-STEAM", kill_after=1))
     with pytest.raises(KeyboardInterrupt):
         paper.main(argv)
-    path = tmp_path / "random.partial.json"
+    path = tmp_path / "random.json.partial"
     part = json.loads(path.read_text())
-    setting = part["tag"]["steam"]["greedy-STEAM"]
+    setting = part["config"]["arms"][1]["steam"]
     assert setting["config"]["episode_steps"] == 128 and setting["config"]["on_target"] == "nothing"
     assert setting["params"]["gamma_time"] == 4.0
     setting["config"]["max_points"] = 64  # as if the default had been 64 when the run was interrupted
     path.write_text(json.dumps(part))
     calls = []
-    monkeypatch.setattr(paper.evaluation, "evaluate", _fake_evaluate(calls))
-    with pytest.raises(SystemExit, match=r"steam\.greedy-STEAM\.config\.max_points: stored 64, requested 128"):
+    monkeypatch.setattr(paper.evaluation, "run_arm", _fake_evaluate(calls))
+    with pytest.raises(SystemExit, match=r"arms\[1\]\.steam\.config\.max_points: stored 64, requested 128"):
         paper.main(argv)
     assert calls == [] and json.loads(path.read_text()) == part

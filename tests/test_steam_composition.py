@@ -563,7 +563,7 @@ def test_goal_change_drops_a_live_delay():
 
 
 def test_cli_and_build_arm_bound_the_full_horizon_by_the_episode():
-    from steam_jax import cli, evaluation
+    from steam_jax import cli, env, evaluation
 
     p = cli.build_parser()
     a = p.parse_args(["eval", "--benchmark", "mazes", "--steam", "--steam-horizon", "full", "--max-steps", "64",
@@ -574,7 +574,8 @@ def test_cli_and_build_arm_bound_the_full_horizon_by_the_episode():
     assert d.horizon == 12 and d.corrected_field == SteamConfig().corrected_field  # unset flags keep the defaults
     with pytest.raises(SystemExit):
         p.parse_args(["eval", "--benchmark", "mazes", "--steam-horizon", "fulll"])
-    pol, _ = evaluation.build_arm("greedy", None, SteamConfig(horizon="full"), None, 0, 256)
+    arm = evaluation.Arm("g", "greedy", steam=SteamConfig(horizon="full"))
+    pol = evaluation.build_arm(arm, env.EnvConfig(max_episode_steps=256)).policy
     assert pol.config.episode_steps == 256 and pol.episode_steps == 256
     with pytest.raises(ValueError, match="horizon"):
         SteamConfig(horizon="whole")
@@ -624,7 +625,7 @@ def test_on_target_is_the_envs():
     assert wrap(make_greedy_policy(), SteamConfig(spatial=False, temporal=False)).on_target is None  # predicts nothing
     with pytest.raises(ValueError, match="on_target"):
         wrap(pol, SteamConfig(episode_steps=8))  # an inner wrap built for another rule
-    built, _ = evaluation.build_arm("greedy", None, SteamConfig(), None, 0, 8, on_target="finish")
+    built = evaluation.build_arm(evaluation.Arm("g", "greedy", steam=SteamConfig()), env.EnvConfig("soft", "finish", 8)).policy
     assert built.config.on_target == built.on_target == "finish"
     out = runner.rollout(env.EnvConfig("soft", "finish", 8), built, built.params, task, jax.random.PRNGKey(0))
     assert float(out.metrics["ISR"]) == 1.0

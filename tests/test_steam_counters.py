@@ -97,7 +97,7 @@ def _traced_sums(pol, task, key):
 def test_evaluation_records_carry_the_episode_sums(cell, cfg):
     specs, tasks = cell
     pol = wrap(make_greedy_policy(), cfg)
-    recs = evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="greedy-STEAM", tasks=tasks, progress=False)
+    recs = evaluation.evaluate_policy(CFG, pol, pol.params, specs, algorithm="greedy-STEAM", tasks=tasks, progress=False)
     for k, (rec, task) in enumerate(zip(recs, tasks)):
         assert rec["steam"] == config_record(cfg)  # the whole setting, traced values included
         got = {c: rec["metrics"][c] for c in COUNTERS}
@@ -121,7 +121,7 @@ def test_evaluation_records_carry_the_episode_sums(cell, cfg):
 def test_records_without_steam_have_no_counters(cell):
     specs, tasks = cell
     pol = make_greedy_policy()
-    recs = evaluation.evaluate(CFG, pol, pol.params, specs, algorithm="greedy", tasks=tasks, progress=False)
+    recs = evaluation.evaluate_policy(CFG, pol, pol.params, specs, algorithm="greedy", tasks=tasks, progress=False)
     assert not any(c in r["metrics"] for r in recs for c in COUNTERS)
     assert report.steam_warnings(recs) == [] and "steam_counters" not in evaluation.summarize(recs)[0]
     assert not any("steam" in r for r in recs)

@@ -28,12 +28,12 @@ def test_sweep_equals_separate_runs(setup):
     specs, pol = setup
     params, labels, settings = sweep.make_param_grid(pol.params, {"alpha": [0.0, 2.0], "gamma_time": [4.0]})
     assert labels == ["[alpha=0,gamma_time=4]", "[alpha=2,gamma_time=4]"]
-    res = evaluation.evaluate(CFG, pol, params, specs, algorithm="s", sweep_labels=labels, progress=False)
+    res = evaluation.evaluate_policy(CFG, pol, params, specs, algorithm="s", sweep_labels=labels, progress=False)
     assert len(res) == 4
     per_label = []
     for label, s in zip(labels, settings):
         single_params = {"inner": pol.params["inner"], "steam": pol.params["steam"].replace(alpha=np.float32(s["alpha"]))}
-        single = evaluation.evaluate(CFG, pol, single_params, specs, algorithm="s", progress=False)
+        single = evaluation.evaluate_policy(CFG, pol, single_params, specs, algorithm="s", progress=False)
         got = [r for r in res if r["algorithm"] == "s" + label]
         assert len(got) == len(single) == len(specs)
         for a, b in zip(got, single):

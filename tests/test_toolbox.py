@@ -51,8 +51,8 @@ def test_toolbox_and_steam_jax_give_identical_metrics(toolbox_results, alias, st
         from steam_jax.steam import SteamConfig
 
         steam_cfg = SteamConfig()
-    pol, filters = evaluation.build_arm("greedy", None, steam_cfg, None, 0, env_config.max_episode_steps)
-    ours = evaluation.evaluate(env_config, pol, pol.params, specs, algorithm=alias, progress=False, chunk_size=8)
+    plan = evaluation.EvalPlan(env_config, specs, (evaluation.Arm(alias, "greedy", steam=steam_cfg),), chunk_size=8)
+    ours = evaluation.evaluate(plan, progress=False)
     theirs = [r for r in toolbox_results if r["algorithm"] == alias]
     key = lambda r: (r["env_grid_search"]["map_name"], r["env_grid_search"]["num_agents"])  # noqa: E731
     ours_by = {key(r): r["metrics"] for r in ours}

@@ -160,9 +160,9 @@ def _eval_grid(a, policy_path, out_json, source: str, bundle=None) -> dict:
             continue
         t0 = time.time()
         if source == "benchmark":  # the tasks from pogema, or from the bundle made where pogema is
-            recs = evaluation.evaluate(env_cfg, policy, policy.params, _cell_specs(a, set_name, n), algorithm="model",
-                                       seed=0, chunk_size=64, action_mode="sample", progress=False,
-                                       tasks=None if bundle is None else bundle[key])
+            recs = evaluation.evaluate_policy(env_cfg, policy, policy.params, _cell_specs(a, set_name, n), algorithm="model",
+                                              seed=0, chunk_size=64, action_mode="sample", progress=False,
+                                              tasks=None if bundle is None else bundle[key])
             csr = [r["metrics"]["CSR"] for r in recs]
             isr = [r["metrics"]["ISR"] for r in recs]
         else:  # generated held-out maps of the same kind (no pogema needed); warehouse has no generator here

@@ -43,6 +43,7 @@ from pathlib import Path
 
 from steam_jax import evaluation, maps, report, resumable
 from steam_jax.env import EnvConfig
+from steam_jax.eval_plan import Arm
 from steam_jax.policies.mapf_gpt.checkpoint import default_checkpoint
 from steam_jax.steam import SteamConfig
 
@@ -280,18 +281,18 @@ def main(argv=None):
         if time.time() - t_start > args.time_budget:
             missing.append(f"{set_name}-{n} {alias}")
             continue
-        pol, filters = evaluation.build_arm(policy, ckpt if policy == "mapf-gpt" else None, SteamConfig() if steam_on else None,
-                                            shield, 0, 128, "soft",
-                                     dtype=args.dtype if policy == "mapf-gpt" else None)
+        arm = evaluation.build_arm(Arm(alias, policy, checkpoint=ckpt if policy == "mapf-gpt" else None,
+                                       dtype=args.dtype if policy == "mapf-gpt" else None,
+                                       steam=SteamConfig() if steam_on else None, shield=shield), cfg)
         t0 = time.time()
         name = f"{set_name}-{n} {alias}"
         earlier = partial.done(name)
         if earlier:
             print(f"[{set_name}-{n}] {alias}: resuming after {len(earlier)} of {args.episodes} episodes", flush=True)
-        res = evaluation.evaluate(cfg, pol, pol.params, cell_specs(set_name, n, args.episodes), algorithm=alias,
-                                  chunk_size=args.chunk_size or (1 if policy == "mapf-gpt" else args.episodes), filters=filters,
-                                  action_mode=args.action_mode, progress=False,
-                                  done=earlier, on_chunk=lambda new, name=name: partial.add(name, new))
+        res = evaluation.evaluate_policy(cfg, arm.policy, arm.params, cell_specs(set_name, n, args.episodes), algorithm=alias,
+                                         chunk_size=args.chunk_size or (1 if policy == "mapf-gpt" else args.episodes),
+                                         filters=arm.filters, action_mode=args.action_mode, progress=False,
+                                         done=earlier, on_chunk=lambda new, name=name: partial.add(name, new))
         for r in res:
             r["env_grid_search"]["set"] = set_name
         records += res

@@ -12,9 +12,10 @@ argmax actions.
 
 Throughput is pogema's ``avg_throughput``: goal arrivals over steps, summed over agents. Each goal
 sequence is the task's, drawn from the episode seed. Both arms play the same episodes with the same
-keys (``evaluation.evaluate``), so the STEAM column comes with a paired difference. Each finished
-(set, agents, arm) cell is one entry of ``--out``, written atomically; a rerun resumes, and a file
-made with another setting is refused.
+keys (``evaluation.evaluate``), so the STEAM column comes with a paired difference. Each (set, agents,
+arm) cell is one plan, run and resumed as in ``primal2_protocol`` (``run_jobs``): a finished cell is one
+entry of ``--out`` with its plan record, written atomically; a rerun resumes, and a stored cell of
+another plan is refused.
 
     python experiments/paper/primal2_lifelong.py --episodes 8
     python experiments/paper/primal2_lifelong.py --policy greedy --episodes 1 --agents-mazes 4 --sets dense_mazes --out lifelong.json
@@ -24,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -78,31 +78,17 @@ def main(argv=None):
     sets = P.check_common_args(args)
     agents = {"dense_mazes": P.parse_counts(args.agents_mazes, "--agents-mazes"),
               "warehouse": P.parse_counts(args.agents_warehouse, "--agents-warehouse")}
-    ckpt = P._checkpoint_for(args.policy, args.checkpoint)
     cfg = EnvConfig("soft", "restart", args.max_steps, 5)
-    setting = P.run_setting(args, ckpt, "restart")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    cells = P.load_cells(out, setting)
-    done = {(c["set"], c["num_agents"], c["algorithm"]) for c in cells}
-    t_start, missing = time.time(), []
-    for s in sets:
-        for n in agents[s]:
-            for suffix, steam_on in ARMS:
-                alias = args.policy + suffix
-                if (s, n, alias) in done:
-                    continue
-                if time.time() - t_start > args.time_budget:
-                    missing.append(f"{s}-{n} {alias}")
-                    continue
-                cell = P.run_cell(cfg, args, ckpt, s, n, alias, steam_on, None)
-                cells.append(cell)
-                evaluation.write_json_atomic(str(out), {"setting": setting, "cells": cells})
-                row = evaluation.summarize(cell["records"], keys=KEYS)[0]
-                print(f"[{s}-{n}] {alias}: throughput {row['avg_throughput'][0]:.3f}±{row['avg_throughput'][1]:.3f} "
-                      f"({cell['wall_s']:.0f} s)", flush=True)
+    jobs = [(s, n, args.policy + suffix, steam_on, None) for s in sets for n in agents[s] for suffix, steam_on in ARMS]
+
+    def report_cell(cell):
+        row = evaluation.summarize(cell["records"], keys=KEYS)[0]
+        print(f"[{cell['set']}-{cell['num_agents']}] {cell['algorithm']}: throughput {row['avg_throughput'][0]:.3f}"
+              f"±{row['avg_throughput'][1]:.3f} ({cell['wall_s']:.0f} s)", flush=True)
+
+    cells, missing = P.run_jobs(args, cfg, jobs, Path(args.out), report_cell)
     text = (f"PRIMAL2 lifelong throughput, policy `{args.policy}`"
-            + (f" (checkpoint `{setting['checkpoint']}`, sha256 {setting['sha256'][:12]}…)" if ckpt else "")
+            + P.checkpoint_line(P._checkpoint_for(args.policy, args.checkpoint))
             + f", {args.episodes} episodes per cell, restart, soft collisions, {args.max_steps} steps, same "
             "episodes and keys in both arms; ± = 95% CI.\n\n" + table(cells, sets, args.policy))
     P.write_tables(text, missing, args.md)

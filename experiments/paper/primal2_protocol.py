@@ -22,10 +22,11 @@ runtime per step, ``primal2_reward`` and ``primal2_reward_stale`` (PRIMAL2's rew
 and stale; docs/primal2.md "Reward metrics"). Tables give mean +- 95% CI, with the paper's Table I
 beside them.
 
-Each finished (set, agents, arm) cell is one entry of ``--out``, written at once (atomically), so an
-interrupted run resumes where it stopped; a file made with another setting (the whole STEAM setting,
-every ``SteamConfig`` field and traced value, included) is refused, naming what differs. ``--time-budget``
-stops starting new cells after that many seconds; the script then names the missing cells.
+Each (set, agents, arm) cell is one ``EvalPlan`` (``cell_plan``); a finished cell is one entry of
+``--out`` with its plan record, written at once (atomically), so an interrupted run resumes where it
+stopped; a stored cell of another plan (checkpoint by content, env, episodes, the whole STEAM setting:
+every ``SteamConfig`` field and traced value) is refused before anything runs, naming what differs.
+``--time-budget`` stops starting new cells after that many seconds; the script then names the missing cells.
 
     python experiments/paper/primal2_protocol.py --episodes 8 --time-budget 36000
     python experiments/paper/primal2_protocol.py --policy greedy --episodes 2 --agents 8,16 --out protocol.json
@@ -40,8 +41,9 @@ import json
 import time
 from pathlib import Path
 
-from steam_jax import evaluation, maps, report, resumable, steam
+from steam_jax import evaluation, maps, report, resumable
 from steam_jax.env import EnvConfig
+from steam_jax.eval_plan import Arm, EvalPlan
 from steam_jax.steam import SteamConfig
 
 AGENTS = {"dense_mazes": (32, 64, 128, 146, 160), "warehouse": (128, 160, 172, 184, 192)}
@@ -138,16 +140,25 @@ def _checkpoint_for(policy: str, checkpoint: str | None) -> str | None:
         return None  # make_policy then raises its own message
 
 
-def load_cells(out: Path, setting: dict) -> list:
-    """Finished cells of an earlier (partial) run; a file made with another setting is refused, naming
-    every field that differs (the STEAM setting's included)."""
+def stored_cells(out: Path, wanted: dict) -> list:
+    """Finished cells of an earlier (partial) run. A stored cell that ``wanted`` ((set, agents, arm) ->
+    its ``EvalPlan``) asks for again must hold that plan's record, else the file is refused naming every
+    field that differs (the STEAM setting's included)."""
     if not out.exists():
         return []
-    data = json.loads(out.read_text())
-    diff = resumable.config_diff(data.get("setting"), setting)
-    if diff:
-        raise SystemExit(f"{out} was made with another setting; it differs in " + "; ".join(diff) + "; pass another --out")
-    return data["cells"]
+    cells = json.loads(out.read_text())["cells"]
+    for c in cells:
+        plan = wanted.get((c["set"], c["num_agents"], c["algorithm"]))
+        if plan is None:
+            continue
+        try:
+            diff = resumable.config_diff(c.get("plan"), evaluation.prepare(plan).record)
+        except ValueError as e:
+            raise SystemExit(str(e)) from None
+        if diff:
+            raise SystemExit(f"{out} was made with another setting; its cell {c['set']}-{c['num_agents']} "
+                             f"{c['algorithm']} differs in " + "; ".join(diff) + "; pass another --out")
+    return cells
 
 
 def _paper_cell(set_name, n, arm_suffix, key):
@@ -239,26 +250,52 @@ def parse_counts(text: str, flag: str) -> tuple:
     return out
 
 
-def run_setting(args, ckpt, on_target: str) -> dict:
-    """The setting a results file is tied to, as the file stores it (tuples become lists), so a rerun
-    matches its own file; ``steam`` is the whole STEAM setting of the +STEAM arms (``run_cell``)."""
-    return json.loads(json.dumps({
-        "policy": args.policy, "checkpoint": Path(ckpt).name if ckpt else None, "sha256": resumable.file_digest(ckpt) if ckpt else None,
-        "episodes": args.episodes, "env": {"collision_system": "soft", "on_target": on_target, "max_episode_steps": args.max_steps},
-        "maze": {**MAZE, "first_seed": MAZE_FIRST_SEED}, "warehouse": "wfi_warehouse",
-        "steam": steam.config_record(evaluation.arm_steam_config(SteamConfig(), args.max_steps, on_target)),
-    }))
-
-
-def run_cell(cfg, args, ckpt, set_name: str, n: int, alias: str, steam_on: bool, shield) -> dict:
+def cell_plan(cfg: EnvConfig, args, ckpt, set_name: str, n: int, alias: str, steam_on: bool, shield) -> EvalPlan:
     """One (set, agents, arm) cell: every arm of a set plays the same episodes with the same keys."""
-    pol, filters = evaluation.build_arm(args.policy, ckpt, SteamConfig() if steam_on else None, shield, 0,
-                                        args.max_steps, "soft", on_target=cfg.on_target)
+    arm = Arm(alias, policy=args.policy, checkpoint=ckpt, steam=SteamConfig() if steam_on else None, shield=shield)
+    return EvalPlan(cfg, cell_specs(set_name, n, args.episodes), (arm,), chunk_size=min(args.chunk_size, args.episodes))
+
+
+def run_cell(plan: EvalPlan, set_name: str) -> dict:
     t0 = time.time()
-    res = evaluation.evaluate(cfg, pol, pol.params, cell_specs(set_name, n, args.episodes), algorithm=alias,
-                              chunk_size=min(args.chunk_size, args.episodes), filters=filters, progress=False)
-    return {"set": set_name, "num_agents": n, "algorithm": alias, "wall_s": round(time.time() - t0, 1),
+    try:
+        prepared = evaluation.prepare(plan)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    res = evaluation.evaluate(prepared, progress=False)
+    return {"set": set_name, "num_agents": plan.specs[0].num_agents, "algorithm": plan.arms[0].alias,
+            "plan": prepared.record, "wall_s": round(time.time() - t0, 1),
             "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), "records": res}
+
+
+def run_jobs(args, cfg: EnvConfig, jobs, out: Path, report_cell, post=None) -> tuple[list, list]:
+    """Run the cells ``jobs`` ((set, agents, alias, steam_on, shield), in order) not finished in
+    ``out`` (``stored_cells``), within ``--time-budget``; write ``out`` after each cell and hand it to
+    ``report_cell`` (``post`` maps its records first). -> (all cells, names of the cells left out)."""
+    ckpt = _checkpoint_for(args.policy, args.checkpoint)
+    plans = {(s, n, alias): cell_plan(cfg, args, ckpt, s, n, alias, steam_on, shield) for s, n, alias, steam_on, shield in jobs}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cells = stored_cells(out, plans)
+    done = {(c["set"], c["num_agents"], c["algorithm"]) for c in cells}
+    t_start, missing = time.time(), []
+    for key, plan in plans.items():
+        if key in done:
+            continue
+        if time.time() - t_start > args.time_budget:
+            missing.append(f"{key[0]}-{key[1]} {key[2]}")
+            continue
+        cell = run_cell(plan, key[0])
+        if post is not None:
+            cell["records"] = [post(r) for r in cell["records"]]
+        cells.append(cell)
+        evaluation.write_json_atomic(str(out), {"cells": cells})
+        report_cell(cell)
+    return cells, missing
+
+
+def checkpoint_line(ckpt) -> str:
+    """The checkpoint a run loaded, for the tables' header ('' for a policy without one)."""
+    return f" (checkpoint `{Path(ckpt).name}`, sha256 {resumable.file_digest(ckpt)[:12]}…)" if ckpt else ""
 
 
 def main(argv=None):
@@ -270,32 +307,18 @@ def main(argv=None):
     args = ap.parse_args(argv)
     sets = check_common_args(args)
     agents = parse_counts(args.agents, "--agents") if args.agents else None
-    ckpt = _checkpoint_for(args.policy, args.checkpoint)
     cfg = EnvConfig("soft", "finish", args.max_steps, 5)
-    setting = run_setting(args, ckpt, "finish")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    cells = load_cells(out, setting)
-    done = {(c["set"], c["num_agents"], c["algorithm"]) for c in cells}
-    t_start = time.time()
-    missing = []
-    for set_name, n, (suffix, steam_on, shield) in plan(sets, agents, args.shield_cells):
-        alias = args.policy + suffix
-        if (set_name, n, alias) in done:
-            continue
-        if time.time() - t_start > args.time_budget:
-            missing.append(f"{set_name}-{n} {alias}")
-            continue
-        cell = run_cell(cfg, args, ckpt, set_name, n, alias, steam_on, shield)
-        cell["records"] = [finish_metrics(r) for r in cell["records"]]
-        cells.append(cell)
-        evaluation.write_json_atomic(str(out), {"setting": setting, "cells": cells})
-        row = evaluation.summarize(cell["records"], keys=("CSR", "makespan", "primal2_reward_stale"))[0]
-        print(f"[{set_name}-{n}] {alias}: success {row['CSR'][0]:.3f} makespan {row['makespan'][0]:.1f} "
-              f"reward(stale) {row['primal2_reward_stale'][0]:.1f} ({cell['wall_s']:.0f} s)", flush=True)
+    jobs = [(s, n, args.policy + suffix, steam_on, shield)
+            for s, n, (suffix, steam_on, shield) in plan(sets, agents, args.shield_cells)]
 
-    text = (f"PRIMAL2 protocol, policy `{args.policy}`"
-            + (f" (checkpoint `{setting['checkpoint']}`, sha256 {setting['sha256'][:12]}…)" if ckpt else "")
+    def report_cell(cell):
+        row = evaluation.summarize(cell["records"], keys=("CSR", "makespan", "primal2_reward_stale"))[0]
+        print(f"[{cell['set']}-{cell['num_agents']}] {cell['algorithm']}: success {row['CSR'][0]:.3f} makespan "
+              f"{row['makespan'][0]:.1f} reward(stale) {row['primal2_reward_stale'][0]:.1f} ({cell['wall_s']:.0f} s)",
+              flush=True)
+
+    cells, missing = run_jobs(args, cfg, jobs, Path(args.out), report_cell, post=finish_metrics)
+    text = (f"PRIMAL2 protocol, policy `{args.policy}`" + checkpoint_line(_checkpoint_for(args.policy, args.checkpoint))
             + f", {args.episodes} episodes per cell, finish, soft collisions, {args.max_steps} steps; ± = 95% CI. "
             "Paper columns: the STEAM paper's Table I (128 episodes, its own PRIMAL2 run; runtime on its machine).\n\n"
             + tables(cells, sets, args.policy))

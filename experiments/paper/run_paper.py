@@ -8,13 +8,15 @@ steps) on the same episodes, then write
 * results/<set>.png            success rate / makespan / SoC vs agents (paper Fig. 3 style);
 * results/paper_tables.md      Table-I-style comparison (mean ± 95% CI) and the agent-density table.
 
-A set whose results file exists for the same (policy, episodes, checkpoint, dtype, whole STEAM setting:
-every ``SteamConfig`` field and traced value) is reused; inside a set the finished arms and the finished
-episodes of the arm in progress are kept in ``<set>.partial.json`` (never mistaken for a result) until
-the set is complete, so an interrupted run resumes at the episode it stopped in (episode keys do not
-depend on chunking); a partial file of another setting is refused, naming what differs. The tables add the paired ``STEAM - w/o``
-difference (same map, agents and seed, hence the same task and PRNG key). Every number comes from this
-run; the paper's own numbers are quoted in experiments/results/paper.md.
+Each set is one ``EvalPlan`` (its config, ``eval_config.to_plan``, cut to ``--episodes`` per cell). A set
+whose results file holds the same plan record (episodes, env, and per arm the policy, checkpoint by
+content, dtype, the whole STEAM setting: every ``SteamConfig`` field and traced value) is reused; inside
+a set the finished chunks are kept in ``<set>.json.partial`` (``resumable.PartialRun``, never mistaken
+for a result) until the set is complete, so an interrupted run resumes at the episode it stopped in
+(episode keys do not depend on chunking); a partial file of another plan is refused, naming what differs.
+The tables add the paired ``STEAM - w/o`` difference (same map, agents and seed, hence the same task
+and PRNG key). Every number comes from this run; the paper's own numbers are quoted in
+experiments/results/paper.md.
 
     python experiments/paper/run_paper.py --policy greedy --episodes 32
     # the learned-policy counterpart: the default MAPF-GPT, sampled, bf16, the paper's denser cells,
@@ -27,17 +29,15 @@ run; the paper's own numbers are quoted in experiments/results/paper.md.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 import yaml
 
-from steam_jax import eval_config, evaluation, report, resumable, steam, viz
-from steam_jax.env import EnvConfig
-from steam_jax.steam import SteamConfig
+from steam_jax import eval_config, eval_plan, evaluation, report, resumable, viz
 
 HERE = Path(__file__).resolve().parent
 SETS = ("random", "mazes", "warehouse", "dense_mazes")
@@ -88,6 +88,36 @@ def parse_compare(text: str) -> tuple[str, Path]:
     return name, Path(d)
 
 
+def set_plan(set_name: str, args) -> eval_plan.EvalPlan:
+    """The set's plan: its config for ``--policy`` (``load``), the first ``--episodes`` of every cell."""
+    cfg = load(set_name, args.policy, args.checkpoint, args.dtype)
+    plan = eval_config.to_plan(cfg, chunk_size=args.chunk_size)
+    return dataclasses.replace(plan, specs=first_per_cell(plan.specs, cell_episodes(set_name, args)))
+
+
+def cell_episodes(set_name: str, args) -> int:
+    return args.dense_episodes if (set_name == "dense_mazes" and args.dense_episodes) else args.episodes
+
+
+def run_set(plan, path: Path, set_name: str) -> list:
+    """The set's records: reused from ``path`` when it holds this plan, else evaluated (resuming from
+    ``<set>.json.partial``), then written as ``{"plan": record, "results": records}``."""
+    try:
+        prepared = evaluation.prepare(plan)
+        if path.exists():
+            old = json.loads(path.read_text())
+            if isinstance(old, dict) and not resumable.config_diff(old.get("plan"), prepared.record):
+                print(f"[{set_name}] reusing {path}", file=sys.stderr)
+                return old["results"]
+        run = resumable.PartialRun.open(path, prepared.record, resume=True,
+                                        wrap=lambda records: {"plan": prepared.record, "results": records})
+    except ValueError as e:
+        raise SystemExit(f"{set_name}: {e}") from None
+    if run.num_done:
+        print(f"[{set_name}] resuming from {run.path} ({run.num_done} episodes)", file=sys.stderr)
+    return evaluation.evaluate(prepared, run=run)
+
+
 def first_per_cell(specs, n):
     """The first n episodes (config order) of every agent count."""
     out, seen = [], {}
@@ -124,11 +154,13 @@ def main(argv=None):
     compares = [parse_compare(c) for c in args.compare]
     if args.checkpoint and not Path(args.checkpoint).is_file():
         raise SystemExit(f"--checkpoint {args.checkpoint}: no such file")
+    plans = {}
     for set_name in sets:  # every bad argument is an error before any compute
         if set_name not in SETS:
             raise SystemExit(f"unknown set {set_name!r}; expected {SETS}")
         try:
-            load(set_name, args.policy, args.checkpoint, args.dtype)
+            plans[set_name] = set_plan(set_name, args)
+            eval_plan.check_plan(plans[set_name])
         except ValueError as e:
             raise SystemExit(f"{set_name}: {e}") from e
     os.makedirs(args.out_dir, exist_ok=True)
@@ -136,66 +168,9 @@ def main(argv=None):
     md = [f"# STEAM paper protocol: {args.policy}{what}\n"]
     density = []
     for set_name in sets:
-        cfg = load(set_name, args.policy, args.checkpoint, args.dtype)
-        env_config = EnvConfig(**cfg.env)
-        maps_ = eval_config.select_maps(eval_config.resolve_maps(cfg.maps_source), cfg.map_patterns)
-        episodes = args.dense_episodes if (set_name == "dense_mazes" and args.dense_episodes) else args.episodes
-        specs = first_per_cell(evaluation.make_specs(maps_, cfg.num_agents, cfg.seeds), episodes)
-        path = Path(args.out_dir) / f"{set_name}.json"
-        tag = {"policy": args.policy, "episodes": episodes, "checkpoint": args.checkpoint}
-        if args.checkpoint:  # a checkpoint replaced under the same name is another run
-            tag["sha256"] = resumable.file_digest(args.checkpoint)
-        if args.dtype not in (None, "float32"):  # greedy / float32 files made before the flag stay reusable
-            tag["dtype"] = args.dtype
-        # every STEAM arm's whole setting (SteamConfig fields and traced values), as its build_arm sets it
-        tag["steam"] = {a.alias: steam.config_record(evaluation.arm_steam_config(
-            SteamConfig(**a.steam), env_config.max_episode_steps, env_config.on_target)) for a in cfg.algorithms if a.steam is not None}
-        tag = json.loads(json.dumps(tag))  # as the files store it
-        results = None
-        if path.exists():
-            old = json.loads(path.read_text())
-            if old.get("tag") == tag:
-                results = old["results"]
-                print(f"[{set_name}] reusing {path}", file=sys.stderr)
-        if results is None:
-            # Finished arms, and the finished episodes of the arm in progress (spec index -> record,
-            # saved after every chunk), live in <set>.partial.json until the whole set is done.
-            partial = path.with_suffix(".partial.json")
-            state = {"tag": tag, "wall_seconds": 0.0, "results": [], "episodes": {}}
-            if partial.exists():  # an interrupted run resumes only under its own setting
-                stored = json.loads(partial.read_text())
-                diff = resumable.config_diff(stored.get("tag"), tag)
-                if diff:
-                    raise SystemExit(f"{partial} holds an interrupted run with another setting; it differs in "
-                                     + "; ".join(diff) + f"; rerun with those settings, or delete {partial} to start over")
-                state = {"episodes": {}, **stored}
-            results = state["results"]
-            for a in cfg.algorithms:
-                if any(r["algorithm"] == a.alias for r in results):
-                    print(f"[{set_name}] {a.alias}: reusing {partial}", file=sys.stderr)
-                    continue
-                t0 = time.time()
-                pol, filters = evaluation.build_arm(a.policy, a.checkpoint, SteamConfig(**a.steam) if a.steam is not None else None,
-                                                    a.shield, a.stall_escape, env_config.max_episode_steps,
-                                                    env_config.collision_system, dtype=a.dtype,
-                                                    on_target=env_config.on_target)
-                # this arm's finished episodes (not `episodes`: that is the cell size the tables print)
-                arm_done = state["episodes"].setdefault(a.alias, {})
-
-                def save(new, arm_done=arm_done, t0=t0):
-                    arm_done.update({str(k): r for (_, k), r in new.items()})
-                    evaluation.write_json_atomic(str(partial), {**state, "wall_seconds": state["wall_seconds"] + time.time() - t0})
-
-                results += evaluation.evaluate(env_config, pol, pol.params, specs, algorithm=a.alias,
-                                               chunk_size=args.chunk_size if a.chunk_size is None else a.chunk_size,
-                                               filters=filters, action_mode=a.action_mode, temperature=a.temperature,
-                                               seed=a.seed, progress=True,
-                                               done={(0, int(k)): r for k, r in arm_done.items()}, on_chunk=save)
-                state["wall_seconds"] += time.time() - t0
-                del state["episodes"][a.alias]
-                evaluation.write_json_atomic(str(partial), state)
-            evaluation.write_json_atomic(str(path), {k: v for k, v in state.items() if k != "episodes"})
-            partial.unlink()
+        plan = plans[set_name]
+        env_config, episodes = plan.env, cell_episodes(set_name, args)
+        results = run_set(plan, Path(args.out_dir) / f"{set_name}.json", set_name)
         rows = evaluation.summarize(results, keys=("CSR", "ISR", "makespan", "SoC", "runtime_per_step", "agent_density"))
         by_alias = {}
         for r in rows:

@@ -23,6 +23,7 @@ import primal2_protocol as P  # noqa: E402
 
 from steam_jax import evaluation, report, resumable  # noqa: E402
 from steam_jax.env import EnvConfig  # noqa: E402
+from steam_jax.eval_plan import Arm, EvalPlan  # noqa: E402
 
 
 def _cells(text: str):
@@ -50,11 +51,10 @@ def main(argv=None) -> int:
     cfg = EnvConfig("soft", "finish", args.max_steps, 5)
     res = {}
     for ck in args.checkpoints:
-        pol, _ = evaluation.build_arm("primal2", ck, None, None, 0, args.max_steps, "soft", dtype=args.dtype)
+        arm = Arm("primal2", "primal2", checkpoint=ck, dtype=args.dtype)
         for n, e in cells:
             t0 = time.time()
-            recs = evaluation.evaluate(cfg, pol, pol.params, P.cell_specs("dense_mazes", n, e), algorithm="primal2",
-                                       chunk_size=e, progress=False)
+            recs = evaluation.evaluate(EvalPlan(cfg, P.cell_specs("dense_mazes", n, e), (arm,), chunk_size=e), progress=False)
             res[(ck, n)] = recs
             s = evaluation.summarize(recs, keys=("CSR", "ISR"))[0]
             print(f"{ck} N={n}: CSR {s['CSR'][0]:.3f} ISR {s['ISR'][0]:.3f} ({time.time() - t0:.0f} s)", flush=True)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from steam_jax import evaluation, maps, report
 from steam_jax.env import EnvConfig
+from steam_jax.eval_plan import Arm, EvalPlan
 from steam_jax.steam import SteamConfig
 
 HERE = Path(__file__).resolve().parent
@@ -61,11 +62,10 @@ def main(argv=None):
         set_records = []
         for suffix, steam_on, shield, stall in variants:
             alias = args.policy + suffix
-            pol, filters = evaluation.build_arm(args.policy, args.checkpoint, SteamConfig() if steam_on else None, shield, stall,
-                                                128, "soft")
+            arm = Arm(alias, args.policy, checkpoint=args.checkpoint, steam=SteamConfig() if steam_on else None,
+                      shield=shield, stall_escape=stall, action_mode=args.action_mode)
             t0 = time.time()
-            res = evaluation.evaluate(cfg, pol, pol.params, specs, algorithm=alias, chunk_size=args.chunk_size,
-                                      filters=filters, action_mode=args.action_mode)
+            res = evaluation.evaluate(EvalPlan(cfg, specs, (arm,), chunk_size=args.chunk_size))
             for r in res:
                 r["env_grid_search"]["set"] = set_name
             set_records += res

@@ -30,6 +30,7 @@ from model_card_eval import KEYS, cell_specs, load_records  # noqa: E402
 
 from steam_jax import evaluation, report, resumable  # noqa: E402
 from steam_jax.env import EnvConfig  # noqa: E402
+from steam_jax.eval_plan import Arm, EvalPlan  # noqa: E402
 from steam_jax.policies.mapf_gpt.checkpoint import default_checkpoint  # noqa: E402
 from steam_jax.steam import SteamConfig  # noqa: E402
 
@@ -91,10 +92,10 @@ def main(argv=None):
         for alias, steam_cfg in arms:
             if (n, alias) in done:
                 continue
-            pol, filters = evaluation.build_arm("mapf-gpt", ckpt, steam_cfg, "cs-pibt", 0, 128, "soft")
+            arm = Arm(alias, "mapf-gpt", checkpoint=ckpt, steam=steam_cfg, shield="cs-pibt", action_mode="sample")
             t0 = time.time()
-            res = evaluation.evaluate(cfg, pol, pol.params, cell_specs(args.set, n, args.episodes), algorithm=alias,
-                                      chunk_size=args.episodes, filters=filters, action_mode="sample", progress=False)
+            res = evaluation.evaluate(EvalPlan(cfg, cell_specs(args.set, n, args.episodes), (arm,), chunk_size=args.episodes),
+                                      progress=False)
             records += res
             evaluation.write_json_atomic(str(out), {"setting": setting, "records": records})
             row = evaluation.summarize(res, keys=("CSR", "ISR"))[0]

@@ -28,6 +28,7 @@ from model_card_eval import cell_specs  # noqa: E402
 
 from steam_jax import evaluation, report  # noqa: E402
 from steam_jax.env import EnvConfig  # noqa: E402
+from steam_jax.eval_plan import Arm  # noqa: E402
 from steam_jax.policies.mapf_gpt.checkpoint import default_checkpoint  # noqa: E402
 from steam_jax.steam import SteamConfig  # noqa: E402
 
@@ -64,7 +65,7 @@ def main(argv=None):
         done = {(0, int(k)): r for k, r in store.get(key, {}).items()}
         if len(done) == len(specs):
             continue
-        pol, filters = evaluation.build_arm("mapf-gpt", ckpt, steam_cfg, "cs-pibt", 0, 128, "soft")
+        arm = evaluation.build_arm(Arm(alias, "mapf-gpt", checkpoint=ckpt, steam=steam_cfg, shield="cs-pibt"), cfg)
 
         def save(new, key=key):
             store.setdefault(key, {}).update({str(k): r for (_, k), r in new.items()})
@@ -73,8 +74,8 @@ def main(argv=None):
             os.replace(tmp, out)
 
         t0 = time.time()
-        evaluation.evaluate(cfg, pol, pol.params, specs, algorithm=alias, chunk_size=args.chunk, filters=filters,
-                            action_mode="sample", progress=False, done=done, on_chunk=save)
+        evaluation.evaluate_policy(cfg, arm.policy, arm.params, specs, algorithm=alias, chunk_size=args.chunk,
+                                   filters=arm.filters, action_mode="sample", progress=False, done=done, on_chunk=save)
         print(f"{alias}: {time.time() - t0:.0f} s", flush=True)
     ref = store.get(f"{args.agents}/{args.episodes}/{ARMS['shield'][0]}", {})
     print(f"\nmazes, {args.agents} agents, {args.episodes} episodes, sampled, CS-PIBT in every arm; ± = 95% CI")
