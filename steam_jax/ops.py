@@ -1,8 +1,13 @@
-"""Small array primitives that XLA:CPU runs faster than their generic ``jnp`` forms (same results)."""
+"""Small array primitives that XLA:CPU runs faster than their generic ``jnp`` forms (same results),
+and the guard that runs costly work only when some episode of a batch needs it."""
 
 from __future__ import annotations
 
+from typing import Any, Callable
+
+import jax
 import jax.numpy as jnp
+from jax import lax
 
 from steam_jax.types import Array
 
@@ -29,3 +34,22 @@ def first_true(mask: Array, size: int) -> Array:
     count = jnp.cumsum(mask, dtype=jnp.int32)
     slot = jnp.where(mask & (count <= size), count - 1, size)
     return jnp.zeros((size,), jnp.int32).at[slot].set(jnp.arange(mask.shape[0], dtype=jnp.int32), mode="drop")
+
+
+def at_most_once(pred: Array, fn: Callable[..., Any], carry: Any, *operands: Any, name: str = "at_most_once") -> Any:
+    """``fn(carry, *operands)`` if ``pred`` else ``carry`` (``pred`` a bool scalar), costing nothing
+    when no episode of a vmapped batch has ``pred``.
+
+    Under ``vmap`` a ``lax.cond`` becomes a select that runs ``fn`` on every call; a ``while_loop``
+    that runs at most once is skipped when no element's predicate holds (the batched loop selects
+    per element). The optimization barrier ties ``fn``'s work to the loop carry: without it, XLA's
+    loop-invariant code motion hoists whatever reads only ``operands`` out of the loop, and that runs
+    every time. ``name``: the scope of ``fn``'s operations in the compiled program.
+    """
+    def body(c):
+        _, x = c
+        x, ops = lax.optimization_barrier((x, operands))
+        with jax.named_scope(name):
+            return jnp.zeros_like(pred), fn(x, *ops)
+
+    return lax.while_loop(lambda c: c[0], body, (jnp.asarray(pred, bool), carry))[1]

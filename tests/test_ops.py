@@ -20,3 +20,31 @@ def test_first_true_equals_nonzero():
         m = jax.random.bernoulli(jax.random.PRNGKey(1), p, (97,))
         ref = np.asarray(jnp.nonzero(m, size=size, fill_value=0)[0])
         np.testing.assert_array_equal(np.asarray(ops.first_true(m, size)), ref)
+
+
+def _guarded(pred, x, obstacles, goals):
+    """BFS fields to ``goals`` added to ``x`` where ``pred``: work that reads only its operands."""
+    from steam_jax import cost2go
+
+    return ops.at_most_once(pred, lambda c, o, g: c + cost2go.distance_fields(o, g), x, obstacles, goals,
+                            name="guarded_bfs")
+
+
+def test_at_most_once_is_the_conditional_under_vmap_and_stays_guarded():
+    from hlo_loops import hoisted_loops  # tests/ helper
+
+    obstacles = jnp.zeros((3, 6, 6), bool).at[:, 2, 1:5].set(True)
+    goals = jnp.array([[[0, 0]], [[5, 5]], [[3, 2]]], jnp.int32)
+    x = jnp.arange(3 * 6 * 6, dtype=jnp.float32).reshape(3, 1, 6, 6)
+    pred = jnp.array([True, False, True])
+    fn = jax.jit(jax.vmap(_guarded))
+    out = np.asarray(fn(pred, x, obstacles, goals))
+    from steam_jax import cost2go
+
+    for b in range(3):
+        want = x[b] + cost2go.distance_fields(obstacles[b], goals[b]) if pred[b] else x[b]
+        np.testing.assert_array_equal(out[b], np.asarray(want))
+    np.testing.assert_array_equal(np.asarray(jax.jit(_guarded)(False, x[0], obstacles[0], goals[0])), x[0])
+    # the BFS loop stays inside the guard (it reads only operands, so it is loop-invariant)
+    for f, args in ((fn, (pred, x, obstacles, goals)), (jax.jit(_guarded), (True, x[0], obstacles[0], goals[0]))):
+        assert hoisted_loops(f.lower(*args).compile().as_text(), "guarded_bfs") == []

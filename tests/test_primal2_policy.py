@@ -214,6 +214,32 @@ def test_next_goals_in_restart_mode(policy, fns):
     assert not np.asarray(p1.next_fields).any()  # never filled: obs.fields serves as the next field
 
 
+def test_next_goal_bfs_runs_only_when_a_next_goal_changes():
+    """Batched, the next-goal BFS stays inside its guard in the compiled program (it reads only the
+    observation, so XLA would otherwise hoist it and run it on every step)."""
+    from types import SimpleNamespace
+
+    from hlo_loops import hoisted_loops  # tests/ helper
+    from steam_jax.policies.primal2.policy import _next_goal_fields
+
+    def nf(obstacles, next_goals, has_next, old_goals, old_fields):
+        return _next_goal_fields(SimpleNamespace(obstacles=obstacles), next_goals, has_next,
+                                 SimpleNamespace(next_goals=old_goals, next_fields=old_fields))
+
+    t = random_task(3, n=N)
+    b = 2
+    obst = jnp.stack([t.obstacles] * b)
+    goals = jnp.stack([t.goals[:, 0], t.goals[:, 0]])
+    old = goals.at[1].set(jnp.roll(goals[1], 1, axis=0))  # episode 1's next goals changed
+    fields0 = jnp.zeros((b, N) + t.obstacles.shape, jnp.float32)
+    fn = jax.jit(jax.vmap(nf))
+    args = (obst, goals, jnp.ones((b, N), bool), old, fields0)
+    out = np.asarray(fn(*args))
+    assert not out[0].any()  # nothing changed: no BFS, the old fields
+    np.testing.assert_array_equal(out[1], np.asarray(_bfs(t.obstacles, goals[1])))
+    assert hoisted_loops(fn.lower(*args).compile().as_text(), "primal2_next_fields") == []
+
+
 # ----------------------------------------------------------------------------- STEAM, shield
 
 

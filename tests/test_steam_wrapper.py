@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 from functools import partial
 
 import chex
@@ -15,6 +14,8 @@ from steam_jax import cost2go, env, runner
 from steam_jax.policies.greedy import make_greedy_policy
 from steam_jax.steam import SteamConfig, make_params, validate_params, wrap
 from steam_jax.types import Observation, Task
+
+from hlo_loops import hoisted_loops  # tests/ helper
 
 N_AGENTS = 10
 SIZE = 10
@@ -97,19 +98,6 @@ def test_no_retracing_and_update_schedule(tasks, greedy):
     assert int(pstate.diag.update_step) == 10 and int(pstate.next_update) == 15
 
 
-def _computations(hlo: str) -> dict[str, list[str]]:
-    """Compiled HLO text -> {computation name: its instruction lines}."""
-    out, name = {}, None
-    for line in hlo.splitlines():
-        head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
-        if head and not line.startswith(" "):
-            name = head.group(1)
-            out[name] = []
-        elif name is not None and line.startswith(" "):
-            out[name].append(line)
-    return out
-
-
 @pytest.mark.parametrize("batched", [False, True])
 def test_the_update_stays_inside_its_loop_in_the_compiled_program(tasks, greedy, batched):
     """The update runs only on the steps where an episode is due. Its loops (BFS, relaxation) must stay
@@ -124,12 +112,7 @@ def test_the_update_stays_inside_its_loop_in_the_compiled_program(tasks, greedy,
     else:
         fn = jax.jit(lambda p, t, k: runner.rollout(ENV, pol, p, t, k).metrics)
         args = (pol.params, tasks[0], key)
-    comps = _computations(fn.lower(*args).compile().as_text())
-    loops = {c: [ln for ln in lines if " while(" in ln] for c, lines in comps.items()}
-    holders = {c for c, ws in loops.items() if any("steam_update" in ln for ln in ws)}
-    assert holders, "no loop of the update in the program (its name scope moved?)"
-    for c in holders:  # beside an update loop there is no loop of the episode (env, guard, episode)
-        assert all("steam_update" in ln for ln in loops[c]), f"an update loop was hoisted into {c}"
+    assert hoisted_loops(fn.lower(*args).compile().as_text(), "steam_update") == []
 
 
 def test_vmap_over_episodes_equals_loop(tasks, greedy):

@@ -13,8 +13,8 @@ Per step (one episode; the runner vmaps)::
            + dl_emergent (every step, from the corrected fields of window neighbours)
 
 Between updates the corrected fields and the delays are kept (rebuilt from scratch at each update).
-The update sits in a ``lax.while_loop`` that runs at most once, so under ``vmap`` it costs nothing on
-the steps where no episode updates (a ``lax.cond`` would become a select and run every step).
+The update is guarded by ``ops.at_most_once``, so under ``vmap`` it costs nothing on the steps where
+no episode updates (a ``lax.cond`` would become a select and run every step).
 With every module off, ``apply`` is the inner policy's ``apply`` (bit-identical logits).
 """
 
@@ -26,8 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from jax import lax
 
+from steam_jax import ops
 from steam_jax.policies.base import Policy
 from steam_jax.steam import spatial as sp_mod
 from steam_jax.steam.config import SteamConfig, SteamParams, config_record, make_params
@@ -323,16 +323,8 @@ def wrap(policy: Policy, steam_config: SteamConfig | None = None) -> Policy:
         if cfg.needs_update:
             due = obs.step >= state.next_update
 
-            # A while_loop that runs at most once: under vmap it is skipped when no episode is due.
-            # Most of the update reads only obs, which the loop does not change, so XLA would hoist
-            # it out of the loop and run it on every step; the barrier ties it to the carry.
-            def body(c):
-                _, st = c
-                st, o = lax.optimization_barrier((st, obs))
-                with jax.named_scope("steam_update"):  # the name tests find in the compiled program
-                    return jnp.zeros_like(due), _apply_update(cfg, sparams, st, o)
-
-            _, state = lax.while_loop(lambda c: c[0], body, (due, state))
+            state = ops.at_most_once(due, lambda st, o: _apply_update(cfg, sparams, st, o), state, obs,
+                                     name="steam_update")
 
         same_goal = jnp.all(state.goals == obs.goals, axis=-1)  # (N,)
         fields = obs.fields

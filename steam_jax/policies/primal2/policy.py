@@ -32,9 +32,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 from flax import struct
-from jax import lax
 
-from steam_jax import cost2go
+from steam_jax import cost2go, ops
 from steam_jax.policies.base import Policy
 from steam_jax.policies.checkpoints import REPO_CHECKPOINTS, find_default_checkpoint
 from steam_jax.types import Array
@@ -111,13 +110,11 @@ class Primal2State:
 def _next_goal_fields(obs, next_goals, has_next, state):
     need = has_next & jnp.any(next_goals != state.next_goals, axis=-1)
 
-    def body(c):  # runs at most once: a lax.cond would become a select (BFS every step) under vmap
-        _, nf = c
-        new = cost2go.distance_fields(obs.obstacles, next_goals)
-        return jnp.zeros((), bool), jnp.where(need[:, None, None], new, nf)
+    def refresh(nf, obstacles, goals):  # a BFS only on the steps where some agent's next goal changed
+        return jnp.where(need[:, None, None], cost2go.distance_fields(obstacles, goals), nf)
 
-    _, nf = lax.while_loop(lambda c: c[0], body, (jnp.any(need), state.next_fields))
-    return nf
+    return ops.at_most_once(jnp.any(need), refresh, state.next_fields, obs.obstacles, next_goals,
+                            name="primal2_next_fields")
 
 
 def observe_step(obs, state):
