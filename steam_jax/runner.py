@@ -16,7 +16,8 @@ Per step::
     state          = new_state
 
 The cost-to-go cache ``fields`` (unit BFS to each agent's current goal) is computed at reset and, in
-lifelong mode, recomputed when some goal changed (``lax.cond``: no BFS on steps without arrivals).
+lifelong mode, recomputed when some goal changed (``ops.at_most_once``: batched too, no BFS on steps
+without arrivals).
 
 Action filters (e.g. ``steam_jax.shields``) are duck-typed objects with ``init(fparams, obs, key) ->
 fstate``, ``apply(fparams, fstate, obs, logits, actions, key) -> (actions, fstate)`` and ``params``
@@ -39,7 +40,7 @@ import numpy as np
 from flax import struct
 from jax import lax
 
-from steam_jax import cost2go, env, metrics
+from steam_jax import cost2go, env, metrics, ops
 from steam_jax.policies.base import Policy, resolve_action_mode, select_actions
 from steam_jax.types import Array, EnvState, Observation, PRNGKey, Task
 
@@ -95,11 +96,10 @@ def next_goals(state: EnvState) -> Array:
 def _refresh_fields(old_goals: Array, state: EnvState, fields: Array) -> Array:
     changed = jnp.any(old_goals != state.goals, axis=-1)  # (N,)
 
-    def recompute(_):
-        new = cost2go.distance_fields(state.obstacles, state.goals)
-        return jnp.where(changed[:, None, None], new, fields)
+    def recompute(f, obstacles, goals):
+        return jnp.where(changed[:, None, None], cost2go.distance_fields(obstacles, goals), f)
 
-    return lax.cond(jnp.any(changed), recompute, lambda _: fields, None)
+    return ops.at_most_once(jnp.any(changed), recompute, fields, state.obstacles, state.goals, name="refresh_fields")
 
 
 @struct.dataclass

@@ -116,3 +116,22 @@ def test_sweep_rollout_over_params(greedy):
     assert out.metrics["SoC"].shape == (3, 2)
     # argmax of beta * drop does not depend on beta > 0
     np.testing.assert_array_equal(np.asarray(out.metrics["SoC"][0]), np.asarray(out.metrics["SoC"][2]))
+
+
+def test_lifelong_batch_refreshes_fields_only_inside_the_guard(greedy):
+    """Lifelong (restart) episodes recompute the cost-to-go cache after arrivals; batched, the BFS stays
+    guarded in the compiled program and the batch equals the episodes run one by one."""
+    from hlo_loops import hoisted_loops  # tests/ helper
+    from steam_jax import tasks as tasks_lib
+
+    cfg = env.EnvConfig(on_target="restart", max_episode_steps=12)
+    rng = np.random.default_rng(5)
+    tasks = [tasks_lib.sample_task(jax.random.PRNGKey(i), rng.random((8, 8)) < 0.15, 5, num_goals=3) for i in range(2)]
+    batch, keys = stack_tasks(tasks), jax.random.split(jax.random.PRNGKey(0), 2)
+    fn = jax.jit(lambda p, t, k: runner.batch_rollout(cfg, greedy, p, t, k).metrics)
+    out = fn(greedy.params, batch, keys)
+    for i, t in enumerate(tasks):
+        one = runner.rollout(cfg, greedy, greedy.params, t, keys[i]).metrics
+        for k in one:  # float means may round differently batched
+            np.testing.assert_allclose(np.asarray(out[k][i]), np.asarray(one[k]), rtol=1e-6)
+    assert hoisted_loops(fn.lower(greedy.params, batch, keys).compile().as_text(), "refresh_fields") == []
