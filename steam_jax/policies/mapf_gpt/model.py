@@ -58,9 +58,10 @@ VOCAB_SIZE = 67
 BLOCK_SIZE = 256
 NUM_ACTIONS = 5
 #: ``chunk_size=None`` picks this per backend: small chunks keep one chunk's attention tensor
-#: (chunk x heads x 256 x 256 floats) cache-friendly on CPU; accelerators want large batches.
+#: (chunk x heads x 256 x 256 floats) cache-friendly on CPU (4-8 beat 16-64 by 3-12 % at the 2M and 6M
+#: shapes, experiments/results/mapf_gpt.md); accelerators want large batches.
 DEFAULT_CHUNK_SIZE = None
-_AUTO_CHUNK = {"cpu": 16}
+_AUTO_CHUNK = {"cpu": 8}
 _AUTO_CHUNK_ACCEL = 512
 
 
@@ -77,7 +78,7 @@ def resolve_bf16_dot(bf16_dot=None) -> str:
 
 
 def resolve_chunk_size(chunk_size=None) -> int:
-    """``None`` -> 16 on CPU, 512 on GPU/TPU; otherwise validate a positive int."""
+    """``None`` -> 8 on CPU, 512 on GPU/TPU; otherwise validate a positive int."""
     if chunk_size is None:
         return _AUTO_CHUNK.get(jax.default_backend(), _AUTO_CHUNK_ACCEL)
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) or chunk_size <= 0:
@@ -454,7 +455,7 @@ def apply(config, params, tokens, *, chunk_size: int | None = DEFAULT_CHUNK_SIZE
       params: param tree (from :func:`init_params`, :func:`load_checkpoint` or the converter).
       tokens: (B, 256) int32 ids in 0..66 (checked host-side when concrete).
       chunk_size: static; batches larger than this run as ``ceil(B/chunk)`` chunks in ``lax.map``
-        (None: 16 on CPU, 512 on accelerators).
+        (None: 8 on CPU, 512 on accelerators).
       dtype: 'float32' (default) or 'bfloat16' matmul compute.
       bf16_dot: static; 'f32-out', 'bf16-out' or None (this stack's fast form; see the module docstring).
     Returns:

@@ -60,7 +60,7 @@ def make_mapf_gpt_policy(config, params, *, variant: str = "inference",
       config: GPTConfig or name ('2M', '6M', '85M').
       params: param tree matching ``config`` (checked here); they become ``policy.params`` (traced).
       variant: tokenizer neighbour selection, 'inference' (official HEAD) or 'training'.
-      chunk_size: sequences per forward chunk (static); None = 16 on CPU, 512 on accelerators.
+      chunk_size: sequences per forward chunk (static); None = 8 on CPU, 512 on accelerators.
       dtype: 'float32' or 'bfloat16' matmul compute.
     Returns:
       ``Policy`` with ``init(params, obs, key) -> history (N, 5)`` and
