@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import jax.numpy as jnp
 from flax import struct
 
+from steam_jax._checks import check_at_least
 from steam_jax.env import ON_TARGET_MODES
 
 _TEMPORAL_POINTS = ("residual", "all")
@@ -157,13 +158,6 @@ def _check_nonneg(name, value):
         raise ValueError(f"SteamConfig.{name} must be >= 0, got {value!r}")
 
 
-def _check_int(name, value, low):
-    if not isinstance(value, int) or isinstance(value, bool):
-        raise ValueError(f"SteamConfig.{name} must be an int, got {value!r}")
-    if value < low:
-        raise ValueError(f"SteamConfig.{name} must be >= {low}, got {value!r}")
-
-
 def validate_config(cfg: SteamConfig) -> None:
     """Raise ``ValueError`` naming the first invalid field."""
     for name in ("alpha", "gamma_time", "gamma_dist", "phi_scale", "tie_margin"):
@@ -172,20 +166,15 @@ def validate_config(cfg: SteamConfig) -> None:
         _check_nonneg(name, getattr(cfg, name))
         if getattr(cfg, name) <= 0:
             raise ValueError(f"SteamConfig.{name} must be > 0, got {getattr(cfg, name)!r}")
-    _check_int("update_interval", cfg.update_interval, 1)
     if cfg.horizon != "full":
         if isinstance(cfg.horizon, str):
             raise ValueError(f"SteamConfig.horizon must be an int >= 1 or 'full', got {cfg.horizon!r}")
-        _check_int("horizon", cfg.horizon, 1)
-    _check_int("episode_steps", cfg.episode_steps, 1)
-    _check_int("max_points", cfg.max_points, 1)
-    _check_int("pair_group", cfg.pair_group, 2)
-    _check_int("window", cfg.window, 0)
-    _check_int("cover_exact_limit", cfg.cover_exact_limit, 0)
+        check_at_least(cfg, 1, ("horizon",), integer=True)
+    check_at_least(cfg, 1, ("update_interval", "episode_steps", "max_points", "max_delayed", "max_rerouted"), integer=True)
+    check_at_least(cfg, 2, ("pair_group",), integer=True)
+    check_at_least(cfg, 0, ("window", "cover_exact_limit"), integer=True)
     if cfg.cover_exact_limit > 16:
         raise ValueError(f"SteamConfig.cover_exact_limit must be <= 16 (2**limit subsets), got {cfg.cover_exact_limit}")
-    _check_int("max_delayed", cfg.max_delayed, 1)
-    _check_int("max_rerouted", cfg.max_rerouted, 1)
     for name in ("spatial", "temporal", "emergent", "detect_swaps", "temporal_aging"):
         if not isinstance(getattr(cfg, name), bool):
             raise ValueError(f"SteamConfig.{name} must be a bool, got {getattr(cfg, name)!r}")

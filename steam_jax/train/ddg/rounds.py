@@ -53,6 +53,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from steam_jax._checks import check_at_least, check_choice, check_positive, check_range, counts
 from steam_jax._io import atomic_write, atomic_write_json
 from steam_jax.train import core, shards
 from steam_jax.train import data as data_lib
@@ -141,39 +142,19 @@ class DDGConfig(core.Config):
     pad_to: int = 21
 
     def __post_init__(self):
-        object.__setattr__(self, "agents", tuple(int(a) for a in self.agents))
-        object.__setattr__(self, "eval_agents", tuple(int(a) for a in self.eval_agents))
-        positive = ("episodes_per_round", "max_episode_steps", "rollout_chunk", "window", "workers",
-                    "steps_per_round", "eval_episodes", "eval_chunk")
-        for k in positive:
-            if int(getattr(self, k)) < 1:
-                raise ValueError(f"DDGConfig.{k} must be >= 1, got {getattr(self, k)}")
-        if not self.agents or min(self.agents) < 1 or not self.eval_agents or min(self.eval_agents) < 1:
-            raise ValueError(f"DDGConfig: agent counts must be positive, got {self.agents} / {self.eval_agents}")
+        counts(self, "agents")
+        counts(self, "eval_agents")
+        check_at_least(self, 1, ("episodes_per_round", "max_episode_steps", "rollout_chunk", "window", "workers",
+                                 "steps_per_round", "eval_episodes", "eval_chunk"))
         if self.window >= self.max_episode_steps:
             raise ValueError(f"DDGConfig.window={self.window} must be < max_episode_steps={self.max_episode_steps}")
-        if self.action_mode not in ("argmax", "sample"):
-            raise ValueError(f"DDGConfig.action_mode must be 'argmax' or 'sample', got {self.action_mode!r}")
-        if self.detector not in ("gap", "progress"):
-            raise ValueError(f"DDGConfig.detector must be 'gap' or 'progress', got {self.detector!r}")
-        if self.probe_refine_iters < 0 or self.label_refine_iters < 0:
-            raise ValueError("DDGConfig: probe_refine_iters and label_refine_iters must be >= 0")
-        if self.rollout_dtype not in ("float32", "bfloat16"):
-            raise ValueError(f"DDGConfig.rollout_dtype must be 'float32' or 'bfloat16', got {self.rollout_dtype!r}")
-        if not self.temperature > 0:
-            raise ValueError("DDGConfig.temperature must be > 0")
-        if not 0.0 <= self.maze_fraction <= 1.0:
-            raise ValueError(f"DDGConfig.maze_fraction must be in [0, 1], got {self.maze_fraction}")
-        if not 0.0 < self.new_fraction <= 1.0:
-            raise ValueError(f"DDGConfig.new_fraction must be in (0, 1], got {self.new_fraction}")
-        if self.label_steps < 0 or self.min_gain < 0 or self.time_limit <= 0 or self.lr <= 0:
-            raise ValueError("DDGConfig: label_steps and min_gain must be >= 0, time_limit and lr > 0")
-        for k in ("map_seed_offset", "eval_map_seed_offset"):
-            if getattr(self, k) < 128:
-                raise ValueError(f"DDGConfig.{k}={getattr(self, k)} overlaps the benchmark's map seeds "
-                                 "0..127; use 128 or more")
-        if self.pad_to < 21:
-            raise ValueError("DDGConfig.pad_to must be >= 21 (largest generated side)")
+        check_choice(self, "action_mode", ("argmax", "sample"))
+        check_choice(self, "detector", ("gap", "progress"))
+        check_choice(self, "rollout_dtype", ("float32", "bfloat16"))
+        check_at_least(self, 0, ("probe_refine_iters", "label_refine_iters", "label_steps", "min_gain"))
+        check_positive(self, ("temperature", "time_limit", "lr"))
+        check_range(self, "new_fraction", 0.0, 1.0, low_open=True)
+        data_lib.check_maps(self, ("map_seed_offset", "eval_map_seed_offset"))
 
     def map_config(self, offset: int) -> data_lib.DataConfig:
         """The ``DataConfig`` whose ``instance_for`` makes this run's maps from seed ``offset`` on."""
