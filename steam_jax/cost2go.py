@@ -150,12 +150,36 @@ def _bfs_planes(free: Array, front: Array, nbits: int, max_depth: int | None):
     return visited, planes
 
 
+def _bfs_planes_staged(free: Array, front: Array, nbits: int, max_depth: int | None, active: Array):
+    """``_bfs_planes`` for sources that finish at different depths (or not at all: ``active`` (N,)
+    False), with finished ones dropped from the work (``staged_while``). Same (visited, planes) for
+    the active sources; an inactive source's field is empty (all +inf)."""
+    n, h, wp = front.shape
+    per_item = free.shape[0] == n and n > 1
+    limit = h * wp * 32 if max_depth is None else int(max_depth)
+    bit = jnp.arange(nbits, dtype=jnp.uint32).reshape((1, nbits, 1, 1))
+    front = jnp.where(active[:, None, None], front, jnp.uint32(0))
+
+    def step(items, alive, k):
+        front, visited, planes, fr = items
+        nf = dilate4_packed(front) & (fr if per_item else free) & ~visited
+        nf = jnp.where(alive[:, None, None], nf, jnp.uint32(0))
+        ones = jnp.uint32(0) - ((jnp.uint32(k + 1) >> bit) & jnp.uint32(1))  # every live source is at depth k
+        return (nf, visited | nf, planes | (nf[:, None] & ones), fr), jnp.any(nf != 0, axis=(1, 2)) & (k + 1 < limit), k + 1
+
+    planes = jnp.zeros((n, nbits, h, wp), jnp.uint32)
+    fr = free if per_item else jnp.zeros((n, 0, 0), jnp.uint32)
+    alive = jnp.any(front != 0, axis=(1, 2)) & (limit > 0)
+    (_, visited, planes, _), _, _ = staged_while(step, (front, front, planes, fr), alive, jnp.int32(0))
+    return visited, jnp.moveaxis(planes, 1, 0)
+
+
 def _planes_to_float(visited: Array, planes: Array, w: int) -> Array:
     dist = sum(unpack_cols(planes[b], w) << jnp.uint32(b) for b in range(planes.shape[0]))
     return jnp.where(unpack_cols(visited, w) != 0, dist.astype(jnp.float32), UNREACHABLE)
 
 
-def bfs_fields(obstacles: Array, sources: Array, max_depth: int | None = None) -> Array:
+def bfs_fields(obstacles: Array, sources: Array, max_depth: int | None = None, active: Array | None = None) -> Array:
     """Unit-cost 4-connected BFS distance from each source cell (the shared engine).
 
     Args:
@@ -163,6 +187,8 @@ def bfs_fields(obstacles: Array, sources: Array, max_depth: int | None = None) -
       sources: (N, 2) int32 (row, col); a source on an obstacle gives an all-``inf`` field.
       max_depth: static; ``None`` runs the wavefront to exhaustion (``lax.while_loop``), an int
         stops after that many layers (``lax.fori_loop``; cells farther away hold ``inf``).
+      active: optional (N,) bool: only those sources are searched (the other fields are all ``inf``),
+        and a search that is done (exhausted or at ``max_depth``) stops costing (``staged_while``).
     Returns:
       (N, H, W) float32 distances, ``UNREACHABLE`` (+inf) where not reached.
 
@@ -175,17 +201,26 @@ def bfs_fields(obstacles: Array, sources: Array, max_depth: int | None = None) -
     deepest = h * w - 1 if max_depth is None else int(max_depth)
     free = pack_cols(~obstacles)[None]  # (1, H, Wp)
     front = packed_onehot(sources.shape[0], h, free.shape[-1], sources) & free
-    visited, planes = _bfs_planes(free, front, max(1, deepest.bit_length()), max_depth)
+    nbits = max(1, deepest.bit_length())
+    if active is None:
+        visited, planes = _bfs_planes(free, front, nbits, max_depth)
+    else:
+        visited, planes = _bfs_planes_staged(free, front, nbits, max_depth, active)
     return _planes_to_float(visited, planes, w)
 
 
-def masked_bfs_fields(free: Array, sources: Array) -> Array:
+def masked_bfs_fields(free: Array, sources: Array, active: Array | None = None) -> Array:
     """Unit BFS from ``sources[i]`` within its own cell mask ``free[i]``: (N, H, W) bool -> (N, H, W) float32
-    (``inf`` where not reached; a source outside its mask gives an all-``inf`` field)."""
+    (``inf`` where not reached; a source outside its mask gives an all-``inf`` field). ``active`` (N,):
+    only those fields are searched (the others are all ``inf``), and each stops costing once done."""
     n, h, w = free.shape
     fp = pack_cols(free)
     front = packed_onehot(n, h, fp.shape[-1], sources) & fp
-    visited, planes = _bfs_planes(fp, front, max(1, (h * w - 1).bit_length()), None)
+    nbits = max(1, (h * w - 1).bit_length())
+    if active is None:
+        visited, planes = _bfs_planes(fp, front, nbits, None)
+    else:
+        visited, planes = _bfs_planes_staged(fp, front, nbits, None, active)
     return _planes_to_float(visited, planes, w)
 
 
@@ -230,7 +265,7 @@ def weighted_distance_fields(obstacles: Array, goals: Array, weights: Array, act
     goal = _goal_onehot(obstacles.shape, goals, free) & on[:, None, None]
     w = jnp.where(free[None], weights.astype(jnp.float32), UNREACHABLE)
     unit = free[None] & (w == 1.0) & on[:, None, None]
-    upper = masked_bfs_fields(unit, goals)  # all inf when the goal's own weight is not 1
+    upper = masked_bfs_fields(unit, goals, on)  # all inf when the goal's own weight is not 1
     dist0 = jnp.where(goal, 0.0, upper).astype(jnp.float32)
 
     def step(items, alive, _):

@@ -323,3 +323,24 @@ def test_successor_table_never_enters_a_wall_with_a_finite_value():
         pos = pos + jnp.asarray(MOVES_NP)[cost2go.greedy_actions(jnp.asarray(f), jnp.asarray(o), pos)]
         ref.append(tuple(np.asarray(pos)[0]))
     assert [tuple(x) for x in got] == ref and (1, 1) not in ref
+
+
+def test_searching_only_active_sources_keeps_their_fields():
+    """``active`` (the staged BFS): the active sources' fields are the plain ones bit for bit, with and
+    without a depth cut and within per-source masks; inactive ones come back all +inf."""
+    for seed, (h, w) in enumerate([(12, 12), (9, 37), (20, 70)]):
+        rng = np.random.default_rng(seed)
+        obst = jnp.asarray(rng.random((h, w)) < 0.3)
+        free = np.argwhere(~np.asarray(obst))
+        src = jnp.asarray(free[rng.choice(len(free), 10)], jnp.int32)
+        act = rng.random(10) < 0.6
+        for depth in (None, 3, 17):
+            plain = np.asarray(cost2go.bfs_fields(obst, src, depth))
+            got = np.asarray(jax.jit(cost2go.bfs_fields, static_argnums=2)(obst, src, depth, jnp.asarray(act)))
+            np.testing.assert_array_equal(got[act], plain[act])
+            assert np.isinf(got[~act]).all()
+        masks = jnp.asarray(rng.random((10, h, w)) < 0.8) & ~obst[None]
+        plain = np.asarray(cost2go.masked_bfs_fields(masks, src))
+        got = np.asarray(jax.jit(cost2go.masked_bfs_fields)(masks, src, jnp.asarray(act)))
+        np.testing.assert_array_equal(got[act], plain[act])
+        assert np.isinf(got[~act]).all() and np.isfinite(got[act]).sum() > 20

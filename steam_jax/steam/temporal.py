@@ -22,14 +22,15 @@ from steam_jax.steam.vertex_cover import min_vertex_cover
 from steam_jax.types import Array
 
 
-def bounded_distance_fields(obstacles: Array, sources: Array, max_depth: int) -> Array:
+def bounded_distance_fields(obstacles: Array, sources: Array, max_depth: int, active: Array | None = None) -> Array:
     """Unit BFS distance from each source, cut at ``max_depth`` (+inf beyond; static depth).
 
     The temporal term only needs ``J(., v)`` around the agent: v is at most H steps ahead on its
     path and the agent moves at most ``update_interval`` cells before the next update, so a BFS of
-    depth ``H + update_interval + 1`` gives exactly the values that can be read.
+    depth ``H + update_interval + 1`` gives exactly the values that can be read. ``active``: only
+    the slots in use are searched (the others are all +inf and never read).
     """
-    return cost2go.bfs_fields(obstacles, sources, max_depth)
+    return cost2go.bfs_fields(obstacles, sources, max_depth, active)
 
 
 def earliest_points(num_agents: int, agents: Array, h: Array, residual: Array, paths: Array):
@@ -82,7 +83,7 @@ def select_delayed(
     slot = jnp.full((num_agents,), -1, jnp.int32).at[jnp.where(slot_ok, idx, num_agents)].set(
         jnp.arange(s, dtype=jnp.int32), mode="drop"
     )
-    vfields = bounded_distance_fields(obstacles, cell[idx], max_depth)
+    vfields = bounded_distance_fields(obstacles, cell[idx], max_depth, slot_ok)
     return {
         "cover": cover,
         "cover_exact": exact,
