@@ -87,9 +87,20 @@ def _steam_config(args):
         episode_steps=getattr(args, "max_steps", 128),
         on_target=getattr(args, "on_target", "nothing"),  # the env's: 'finish' removes predicted arrivals
         **{k: v for k, v in (("horizon", args.steam_horizon), ("parked_agents", args.steam_parked),
-                             ("corrected_field", args.steam_field), ("pair_group", args.steam_pair_group))
+                             ("corrected_field", args.steam_field), ("pair_group", args.steam_pair_group),
+                             ("max_rerouted", args.steam_max_rerouted), ("max_delayed", args.steam_max_delayed))
            if v is not None},
     )
+
+
+def _size_arg(text: str):
+    """A STEAM buffer size: an int, or 'auto' (sized from the number of agents, see SteamConfig.sizes)."""
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an int or 'auto', got {text!r}") from None
 
 
 def _horizon_arg(text: str):
@@ -543,10 +554,14 @@ def _add_common(e) -> None:
                          "(default: SteamConfig's, include)")
     st.add_argument("--steam-field", choices=["enter", "exit"], default=None,
                     help="form of the corrected cost-to-go, docs/steam.md (default: SteamConfig's, exit)")
-    st.add_argument("--steam-pair-group", type=int, default=None,
-                    help="agents sharing a (cell, h) paired by the window scan (static; default: SteamConfig's, 4)")
-    st.add_argument("--steam-max-points", type=int, default=128,
-                    help="congestion-point buffer K (static; default: %(default)s)")
+    st.add_argument("--steam-pair-group", type=_size_arg, default=None,
+                    help="agents sharing a (cell, h) paired by the window scan, or auto (static; default: SteamConfig's, 4)")
+    st.add_argument("--steam-max-points", type=_size_arg, default=128,
+                    help="congestion-point buffer K, or auto = 16 per agent (static; default: %(default)s)")
+    st.add_argument("--steam-max-rerouted", type=_size_arg, default=None,
+                    help="re-routed fields per update, or auto = every agent (static; default: SteamConfig's, 64)")
+    st.add_argument("--steam-max-delayed", type=_size_arg, default=None,
+                    help="delay slots per update, or auto = every agent (static; default: SteamConfig's, 16)")
     st.add_argument("--steam-window", type=int, default=5,
                     help="emergent neighbourhood radius, Chebyshev (default: %(default)s)")
     st.add_argument("--steam-swaps", action="store_true", help="also predict edge-swap conflicts (default: off, as the paper)")

@@ -65,6 +65,23 @@ def test_counters_of_one_update_by_hand():
     assert report.steam_warnings([{"algorithm": "a", "env_grid_search": {"num_agents": 4}, "metrics": c}]) == []
 
 
+def test_auto_sizes_drop_nothing_on_the_hand_scene():
+    """The hand scene above with every buffer 'auto': pair_group = min(N, 16) = 6 >= N forms all 21
+    pairs, K = 16 N = 96 keeps them, and N delay slots leave no cover member without a delay."""
+    auto = dict(max_points="auto", pair_group="auto", max_rerouted="auto", max_delayed="auto")
+    cfg = SteamConfig(spatial=False, emergent=False, horizon=2, **auto)
+    assert cfg.sizes(6) == (96, 6, 6, 6) and cfg.sizes(160) == (2560, 16, 160, 160)
+    assert SteamConfig().sizes(160) == (128, 4, 64, 16)  # fixed sizes stay as given
+    c, diag = _one_update_counters(cfg, np.zeros((5, 5), bool), [(1, 2), (3, 2), (2, 1), (2, 3), (0, 2), (2, 0)],
+                                   [(2, 2)] * 6)
+    assert int(diag.cover_size) >= 3
+    assert c == {"steam_points_found": 21, "steam_points_kept": 21, "steam_reroutes_dropped": 0,
+                 "steam_delays_dropped": 0, "steam_pairs_unformed": 0}
+    for bad in ({"max_points": "many"}, {"max_rerouted": 0}, {"pair_group": 1}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            SteamConfig(**bad)
+
+
 CFG = EnvConfig("soft", "nothing", 24, 5)
 # small buffers, and every point sent to the cover, so that every kind of drop happens on this cell
 SMALL = SteamConfig(max_points=4, pair_group=2, max_rerouted=1, max_delayed=1, temporal_points="all", episode_steps=24)

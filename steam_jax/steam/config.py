@@ -17,6 +17,10 @@ from flax import struct
 from steam_jax._checks import check_at_least
 from steam_jax.env import ON_TARGET_MODES
 
+#: ``'auto'`` buffer sizes (``SteamConfig.sizes``)
+AUTO_POINTS_PER_AGENT = 16
+AUTO_PAIR_GROUP = 16
+
 _TEMPORAL_POINTS = ("residual", "all")
 _PHI = ("square", "linear")
 _PARKED = ("include", "exclude")
@@ -56,9 +60,11 @@ class SteamConfig:
         spatial and temporal modules.
       max_points: K, congestion points kept per update, earliest first (by offset h, then vertex
         before swap conflicts, then agent ids); the rest are counted in ``diagnostics.overflow``.
+        ``'auto'``: ``AUTO_POINTS_PER_AGENT * N`` (see ``sizes``).
       pair_group: agents that share a (cell, h) are paired by a sorted-window scan over this many
         agents; pairs beyond it (more than ``pair_group`` agents on one cell at one offset) are never
         formed and are counted in ``diagnostics.unpaired``. ``pair_group >= N`` forms every pair.
+        ``'auto'``: ``min(N, AUTO_PAIR_GROUP)``.
       parked_agents: agents standing on their goal (active, under ``on_target='nothing'``).
         'include' (default, the paper: an agent at its goal "remains at the goal" in the prediction):
         they take part in points, so a mover predicted to pass through a parked agent is probed and
@@ -79,8 +85,10 @@ class SteamConfig:
         update) and the delay is dropped once it falls below 1; False keeps h fixed until the next update.
       max_delayed: static slot count for delayed agents (their distance-to-v field is stored); the most
         urgent cover members (smallest h, then lowest id) get one, the rest are counted in ``diagnostics.delayed_overflow``.
+        ``'auto'``: N (no delay is ever dropped).
       max_rerouted: static number of agents whose weighted field is recomputed per update (earliest
         intervention first); the rest keep the static field and are counted in ``diagnostics.rerouted_dropped``.
+        ``'auto'``: N (no re-route is ever dropped). Slots without an agent cost nothing.
       cover_exact_limit: after kernelisation, a residual conflict graph with at most this many
         vertices is solved exactly by enumeration (2**limit subsets); larger ones fall back to greedy
         max-degree (recorded in ``diagnostics.cover_exact``).
@@ -101,16 +109,16 @@ class SteamConfig:
     horizon: int | str = "full"
     episode_steps: int = 128
     on_target: str = "nothing"
-    max_points: int = 128
-    pair_group: int = 4
+    max_points: int | str = 128
+    pair_group: int | str = 4
     parked_agents: str = "include"
     corrected_field: str = "exit"
     window: int = 5
     detect_swaps: bool = False
     temporal_points: str = "residual"
     temporal_aging: bool = True
-    max_delayed: int = 16
-    max_rerouted: int = 64
+    max_delayed: int | str = 16
+    max_rerouted: int | str = 64
     cover_exact_limit: int = 10
     phi: str = "square"
 
@@ -129,6 +137,19 @@ class SteamConfig:
     @property
     def full_horizon(self) -> bool:
         return self.horizon == "full"
+
+    def sizes(self, num_agents: int) -> tuple[int, int, int, int]:
+        """The static buffer sizes ``(max_points, pair_group, max_rerouted, max_delayed)`` for N agents,
+        with ``'auto'`` resolved: every re-route and delay (N each), ``min(N, AUTO_PAIR_GROUP)`` agents
+        per (cell, offset) and ``AUTO_POINTS_PER_AGENT * N`` points. The auto sizes are chosen from the
+        measured counts on the densest cells of the STEAM paper's Table I (experiments/RESULTS.md);
+        what they still drop is counted in the diagnostics and in every evaluation record."""
+        n = int(num_agents)
+        k = AUTO_POINTS_PER_AGENT * n if self.max_points == "auto" else self.max_points
+        g = min(n, AUTO_PAIR_GROUP) if self.pair_group == "auto" else self.pair_group
+        r = n if self.max_rerouted == "auto" else self.max_rerouted
+        d = n if self.max_delayed == "auto" else self.max_delayed
+        return max(1, k), max(2, g), max(1, r), max(1, d)
 
     def resolved_horizon(self, map_shape) -> int:
         """The static number of predicted steps H on a map of ``map_shape`` (see ``horizon``)."""
@@ -170,8 +191,12 @@ def validate_config(cfg: SteamConfig) -> None:
         if isinstance(cfg.horizon, str):
             raise ValueError(f"SteamConfig.horizon must be an int >= 1 or 'full', got {cfg.horizon!r}")
         check_at_least(cfg, 1, ("horizon",), integer=True)
-    check_at_least(cfg, 1, ("update_interval", "episode_steps", "max_points", "max_delayed", "max_rerouted"), integer=True)
-    check_at_least(cfg, 2, ("pair_group",), integer=True)
+    check_at_least(cfg, 1, ("update_interval", "episode_steps"), integer=True)
+    for name, low in (("max_points", 1), ("max_delayed", 1), ("max_rerouted", 1), ("pair_group", 2)):
+        if getattr(cfg, name) != "auto":
+            if isinstance(getattr(cfg, name), str):
+                raise ValueError(f"SteamConfig.{name} must be an int >= {low} or 'auto', got {getattr(cfg, name)!r}")
+            check_at_least(cfg, low, (name,), integer=True)
     check_at_least(cfg, 0, ("window", "cover_exact_limit"), integer=True)
     if cfg.cover_exact_limit > 16:
         raise ValueError(f"SteamConfig.cover_exact_limit must be <= 16 (2**limit subsets), got {cfg.cover_exact_limit}")

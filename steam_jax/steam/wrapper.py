@@ -112,11 +112,12 @@ class SteamState:
 
 
 def _num_slots(cfg: SteamConfig, n: int) -> int:
-    return max(1, min(cfg.max_delayed, cfg.max_points, n))
+    k, _, _, d = cfg.sizes(n)
+    return max(1, min(d, k, n))
 
 
 def _empty_diag(cfg: SteamConfig, n: int) -> SteamDiagnostics:
-    k = cfg.max_points
+    k = cfg.sizes(n)[0]
     zi = jnp.int32(0)
     pts = CongestionPoints(
         agents=jnp.zeros((k, 2), jnp.int32),
@@ -165,7 +166,7 @@ def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) 
     """
     n = obs.positions.shape[0]
     hm, wm = obs.obstacles.shape
-    k = cfg.max_points
+    k, group, max_rerouted, _ = cfg.sizes(n)
     horizon = cfg.resolved_horizon((hm, wm))
     paths = predict_paths(obs.fields, obs.obstacles, obs.positions, horizon)
     # Parked: standing on the goal while still active (on_target='nothing'); see SteamConfig.parked_agents.
@@ -180,7 +181,7 @@ def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) 
         h_limit = jnp.where(left >= 1, left, horizon)
     # 'finish': an agent predicted to arrive leaves the map at that offset, as in POGEMA
     until = arrival_offsets(paths, obs.goals) if cfg.on_target == "finish" else None
-    pts = congestion_points(paths, in_points, wm, k, cfg.detect_swaps, cfg.pair_group, h_limit, hm * wm, until)
+    pts = congestion_points(paths, in_points, wm, k, cfg.detect_swaps, group, h_limit, hm * wm, until)
     out = {"points": pts, "paths": paths, "parked": parked}
 
     need_probe = cfg.spatial or cfg.temporal_points == "residual"
@@ -223,7 +224,7 @@ def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) 
             jnp.arange(k, dtype=jnp.int32), mode="drop"
         )  # earliest point first (points are sorted by h)
         fields, rerouted, dropped = sp_mod.corrected_fields(
-            obs.obstacles, obs.goals, obs.fields, pen, priority, min(n, k, cfg.max_rerouted), cfg.corrected_field
+            obs.obstacles, obs.goals, obs.fields, pen, priority, min(n, k, max_rerouted), cfg.corrected_field
         )
         out.update(fields=fields, penalties=pen, rerouted=rerouted, rerouted_dropped=dropped)
 

@@ -1,0 +1,112 @@
+"""STEAM with its buffers sized to the problem ('auto') against the fixed defaults, on the densest
+cells of the STEAM paper's Table I: what the fixed buffers drop, what processing everything costs
+(CPU seconds, peak memory) and what it changes (ISR / CSR, paired on the same episodes and keys).
+
+    python experiments/bench/steam_buffers.py --policy mapf-gpt --episodes 4
+    python experiments/bench/steam_buffers.py --policy greedy --cells maze160 --episodes 2
+
+Cells (``finish``, 256 steps, soft collisions, as the paper's PRIMAL2 protocol): ``maze160``, PRIMAL2
+mazes of side 40 (43x43) with 160 agents (``experiments/paper/primal2_protocol.py``'s maps), and
+``warehouse192``, the POGEMA ``wfi_warehouse`` with 192 agents. Arms: ``fixed`` (SteamConfig's
+defaults: K = 128, pair_group 4, 64 re-routes, 16 delays) and ``auto`` (all four 'auto'). Each
+(cell, arm) runs in its own process, so its peak resident memory is its own; the first chunk's
+compile is excluded from the CPU time (``evaluation`` records ``runtime`` after compiling).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+from pathlib import Path
+
+import _timing
+
+REPO = Path(__file__).resolve().parents[2]
+CELLS = {"maze160": ("dense_mazes", 160), "warehouse192": ("warehouse", 192)}
+AUTO = dict(max_points="auto", pair_group="auto", max_rerouted="auto", max_delayed="auto")
+STEPS = 256
+
+
+def _child(a) -> None:
+    import time
+
+    import numpy as np
+
+    sys.path.insert(0, str(REPO / "experiments" / "paper"))
+    import primal2_protocol  # the protocol's maps
+
+    from steam_jax import evaluation, steam
+    from steam_jax.env import EnvConfig
+    from steam_jax.policies.registry import make_policy
+
+    set_name, n = CELLS[a.cell]
+    env = EnvConfig("soft", "finish", STEPS, 5)
+    specs = primal2_protocol.cell_specs(set_name, n, a.episodes)
+    cfg = steam.SteamConfig(episode_steps=STEPS, on_target="finish", **(AUTO if a.arm == "auto" else {}))
+    pol = steam.wrap(make_policy(a.policy, max_episode_steps=STEPS), cfg)
+    t0 = time.process_time()
+    recs = evaluation.evaluate_policy(env, pol, pol.params, specs, algorithm=f"{a.policy}+steam-{a.arm}",
+                                      chunk_size=a.chunk, progress=False)
+    cpu = time.process_time() - t0
+    keep = ("ISR", "CSR", *steam.COUNTERS)
+    print(json.dumps({"cpu_s": cpu, "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                      "runtime_s": float(np.sum([r["metrics"].get("runtime", 0.0) for r in recs])),
+                      "sizes": cfg.sizes(n), "records": [{"env_grid_search": r["env_grid_search"],
+                                                          "metrics": {k: r["metrics"][k] for k in keep}} for r in recs]}))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", default="mapf-gpt", help="registered policy (default: %(default)s)")
+    ap.add_argument("--cells", default="maze160,warehouse192", help="comma-separated, of " + ", ".join(CELLS))
+    ap.add_argument("--episodes", type=int, default=4)
+    ap.add_argument("--chunk", type=int, default=4, help="episodes per jitted batch")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--cell", help=argparse.SUPPRESS)
+    ap.add_argument("--arm", help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.child:
+        _child(a)
+        return 0
+    cells = a.cells.split(",")
+    bad = [c for c in cells if c not in CELLS]
+    if bad or a.episodes < 1 or a.chunk < 1:
+        ap.error(f"unknown cells {bad}" if bad else "--episodes and --chunk must be >= 1")
+
+    from steam_jax import evaluation, report
+
+    print(_timing.provenance("steam_buffers", f"policy {a.policy}; {a.episodes} episodes per cell and arm, "
+                             f"{STEPS} steps, finish"))
+    rows = []
+    for cell in cells:
+        out = {}
+        for arm in ("fixed", "auto"):
+            cmd = [sys.executable, __file__, "--child", "--cell", cell, "--arm", arm, "--policy", a.policy,
+                   "--episodes", str(a.episodes), "--chunk", str(a.chunk)]
+            res = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
+            if res.returncode != 0:
+                raise RuntimeError(f"{cell}/{arm} failed:\n{res.stderr[-3000:]}")
+            out[arm] = json.loads(res.stdout.strip().splitlines()[-1])
+        for arm in ("fixed", "auto"):
+            o = out[arm]
+            tot = report.steam_counter_sums(o["records"])
+            isr = evaluation.mean_ci([r["metrics"]["ISR"] for r in o["records"]])
+            diff = "" if arm == "fixed" else report.format_diff(
+                evaluation.paired_differences(o["records"], out["fixed"]["records"], ("ISR",))["ISR"])
+            rows.append([cell, arm, "/".join(map(str, o["sizes"])), tot["steam_points_found"], tot["steam_points_kept"],
+                         tot["steam_reroutes_dropped"], tot["steam_delays_dropped"], tot["steam_pairs_unformed"],
+                         report.format_mean_ci(isr), diff,
+                         f"{sum(r['metrics']['CSR'] for r in o['records']):.0f}/{len(o['records'])}",
+                         f"{o['runtime_s']:.1f}", _timing.ratio(o["runtime_s"], out["fixed"]["runtime_s"]),
+                         f"{o['maxrss_mb']:.0f}"])
+    print(report.markdown_table(
+        ["cell", "arm", "K/group/re-routes/delays", "points found", "kept", "re-routes dropped", "delays dropped",
+         "pairs unformed", "ISR", "ISR auto - fixed (paired)", "solved", "rollout s", "/ fixed", "peak RSS MB"], rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
