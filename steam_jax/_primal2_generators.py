@@ -14,10 +14,11 @@ tuples: the official ``randint(x, x + 1)`` and ``uniform(x, x)`` are still calle
 same either way.
 
 What is shared with ``_toolbox_generators.maze_obstacles`` (pogema-toolbox's port of the same
-generator) is the walker's candidate cells (``maze_steps``) and the idea: the toolbox uses ``numpy.random.Generator``, renormalises its direction
-weights and keeps the previous direction after a failed first step, while PRIMAL2 draws the first
-step with ``randint`` until one succeeds and then uses fixed probabilities with ``choice``. No draw
-can be reused, so the two walks stay separate functions.
+generator) is the walker's candidate cells (``maze_steps``) and the idea: the toolbox uses
+``numpy.random.Generator``, renormalises its direction weights and keeps the previous direction
+after a failed first step, while PRIMAL2 draws the first step with ``randint`` until one succeeds and
+then uses fixed probabilities with ``choice``. No draw can be reused, so the two walks stay separate
+functions.
 
 Do not "simplify" the draws: ``randint`` for the seed cell (column first), ``randint`` for an undirected
 step, ``choice(n, p)`` for a directed one, with ``p`` computed by the same float expression.
