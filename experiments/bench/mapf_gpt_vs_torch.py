@@ -1,173 +1,481 @@
-"""MAPF-GPT policy speed on CPU: the Flax port against the official architecture in PyTorch with the
-same weights (the baseline), plus one full environment step (tokenize + forward + env step) split by
-stage.
+"""MAPF-GPT on CPU: steam_jax against the official MAPF-GPT code, the same tasks and weights.
 
-    python experiments/bench/mapf_gpt_vs_torch.py [--config 2M] [--batches 64 256 2048] [--agents 64]
+    python experiments/bench/mapf_gpt_vs_torch.py forward  [--config 2M] [--batches 32 256] [--official-src DIR]
+    python experiments/bench/mapf_gpt_vs_torch.py pipeline [--config 2M] [--episodes 8] [--agents 32]
+                                                           [--steps 8] [--official-src DIR] [--steam]
+    python experiments/bench/mapf_gpt_vs_torch.py profile  [--configs 2M 6M] [--chunk 16]
 
-The PyTorch side is tests/torch_reference.py (the architecture of MAPF-GPT, Andreychuk et al. 2025,
-github.com/CognitiveAISystems/MAPF-GPT, run in fp32 under torch.no_grad on the whole batch in one
-forward, as the official inference does; needs the [convert] extra). Weights are random (official
-init), converted with the project converter, so both compute the same logits; the script checks that
-before timing. Timings: ``_timing.measure``, torch and Flax interleaved, the least disturbed of
-``reps`` calls after the first (compile) call; batch 2048 runs once (it takes tens of seconds on 2 cores).
+``forward``: the network alone on one batch of random tokens. steam_jax (``model.apply``, each
+``--chunks`` size and ``--dtypes``) against torch: the official ``mapf_gpt/model.py`` when
+``--official-src`` names a checkout of github.com/CognitiveAISystems/MAPF-GPT (Andreychuk et al.
+2025), else tests/torch_reference.py (the same architecture), under ``torch.no_grad`` on the whole
+batch in one call, as the official inference runs it, once per ``--torch-threads`` count.
+
+``pipeline``: a whole evaluation. The official pipeline is pogema (``pogema_v0``, the installed
+pogema) plus the official ``MAPFGPTInference`` (its C++ tokenizer, torch forward and sampling),
+every episode stepped in lockstep through one ``act_batch`` per step (its batched form), and one
+episode after another with one ``act`` per step (as pogema-toolbox's ``run_episode`` plays them); it needs
+``--official-src`` and the checkout's own requirements (pybind11, cppimport, huggingface_hub)
+importable. steam_jax is one jitted ``runner.batch_rollout`` (BFS fields, tokenizer, network,
+sampling, env) over the same tasks (``pogema_bridge.task_from_grid_config``), and again over
+``--batched-episodes`` episodes in one batch; ``--steam`` adds steam_jax + STEAM. Tasks: the first
+maps of the MAPF-GPT 02-mazes set (``validation-mazes-seed-000...``), pogema seed 0, soft
+collisions, ``on_target='nothing'``, ``--steps`` steps. Rates are agent-steps (episodes x agents x
+steps executed) per second.
+
+``profile``: one policy step split into jitted parts at one chunk of ``--chunk`` sequences (the
+model's own functions: embedding, LayerNorm + fused qkv, head-major split, q.k, softmax, p.v,
+c_proj, LayerNorm + c_fc + GELU, MLP c_proj, head), the whole chunk, the ``lax.map`` chunk-size
+curve at ``--batch`` sequences, and the tokenizer on ``--episodes`` x ``--agents``; FLOPs, GFLOP/s
+and the fraction of ``--peak-gflops`` (one core).
+
+Weights are random (official init, ``model.init_params``; weights do not change the time), handed
+to torch through the project's exporter, so both sides compute the same logits: every mode checks
+that first. Timings: ``_timing.measure``, every arm once per round in turn (a torch arm sets its
+thread count first), compile and warm-up calls apart; medians over ``--rounds``, wall and process
+CPU time (all threads). The ratio is steam_jax over the best official thread count.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
+import math
 import os
 import sys
+import tempfile
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+import _timing
 
 REPO = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(REPO / "tests"))
 
-import _timing  # noqa: E402
-
-from steam_jax import cost2go  # noqa: E402
-from steam_jax.policies.mapf_gpt import get_config, make_mapf_gpt_policy  # noqa: E402
-from steam_jax.policies.mapf_gpt import model as gpt  # noqa: E402
-from steam_jax.policies.mapf_gpt.convert import state_dict_to_params, strip_prefix  # noqa: E402
+# one core, AVX2: 2 FMA units x 8 float32 lanes x 2 FLOP per cycle at the 2.45 GHz that /proc/cpuinfo
+# reports for the AMD EPYC VM (boost clocks would raise it; a large float32 GEMM reaches ~74 GFLOP/s)
+DEFAULT_PEAK_GFLOPS = 2.45 * 32
 
 
-def reps_for(batch):
-    return 3 if batch <= 64 else 2 if batch <= 256 else 1
-
-
-def bench_forward(cfg, batches, chunk_sizes, torch_threads):
-    import torch
-    import torch_reference as tr
-
-    torch.set_num_threads(torch_threads)
-    model = tr.make_model(cfg.n_layer, cfg.n_head, cfg.n_embd, seed=0)
-    sd = strip_prefix({k: v.numpy() for k, v in tr.official_checkpoint(model)["model"].items()})
-    params = jax.tree_util.tree_map(jnp.asarray, state_dict_to_params(sd, cfg))
-    rng = np.random.default_rng(0)
-
-    # correctness first (small batch)
-    toks = rng.integers(0, 67, (8, 256)).astype(np.int32)
-    with torch.no_grad():
-        want = model(torch.from_numpy(toks).long()).numpy()
-    got = np.asarray(gpt.apply(cfg, params, toks))
-    print(f"# parity check (8 seqs): max |flax - torch| = {np.abs(got - want).max():.2e}")
-
-    rows = []
-    for b in batches:
-        toks = rng.integers(0, 67, (b, 256)).astype(np.int32)
-        reps = reps_for(b)
-        tt, xt = torch.from_numpy(toks).long(), jnp.asarray(toks)
-
-        def torch_fwd():
-            with torch.no_grad():
-                model(tt)
-
-        fns = {"torch": torch_fwd}
-        for c in chunk_sizes:
-            compiled = jax.jit(lambda p, x, c=c: gpt.apply(cfg, p, x, chunk_size=c)).lower(params, xt).compile()
-            fns[f"flax_c{c}"] = lambda compiled=compiled: compiled(params, xt)
-        t = _timing.measure(fns, reps)
-        t_torch = t["torch"].wall_min
-        row = {"batch": b, "reps": reps, "torch_s": t_torch, **{f"{k}_s": v.wall_min for k, v in t.items() if k != "torch"}}
-        rows.append(row)
-        line = f"B={b:5d} reps={reps} torch {b / t_torch:7.1f} seq/s"
-        for c in chunk_sizes:
-            t = row[f"flax_c{c}_s"]
-            line += f" | flax chunk {c}: {b / t:7.1f} seq/s (x{t_torch / t:.2f} vs torch)"
-        print(line, flush=True)
-    return rows, params
-
-
-def bench_env_step(cfg, params, n_agents, chunk):
-    try:
-        from steam_jax import env as envmod
-        from steam_jax.tasks import sample_task
-    except ImportError as e:  # pragma: no cover
-        print(f"# env not available ({e}): timing tokenize + forward only")
-        envmod = None
-    rng = np.random.default_rng(1)
-    h = w = 32
-    obstacles = rng.random((h, w)) < 0.2
-    if envmod is not None:
-        task = sample_task(jax.random.PRNGKey(0), obstacles, n_agents)
-        env_cfg = envmod.EnvConfig()
-        state = jax.jit(envmod.reset, static_argnums=0)(env_cfg, task)
-        positions, goals, obs_j = state.positions, state.goals, state.obstacles
-    else:
-        free = np.argwhere(~obstacles)
-        sel = free[rng.choice(len(free), 2 * n_agents, replace=False)]
-        positions, goals, obs_j = jnp.asarray(sel[:n_agents]), jnp.asarray(sel[n_agents:]), jnp.asarray(obstacles)
-    fields = jax.jit(cost2go.distance_fields)(obs_j, goals)
-    hist = jnp.asarray(rng.integers(-1, 5, (n_agents, 5)), jnp.int32)
-    from steam_jax.policies.mapf_gpt.tokenizer import _tokenize
-
-    tok_j = jax.jit(lambda o, p, g, f, hh: _tokenize(o, p, g, f, hh, None, "inference"))
-    fwd_j = jax.jit(lambda prm, t: gpt._forward_chunked(gpt.MapfGPT(cfg), prm, t, chunk)[:, :5])
-    toks = tok_j(obs_j, positions, goals, fields, hist).block_until_ready()
-    logits = fwd_j(params, toks).block_until_ready()
-    t = _timing.measure({"tok": lambda: tok_j(obs_j, positions, goals, fields, hist), "fwd": lambda: fwd_j(params, toks)}, 3)
-    t_tok, t_fwd = t["tok"].wall_min, t["fwd"].wall_min
-    out = {"agents": n_agents, "map": f"{h}x{w} random 20%", "tokenize_s": t_tok, "forward_s": t_fwd}
-    if envmod is not None:
-        step_j = jax.jit(envmod.step, static_argnums=0)
-        acts = jnp.argmax(logits, -1).astype(jnp.int32)
-        out["env_step_s"] = _timing.measure({"step": lambda: step_j(env_cfg, state, acts)}, 5)["step"].wall_min
-        # the fused path the runner uses: policy.apply + select + env.step in one jitted function
-        pol = make_mapf_gpt_policy(cfg, params, chunk_size=chunk)
-        from steam_jax.runner import observation
-
-        def fused(prm, pst, st, last, key):
-            o = observation(st, fields, last)
-            lg, pst = pol.apply(prm, pst, o, key)
-            a = jnp.argmax(lg, -1).astype(jnp.int32)
-            st, _ = envmod.step(env_cfg, st, a)
-            return st, pst, a
-
-        fused_j = jax.jit(fused)
-        pst = pol.init(pol.params, observation(state, fields, hist[:, 0]), None)
-        key = jax.random.PRNGKey(0)
-        out["fused_step_s"] = _timing.measure({"fused": lambda: fused_j(pol.params, pst, state, hist[:, 0], key)},
-                                              3)["fused"].wall_min
+def forward_flops(cfg) -> dict:
+    """Multiply-add FLOPs (2 per MAC) of one 256-token sequence, by part, as model.py computes it:
+    the last block only for position 255 (its keys and values for all 256)."""
+    t, d, v, n = cfg.block_size, cfg.n_embd, cfg.vocab_size, cfg.n_layer
+    full = {"qkv": 2 * t * d * 3 * d, "q.k": 2 * t * t * d, "p.v": 2 * t * t * d, "c_proj": 2 * t * d * d,
+            "mlp": 2 * 2 * t * d * 4 * d}
+    last = {"qkv": 2 * t * d * 2 * d + 2 * d * d, "q.k": 2 * t * d, "p.v": 2 * t * d, "c_proj": 2 * d * d,
+            "mlp": 2 * 2 * d * 4 * d}
+    out = {k: (n - 1) * full[k] + last[k] for k in full}
+    out["head"] = 2 * d * v
+    out["total"] = sum(out.values())
     return out
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="2M")
-    ap.add_argument("--batches", type=int, nargs="+", default=[64, 256, 2048])
-    ap.add_argument("--chunks", type=int, nargs="+", default=[16, 64])
-    ap.add_argument("--agents", type=int, default=64)
-    ap.add_argument("--torch-threads", type=int, default=os.cpu_count())
-    args = ap.parse_args(argv)
-    cfg = get_config(args.config)
-    print(_timing.provenance("mapf_gpt_vs_torch", f"MAPF-GPT-{args.config} {cfg}"))
+# ----------------------------------------------------------------------------------------------------
+# weights on both sides
+# ----------------------------------------------------------------------------------------------------
+def _torch():
     try:
         import torch
+    except ImportError:  # pragma: no cover
+        raise SystemExit("torch is not installed (pip install -e '.[convert]')") from None
+    return torch
 
-        print(f"# torch {torch.__version__}, {args.torch_threads} threads")
-        rows, params = bench_forward(cfg, args.batches, args.chunks, args.torch_threads)
-    except ImportError:
-        print("# torch not installed: Flax only")
-        params = gpt.init_params(cfg, jax.random.PRNGKey(0))
-        rows = []
-    chunk = args.chunks[0]
-    if rows:  # pick the faster chunk at the largest batch for the env step
-        last = rows[-1]
-        chunk = min(args.chunks, key=lambda c: last[f"flax_c{c}_s"])
-    s = bench_env_step(cfg, params, args.agents, chunk)
-    print(f"# env step, {s['agents']} agents on {s['map']}, chunk {chunk}:")
-    print(f"  tokenize {s['tokenize_s'] * 1e3:8.2f} ms")
-    print(f"  forward  {s['forward_s'] * 1e3:8.2f} ms")
-    if "env_step_s" in s:
-        total = s["tokenize_s"] + s["forward_s"] + s["env_step_s"]
-        print(f"  env.step {s['env_step_s'] * 1e3:8.2f} ms")
-        print(f"  sum      {total * 1e3:8.2f} ms  (tokenize {s['tokenize_s'] / total:.1%}, forward "
-              f"{s['forward_s'] / total:.1%}, env {s['env_step_s'] / total:.1%})")
-        print(f"  fused policy.apply+env.step in one jit: {s['fused_step_s'] * 1e3:8.2f} ms")
+
+def _official_path(src):
+    src = Path(src).resolve()
+    if not (src / "mapf_gpt" / "model.py").is_file():
+        raise SystemExit(f"--official-src {src}: no mapf_gpt/model.py (a checkout of CognitiveAISystems/MAPF-GPT?)")
+    if str(src) not in sys.path:
+        sys.path.insert(0, str(src))
+    return src
+
+
+def make_weights(cfg, seed=0):
+    """Random flax params (official init) and the same weights as an official .pt payload."""
+    import jax
+
+    from steam_jax.policies.mapf_gpt import init_params
+    from steam_jax.policies.mapf_gpt.export import export_payload
+
+    params = init_params(cfg, jax.random.PRNGKey(seed))
+    return params, export_payload(cfg, params)
+
+
+def torch_model(payload, official_src):
+    """The torch network with ``payload``'s weights: the official ``GPT`` or tests/torch_reference."""
+    torch = _torch()
+    sd = {k: torch.as_tensor(v) if not isinstance(v, torch.Tensor) else v for k, v in payload["model"].items()}
+    a = payload["model_args"]
+    if official_src:
+        _official_path(official_src)
+        from mapf_gpt.model import GPT, GPTConfig
+
+        net = GPT(GPTConfig(**a))
+        net.load_state_dict(sd, strict=True)
+        return net.eval(), "official mapf_gpt/model.py"
+    sys.path.insert(0, str(REPO / "tests"))
+    import torch_reference as tr
+
+    net = tr.TorchMapfGPT(a["n_layer"], a["n_head"], a["n_embd"], a["vocab_size"], a["block_size"])
+    net.load_state_dict(sd, strict=True)
+    return net.eval(), "tests/torch_reference.py"
+
+
+def torch_logits(net, toks):
+    torch = _torch()
+    with torch.no_grad():
+        out = net(torch.from_numpy(toks).long())
+    out = out[0] if isinstance(out, tuple) else out  # the official GPT returns (logits (B, 1, V), loss)
+    return out.reshape(out.shape[0], -1).numpy()
+
+
+def _threads_fn(n, fn):
+    torch = _torch()
+
+    def run():
+        torch.set_num_threads(n)
+        return fn()
+
+    return run
+
+
+def _print_table(title, rows, t, unit_count, unit, base):
+    print(f"\n{title}")
+    print(f"| arm | {unit}/s (wall, median) | best round | {unit} per CPU-s | vs official |")
+    print("|---|---|---|---|---|")
+    for name in rows:
+        x = t[name]
+        rate, best, cpu = unit_count[name] / x.wall, unit_count[name] / x.wall_min, unit_count[name] / x.cpu
+        ratio = _timing.ratio(rate, base) if base else "n/a"
+        print(f"| {name} | {rate:.1f} | {best:.1f} | {cpu:.1f} | {ratio} |", flush=True)
+
+
+# ----------------------------------------------------------------------------------------------------
+# forward
+# ----------------------------------------------------------------------------------------------------
+def cmd_forward(a):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from steam_jax.policies.mapf_gpt import get_config
+    from steam_jax.policies.mapf_gpt import model as gpt
+
+    cfg = get_config(a.config)
+    params, payload = make_weights(cfg)
+    net, torch_src = torch_model(payload, a.official_src)
+    print(_timing.provenance("mapf_gpt_vs_torch forward", f"MAPF-GPT-{a.config}, batches {a.batches}, torch "
+                             f"{_torch().__version__} ({torch_src}), {a.rounds} rounds"), flush=True)
+    rng = np.random.default_rng(0)
+    for b in a.batches:
+        toks = rng.integers(0, cfg.vocab_size, (b, cfg.block_size)).astype(np.int32)
+        toks[: b // 2, 251:] = 66  # the pad tail of real observations on half the rows
+        want = torch_logits(net, toks[:16])
+        got = np.asarray(gpt.apply(cfg, params, toks[:16]))
+        print(f"# parity (16 sequences, float32): max |steam_jax - torch| = {np.abs(got - want).max():.1e}",
+              flush=True)
+        xt = jnp.asarray(toks)
+        fns = {}
+        for n in a.torch_threads:
+            fns[f"official torch, {n} thread(s)"] = _threads_fn(n, lambda toks=toks: torch_logits(net, toks))
+        for dt in a.dtypes:
+            for c in a.chunks:
+                f = jax.jit(lambda p, x, c=c, dt=dt: gpt.apply(cfg, p, x, chunk_size=c, dtype=dt))
+                f = f.lower(params, xt).compile()
+                fns[f"steam_jax {dt}, chunk {c}"] = lambda f=f, xt=xt: f(params, xt)
+        t = _timing.measure(fns, a.rounds, warmup=1)
+        base = max(b / t[k].wall for k in fns if k.startswith("official"))
+        _print_table(f"forward, MAPF-GPT-{a.config}, {b} sequences, {_timing.describe()}", fns, t,
+                     dict.fromkeys(fns, b), "sequences", base)
+    gf = forward_flops(cfg)["total"] / 1e9
+    print(f"# {gf:.3f} GFLOP per sequence")
     return 0
+
+
+# ----------------------------------------------------------------------------------------------------
+# pipeline
+# ----------------------------------------------------------------------------------------------------
+def grid_configs(n_episodes, agents, steps):
+    import pogema
+
+    from steam_jax import maps
+
+    mz = maps.benchmark_maps("mazes")
+    names = [f"validation-mazes-seed-{s:03d}" for s in range(n_episodes)]
+    return [pogema.GridConfig(map=mz[nm], num_agents=agents, seed=0, on_target="nothing", collision_system="soft",
+                              obs_radius=5, max_episode_steps=steps, observation_type="MAPF") for nm in names]
+
+
+class OfficialPipeline:
+    """pogema envs in lockstep + the official ``MAPFGPTInference`` (one ``act_batch`` per step)."""
+
+    def __init__(self, official_src, weights_path, gcs):
+        _official_path(official_src)
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            from mapf_gpt.inference import MAPFGPTInference, MAPFGPTInferenceConfig
+
+            MAPFGPTInference.build()  # its C++ tokenizer (cppimport), once
+        self.algo = MAPFGPTInference(MAPFGPTInferenceConfig(path_to_weights=str(weights_path), device="cpu"))
+        self.gcs = gcs
+        self.envs = self.obs = None
+
+    def reset(self):
+        import copy
+        import warnings
+
+        import pogema
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self.envs = [pogema.pogema_v0(grid_config=copy.deepcopy(gc)) for gc in self.gcs]
+            self.obs = [env.reset()[0] for env in self.envs]
+        self.algo.reset_states()
+
+    def run(self, lockstep=True):
+        """Play every episode to its end, all in lockstep or one after another; -> agent-steps."""
+        groups = [list(range(len(self.envs)))] if lockstep else [[i] for i in range(len(self.envs))]
+        return sum(self._play(g) for g in groups)
+
+    def _play(self, live):
+        agent_steps = 0
+        while live:
+            actions = self.algo.act_batch([self.obs[i] for i in live], positions=live)
+            still = []
+            for i, act in zip(live, actions):
+                obs, _, term, trunc, _ = self.envs[i].step(act)
+                self.obs[i] = obs
+                agent_steps += len(act)
+                if not (all(term) or all(trunc)):
+                    still.append(i)
+            live = still
+        return agent_steps
+
+
+def cmd_pipeline(a):
+    import jax
+
+    from steam_jax import pogema_bridge, runner, steam, tasks
+    from steam_jax.policies.mapf_gpt import get_config, make_mapf_gpt_policy
+
+    cfg = get_config(a.config)
+    params, payload = make_weights(cfg)
+    gcs = grid_configs(max(a.episodes, a.batched_episodes), a.agents, a.steps)
+    env_cfg = pogema_bridge.env_config_from_grid_config(gcs[0])
+    all_tasks = [pogema_bridge.task_from_grid_config(gc) for gc in gcs]
+    print(_timing.provenance("mapf_gpt_vs_torch pipeline", f"MAPF-GPT-{a.config}, 02-mazes maps 0..{a.episodes - 1} x "
+                             f"{a.agents} agents x {a.steps} steps (batched: {a.batched_episodes} episodes), "
+                             f"{a.rounds} rounds"), flush=True)
+    fns, prepare = {}, {}
+    tmp = tempfile.TemporaryDirectory()
+    if a.official_src:
+        pt = Path(tmp.name) / "mapf-gpt-random.pt"  # not a hub name, so nothing is downloaded
+        _torch().save(payload, pt)
+        off = OfficialPipeline(a.official_src, pt, gcs[: a.episodes])
+        for mode in a.official_modes:
+            for n in a.torch_threads:
+                name = f"official pipeline, {mode}, {n} thread(s)"
+                fns[name] = _threads_fn(n, lambda lockstep=mode == "lockstep": off.run(lockstep))
+                prepare[name] = off.reset
+    else:
+        print("# no --official-src: steam_jax arms only (the official pipeline needs its checkout)")
+
+    def arm(name, pol, n_eps):
+        batch = tasks.batch_tasks(all_tasks[:n_eps])
+        keys = jax.random.split(jax.random.PRNGKey(0), n_eps)
+        fn = runner.make_batch_rollout_fn(env_cfg, pol)
+        # agent-steps executed: steps per episode x agents
+        fns[name] = lambda: fn(pol.params, batch, keys).metrics["steps"].sum() * a.agents
+
+    for dt in a.dtypes:
+        pol = make_mapf_gpt_policy(cfg, params, dtype=dt, chunk_size=a.chunk)
+        arm(f"steam_jax {dt}, {a.episodes} episodes", pol, a.episodes)
+        if a.batched_episodes != a.episodes:
+            arm(f"steam_jax {dt}, {a.batched_episodes} episodes in one batch", pol, a.batched_episodes)
+        if a.steam:
+            arm(f"steam_jax {dt} + STEAM, {a.episodes} episodes",
+                steam.wrap(pol, steam.SteamConfig(episode_steps=a.steps)), a.episodes)
+
+    counts = {}
+
+    def counted(name, fn):
+        def run():
+            out = fn()
+            counts[name] = float(jax.block_until_ready(out))
+            return None
+        return run
+
+    t = _timing.measure({k: counted(k, f) for k, f in fns.items()}, a.rounds,
+                        prepare=lambda k: prepare.get(k, lambda: None)(),
+                        on_round=lambda r, _: print(f"  round {r + 1}/{a.rounds} done", flush=True))
+    off_rates = [counts[k] / t[k].wall for k in fns if k.startswith("official")]
+    _print_table(f"pipeline, MAPF-GPT-{a.config}, {_timing.describe()}", fns, t, counts, "agent-steps",
+                 max(off_rates) if off_rates else None)
+    for k in fns:
+        print(f"# {k}: compile + first call {t[k].compile_s:.1f} s, {counts[k]:.0f} agent-steps per call")
+    tmp.cleanup()
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------------
+# profile
+# ----------------------------------------------------------------------------------------------------
+def profile_parts(cfg, c):
+    """name -> (jitted fn, args, FLOPs of one call) of one block's parts at one chunk of ``c``."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from steam_jax.policies.mapf_gpt import init_params
+    from steam_jax.policies.mapf_gpt import model as gpt
+
+    p = init_params(cfg, jax.random.PRNGKey(0))
+    blk = p["h_0"]
+    t, d, nh, hd = cfg.block_size, cfg.n_embd, cfg.n_head, cfg.head_dim
+    rng = np.random.default_rng(0)
+
+    def r(*s):
+        return jnp.asarray(rng.standard_normal(s), jnp.float32)
+
+    def ln(name, w):
+        return lambda x: gpt._ln(name).apply({"params": {"scale": w}}, x)
+
+    ln1, ln2 = ln("ln_1", blk["ln_1"]["scale"]), ln("ln_2", blk["ln_2"]["scale"])
+    w_qkv, w_p = blk["attn"]["c_attn"]["kernel"], blk["attn"]["c_proj"]["kernel"]
+    w_fc, w_fp = blk["mlp"]["c_fc"]["kernel"], blk["mlp"]["c_proj"]["kernel"]
+    tok = jnp.asarray(rng.integers(0, cfg.vocab_size, (c, t)), jnp.int32)
+    x, qkv, q, s = r(c, t, d), r(c, t, 3, nh, hd), r(c, nh, t, hd), r(c, nh, t, t)
+    y, h4 = r(c, nh, t, hd), r(c * t, 4 * d)
+    module = gpt.make_module(cfg)
+    mm = 2 * c * t * d
+    parts = {
+        "embedding (wte + wpe)": (lambda tk: p["wte"]["embedding"][tk] + p["wpe"][None], (tok,), 0),
+        "ln_1 + qkv matmul": (lambda x: ln1(x) @ w_qkv, (x,), mm * 3 * d),
+        "q, k, v to head-major": (lambda a: [a[:, :, i].transpose(0, 2, 1, 3) for i in range(3)], (qkv,), 0),
+        "q.k (scale on q)": (lambda q, k: gpt._plain_einsum("zyqc,zykc->zyqk", q * (1 / math.sqrt(hd)), k),
+                             (q, q), 2 * c * nh * t * t * hd),
+        "softmax numerator + sum": (lambda s: (lambda e: (e, e.sum(-1)))(jnp.exp(s - s.max(-1, keepdims=True))),
+                                    (s,), 0),
+        "p.v + normalise": (lambda e, v: gpt._plain_einsum("zyqk,zykc->zyqc", e, v) / e.sum(-1, keepdims=True),
+                            (s, q), 2 * c * nh * t * t * hd),
+        "attention core (_attend)": (lambda q, k, v: gpt._attend(q, k, v, gpt._plain_einsum, jnp.float32),
+                                     (q, q, q), 4 * c * nh * t * t * hd),
+        "heads back + c_proj + residual": (lambda y, x: x + y.transpose(0, 2, 1, 3).reshape(c, t, d) @ w_p,
+                                           (y, x), mm * d),
+        "ln_2 + c_fc + GELU": (lambda x: gpt._gelu(ln2(x) @ w_fc), (x,), mm * 4 * d),
+        "  GELU alone": (gpt._gelu, (h4,), 0),
+        "MLP c_proj + residual": (lambda h, x: x + (h @ w_fp).reshape(c, t, d), (h4, x), mm * 4 * d),
+        "ln_f + tied head (last position)": (lambda x: gpt._ln("ln_f").apply({"params": p["ln_f"]}, x[:, -1])
+                                             @ p["wte"]["embedding"].T, (x,), 2 * c * d * cfg.vocab_size),
+        "whole chunk (module.apply)": (lambda tk: module.apply({"params": p}, tk), (tok,),
+                                       c * forward_flops(cfg)["total"]),
+    }
+    return {k: (jax.jit(f), args, fl) for k, (f, args, fl) in parts.items()}, p
+
+
+def cmd_profile(a):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from steam_jax import cost2go, pogema_bridge, tasks
+    from steam_jax.policies.mapf_gpt import get_config
+    from steam_jax.policies.mapf_gpt import model as gpt
+    from steam_jax.policies.mapf_gpt.tokenizer import _tokenize_batch
+
+    print(_timing.provenance("mapf_gpt_vs_torch profile", f"chunk {a.chunk}, chunk curve at {a.batch} sequences, "
+                             f"tokenizer {a.episodes} x {a.agents}, {a.rounds} rounds; peak {a.peak_gflops:.1f} "
+                             f"GFLOP/s per core assumed"), flush=True)
+    for name in a.configs:
+        cfg = get_config(name)
+        fl = forward_flops(cfg)
+        print(f"\n## MAPF-GPT-{name} {cfg}: {fl['total'] / 1e6:.0f} MFLOP per sequence ("
+              + ", ".join(f"{k} {v / fl['total']:.0%}" for k, v in fl.items() if k != "total") + ")")
+        parts, params = profile_parts(cfg, a.chunk)
+        t = _timing.measure({k: (lambda f=f, args=args: f(*args)) for k, (f, args, _) in parts.items()}, a.rounds,
+                            warmup=1)
+        print(f"| part, one chunk of {a.chunk} | per call ms (CPU, median) | per sequence ms | x per step | "
+              f"GFLOP/s | of peak |")
+        print("|---|---|---|---|---|---|")
+        for k, (_, _, flops) in parts.items():
+            ms = t[k].cpu * 1e3
+            per_step = {"embedding (wte + wpe)": 1, "ln_f + tied head (last position)": 1,
+                        "whole chunk (module.apply)": 1}.get(k, cfg.n_layer - 1)
+            g = f"{flops / t[k].cpu / 1e9:.1f}" if flops else ""
+            frac = f"{flops / t[k].cpu / 1e9 / a.peak_gflops:.0%}" if flops else ""
+            print(f"| {k} | {ms:.2f} | {ms / a.chunk:.3f} | {per_step if not k.startswith('  ') else ''} | {g} | "
+                  f"{frac} |", flush=True)
+        toks = jnp.asarray(np.random.default_rng(1).integers(0, cfg.vocab_size, (a.batch, cfg.block_size)), jnp.int32)
+        curve = {c: jax.jit(lambda p, x, c=c: gpt._forward_chunked(gpt.make_module(cfg), p, x, c))
+                 for c in a.curve}
+        tc = _timing.measure({c: (lambda f=f: f(params, toks)) for c, f in curve.items()}, a.rounds)
+        print(f"\n| chunk ({a.batch} sequences, lax.map) | sequences per CPU-s (median) | GFLOP/s | of peak |")
+        print("|---|---|---|---|")
+        for c in a.curve:
+            gfs = a.batch * fl["total"] / tc[c].cpu / 1e9
+            print(f"| {c} | {a.batch / tc[c].cpu:.1f} | {gfs:.1f} | {gfs / a.peak_gflops:.0%} |", flush=True)
+
+    gcs = grid_configs(a.episodes, a.agents, 8)
+    batch = tasks.batch_tasks([pogema_bridge.task_from_grid_config(gc) for gc in gcs])
+    obst = jnp.asarray(batch.obstacles)
+    starts, goals = jnp.asarray(batch.starts), jnp.asarray(batch.goals[:, :, 0])
+    fields = jax.jit(jax.vmap(cost2go.distance_fields))(obst, goals)
+    hist = jnp.full(starts.shape[:2] + (5,), -1, jnp.int32)
+    tok_fn = jax.jit(lambda o, p, g, f, h: _tokenize_batch(o, p, g, f, h, None, "inference"))
+    bfs_fn = jax.jit(jax.vmap(cost2go.distance_fields))
+    tt = _timing.measure({"tokenize": lambda: tok_fn(obst, starts, goals, fields, hist),
+                          "cost-to-go fields (BFS, once per episode)": lambda: bfs_fn(obst, goals)}, a.rounds,
+                         warmup=1)
+    print(f"\n| {a.episodes} mazes x {a.agents} agents | ms per call (CPU, median) | per agent ms |")
+    print("|---|---|---|")
+    for k, x in tt.items():
+        print(f"| {k} | {x.cpu * 1e3:.2f} | {x.cpu * 1e3 / (a.episodes * a.agents):.4f} |")
+    return 0
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--rounds", type=int, default=3)
+    common.add_argument("--official-src", default=None, help="a checkout of CognitiveAISystems/MAPF-GPT")
+    common.add_argument("--torch-threads", type=int, nargs="+", default=[1, 2])
+    common.add_argument("--dtypes", nargs="+", default=["float32"], choices=["float32", "bfloat16"])
+    f = sub.add_parser("forward", parents=[common])
+    f.add_argument("--config", default="2M")
+    f.add_argument("--batches", type=int, nargs="+", default=[32, 256])
+    f.add_argument("--chunks", type=int, nargs="+", default=[16])
+    p = sub.add_parser("pipeline", parents=[common])
+    p.add_argument("--config", default="2M")
+    p.add_argument("--episodes", type=int, default=8)
+    p.add_argument("--batched-episodes", type=int, default=64)
+    p.add_argument("--agents", type=int, default=32)
+    p.add_argument("--steps", type=int, default=8)
+    p.add_argument("--chunk", type=int, default=None, help="sequences per forward chunk (default: the policy's)")
+    p.add_argument("--steam", action="store_true", help="also time steam_jax + STEAM")
+    p.add_argument("--official-modes", nargs="+", default=["lockstep", "sequential"],
+                   choices=["lockstep", "sequential"],
+                   help="the official episodes in lockstep (one act_batch per step) and/or one at a time "
+                        "(one act per step, as pogema-toolbox's run_episode plays them)")
+    q = sub.add_parser("profile", parents=[common])
+    q.add_argument("--configs", nargs="+", default=["2M", "6M"])
+    q.add_argument("--chunk", type=int, default=16)
+    q.add_argument("--batch", type=int, default=64)
+    q.add_argument("--curve", type=int, nargs="+", default=[4, 8, 16, 32, 64])
+    q.add_argument("--episodes", type=int, default=8)
+    q.add_argument("--agents", type=int, default=32)
+    q.add_argument("--peak-gflops", type=float, default=DEFAULT_PEAK_GFLOPS)
+    a = ap.parse_args(argv)
+    for k in ("rounds", "batch", "batches", "chunks", "curve", "episodes", "batched_episodes", "agents", "steps",
+              "chunk"):
+        v = getattr(a, k, None)
+        if v is not None and min(v if isinstance(v, list) else [v]) < 1:
+            ap.error(f"--{k.replace('_', '-')} must be >= 1, got {v}")
+    if any(n < 1 for n in a.torch_threads):
+        ap.error("--torch-threads must be >= 1")
+    if a.official_src:
+        _official_path(a.official_src)
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    return {"forward": cmd_forward, "pipeline": cmd_pipeline, "profile": cmd_profile}[a.cmd](a)
 
 
 if __name__ == "__main__":
