@@ -58,7 +58,7 @@ VOCAB_SIZE = 67
 BLOCK_SIZE = 256
 NUM_ACTIONS = 5
 #: ``chunk_size=None`` picks this per backend: small chunks keep one chunk's attention tensor
-#: (chunk x heads x 256 x 256 floats) cache-friendly on CPU (4-8 beat 16-64 by 3-12 % at the 2M and 6M
+#: (chunk x heads x 256 x 256 floats) cache-friendly on CPU (4-8 beat 16-64 by 3-13 % at the 2M and 6M
 #: shapes, experiments/results/mapf_gpt.md); accelerators want large batches.
 DEFAULT_CHUNK_SIZE = None
 _AUTO_CHUNK = {"cpu": 8}
