@@ -11,7 +11,10 @@ Cells (greedy, argmax, soft collisions, ``--max-steps`` 128; E distinct random m
 
 * ``scaling64``: 64 agents on 64x64; ``scaling20``: 64 agents on 20x20;
 * ``sweep27``: greedy + STEAM over alpha x gamma_time x gamma_dist = 3 x 3 x 3 settings of the 20x20 tasks,
-  one ``runner.sweep_rollout``.
+  one ``runner.sweep_rollout``;
+* ``mazes64``, ``warehouse192``: the POGEMA benchmark's first E maze maps with 64 agents, and its
+  warehouse with 192 agents (task seeds 0..E-1), for ``--policy mapf-gpt``: STEAM's share of a
+  step of the learned policy.
 
 Each (cell, arm, source) runs in its own process (``PYTHONPATH`` = the source), so the baseline imports
 its own code; the rounds alternate between the sources so that a change in the machine's load hits both.
@@ -36,7 +39,8 @@ from pathlib import Path
 
 import _timing
 
-CELLS = {"scaling64": (64, 64), "scaling20": (20, 64), "sweep27": (20, 64)}
+CELLS = {"scaling64": (64, 64), "scaling20": (20, 64), "sweep27": (20, 64),
+         "mazes64": ("mazes", 64), "warehouse192": ("warehouse", 192)}
 
 
 def _tasks(episodes, size, agents):
@@ -44,6 +48,14 @@ def _tasks(episodes, size, agents):
 
     from steam_jax import maps, tasks
 
+    if isinstance(size, str):  # a POGEMA benchmark set: its first maps, the exact pogema tasks
+        from steam_jax import evaluation
+        from steam_jax.env import EnvConfig
+
+        sets = maps.benchmark_maps(size)
+        names = sorted(sets)[:episodes] if size != "warehouse" else [next(iter(sets))] * episodes
+        specs = [evaluation.EpisodeSpec(name, sets[name], agents, e) for e, name in enumerate(names)]
+        return tasks.batch_tasks([evaluation.task_for_spec(sp, EnvConfig()) for sp in specs])
     batch, seed = [], 0
     while len(batch) < episodes:  # E distinct tasks (a map whose components cannot hold N is skipped)
         m = maps.random_map(seed, size, size, 0.3)
@@ -68,8 +80,13 @@ def _child(a) -> None:
     cfg = EnvConfig("soft", "nothing", a.max_steps, 5)
     tb = _tasks(a.episodes, size, agents)
     keys = jax.random.split(jax.random.PRNGKey(0), a.episodes)
-    greedy = make_greedy_policy()
-    policy = greedy if a.arm == "greedy" else wrap(greedy, SteamConfig(episode_steps=a.max_steps))
+    if getattr(a, "policy", "greedy") == "greedy":
+        inner = make_greedy_policy()
+    else:
+        from steam_jax.policies.registry import make_policy
+
+        inner = make_policy(a.policy, dtype=a.dtype, max_episode_steps=a.max_steps)
+    policy = inner if a.arm == "greedy" else wrap(inner, SteamConfig(episode_steps=a.max_steps))
     if a.cell == "sweep27" and a.arm != "greedy":
         from steam_jax import sweep
 
@@ -97,6 +114,8 @@ def _run_child(src, a, cell, arm) -> dict:
     env = dict(os.environ, PYTHONPATH=os.path.abspath(src))
     cmd = [sys.executable, __file__, "--child", "--cell", cell, "--arm", arm, "--episodes", str(a.episodes),
            "--max-steps", str(a.max_steps), "--repeats", str(a.repeats)]
+    if a.policy != "greedy":
+        cmd += ["--policy", a.policy] + (["--dtype", a.dtype] if a.dtype else [])
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=src)
     if out.returncode != 0:
         raise RuntimeError(f"{cell}/{arm} under {src} failed:\n{out.stderr[-3000:]}")
@@ -187,6 +206,9 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=2, help="timed calls per process (least disturbed kept)")
     ap.add_argument("--rounds", type=int, default=1, help="alternating rounds of processes per source")
     ap.add_argument("--baseline-src", help="root of a checkout of an earlier version to compare against")
+    ap.add_argument("--policy", default="greedy", help="the policy STEAM wraps: greedy, or a registered name "
+                    "(e.g. mapf-gpt, its default checkpoint; default: %(default)s)")
+    ap.add_argument("--dtype", default=None, help="network dtype of --policy (default: the policy's)")
     ap.add_argument("--profile", action="store_true", help="the parts of one update (this version only)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--cell", help=argparse.SUPPRESS)
@@ -201,14 +223,15 @@ def main(argv=None) -> int:
         ap.error(f"unknown cells {unknown}; expected some of {sorted(CELLS)}")
     if a.baseline_src and not (Path(a.baseline_src) / "steam_jax" / "__init__.py").is_file():
         ap.error(f"--baseline-src {a.baseline_src!r} holds no steam_jax package")
-    print(_timing.provenance("steam_speed", f"{a.episodes} episodes per cell, {a.max_steps} steps"))
+    print(_timing.provenance("steam_speed", f"{a.episodes} episodes per cell, {a.max_steps} steps, policy {a.policy}"))
     if a.profile:
         _profile(a)
         return 0
     here = str(Path(__file__).resolve().parents[2])
     sources = {"this": here} | ({"baseline": a.baseline_src} if a.baseline_src else {})
-    print("| cell | arm | source | compile s | wall s | CPU s | / greedy (wall) | baseline / this (wall) | metrics identical |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print(f"| cell | arm | source | compile s | wall s | CPU s | / {a.policy} (wall) | / {a.policy} (CPU) "
+          "| baseline / this (wall) | metrics identical |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for cell in a.cells:
         res = {}
         for _ in range(a.rounds):
@@ -222,9 +245,11 @@ def main(argv=None) -> int:
                 r = res[(arm, name)]
                 base = res.get((arm, "baseline"))
                 same = "n/a" if base is None or name == "baseline" else _same(base["digest"], r["digest"])
-                print(f"| {cell} | {arm if arm == 'greedy' else 'greedy + STEAM' + (' x 27' if cell == 'sweep27' else '')} | {name} "
+                label = a.policy if arm == "greedy" else f"{a.policy} + STEAM" + (" x 27" if cell == "sweep27" else "")
+                print(f"| {cell} | {label} | {name} "
                       f"| {r['compile_s']:.1f} | {r['wall']:.2f} | {r['cpu']:.2f} "
                       f"| {_timing.ratio(r['wall'], res[('greedy', name)]['wall'])} "
+                      f"| {_timing.ratio(r['cpu'], res[('greedy', name)]['cpu'])} "
                       f"| {_timing.ratio(base['wall'], r['wall']) if base and name != 'baseline' else ''} | {same} |", flush=True)
     return 0
 
