@@ -9,8 +9,8 @@ Cells (``finish``, 256 steps, soft collisions, as the paper's PRIMAL2 protocol):
 mazes of side 40 (43x43) with 160 agents (``experiments/paper/primal2_protocol.py``'s maps), and
 ``warehouse192``, the POGEMA ``wfi_warehouse`` with 192 agents. Arms: ``fixed`` (SteamConfig's
 defaults: K = 128, pair_group 4, 64 re-routes, 16 delays) and ``auto`` (all four 'auto'). Each
-(cell, arm) runs in its own process, so its peak resident memory is its own; the first chunk's
-compile is excluded from the CPU time (``evaluation`` records ``runtime`` after compiling).
+(cell, arm) runs in its own process, so its peak resident memory is its own. "rollout s" is the
+records' wall ``runtime`` (after compiling); the process CPU seconds include the compile.
 """
 
 from __future__ import annotations
@@ -101,10 +101,11 @@ def main(argv=None) -> int:
                          report.format_mean_ci(isr), diff,
                          f"{sum(r['metrics']['CSR'] for r in o['records']):.0f}/{len(o['records'])}",
                          f"{o['runtime_s']:.1f}", _timing.ratio(o["runtime_s"], out["fixed"]["runtime_s"]),
-                         f"{o['maxrss_mb']:.0f}"])
+                         f"{o['cpu_s']:.0f}", f"{o['maxrss_mb']:.0f}"])
     print(report.markdown_table(
         ["cell", "arm", "K/group/re-routes/delays", "points found", "kept", "re-routes dropped", "delays dropped",
-         "pairs unformed", "ISR", "ISR auto - fixed (paired)", "solved", "rollout s", "/ fixed", "peak RSS MB"], rows))
+         "pairs unformed", "ISR", "ISR auto - fixed (paired)", "solved", "rollout s", "/ fixed",
+         "process CPU s (with compile)", "peak RSS MB"], rows))
     return 0
 
 
