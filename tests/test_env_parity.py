@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import warnings
 from functools import partial
-from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
+from conftest import BENCHMARK_MAPS  # the one place ../shared is resolved
 
 pogema = pytest.importorskip("pogema")
 from pogema import GridConfig  # noqa: E402
@@ -29,7 +29,7 @@ from steam_jax.types import Task  # noqa: E402
 
 warnings.filterwarnings("ignore")
 
-MAPS_DIR = Path(__file__).parents[2] / "shared" / "benchmark-maps"
+MAPS_DIR = BENCHMARK_MAPS
 COMBOS = [(cs, ot) for cs in E.COLLISION_SYSTEMS for ot in E.ON_TARGET_MODES]
 
 # One compiled batch per mode: random maps and benchmark maps are padded with obstacles to the

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import itertools
 from collections import deque
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import BENCHMARK_MAPS  # the one place ../shared is resolved
 
 pytest.importorskip("numba", reason="steam_jax.experts needs numba (pip install numba)")
 
@@ -21,7 +21,7 @@ from steam_jax.experts import (  # noqa: E402
     validate_solution,
 )
 
-SHARED = Path(__file__).parents[2] / "shared" / "benchmark-maps"
+SHARED = BENCHMARK_MAPS
 
 
 def grid(rows: str) -> np.ndarray:

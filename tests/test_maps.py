@@ -6,7 +6,6 @@ import importlib.util
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,8 +13,8 @@ import yaml
 
 from steam_jax import maps
 from steam_jax.maps import MapSpec, parse_map, write_map
+from conftest import SHARED  # the one place ../shared is resolved
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
 BENCH_DIR = SHARED / "benchmark-maps"
 # The toolbox reference runs in a subprocess of this interpreter (its generators seed numpy's global
 # RNG); it needs the `[toolbox]` extra, which CI installs.

@@ -12,8 +12,6 @@ The float32 path is covered bit for bit by the official-graph parity tests in te
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -24,8 +22,8 @@ from jax import lax
 from steam_jax.policies.primal2 import network as net
 
 from jaxpr_walk import primitives  # tests/ helper
+from conftest import SHARED  # the one place ../shared is resolved
 
-SHARED = Path(os.environ.get("STEAM_JAX_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 OBS_DIR = SHARED / "primal2-reference" / "observations"
 
 

@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -32,8 +31,8 @@ from steam_jax.policies.primal2.network import (
     param_shapes,
     zero_carry,
 )
+from conftest import SHARED  # the one place ../shared is resolved
 
-SHARED = Path(os.environ.get("STEAM_JAX_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 REF_DIR = SHARED / "primal2-reference" / "network"
 B = 4
 

@@ -23,9 +23,10 @@ from steam_jax.policies.primal2.policy import (
     to_primal2_actions,
 )
 from steam_jax.types import MOVES_NP, Task
+from conftest import SHARED  # the one place ../shared is resolved
 
 HISTORY_LEN = 30
-REF_OBS = Path(__file__).resolve().parents[2] / "shared" / "primal2-reference" / "observations"
+REF_OBS = SHARED / "primal2-reference" / "observations"
 #: PRIMAL2's action2dir (github.com/marmotlab/PRIMAL2): stay, right, down, left, up as (d_row, d_col)
 PRIMAL2_DIRS = np.array([[0, 0], [0, 1], [1, 0], [0, -1], [-1, 0]])
 

@@ -8,7 +8,6 @@ restatement of POGEMA's rules, against pogema itself, and against steam_jax.env 
 
 from __future__ import annotations
 
-import importlib.util
 
 import jax
 import jax.numpy as jnp
@@ -472,7 +471,6 @@ def test_against_pogema(warehouse_like):
             pos = new
 
 
-@pytest.mark.skipif(importlib.util.find_spec("steam_jax.env") is None, reason="steam_jax/env.py not written yet")
 @pytest.mark.parametrize("system", SYSTEMS)
 def test_against_steam_env(system, warehouse_like):
     """steam_jax.env never reports a shielded agent as blocked."""

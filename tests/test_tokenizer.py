@@ -10,7 +10,6 @@ uses 65535 as the "unreachable" cost like the C++ uint16 matrices, and orders ne
 from __future__ import annotations
 
 from collections import deque
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -20,10 +19,10 @@ import yaml
 
 from steam_jax import cost2go
 from steam_jax.policies.mapf_gpt import tokenize, tokenize_batch
+from conftest import SHARED  # the one place ../shared is resolved
 
 R = 5
 UNREACH = 65535
-SHARED = Path(__file__).resolve().parents[2] / "shared"
 MAPS_DIR = SHARED / "benchmark-maps"
 
 
