@@ -36,7 +36,7 @@ RULES: list[tuple[str, re.Pattern, object]] = [
 ]
 
 # This checker and its test quote every pattern.
-SKIP = {".ci/check_text.py", "tests/test_check_text.py"}
+SKIP = {".ci/check_text.py", "tests/docs/test_check_text.py"}
 
 
 def check_text(path: str, text: str) -> list[str]:

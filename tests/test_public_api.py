@@ -7,11 +7,11 @@ import re
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import steam_jax
+from conftest import REPO  # the repository root
 
-DESIGN = Path(__file__).resolve().parents[1] / "docs" / "DESIGN.md"
+DESIGN = REPO / "docs" / "DESIGN.md"
 
 
 def test_every_exported_name_resolves():

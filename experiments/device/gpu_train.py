@@ -1,6 +1,6 @@
 """One prepared GPU run: imitation data on the CPU cores, a MAPF-GPT-2M run on the GPU,
 then the target cells of the benchmark. Sized for ~10 minutes of an H100 (16 cores); ``--tiny`` runs the
-same code path at toy size on a CPU (tests/test_gpu_train_script.py).
+same code path at toy size on a CPU (tests/experiments/test_gpu_train_script.py).
 
 Stages (each one resumable: rerunning the command continues where it stopped):
 

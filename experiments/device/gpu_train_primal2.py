@@ -3,7 +3,7 @@ warm-started PRIMAL2 run trains on the GPU. Then come the target cells: dense 40
 with 32 and 64 agents, alone and +STEAM.
 
 Sized for ~10 minutes of an H100 with 16 cores. ``--tiny`` runs the same code path at toy size on a
-CPU (tests/test_gpu_train_primal2_script.py).
+CPU (tests/experiments/test_gpu_train_primal2_script.py).
 
 Stages. Rerunning the command continues where it stopped.
 

@@ -173,7 +173,7 @@ def _conv_operands(x16, kshape, pads):
     kh, kw = kshape
     oh, ow = h + sum(pads[0]) - kh + 1, w + sum(pads[1]) - kw + 1
     # the barrier stops XLA from constant-folding the uint16 chain when x is a jit-time constant
-    # (jaxlib 0.10.2 folded it to wrong kernel gradients, caught by tests/test_primal2_bf16.py)
+    # (jaxlib 0.10.2 folded it to wrong kernel gradients, caught by tests/policies/primal2/test_primal2_bf16.py)
     xp = jnp.pad(_u16(lax.optimization_barrier(x16)), ((0, 0), pads[0], pads[1], (0, 0)))
     if kh * kw * c <= _IM2COL_MAX_K:
         p = jnp.concatenate([xp[:, i:i + oh, j:j + ow] for i in range(kh) for j in range(kw)], axis=-1)

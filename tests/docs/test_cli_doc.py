@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import argparse
 import re
-from pathlib import Path
 
 import pytest
 
 from steam_jax.cli import build_parser
+from conftest import REPO  # the repository root
 
-DOC = Path(__file__).resolve().parents[1] / "docs" / "cli.md"
+DOC = REPO / "docs" / "cli.md"
 
 
 def _subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:

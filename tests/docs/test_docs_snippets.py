@@ -8,11 +8,11 @@ Blocks run in a fresh namespace, in a temporary directory that sees the reposito
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import pytest
+from conftest import REPO  # the repository root
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO
 FILES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 QUICKSTART = ("README.md", "Python quickstart")  # tested verbatim elsewhere
 

@@ -4,9 +4,9 @@ the Hugging Face model-card sections."""
 from __future__ import annotations
 
 import hashlib
-from pathlib import Path
+from conftest import REPO  # the repository root
 
-CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+CHECKPOINTS = REPO / "checkpoints"
 
 
 def test_each_shipped_policy_has_a_card_with_its_sha256():

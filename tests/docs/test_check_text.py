@@ -6,11 +6,11 @@ from __future__ import annotations
 import importlib.util
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
+from conftest import REPO  # the repository root
 
-SCRIPT = Path(__file__).resolve().parents[1] / ".ci" / "check_text.py"
+SCRIPT = REPO / ".ci" / "check_text.py"
 
 
 @pytest.fixture(scope="module")

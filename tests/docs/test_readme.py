@@ -5,13 +5,13 @@ from __future__ import annotations
 import ast
 import contextlib
 import io
-from pathlib import Path
 
 from test_docs_snippets import python_blocks  # tests/ helper: the block extraction the docs test uses
 
 import steam_jax
+from conftest import REPO  # the repository root
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = REPO / "README.md"
 
 
 def _quickstart() -> str:

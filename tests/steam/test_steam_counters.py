@@ -51,7 +51,7 @@ def test_counters_of_one_update_by_hand():
     assert "3 pairs never formed" in line and f"{c['steam_delays_dropped']} delays (raise max_delayed)" in line
     assert "re-routes" not in line and "greedy+steam (1 episodes; at 6 agents)" in line
 
-    # Two re-routable agents (tests/test_steam_composition.py, TWIN) and a buffer for one field.
+    # Two re-routable agents (tests/steam/test_steam_composition.py, TWIN) and a buffer for one field.
     twin = np.array([[ch == "#" for ch in r] for r in ["...........", ".#.#...#.#.", "...........", "##.#####.##",
                                                        "##.#####.##"]])
     starts, goals = [(2, 0), (0, 2), (2, 10), (0, 8)], [(2, 4), (4, 2), (2, 6), (4, 8)]

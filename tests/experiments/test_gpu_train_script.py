@@ -6,12 +6,11 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import REPO  # the repository root
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow

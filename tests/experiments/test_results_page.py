@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
+from conftest import REPO  # the repository root
 
-REPO = Path(__file__).resolve().parents[1]
 EXPERIMENTS = REPO / "experiments"
 LINK = re.compile(r"\]\(([^)#\s]+)(?:#[^)]*)?\)")
 SCRIPT = re.compile(r"\bexperiments/[\w/.-]+\.(?:py|sh)\b")
