@@ -93,24 +93,22 @@ def _steam_config(args):
     )
 
 
-def _size_arg(text: str):
-    """A STEAM buffer size: an int, or 'auto' (sized from the number of agents, see SteamConfig.sizes)."""
-    if text == "auto":
-        return text
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an int or 'auto', got {text!r}") from None
+def _int_or(word: str):
+    """An argparse type: an int, or the literal ``word`` (STEAM's 'auto' buffer sizes, see
+    SteamConfig.sizes; its 'full' horizon, the paper's whole shortest path)."""
+    def parse(text: str):
+        if text == word:
+            return text
+        try:
+            return int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an int or {word!r}, got {text!r}") from None
+
+    parse.__name__ = f"int or {word!r}"
+    return parse
 
 
-def _horizon_arg(text: str):
-    """``--steam-horizon``: an int >= 1 or 'full' (the paper's whole shortest path, see SteamConfig)."""
-    if text == "full":
-        return text
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an int or 'full', got {text!r}") from None
+_size_arg, _horizon_arg = _int_or("auto"), _int_or("full")
 
 
 def _policy_option(text: str):
