@@ -53,7 +53,7 @@ def test_forced_deadlock_yields_expert_labels_from_the_failure_point():
     assert rec["expert"] == "solved" and rec["kept"] and rec["samples"] == len(labels) > 0
 
     # the expert plans from exactly the rollout's joint state at the failure point
-    paths, status, _ = collect._solve_job((CORRIDOR, pos[2], GOALS, 5.0, 0, cfg.pad_to))
+    paths, status, _ = collect._solve_job((CORRIDOR, pos[2], GOALS, 5.0, 0, cfg.pad_to, 0))
     assert status == "solved"
     np.testing.assert_array_equal(paths[0], pos[2])
     np.testing.assert_array_equal(paths[-1], GOALS)
@@ -112,6 +112,9 @@ def test_worst_window_by_hand():
     t, delta, deltas = detect.worst_window(unf, times, [3, 1, 0])
     np.testing.assert_array_equal(deltas, [7 + 1 - 3, 1 + 0 - 1])  # windows spent 3 + 4 and 0 + 1
     assert (t, delta) == (0, 5.0)
+    # no expert plan from t = 4: both windows touch it, so neither can be chosen (loss -inf)
+    t, delta, deltas = detect.worst_window(unf, times, [3, float("nan"), 0])
+    assert np.isneginf(deltas).all() and (t, delta) == (0, -np.inf)
     with pytest.raises(ValueError, match="one expert cost per probe"):
         detect.worst_window(unf, times, [3, 1])
 
@@ -119,7 +122,7 @@ def test_worst_window_by_hand():
 def test_label_steps_keep_the_first_steps_of_every_agent():
     cfg = ddg.DDGConfig(max_episode_steps=16, window=4, min_gain=0, label_steps=2, time_limit=5.0)
     roll = _corridor_rollout(cfg)
-    paths, _, _ = collect._solve_job((CORRIDOR, roll["positions"][0][2], GOALS, 5.0, 0, cfg.pad_to))
+    paths, _, _ = collect._solve_job((CORRIDOR, roll["positions"][0][2], GOALS, 5.0, 0, cfg.pad_to, 0))
     full_tok, _ = data_lib.trajectory_samples(CORRIDOR, paths, GOALS, pad_to=cfg.pad_to,
                                               prefix_actions=roll["actions"][0][:2])
     tok, lab, _ = ddg.failure_samples(CORRIDOR, paths, GOALS, roll["actions"][0][:2], pad_to=cfg.pad_to, label_steps=2)

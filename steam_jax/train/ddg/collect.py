@@ -127,11 +127,11 @@ def _solve_job(args):
     """Expert plan from a failure state (module level: runs in worker processes)."""
     from steam_jax.experts import InvalidPlanError, NoSolutionError
 
-    grid, starts, goals, time_limit, seed, pad_to, *rest = args
+    grid, starts, goals, time_limit, seed, pad_to, refine_iters = args
     t0 = time.time()
     try:
         paths = data_lib.solve_instance(grid, starts, goals, time_limit=time_limit, seed=seed, pad_to=pad_to,
-                                        refine_iters=rest[0] if rest else 0)
+                                        refine_iters=refine_iters)
         return paths, "solved", time.time() - t0
     except NoSolutionError as e:
         return None, f"unsolved ({e.reason})", time.time() - t0
@@ -185,12 +185,9 @@ def gap_failures(cfg: DDGConfig, instances, rollout: dict) -> list[dict]:
     out = []
     for i, (steps, solved, times) in enumerate(per):
         unf = unfinished(rollout["positions"][i], instances[i][3], steps)
-        _, _, deltas = worst_window(unf, times, costs[i])
-        deltas = np.where(np.isnan(deltas), -np.inf, deltas)
-        j = int(np.argmax(deltas))
-        delta = float(deltas[j])
+        t, delta, _ = worst_window(unf, times, costs[i])
         hit = delta >= max(cfg.min_gain, 1)
-        t = times[j] if hit else -1
+        t = t if hit else -1
         out.append({"kind": "degraded" if hit else "none", "t": t, "delta": delta, "solved": solved,
                     "agents": unf[t] if hit else np.zeros(unf.shape[1], bool),
                     "expert_costs": [None if np.isnan(c) else int(c) for c in costs[i]]})

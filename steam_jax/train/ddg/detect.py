@@ -144,7 +144,8 @@ def worst_window(unfinished_steps: np.ndarray, times: list[int], expert_costs: l
 
     Args:
       unfinished_steps: (steps, N) from :func:`unfinished`; times: :func:`probe_times`;
-      expert_costs: the expert's sum of costs from each probed state (0 for a state on the goals).
+      expert_costs: the expert's sum of costs from each probed state (0 for a state on the goals; NaN
+        where the expert found no plan: the windows next to it get loss -inf and are never chosen).
     Returns:
       ``(t, delta, deltas)``: the start of the worst window (the earliest of equals), its loss, all losses.
     """
@@ -153,5 +154,6 @@ def worst_window(unfinished_steps: np.ndarray, times: list[int], expert_costs: l
     if len(c) != len(times) or len(times) < 2:
         raise ValueError(f"need one expert cost per probe time (>= 2), got {len(c)} for {len(times)}")
     deltas = np.array([per_step[a:b].sum() for a, b in zip(times[:-1], times[1:])]) + c[1:] - c[:-1]
+    deltas = np.where(np.isnan(deltas), -np.inf, deltas)
     j = int(np.argmax(deltas))
     return int(times[j]), float(deltas[j]), deltas
