@@ -80,7 +80,7 @@ def _child(a) -> None:
     cfg = EnvConfig("soft", "nothing", a.max_steps, 5)
     tb = _tasks(a.episodes, size, agents)
     keys = jax.random.split(jax.random.PRNGKey(0), a.episodes)
-    if getattr(a, "policy", "greedy") == "greedy":
+    if a.policy == "greedy":
         inner = make_greedy_policy()
     else:
         from steam_jax.policies.registry import make_policy
