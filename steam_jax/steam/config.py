@@ -187,15 +187,13 @@ def validate_config(cfg: SteamConfig) -> None:
         _check_nonneg(name, getattr(cfg, name))
         if getattr(cfg, name) <= 0:
             raise ValueError(f"SteamConfig.{name} must be > 0, got {getattr(cfg, name)!r}")
-    if cfg.horizon != "full":
-        if isinstance(cfg.horizon, str):
-            raise ValueError(f"SteamConfig.horizon must be an int >= 1 or 'full', got {cfg.horizon!r}")
-        check_at_least(cfg, 1, ("horizon",), integer=True)
     check_at_least(cfg, 1, ("update_interval", "episode_steps"), integer=True)
-    for name, low in (("max_points", 1), ("max_delayed", 1), ("max_rerouted", 1), ("pair_group", 2)):
-        if getattr(cfg, name) != "auto":
+    # an int, or the one word the field also takes
+    for name, low, word in (("horizon", 1, "full"), ("max_points", 1, "auto"), ("max_delayed", 1, "auto"),
+                            ("max_rerouted", 1, "auto"), ("pair_group", 2, "auto")):
+        if getattr(cfg, name) != word:
             if isinstance(getattr(cfg, name), str):
-                raise ValueError(f"SteamConfig.{name} must be an int >= {low} or 'auto', got {getattr(cfg, name)!r}")
+                raise ValueError(f"SteamConfig.{name} must be an int >= {low} or {word!r}, got {getattr(cfg, name)!r}")
             check_at_least(cfg, low, (name,), integer=True)
     check_at_least(cfg, 0, ("window", "cover_exact_limit"), integer=True)
     if cfg.cover_exact_limit > 16:
