@@ -2,9 +2,10 @@
 (``ddg``) share: config files, the optimiser and its schedule, the train-step skeleton, the
 train-state file and its resume contract, the host loop with its log and plots.
 
-A policy's trainer supplies what differs: its config (a :class:`Config` with an ``optim()``
-description), its loss, its data stream (batches and a resumable cursor), its validation and a
-:class:`Recipe` (state format, resume rules, the params check and the policy checkpoint export).
+A policy's trainer supplies what differs: its config (a :class:`RunConfig`: the fields every trainer
+has, plus its own and an ``optim()`` description), its loss, its data stream (batches and a resumable
+cursor), its validation and a :class:`Recipe` (state format, resume rules, the params check and the
+policy checkpoint export).
 One copy of the rest, so a fix to resume, logging or the optimiser reaches every policy.
 """
 
@@ -25,6 +26,7 @@ import optax
 from flax import serialization
 from jax import lax
 
+from steam_jax._checks import check_at_least, check_choice
 from steam_jax._io import atomic_write_bytes, read_tagged_msgpack
 
 
@@ -124,6 +126,46 @@ class Optim:
     lr_decay: float = 0.0
 
 
+#: the network compute dtypes a trainer runs
+DTYPES = ("bfloat16", "float32")
+#: the :class:`RunConfig` fields that never change a trajectory (free on resume in every trainer)
+CADENCE = ("ckpt_every_s", "log_every")
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig(Config):
+    """The fields every trainer's config has, with one meaning. A trainer's config adds its own fields
+    and sets its recipe's defaults by declaring a field again (it keeps its place: these come first).
+    Configs are stored and read by field name (:meth:`Config.to_dict`), never by position.
+
+    Attributes:
+      lr: peak learning rate (no default here: each recipe has its own).
+      beta1, beta2: the optimiser's first and second moment decays.
+      grad_clip: global-norm clip of the gradients, before the optimiser.
+      dtype: network compute, 'bfloat16' or 'float32' (params and optimiser state stay float32).
+      data_seed: seeds the data order. param_seed: seeds the initial params.
+      ckpt_every_s: seconds between checkpoints; log_every: steps between train log rows.
+    """
+
+    lr: float
+    beta1: float = 0.9
+    beta2: float = 0.999
+    grad_clip: float = 1.0
+    dtype: str = "float32"
+    data_seed: int = 0
+    param_seed: int = 0
+    ckpt_every_s: float = 300.0
+    log_every: int = 1
+
+    def __post_init__(self):
+        check_at_least(self, 1, ("log_every",))
+        check_choice(self, "dtype", DTYPES)
+
+    def _optim(self, name: str, schedule: str, warmup: int, **kw) -> Optim:
+        """``Optim(name, schedule, warmup, **kw)`` with this config's lr, betas and clip."""
+        return Optim(name, self.lr, schedule, warmup, self.beta1, self.beta2, self.grad_clip, **kw)
+
+
 def lr_schedule(cfg):
     """step -> learning rate of ``cfg.optim()``."""
     o = cfg.optim()
@@ -187,7 +229,7 @@ class Recipe:
     """What the core needs to know about one policy's training besides the per-run pieces.
 
     Attributes:
-      config: the train config class (a :class:`Config` with ``optim()``).
+      config: the train config class (a :class:`RunConfig`).
       state_format, state_kind: the train state's format tag and its name in error messages.
       state_keys: top-level entries of the train state beyond the common ones (required on load).
       resume_free: config fields that may differ on resume (cadence, validation: no trajectory change).

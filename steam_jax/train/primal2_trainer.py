@@ -82,14 +82,15 @@ REPLAY_ENV_STEPS = 1 << 20
 
 # Fields that may change between a run and its resumption (they do not change the trajectory).
 _RESUME_FREE = ("val_every_s", "val_episodes", "val_agents", "val_world", "val_max_steps", "val_on_target",
-                "val_seed", "ckpt_every_s", "log_every")
+                "val_seed", *core.CADENCE)
 
 
 @dataclasses.dataclass(frozen=True)
-class Primal2TrainConfig(core.Config):
+class Primal2TrainConfig(core.RunConfig):
     """Hyper-parameters (static; stored in every checkpoint).
 
-    Attributes:
+    Attributes (beyond ``core.RunConfig``'s lr, beta1, beta2, grad_clip, dtype, data_seed, param_seed,
+    ckpt_every_s, log_every; grad_clip at PRIMAL2's 10, param_seed for the official initialisers):
       lanes: ``((num_agents, num_lanes), ...)``; one step trains ``sum(N * L)`` agent sequences.
       chunk_len: T, steps per chunk (truncated BPTT length).
       replay_on_target: how the stored plans are replayed: 'finish' (an agent leaves the map at its
@@ -97,12 +98,9 @@ class Primal2TrainConfig(core.Config):
         setting and the paper protocol's) or 'nothing' (agents stay on their goals, occupy them and
         keep a "stay" label, the project's benchmark setting).
       optimizer: 'nadam' (PRIMAL2's) or 'adam'. lr, warmup_steps, lr_decay: the schedule above.
-      beta1, beta2, eps: the optimiser's moments. grad_clip: global-norm clip (PRIMAL2 uses 10).
+      eps: the optimiser's epsilon.
       max_steps: stop after this many optimiser steps.
-      dtype: network compute, 'float32' or 'bfloat16' (params and optimiser state stay float32).
-      data_seed: seeds the episode order. param_seed: seeds the initial params (official initialisers).
       val_*: closed-loop validation (see the module docstring); val_every_s <= 0 disables it.
-      ckpt_every_s: seconds between checkpoints; log_every: steps between log rows.
     """
 
     lanes: tuple = ((8, 2), (16, 1), (32, 1), (64, 1))
@@ -112,14 +110,9 @@ class Primal2TrainConfig(core.Config):
     lr: float = 2e-4
     warmup_steps: int = 20
     lr_decay: float = 0.0
-    beta1: float = 0.9
-    beta2: float = 0.999
     eps: float = 1e-8
     grad_clip: float = 10.0
     max_steps: int = 100_000
-    dtype: str = "float32"
-    data_seed: int = 0
-    param_seed: int = 0
     val_every_s: float = 1800.0
     val_episodes: int = 8
     val_agents: int = 32
@@ -127,10 +120,9 @@ class Primal2TrainConfig(core.Config):
     val_max_steps: int = 256
     val_on_target: str = "finish"
     val_seed: int = 1_000_000
-    ckpt_every_s: float = 300.0
-    log_every: int = 1
 
     def __post_init__(self):
+        super().__post_init__()
         try:
             lanes = tuple((int(n), int(k)) for n, k in self.lanes)
         except (TypeError, ValueError):
@@ -140,13 +132,12 @@ class Primal2TrainConfig(core.Config):
             raise ValueError(f"Primal2TrainConfig: lanes need positive agent and lane counts, got {lanes}")
         if len({n for n, _ in lanes}) != len(lanes):
             raise ValueError(f"Primal2TrainConfig: each agent count may appear once in lanes, got {lanes}")
-        check_at_least(self, 1, ("chunk_len", "max_steps", "val_episodes", "val_agents", "val_max_steps", "log_every"))
+        check_at_least(self, 1, ("chunk_len", "max_steps", "val_episodes", "val_agents", "val_max_steps"))
         check_at_least(self, 0, ("warmup_steps", "lr_decay"))
         check_at_least(self, 6, ("val_world",))
         check_positive(self, ("lr", "grad_clip"))
         check_choice(self, "replay_on_target", ("finish", "nothing"))
         check_choice(self, "optimizer", ("nadam", "adam"))
-        check_choice(self, "dtype", ("float32", "bfloat16"))
         check_choice(self, "val_on_target", ("nothing", "finish"))
 
     @property
@@ -155,8 +146,7 @@ class Primal2TrainConfig(core.Config):
 
     def optim(self) -> core.Optim:
         """Nadam or Adam, ``lr * min(1, (step + 1) / warmup_steps) / sqrt(1 + lr_decay * step)``."""
-        return core.Optim(self.optimizer, self.lr, "rsqrt", self.warmup_steps, self.beta1, self.beta2, self.grad_clip,
-                          eps=self.eps, lr_decay=self.lr_decay)
+        return self._optim(self.optimizer, "rsqrt", self.warmup_steps, eps=self.eps, lr_decay=self.lr_decay)
 
 
 # ----------------------------------------------------------------------------- lanes (device side)

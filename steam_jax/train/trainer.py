@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from steam_jax._checks import check_at_least, check_choice
+from steam_jax._checks import check_at_least
 from steam_jax.policies.mapf_gpt.model import GPTConfig, check_params, init_params, make_module
 from steam_jax.train import core
 from steam_jax.train import data as data_lib
@@ -41,24 +41,21 @@ STATE_FORMAT = "steam_jax.mapf_gpt_train_state"
 STATE_VERSION = 1
 
 # Fields that may change between a run and its resumption (they do not change the trajectory).
-_RESUME_FREE = ("eval_every", "eval_samples", "ckpt_every_s", "log_every", "eval_batch")
+_RESUME_FREE = ("eval_every", "eval_samples", "eval_batch", *core.CADENCE)
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig(core.Config):
+class TrainConfig(core.RunConfig):
     """Training hyper-parameters (static; stored in every checkpoint).
 
-    Attributes:
+    Attributes (beyond ``core.RunConfig``'s lr, beta1, beta2, grad_clip, dtype, data_seed, param_seed,
+    ckpt_every_s, log_every, here at the MAPF-GPT recipe's values: AdamW betas 0.9/0.95, bf16 matmuls):
       n_layer, n_head, n_embd: model size (``GPTConfig``).
       batch_size: samples per optimiser step (effective batch); a multiple of ``micro_batch``.
       micro_batch: samples per forward/backward pass inside the accumulation scan.
       lr, min_lr_ratio, warmup_iters, max_iters: schedule (peak, end = lr * ratio at max_iters).
-      weight_decay, beta1, beta2, grad_clip: AdamW and clipping.
-      dtype: 'bfloat16' or 'float32' matmul compute.
-      data_seed: seeds the epoch permutations.
-      param_seed: seeds the initial params.
+      weight_decay: AdamW's (params of rank >= 2).
       eval_every: steps between validation passes; eval_samples / eval_batch: validation size / chunk.
-      ckpt_every_s: seconds between checkpoints; log_every: steps between log rows.
     """
 
     n_layer: int = 3
@@ -71,25 +68,19 @@ class TrainConfig(core.Config):
     warmup_iters: int = 50
     max_iters: int = 2000
     weight_decay: float = 0.1
-    beta1: float = 0.9
     beta2: float = 0.95
-    grad_clip: float = 1.0
     dtype: str = "bfloat16"
-    data_seed: int = 0
-    param_seed: int = 0
     eval_every: int = 50
     eval_samples: int = 2048
     eval_batch: int = 128
-    ckpt_every_s: float = 300.0
-    log_every: int = 1
 
     def __post_init__(self):
-        check_at_least(self, 1, ("batch_size", "micro_batch", "max_iters", "log_every"))
+        super().__post_init__()
+        check_at_least(self, 1, ("batch_size", "micro_batch", "max_iters"))
         check_at_least(self, 0, ("warmup_iters",))
         if self.batch_size % self.micro_batch:
             raise ValueError(f"TrainConfig: batch_size={self.batch_size} must be a multiple of "
                              f"micro_batch={self.micro_batch}")
-        check_choice(self, "dtype", ("bfloat16", "float32"))
         if self.warmup_iters >= self.max_iters:
             raise ValueError("TrainConfig: need warmup_iters < max_iters")
         self.model_config()  # validates the sizes
@@ -103,8 +94,8 @@ class TrainConfig(core.Config):
 
     def optim(self) -> core.Optim:
         """AdamW (decay on rank >= 2 params), warmup 0 -> lr, cosine to lr * min_lr_ratio at max_iters."""
-        return core.Optim("adamw", self.lr, "cosine", self.warmup_iters, self.beta1, self.beta2, self.grad_clip,
-                          weight_decay=self.weight_decay, decay_steps=self.max_iters, end_ratio=self.min_lr_ratio)
+        return self._optim("adamw", "cosine", self.warmup_iters, weight_decay=self.weight_decay,
+                           decay_steps=self.max_iters, end_ratio=self.min_lr_ratio)
 
 
 def _loss_and_acc(module, params, tokens, labels):
