@@ -20,6 +20,7 @@ With every module off, ``apply`` is the inner policy's ``apply`` (bit-identical 
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
@@ -117,6 +118,8 @@ def _num_slots(cfg: SteamConfig, n: int) -> int:
 
 
 def _empty_diag(cfg: SteamConfig, n: int) -> SteamDiagnostics:
+    """The diagnostics before the first update: the fields below, and every other one (a () int32
+    count of the last update or running sum) at 0."""
     k = cfg.sizes(n)[0]
     zi = jnp.int32(0)
     pts = CongestionPoints(
@@ -128,32 +131,19 @@ def _empty_diag(cfg: SteamConfig, n: int) -> SteamDiagnostics:
         num_found=zi,
         num_paired=zi,
     )
-    return SteamDiagnostics(
-        num_updates=zi,
+    start = dict(
         update_step=jnp.int32(-1),
         points=pts,
-        overflow=zi,
-        total_overflow=zi,
-        total_points=zi,
-        unpaired=zi,
-        total_unpaired=zi,
         point_spatial=jnp.zeros((k,), bool),
         point_agent=jnp.full((k,), -1, jnp.int32),
         point_detour=jnp.zeros((k,), jnp.float32),
         rerouted=jnp.zeros((n,), bool),
-        rerouted_dropped=zi,
         delayed=jnp.zeros((n,), bool),
         delay_cell=jnp.zeros((n, 2), jnp.int32),
         delay_h=jnp.zeros((n,), jnp.int32),
-        cover_size=zi,
         cover_exact=jnp.bool_(True),
-        delayed_overflow=zi,
-        total_rerouted=zi,
-        total_delayed=zi,
-        total_kept=zi,
-        total_rerouted_dropped=zi,
-        total_delayed_overflow=zi,
     )
+    return SteamDiagnostics(**{f.name: start.get(f.name, zi) for f in dataclasses.fields(SteamDiagnostics)})
 
 
 def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) -> dict:
