@@ -68,29 +68,47 @@ def _select_maps(args) -> dict[str, str]:
     return found
 
 
+#: the valued STEAM flags (default None: SteamConfig's own) -> SteamConfig field
+_STEAM_VALUES = {"steam_alpha": "alpha", "steam_gamma_time": "gamma_time", "steam_gamma_dist": "gamma_dist",
+                 "steam_interval": "update_interval", "steam_horizon": "horizon", "steam_parked": "parked_agents",
+                 "steam_field": "corrected_field", "steam_pair_group": "pair_group", "steam_max_points": "max_points",
+                 "steam_max_rerouted": "max_rerouted", "steam_max_delayed": "max_delayed", "steam_window": "window",
+                 "steam_tie_margin": "tie_margin"}
+#: the STEAM switches (store_true) -> (SteamConfig field, its value when given)
+_STEAM_SWITCHES = {"no_spatial": ("spatial", False), "no_temporal": ("temporal", False),
+                   "no_emergent": ("emergent", False), "steam_swaps": ("detect_swaps", True)}
+
+
+def _flag(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
+
+
+def _steam_flags_given(args) -> list[str]:
+    """The STEAM flags given on the command line (every one defaults to None / off)."""
+    return [_flag(d) for d in [*_STEAM_VALUES, *_STEAM_SWITCHES] if getattr(args, d, None) not in (None, False)]
+
+
 def _steam_config(args):
+    """The ``SteamConfig`` of the STEAM flags, or of ``--steam-config FILE`` (which sets every field, so
+    it refuses any STEAM flag given with it); its ``episode_steps`` and ``on_target`` are the env's."""
+    import dataclasses
+
     from steam_jax.steam import SteamConfig
 
-    return SteamConfig(
-        alpha=args.steam_alpha,
-        gamma_time=args.steam_gamma_time,
-        gamma_dist=args.steam_gamma_dist,
-        update_interval=args.steam_interval,
-        spatial=not args.no_spatial,
-        temporal=not args.no_temporal,
-        emergent=not args.no_emergent,
-        max_points=args.steam_max_points,
-        window=args.steam_window,
-        detect_swaps=args.steam_swaps,
-        tie_margin=args.steam_tie_margin,
-        # horizon 'full' is bounded by the episode; the other issue-12 options keep SteamConfig's defaults
-        episode_steps=getattr(args, "max_steps", 128),
-        on_target=getattr(args, "on_target", "nothing"),  # the env's: 'finish' removes predicted arrivals
-        **{k: v for k, v in (("horizon", args.steam_horizon), ("parked_agents", args.steam_parked),
-                             ("corrected_field", args.steam_field), ("pair_group", args.steam_pair_group),
-                             ("max_rerouted", args.steam_max_rerouted), ("max_delayed", args.steam_max_delayed))
-           if v is not None},
-    )
+    given = {f: getattr(args, d) for d, f in _STEAM_VALUES.items() if getattr(args, d, None) is not None}
+    given.update(v for d, v in _STEAM_SWITCHES.items() if getattr(args, d, False))
+    # horizon 'full' is bounded by the episode; 'finish' removes predicted arrivals as the env does
+    env = dict(episode_steps=getattr(args, "max_steps", 128), on_target=getattr(args, "on_target", "nothing"))
+    path = getattr(args, "steam_config", None)
+    if path is None:
+        return SteamConfig(**given, **env)
+    flags = _steam_flags_given(args)
+    if flags:
+        raise ValueError(f"--steam-config {path} sets every STEAM field; it conflicts with {', '.join(flags)}: "
+                         "drop those flags (or write the setting into the file), or drop --steam-config")
+    from steam_jax import tune
+
+    return dataclasses.replace(tune.load_steam_config(path), **env)
 
 
 def _int_or(word: str):
@@ -158,6 +176,11 @@ def cmd_eval_config(args) -> int:
     if args.policy_option:
         raise ValueError("--policy-option applies to a single-policy eval; with --config give each algorithm's "
                          "builder options in the YAML (algorithms.<alias>.options: {key: value})")
+    steam_flags = _steam_flags_given(args) + [_flag(d) for d in ("steam_config", "steam", "compare_steam") if getattr(args, d)]
+    if steam_flags:  # not silently dropped: a config gives each algorithm its own STEAM setting
+        raise ValueError(f"{', '.join(steam_flags)} appl{'ies' if len(steam_flags) == 1 else 'y'} to a single-policy "
+                         "eval; with --config give each algorithm's STEAM setting in the YAML "
+                         "(algorithms.<alias>.steam: {alpha: 0.5, ...} or a file 'steam-jax tune' wrote)")
     if args.resume and not args.out_dir:
         raise ValueError("--resume needs --out-dir (the interrupted run's directory)")
     _check_out(args.out_dir, directory=True, what="--out-dir")
@@ -228,10 +251,18 @@ def _worker_done() -> int:
     return 0
 
 
+def _filter_suffix(args) -> str:
+    """The filters in an arm's alias: '+cs-pibt', '+stall3'."""
+    return ("+" + args.shield if args.shield not in (None, "none") else "") + (
+        f"+stall{args.stall_escape}" if args.stall_escape else "")
+
+
 def cmd_eval(args) -> int:
-    _steam_config(args)  # the STEAM flags are validated even when --steam is off, never silently ignored
     if args.config:
         return cmd_eval_config(args)
+    _steam_config(args)  # the STEAM flags are validated even when --steam is off, never silently ignored
+    if args.steam_config and not args.compare_steam:
+        args.steam = True  # a STEAM setting given as a file: the STEAM arm runs
     from steam_jax import distributed, evaluation, resumable
 
     if args.resume and not args.out:
@@ -239,9 +270,7 @@ def cmd_eval(args) -> int:
     main_proc = distributed.is_main()  # in a multi-process job only process 0 prints and writes
     if main_proc:
         _check_out(args.out)
-    suffix = ("+" + args.shield if args.shield not in (None, "none") else "") + (
-        f"+stall{args.stall_escape}" if args.stall_escape else ""
-    )
+    suffix = _filter_suffix(args)
     arms = []
     if not args.steam or args.compare_steam:
         arms.append(_arm(args, args.policy + suffix))
@@ -279,6 +308,14 @@ def _floats(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
 
 
+def _sweep_grid(args) -> dict:
+    """``--alpha`` / ``--gamma-time`` / ``--gamma-dist`` (the last only when given) as a sweep grid."""
+    grid = {"alpha": args.alpha, "gamma_time": args.gamma_time}
+    if args.gamma_dist is not None:
+        grid["gamma_dist"] = args.gamma_dist
+    return grid
+
+
 def cmd_sweep(args) -> int:
     import os
 
@@ -287,9 +324,7 @@ def cmd_sweep(args) -> int:
     main_proc = distributed.is_main()  # in a multi-process job only process 0 prints and writes
     if main_proc:
         _check_out(args.out_dir, directory=True, what="--out-dir")
-    grid = {"alpha": args.alpha, "gamma_time": args.gamma_time}
-    if args.gamma_dist is not None:
-        grid["gamma_dist"] = args.gamma_dist
+    grid = _sweep_grid(args)
     labels, settings = sweep.grid_settings(grid)
     alias = args.policy + "-STEAM"
     plan = _plan(args, [_arm(args, alias, _steam_config(args), sweep=grid)])
@@ -321,6 +356,34 @@ def cmd_sweep(args) -> int:
         sweep.plot_heatmaps(rows, "alpha", "gamma_time", os.path.join(args.out_dir, "sweep_heatmap.png"),
                             title=f"{alias}: {len(specs)} episodes per cell")
         print(f"wrote {args.out_dir}/sweep_results.json, sweep_summary.json, sweep_heatmap.png")
+    return 0
+
+
+def cmd_tune(args) -> int:
+    """``steam-jax tune``: tuning split -> the pick by tune.RULE -> held-out validation -> ``--out``."""
+    from steam_jax import tune
+    from steam_jax.env import EnvConfig
+
+    _check_out(args.out)
+    grid = _sweep_grid(args)
+    for field, values in args.grid or ():
+        if field in ("alpha", "gamma_time", "gamma_dist"):
+            raise ValueError(f"--grid {field}=...: sweep {field} with --{field.replace('_', '-')}")
+        if field in grid:
+            raise ValueError(f"--grid {field} is given twice")
+        grid[field] = values
+    suffix = _filter_suffix(args)
+    setup = tune.TuneSetup(
+        env=EnvConfig(args.collision, args.on_target, args.max_steps, args.obs_radius),
+        family=tune.family(args.family, size=args.size, height=args.height, width=args.width, density=args.density),
+        tuning=tune.Split(args.tune_first_seed, args.tune_maps), held_out=tune.Split(args.held_out_first_seed, args.held_out_maps),
+        agents=tuple(args.agents or [16]), task_seeds=tuple(args.seeds), arm=_arm(args, args.policy + suffix),
+        default=_steam_config(args), grid=grid, modules=tune.parse_modules(args.modules) if args.modules else (),
+        chunk_size=args.chunk_size)
+    doc = tune.run(setup, progress=not args.quiet, devices=_devices(args))
+    tune.write(args.out, doc)
+    print(tune.table_text(doc))
+    print(f"wrote {args.out} (steam-jax eval --steam-config {args.out})")
     return 0
 
 
@@ -437,11 +500,34 @@ def build_parser() -> argparse.ArgumentParser:
     sw = sub.add_parser("sweep", help="STEAM hyper-parameter grid in one compiled function (vmap over params)")
     _add_common(sw)
     _add_distributed(sw)
-    sw.add_argument("--alpha", type=_floats, default=[0.0, 0.3, 1.0], help="comma-separated values (default: 0,0.3,1)")
-    sw.add_argument("--gamma-time", type=_floats, default=[0.0, 4.0, 8.0], help="comma-separated values (default: 0,4,8)")
-    sw.add_argument("--gamma-dist", type=_floats, default=None, help="comma-separated values (default: fixed)")
+    _add_grid(sw)
     sw.add_argument("--out-dir", help="write results JSON, summary and heatmap PNG here")
     sw.set_defaults(func=cmd_sweep)
+
+    tu = sub.add_parser("tune", help="tune STEAM's params and modules on generated maps, validate the pick on held-out "
+                        "maps, write a --steam-config file")
+    fam = tu.add_argument_group("map family (generated; never the benchmark sets)")
+    fam.add_argument("--family", required=True, metavar="NAME",
+                     help="random, maze or primal2-maze (the generators of --generator with a seed)")
+    fam.add_argument("--size", type=int, default=20, help="side length (primal2-maze: PRIMAL2's world size) (default: %(default)s)")
+    fam.add_argument("--height", type=int, default=None, help="map height (default: --size)")
+    fam.add_argument("--width", type=int, default=None, help="map width (default: --size)")
+    fam.add_argument("--density", type=float, default=0.3, help="obstacle density (default: %(default)s)")
+    fam.add_argument("--tune-maps", type=int, default=8, help="maps of the tuning split (default: %(default)s)")
+    fam.add_argument("--tune-first-seed", type=int, default=10000,
+                     help="the tuning split's maps have seeds S.. (>= 128; default: %(default)s)")
+    fam.add_argument("--held-out-maps", type=int, default=8, help="maps of the held-out split (default: %(default)s)")
+    fam.add_argument("--held-out-first-seed", type=int, default=20000,
+                     help="the held-out split's maps have seeds S.., disjoint from the tuning seeds (default: %(default)s)")
+    _add_common(tu, maps=False)
+    _add_grid(tu)
+    tu.add_argument("--grid", type=_grid_entry, action="append", default=None, metavar="FIELD=A,B,...",
+                    help="sweep another traced STEAM param too: penalty, phi_scale, tie_margin or eps (repeatable)")
+    tu.add_argument("--modules", default=None, metavar="SETS",
+                    help="module sets to try, comma-separated, each 'all' or '+'-joined spatial/temporal/emergent, e.g. "
+                         "all,spatial+emergent (one compiled arm each; default: the default setting's)")
+    tu.add_argument("--out", required=True, help="the tuned setting and how it was found (JSON; eval --steam-config FILE)")
+    tu.set_defaults(func=cmd_tune)
 
     r = sub.add_parser("render", help="animated SVG (and GIF) of one episode, with STEAM overlays")
     _add_common(r)
@@ -483,6 +569,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _add_grid(e) -> None:
+    """The swept STEAM params of ``sweep`` and ``tune``."""
+    e.add_argument("--alpha", type=_floats, default=[0.0, 0.3, 1.0], help="comma-separated values (default: 0,0.3,1)")
+    e.add_argument("--gamma-time", type=_floats, default=[0.0, 4.0, 8.0], help="comma-separated values (default: 0,4,8)")
+    e.add_argument("--gamma-dist", type=_floats, default=None, help="comma-separated values (default: fixed)")
+
+
+def _grid_entry(text: str):
+    """``--grid FIELD=A,B,...`` -> (field, [A, B, ...])."""
+    field, sep, values = text.partition("=")
+    if not sep or not field.strip():
+        raise argparse.ArgumentTypeError(f"expected FIELD=A,B,..., got {text!r}")
+    return field.strip(), _floats(values)
+
+
 def _add_distributed(e) -> None:
     """One job over P processes (jax.distributed; docs/distributed.md). Unset values come from the
     cluster environment (SLURM under srun, Open MPI, Kubernetes, TPU) or JAX_COORDINATOR_ADDRESS."""
@@ -498,7 +599,14 @@ def _add_distributed(e) -> None:
                    help="seconds after which a silent process is declared dead and the job stops (default 100)")
 
 
-def _add_common(e) -> None:
+def _add_common(e, maps: bool = True) -> None:
+    """The episode, policy, STEAM and filter flags; ``maps``: the map source flags too (tune has its own)."""
+    if maps:
+        _add_maps(e)
+    _add_policy(e)
+
+
+def _add_maps(e) -> None:
     src = e.add_argument_group("maps (exactly one source)")
     src.add_argument("--maps", help="a pogema-toolbox maps.yaml file or a MovingAI .map file")
     src.add_argument("--benchmark", choices=["random", "mazes", "warehouse"], help="regenerated POGEMA benchmark set")
@@ -509,6 +617,9 @@ def _add_common(e) -> None:
     src.add_argument("--density", type=float, default=0.3, help="generator obstacle density (default: %(default)s)")
     src.add_argument("--num-maps", type=int, default=8, help="generator: number of maps K (default: %(default)s)")
     src.add_argument("--map-names", help="regular expression the whole map name must match")
+
+
+def _add_policy(e) -> None:
     e.add_argument("--agents", type=int, action="append", help="number of agents (repeatable; default: 16)")
     e.add_argument("--seeds", type=_parse_seeds, default=[0], help="task seeds: A:B (B exclusive), A or A,B,C (default: 0)")
     e.add_argument("--policy", default="greedy", choices=_policy_names(),
@@ -535,36 +646,39 @@ def _add_common(e) -> None:
     e.add_argument("--chunk-size", type=int, default=64, help="episodes per jitted call (default: %(default)s)")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.add_argument("--devices", default=None, help="'all' (or a count): shard episodes over devices")
-    st = e.add_argument_group("STEAM")
-    st.add_argument("--steam-alpha", type=float, default=0.3,
-                    help="emergent (crowding) correction strength alpha (default: %(default)s)")
-    st.add_argument("--steam-gamma-time", type=float, default=4.0,
-                    help="temporal correction coefficient gamma_time (default: %(default)s)")
-    st.add_argument("--steam-gamma-dist", type=float, default=4.0,
-                    help="temporal correction coefficient gamma_dist (default: %(default)s)")
-    st.add_argument("--steam-interval", type=int, default=5,
-                    help="steps between congestion-aware updates (default: %(default)s)")
+    st = e.add_argument_group("STEAM (unset: SteamConfig's default, the paper's)")
+    st.add_argument("--steam-config", default=None, metavar="FILE",
+                    help="the whole STEAM setting from a file 'steam-jax tune --out' wrote (every SteamConfig field; "
+                         "its episode length and on_target follow the env); refused together with any other STEAM flag")
+    st.add_argument("--steam-alpha", type=float, default=None,
+                    help="emergent (crowding) correction strength alpha (default: 0.3)")
+    st.add_argument("--steam-gamma-time", type=float, default=None,
+                    help="temporal correction coefficient gamma_time (default: 4.0)")
+    st.add_argument("--steam-gamma-dist", type=float, default=None,
+                    help="temporal correction coefficient gamma_dist (default: 4.0)")
+    st.add_argument("--steam-interval", type=int, default=None,
+                    help="steps between congestion-aware updates (default: 5)")
     st.add_argument("--steam-horizon", type=_horizon_arg, default=None,
                     help="prediction horizon H (static): an int or 'full' (whole path, bounded by --max-steps); "
-                         "default: SteamConfig's")
+                         "default: full")
     st.add_argument("--steam-parked", choices=["include", "exclude"], default=None,
                     help="agents on their goal: in points but never delayed (include) or in no point (exclude) "
-                         "(default: SteamConfig's, include)")
+                         "(default: include)")
     st.add_argument("--steam-field", choices=["enter", "exit"], default=None,
-                    help="form of the corrected cost-to-go, docs/steam.md (default: SteamConfig's, exit)")
+                    help="form of the corrected cost-to-go, docs/steam.md (default: exit)")
     st.add_argument("--steam-pair-group", type=_size_arg, default=None,
-                    help="agents sharing a (cell, h) paired by the window scan, or auto (static; default: SteamConfig's, 4)")
-    st.add_argument("--steam-max-points", type=_size_arg, default=128,
-                    help="congestion-point buffer K, or auto = 16 per agent (static; default: %(default)s)")
+                    help="agents sharing a (cell, h) paired by the window scan, or auto (static; default: 4)")
+    st.add_argument("--steam-max-points", type=_size_arg, default=None,
+                    help="congestion-point buffer K, or auto = 16 per agent (static; default: 128)")
     st.add_argument("--steam-max-rerouted", type=_size_arg, default=None,
-                    help="re-routed fields per update, or auto = every agent (static; default: SteamConfig's, 64)")
+                    help="re-routed fields per update, or auto = every agent (static; default: 64)")
     st.add_argument("--steam-max-delayed", type=_size_arg, default=None,
-                    help="delay slots per update, or auto = every agent (static; default: SteamConfig's, 16)")
-    st.add_argument("--steam-window", type=int, default=5,
-                    help="emergent neighbourhood radius, Chebyshev (default: %(default)s)")
+                    help="delay slots per update, or auto = every agent (static; default: 16)")
+    st.add_argument("--steam-window", type=int, default=None,
+                    help="emergent neighbourhood radius, Chebyshev (default: 5)")
     st.add_argument("--steam-swaps", action="store_true", help="also predict edge-swap conflicts (default: off, as the paper)")
-    st.add_argument("--steam-tie-margin", type=float, default=0.0,
-                    help="added to every spatial penalty (default: %(default)s, the paper's)")
+    st.add_argument("--steam-tie-margin", type=float, default=None,
+                    help="added to every spatial penalty (default: 0.0, the paper's)")
     st.add_argument("--no-spatial", action="store_true", help="switch off STEAM's spatial re-routing (default: on)")
     st.add_argument("--no-temporal", action="store_true", help="switch off STEAM's temporal delays (default: on)")
     st.add_argument("--no-emergent", action="store_true",

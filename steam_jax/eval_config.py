@@ -24,6 +24,7 @@ Example::
     algorithms:
       greedy: {name: greedy}
       greedy-STEAM: {name: greedy, steam: {alpha: 0.3, gamma_time: 4, gamma_dist: 4, update_interval: 5}}
+      greedy-tuned: {name: greedy, steam: tuned.json}    # a file 'steam-jax tune' wrote (every SteamConfig field)
       gpt-shield: {name: mapf-gpt, checkpoint: checkpoints/x.msgpack, shield: cs-pibt, stall_escape: 3}
       gpt-argmax: {name: mapf-gpt, action_mode: argmax}   # default: the policy's own (mapf-gpt samples)
       gpt-small-chunks: {name: mapf-gpt, chunk_size: 8}   # episodes per jitted call (default --chunk-size)
@@ -33,7 +34,7 @@ Example::
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -131,6 +132,9 @@ def parse_config(data: dict, base_dir: str | Path = ".") -> EvalConfig:
         st = a.get("steam")
         if st is True:
             st = {}
+        steam_file = None
+        if isinstance(st, str):  # a file 'steam-jax tune' wrote (tune.load_steam_config), relative to the config
+            steam_file, st = str((Path(base_dir) / st).resolve()), None
         if st not in (None, False):
             if not isinstance(st, dict):
                 raise ValueError(f"algorithms.{alias}.steam must be true/false or a mapping")
@@ -168,6 +172,14 @@ def parse_config(data: dict, base_dir: str | Path = ".") -> EvalConfig:
             try:
                 steam_cfg = SteamConfig(**st)
             except (TypeError, ValueError) as e:
+                raise ValueError(f"algorithms.{alias}.steam: {e}") from None
+        elif steam_file is not None:
+            from steam_jax import tune
+
+            try:  # its episode length and on_target rule are the env's, as for the flags
+                steam_cfg = replace(tune.load_steam_config(steam_file), episode_steps=env["max_episode_steps"],
+                                    on_target=env["on_target"])
+            except ValueError as e:
                 raise ValueError(f"algorithms.{alias}.steam: {e}") from None
         algos.append(
             Arm(

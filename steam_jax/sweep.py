@@ -4,8 +4,8 @@
 ``SteamParams`` field) into a params pytree with a leading axis P (the Cartesian product) plus a label
 per setting; an ``eval_plan.Arm(sweep=grid)`` (``steam-jax sweep``) or ``evaluation.evaluate_policy(...,
 sweep_labels=labels)`` runs it as ``runner.sweep_rollout``.
-``best_setting`` picks the winner (highest mean CSR, then ISR, then lowest SoC) and ``plot_heatmaps``
-draws success-rate and SoC heatmaps over two of the swept axes.
+``best_setting`` picks the winner (by default highest mean CSR, then ISR, then lowest SoC; ``steam_jax.tune``
+passes its own rule) and ``plot_heatmaps`` draws success-rate and SoC heatmaps over two of the swept axes.
 """
 
 from __future__ import annotations
@@ -57,20 +57,29 @@ def make_param_grid(params: dict, grid: dict[str, Sequence[float]]):
     return stacked, labels, settings
 
 
-def summarize_settings(results, labels, settings, algorithm: str):
-    """Per setting: mean ± CI of CSR, ISR, SoC over all episodes."""
+SUMMARY_KEYS = ("CSR", "ISR", "SoC", "makespan")
+
+
+def summarize_settings(results, labels, settings, algorithm: str, keys=SUMMARY_KEYS):
+    """Per setting (the records of ``algorithm + label``): mean ± CI of each of ``keys`` over its
+    episodes; (nan, nan) for a metric the records do not have (SoC and makespan under 'finish')."""
     rows = []
     for label, s in zip(labels, settings):
         recs = [r for r in results if r["algorithm"] == algorithm + label]
         row = {"setting": s, "label": label, "episodes": len(recs)}
-        for k in ("CSR", "ISR", "SoC", "makespan"):
-            row[k] = mean_ci([r["metrics"][k] for r in recs])
+        for k in keys:
+            vals = [r["metrics"][k] for r in recs if k in r["metrics"]]
+            row[k] = mean_ci(vals) if vals else (float("nan"), float("nan"))
         rows.append(row)
     return rows
 
 
-def best_setting(rows):
-    return max(rows, key=lambda r: (r["CSR"][0], r["ISR"][0], -r["SoC"][0]))
+def best_setting(rows, key=None):
+    """The first row with the largest ``key(row)`` (default: mean CSR, then ISR, then lowest SoC), so
+    exact ties go to the earlier row in grid order."""
+    if key is None:
+        key = lambda r: (r["CSR"][0], r["ISR"][0], -r["SoC"][0])  # noqa: E731
+    return max(rows, key=key)
 
 
 def plot_heatmaps(rows, x: str, y: str, path: str, title: str = "") -> None:

@@ -54,6 +54,7 @@ def test_unwritable_output_fails_before_any_compute(tmp_path, capsys, no_compute
         ["eval", *SMALL, "--out", str(bad / "r.json")],
         ["eval", "--config", str(cfg), "--out-dir", str(bad)],
         ["sweep", *SMALL, "--out-dir", str(bad)],
+        ["tune", "--family", "maze", "--size", "8", "--agents", "3", "--out", str(bad / "t.json")],
         ["render", *SMALL, "--out", str(bad / "e.svg")],
         ["render", *SMALL, "--out", str(tmp_path / "e.svg"), "--gif", str(bad / "e.gif")],
         ["demo", "--out-dir", str(blocker)],
