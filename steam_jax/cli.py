@@ -321,6 +321,10 @@ def cmd_sweep(args) -> int:
 
     from steam_jax import distributed, evaluation, sweep
 
+    from steam_jax import resumable
+
+    if args.resume and not args.out_dir:
+        raise ValueError("--resume needs --out-dir (the interrupted sweep's directory)")
     main_proc = distributed.is_main()  # in a multi-process job only process 0 prints and writes
     if main_proc:
         _check_out(args.out_dir, directory=True, what="--out-dir")
@@ -331,7 +335,13 @@ def cmd_sweep(args) -> int:
     specs = plan.specs
     _agree(args, plan)
     prepared = evaluation.prepare(plan)  # everything validated and built before any compute
-    results = evaluation.evaluate(prepared, progress=not args.quiet and main_proc, devices=_devices(args))
+    run = None
+    if args.out_dir and main_proc:  # finished chunks in DIR/sweep_results.json.partial, keyed on the plan (grid included)
+        run = resumable.PartialRun.open(os.path.join(args.out_dir, "sweep_results.json"), prepared.record,
+                                        resume=args.resume)
+        if run.num_done:
+            print(f"resuming: {run.num_done} finished episode records in {run.path}")
+    results = evaluation.evaluate(prepared, run=run, progress=not args.quiet and main_proc, devices=_devices(args))
     if not main_proc:
         return _worker_done()
     rows = sweep.summarize_settings(results, labels, settings, alias)
@@ -347,9 +357,7 @@ def cmd_sweep(args) -> int:
     best = sweep.best_setting(rows)
     scores = "  ".join(f"{k} {evaluation._fmt(k, best[k])}" for k in ("CSR", "ISR", "SoC"))
     print(f"best: {best['label']}  {scores}")
-    if args.out_dir:
-        os.makedirs(args.out_dir, exist_ok=True)
-        evaluation.write_json_atomic(os.path.join(args.out_dir, "sweep_results.json"), results)
+    if args.out_dir:  # sweep_results.json is written by the run (run.finish), the summary after it
         summary = [{k: v for k, v in r.items()} for r in rows]
         evaluation.write_json_atomic(os.path.join(args.out_dir, "sweep_summary.json"),
                                      {"rows": summary, "best": best, "action_mode": results[0]["action_mode"]})
@@ -501,7 +509,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(sw)
     _add_distributed(sw)
     _add_grid(sw)
-    sw.add_argument("--out-dir", help="write results JSON, summary and heatmap PNG here")
+    sw.add_argument("--out-dir", help="write results JSON, summary and heatmap PNG here; finished chunks are kept in "
+                    "DIR/sweep_results.json.partial until the sweep completes")
+    sw.add_argument("--resume", action="store_true",
+                    help="continue an interrupted sweep from DIR/sweep_results.json.partial (same settings and grid)")
     sw.set_defaults(func=cmd_sweep)
 
     tu = sub.add_parser("tune", help="tune STEAM's params and modules on generated maps, validate the pick on held-out "

@@ -187,3 +187,51 @@ def test_config_resume_refuses_a_directory_of_another_steam_setting(tmp_path, ca
     assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--quiet", "--resume"]) == 2
     assert "arms[0].steam.config.max_rerouted: stored 32, requested 64" in capsys.readouterr().err
     assert calls == ["s"] and json.loads((out / "s.json").read_text()) == recs
+
+
+SWEEP = ["sweep", "--generator", "random", "--size", "8", "--num-maps", "3", "--agents", "2", "--max-steps", "8",
+         "--chunk-size", "1", "--action-mode", "sample", "--alpha", "0,2", "--gamma-time", "4", "--no-spatial",
+         "--no-temporal", "--quiet"]
+
+
+def test_an_interrupted_sweep_resumes_to_the_uninterrupted_result(tmp_path, capsys, monkeypatch):
+    """A sweep keeps its finished chunks in DIR/sweep_results.json.partial (``resumable.PartialRun``,
+    keyed on the plan's record): a rerun needs --resume, another grid is refused naming it, and the
+    resumed records equal an uninterrupted sweep's."""
+    straight = tmp_path / "straight"
+    assert cli.main([*SWEEP, "--out-dir", str(straight)]) == 0
+    want = json.loads((straight / "sweep_results.json").read_text())
+    assert len(want) == 6 and not resumable.partial_path(straight / "sweep_results.json").exists()
+
+    out = tmp_path / "sw"
+    add = resumable.PartialRun.add
+
+    def add_then_die(self, alias, new):  # the process is killed right after its second chunk is kept
+        add(self, alias, new)
+        if self.num_done == 4:
+            raise KeyboardInterrupt("killed")
+
+    monkeypatch.setattr(resumable.PartialRun, "add", add_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        cli.main([*SWEEP, "--out-dir", str(out)])
+    monkeypatch.setattr(resumable.PartialRun, "add", add)
+    part = resumable.partial_path(out / "sweep_results.json")
+    stored = json.loads(part.read_text())
+    assert not (out / "sweep_results.json").exists() and stored["config"]["arms"][0]["sweep"] == {
+        "alpha": [0.0, 2.0], "gamma_time": [4.0]}
+    assert cli.main([*SWEEP, "--out-dir", str(out)]) == 2
+    assert "pass --resume" in capsys.readouterr().err
+    other = [a if a != "0,2" else "0,3" for a in SWEEP]
+    assert cli.main([*other, "--out-dir", str(out), "--resume"]) == 2
+    assert "arms[0].sweep.alpha: stored [0.0, 2.0], requested [0.0, 3.0]" in capsys.readouterr().err
+    assert cli.main([*SWEEP, "--resume"]) == 2
+    assert "--resume needs --out-dir" in capsys.readouterr().err
+    assert json.loads(part.read_text()) == stored  # refusals leave the partial file alone
+
+    assert cli.main([*SWEEP, "--out-dir", str(out), "--resume"]) == 0
+    assert "resuming: 4 finished episode records" in capsys.readouterr().out
+    resumed = json.loads((out / "sweep_results.json").read_text())
+    assert not part.exists() and _strip(resumed) == _strip(want)
+    kept = {(li, k): rec for li, k, rec in stored["arms"]["greedy-STEAM"]}
+    assert len(kept) == 4 and all(rec in resumed for rec in kept.values())  # kept, not rerun (same runtimes)
+    assert sorted(p.name for p in out.iterdir()) == ["sweep_heatmap.png", "sweep_results.json", "sweep_summary.json"]
