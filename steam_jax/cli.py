@@ -162,12 +162,10 @@ def _plan(args, arms):
 
 
 def cmd_eval_config(args) -> int:
-    """``steam-jax eval --config FILE.yaml``: every algorithm of a toolbox-style config."""
+    """``steam-jax eval --config FILE.yaml``: every algorithm of a toolbox-style config. In a multi-process
+    job every process loads the config and builds the same plan; process 0 alone writes ``--out-dir``."""
     from steam_jax import distributed, eval_config, evaluation, resumable
 
-    if distributed.is_multi_process():  # every process raises this, so the job shuts down normally
-        raise distributed.JobMismatchError("eval --config runs on one process; a multi-process job takes the "
-                                           "flag form of eval (or sweep), see docs/distributed.md")
     if args.out:
         raise ValueError("with --config, results go to --out-dir (one <alias>.json per algorithm), not --out")
     if getattr(args, "dtype", None) is not None:  # not silently dropped: a config sets it per algorithm
@@ -183,13 +181,18 @@ def cmd_eval_config(args) -> int:
                          "(algorithms.<alias>.steam: {alpha: 0.5, ...} or a file 'steam-jax tune' wrote)")
     if args.resume and not args.out_dir:
         raise ValueError("--resume needs --out-dir (the interrupted run's directory)")
-    _check_out(args.out_dir, directory=True, what="--out-dir")
+    main_proc = distributed.is_main()  # in a multi-process job only process 0 prints and writes
+    if main_proc:
+        _check_out(args.out_dir, directory=True, what="--out-dir")
     plan = eval_config.load_plan(args.config, chunk_size=args.chunk_size)
     prepared = evaluation.prepare(plan)  # everything validated and built before any compute
+    _agree(args, plan, prepared.record)  # a multi-process job: the same config on every process
     run = None
-    if args.out_dir:  # toolbox layout: out_dir/<alias>.json, each complete or absent (chunks in .partial)
+    if args.out_dir and main_proc:  # toolbox layout: out_dir/<alias>.json, each complete or absent (chunks in .partial)
         run = resumable.RunDir.open(args.out_dir, prepared.record, resume=args.resume, source=args.config)
-    results = evaluation.evaluate(prepared, run=run, progress=not args.quiet, devices=_devices(args))
+    results = evaluation.evaluate(prepared, run=run, progress=not args.quiet and main_proc, devices=_devices(args))
+    if not main_proc:
+        return _worker_done()
     keys = evaluation.table_keys(plan.env.on_target, [a.policy for a in plan.arms])
     print(f"{len(plan.specs)} episodes per algorithm; mean ± 95% CI")
     print(evaluation.format_table(evaluation.summarize(results, keys=keys), keys=keys))
@@ -229,9 +232,10 @@ def _check_out(path, directory: bool = False, what: str = "--out") -> None:
         check_writable(path, directory=directory, what=what)
 
 
-def _agree(args, plan) -> None:
+def _agree(args, plan, record=None) -> None:
     """In a multi-process job, stop every process (JobMismatchError) unless all parsed the same
-    arguments and built the same episodes (maps by content) and checkpoints; a no-op on one process."""
+    arguments and built the same episodes (maps by content) and checkpoints; a no-op on one process.
+    ``record``: the plan's record (``eval --config``: every arm, each checkpoint by content), compared too."""
     from steam_jax import distributed
     from steam_jax.eval_plan import checkpoint_record, episodes_record
 
@@ -239,7 +243,10 @@ def _agree(args, plan) -> None:
         return
     named = {"--" + k.replace("_", "-"): v for k, v in vars(args).items() if k not in ("process_id", "func")}
     named["maps"] = episodes_record(plan.specs)["maps"]
-    named["checkpoint"] = checkpoint_record(args.policy, args.checkpoint)
+    if record is None:
+        named["checkpoint"] = checkpoint_record(args.policy, args.checkpoint)
+    else:
+        named["plan"] = record
     distributed.check_same(named)
 
 

@@ -72,6 +72,47 @@ def test_two_processes_give_the_single_process_records(tmp_path):
     assert one[0]["metrics"] != one[2]["metrics"] and all(r["action_mode"] == "sample" for r in one)
 
 
+CONFIG = ("maps: {{generator: random, size: 8, count: 3}}\nenvironment: {{max_episode_steps: 12, num_agents: 4, seed: {seed}}}\n"
+          "algorithms:\n  g: {{name: greedy, action_mode: sample}}\n"
+          "  s: {{name: greedy, steam: {{spatial: false, temporal: false}}, stall_escape: 2, action_mode: sample, seed: 3}}\n")
+
+
+def test_a_config_over_two_processes_gives_the_single_process_files(tmp_path):
+    """``eval --config`` in a 2-process job: every process loads the config and builds the same plan,
+    process 0 alone writes DIR/<alias>.json, equal to a one-process run's (3 episodes: padded over the
+    2-device mesh). A config whose content differs between the processes (same arguments, same path)
+    stops the job before any compute, naming the plan."""
+    dirs = [tmp_path / d for d in ("one", "p0", "p1")]
+    for d in dirs:
+        d.mkdir()
+        (d / "c.yaml").write_text(CONFIG.format(seed=0))
+    args = ["eval", "--config", "c.yaml", "--out-dir", "out", "--quiet"]
+    port = _port()
+    procs = [_cli([*args, *_job(port), "--process-id", str(i)], dirs[1 + i]) for i in (0, 1)]
+    from steam_jax import cli  # the one-process run, here (this process is no job)
+
+    assert cli.main(["eval", "--config", str(dirs[0] / "c.yaml"), "--out-dir", str(dirs[0] / "out"), "--quiet"]) == 0
+    outs = [p.communicate(timeout=300) for p in procs]
+    for p, (_, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-3000:]
+    assert "process 1 of 2 done" in outs[1][1] and not (dirs[2] / "out").exists()  # process 1 writes nothing
+    for alias in ("g", "s"):
+        one = json.loads((dirs[0] / "out" / f"{alias}.json").read_text())
+        two = json.loads((dirs[1] / "out" / f"{alias}.json").read_text())
+        assert len(one) == 3 and _strip(two) == _strip(one)
+    assert json.loads((dirs[1] / "out" / "config_fingerprint.json").read_text())["plan"] == \
+        json.loads((dirs[0] / "out" / "config_fingerprint.json").read_text())["plan"]
+
+    (dirs[2] / "c.yaml").write_text(CONFIG.format(seed=1))
+    port = _port()
+    procs = [_cli([*args[:-3], "--out-dir", "again", *_job(port), "--process-id", str(i)], dirs[1 + i]) for i in (0, 1)]
+    for p in procs:
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 2, err[-2000:]
+        assert "differ between processes: process(es) [1] disagree with process 0 in plan" in err, err[-2000:]
+    assert not (dirs[1] / "again").exists()
+
+
 def test_unreachable_coordinator_and_missing_process_stop_with_a_message(tmp_path):
     timeout = 3
     lone1 = _cli(["eval", "--generator", "random", "--size", "8", "--num-maps", "1", *TINY, "--out", "r.json",
