@@ -411,6 +411,7 @@ def cmd_render(args) -> int:
     _check_out(args.out)
     _check_out(args.gif, what="--gif")
     _steam_config(args)  # the STEAM flags are validated even when --steam is off
+    args.steam = args.steam or bool(args.steam_config)  # a STEAM setting given as a file: STEAM plays
     env_config = EnvConfig(args.collision, args.on_target, args.max_steps, args.obs_radius)
     maps_ = _select_maps(args)
     name = next(iter(maps_))

@@ -78,7 +78,7 @@ def test_the_splits_are_disjoint_and_recorded(tuned):
     assert [a["steam"] and a["steam"]["config"]["alpha"] for a in held] == [None, 6, doc["steam_config"]["alpha"]]
 
 
-def test_the_file_round_trips_into_eval_and_configs(tuned, tmp_path, monkeypatch):
+def test_the_file_round_trips_into_eval_and_configs(tuned, tmp_path, monkeypatch, capsys):
     path, doc = tuned
     seen = []
 
@@ -94,6 +94,11 @@ def test_the_file_round_trips_into_eval_and_configs(tuned, tmp_path, monkeypatch
     validated = doc["plans"]["held_out"]["arms"][-1]["steam"]  # the tuned arm
     assert seen[0].record["arms"][0]["steam"] == validated
     assert tune.config_fields(arm.steam) == doc["steam_config"]
+    # render: the file implies --steam
+    monkeypatch.undo()
+    assert cli.main(["render", "--generator", "maze", "--size", "8", "--num-maps", "1", "--agents", "4", "--max-steps",
+                     "12", "--steam-config", str(path), "--out", str(tmp_path / "e.svg")]) == 0
+    assert "greedy-STEAM, argmax actions" in capsys.readouterr().out
     # an eval config (the paper scripts load theirs through parse_config) takes the file as its steam key
     cfg = eval_config.parse_config({"environment": {"max_episode_steps": 12},
                                     "algorithms": {"t": {"name": "greedy", "steam": path.name}}}, base_dir=path.parent)
