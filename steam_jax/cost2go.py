@@ -21,6 +21,8 @@ goals (N, 2) int32 (row, col), fields (N, H, W) float32.
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 from jax import lax
@@ -96,10 +98,12 @@ def staged_while(step, items, alive: Array, shared=(), shrink: int = 4, stages: 
 
     Args:
       step: one iteration on M' items (any M' <= M): ``(items, alive, shared) -> same``. It must leave
-        a dead item unchanged and keep it dead (frontier exhausted, field converged, ...).
+        a dead item unchanged and keep it dead (frontier exhausted, field converged, ...), treat the
+        items independently, and read nothing but its arguments (no closed-over arrays).
       items: pytree of arrays with a leading item axis M (per-item operands included).
       alive: (M,) bool.
-      shared: pytree carried by every stage (e.g. a layer counter common to all items).
+      shared: pytree carried by every stage that evolves the same whichever items are alive (e.g. a
+        layer counter common to all items).
       shrink, stages: static; stage s < stages works on a buffer of ``M / shrink**s`` items, gathered
         (alive first) once no more than that many are alive; the last stage runs until none is. Every
         item sees exactly the iterations of the plain loop, so results are bit-identical to it; the
@@ -107,7 +111,40 @@ def staged_while(step, items, alive: Array, shared=(), shrink: int = 4, stages: 
         compile, so few stages with a large shrink.
     Returns:
       (items, alive, shared) after the loop (``alive`` all False).
+
+    Under ``vmap`` the loops of all episodes are pooled into one (a custom batching rule folds the
+    batch axis into the item axis, with one more stage per factor ``shrink`` of episodes): an
+    episode's items stop costing when they finish, not when the batch's slowest episode does. The
+    returned ``shared`` is then the pooled loop's.
     """
+
+    @jax.custom_batching.custom_vmap
+    def run(items, alive, shared):
+        return _staged_while(step, items, alive, shared, shrink, stages)
+
+    @run.def_vmap
+    def pooled(axis_size, in_batched, items, alive, shared):
+        items_b, alive_b, shared_b = in_batched
+        if any(jax.tree.leaves(shared_b)):  # a per-episode shared carry cannot be pooled
+            axes = jax.tree.map(lambda b: 0 if b else None, (items_b, alive_b, shared_b))
+            out = jax.vmap(lambda i, a, s: _staged_while(step, i, a, s, shrink, stages), in_axes=axes)(items, alive, shared)
+            return out, jax.tree.map(lambda _: True, out)
+
+        def fold(x, b):
+            x = x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
+            return x.reshape((-1,) + x.shape[2:])
+
+        extra = max(0, round(math.log(axis_size, shrink))) if shrink > 1 and axis_size > 1 else 0
+        flat, flat_alive, shared = staged_while(step, jax.tree.map(fold, items, items_b), fold(alive, alive_b),
+                                                shared, shrink, stages + extra)
+        unfold = lambda x: x.reshape((axis_size, -1) + x.shape[1:])  # noqa: E731
+        out = (jax.tree.map(unfold, flat), unfold(flat_alive), shared)
+        return out, (jax.tree.map(lambda _: True, out[0]), True, jax.tree.map(lambda _: False, shared))
+
+    return run(items, alive, shared)
+
+
+def _staged_while(step, items, alive: Array, shared, shrink: int, stages: int):
     m = alive.shape[0]
     sizes = [m]
     while len(sizes) < stages and sizes[-1] > 1:
@@ -155,20 +192,19 @@ def _bfs_planes_staged(free: Array, front: Array, nbits: int, max_depth: int | N
     False), with finished ones dropped from the work (``staged_while``). Same (visited, planes) for
     the active sources; an inactive source's field is empty (all +inf)."""
     n, h, wp = front.shape
-    per_item = free.shape[0] == n and n > 1
     limit = h * wp * 32 if max_depth is None else int(max_depth)
-    bit = jnp.arange(nbits, dtype=jnp.uint32).reshape((1, nbits, 1, 1))
     front = jnp.where(active[:, None, None], front, jnp.uint32(0))
 
     def step(items, alive, k):
         front, visited, planes, fr = items
-        nf = dilate4_packed(front) & (fr if per_item else free) & ~visited
+        nf = dilate4_packed(front) & fr & ~visited
         nf = jnp.where(alive[:, None, None], nf, jnp.uint32(0))
+        bit = jnp.arange(nbits, dtype=jnp.uint32).reshape((1, nbits, 1, 1))  # made here: no closed-over arrays
         ones = jnp.uint32(0) - ((jnp.uint32(k + 1) >> bit) & jnp.uint32(1))  # every live source is at depth k
         return (nf, visited | nf, planes | (nf[:, None] & ones), fr), jnp.any(nf != 0, axis=(1, 2)) & (k + 1 < limit), k + 1
 
     planes = jnp.zeros((n, nbits, h, wp), jnp.uint32)
-    fr = free if per_item else jnp.zeros((n, 0, 0), jnp.uint32)
+    fr = jnp.broadcast_to(free, front.shape)  # per item: the step reads only its arguments
     alive = jnp.any(front != 0, axis=(1, 2)) & (limit > 0)
     (_, visited, planes, _), _, _ = staged_while(step, (front, front, planes, fr), alive, jnp.int32(0))
     return visited, jnp.moveaxis(planes, 1, 0)
@@ -269,11 +305,11 @@ def weighted_distance_fields(obstacles: Array, goals: Array, weights: Array, act
     dist0 = jnp.where(goal, 0.0, upper).astype(jnp.float32)
 
     def step(items, alive, _):
-        dist, w = items
-        new = jnp.where(free[None], jnp.minimum(dist, _min4(w + dist)), UNREACHABLE)
-        return (new, w), jnp.any(new != dist, axis=(1, 2)), ()
+        dist, w, fr = items
+        new = jnp.where(fr, jnp.minimum(dist, _min4(w + dist)), UNREACHABLE)
+        return (new, w, fr), jnp.any(new != dist, axis=(1, 2)), ()
 
-    (dist, _), _, _ = staged_while(step, (dist0, w), on)
+    (dist, _, _), _, _ = staged_while(step, (dist0, w, jnp.broadcast_to(free, w.shape)), on)
     return dist
 
 

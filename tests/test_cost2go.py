@@ -7,10 +7,11 @@ from collections import deque
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 import numpy as np
 import pytest
 
-from steam_jax import cost2go
+from steam_jax import cost2go, ops
 from steam_jax.types import MOVES_NP
 
 
@@ -279,6 +280,65 @@ def test_staged_while_equals_plain_loop():
         (x, _), alive, k = cost2go.staged_while(step, (jnp.zeros_like(limits), limits), limits > 0, jnp.int32(0), shrink)
         np.testing.assert_array_equal(np.asarray(x), np.asarray(limits))
         assert not np.asarray(alive).any() and int(k) == 40
+
+
+def test_staged_while_pools_the_episodes_of_a_vmap():
+    # under vmap (one or two levels, and inside a batched while loop) every episode's items see the
+    # iterations of their own plain loop; the pooled loop runs as long as the slowest item
+    limits = jnp.asarray(np.random.default_rng(3).integers(0, 30, size=(2, 3, 11)), jnp.int32)
+
+    def step(items, alive, k):
+        x, lim = items
+        x = jnp.where(alive, x + 1, x)
+        return (x, lim), x < lim, k + 1
+
+    def count(lim):
+        (x, _), alive, k = cost2go.staged_while(step, (jnp.zeros_like(lim), lim), lim > 0, jnp.int32(0))
+        return x, alive, k
+
+    x, alive, k = jax.jit(jax.vmap(count))(limits[0])
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(limits[0]))
+    assert not np.asarray(alive).any() and np.all(np.asarray(k) == int(limits[0].max()))
+    x, _, _ = jax.jit(jax.vmap(jax.vmap(count)))(limits)
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(limits))
+
+    def guarded(lim, go):  # the pattern of ops.at_most_once: a batched predicate around the loop
+        return lax.while_loop(lambda c: c[1], lambda c: (count(lim)[0], False), (jnp.zeros_like(lim), go))[0]
+
+    x = jax.jit(jax.vmap(guarded))(limits[0], jnp.asarray([True, False, True]))
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(limits[0]) * np.asarray([1, 0, 1])[:, None])
+
+
+def test_batched_fields_and_probes_equal_one_episode_at_a_time():
+    from steam_jax import maps
+    from steam_jax.steam import spatial
+
+    rng = np.random.default_rng(5)
+    obst = np.stack([maps.parse_map(maps.random_map(s, 20, 23, 0.3)).obstacles for s in range(3)])
+    scenes = [_penalty_scene(o, rng, 6, s != 1) for s, o in enumerate(obst)]
+    goals = jnp.asarray(np.stack([g for g, _ in scenes]), jnp.int32)
+    w = jnp.asarray(np.stack([w for _, w in scenes]))
+    active = jnp.asarray(rng.random((3, 6)) < 0.7)
+    o = jnp.asarray(obst)
+    free_cells = [np.argwhere(~x) for x in obst]
+    pick = lambda k: np.stack([f[rng.choice(len(f), size=8)] for f in free_cells])  # noqa: E731
+    src, tgt, rem = (jnp.asarray(pick(k), jnp.int32) for k in range(3))
+    bound = jnp.asarray(rng.choice([3.0, 40.0, np.inf], size=(3, 8)), jnp.float32)
+    fns = {
+        "weighted": lambda i: cost2go.weighted_distance_fields(o[i], goals[i], w[i], active[i]),
+        "bfs": lambda i: cost2go.bfs_fields(o[i], goals[i], active=active[i]),
+        "probes": lambda i: spatial.avoid_distance(o[i], src[i], tgt[i], rem[i], bound[i]),
+    }
+    def guarded(i):  # as STEAM's update runs them: inside a batched at-most-once loop
+        zeros = jax.eval_shape(lambda: {k: f(0) for k, f in fns.items()})
+        zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), zeros)
+        return ops.at_most_once(i >= 0, lambda _, j: {k: f(j) for k, f in fns.items()}, zeros, i)
+
+    batched = jax.jit(jax.vmap(guarded))(jnp.arange(3))
+    for i in range(3):
+        for k, f in fns.items():
+            assert np.array_equal(np.asarray(batched[k][i]), np.asarray(jax.jit(f)(i))), (k, i)
+    assert np.isfinite(np.asarray(batched["probes"])).any() and np.isinf(np.asarray(batched["probes"])).any()
 
 
 def test_masked_bfs_fields_match_python_bfs():

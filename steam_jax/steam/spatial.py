@@ -60,18 +60,19 @@ def avoid_distance(obstacles: Array, sources: Array, targets: Array, removed: Ar
         return ~found & nonempty & (k.astype(jnp.float32) < bound) & ~tgt_blocked
 
     def step(items, run, k):
-        front, visited, found, dist, targets, bound, tgt_blocked = items
+        front, visited, found, dist, targets, bound, tgt_blocked, free = items
         nf = cost2go.dilate4_packed(front) & free & ~visited
         nf = jnp.where(run[:, None, None], nf, jnp.uint32(0))
         hit = _packed_bit(nf, targets)
         dist = jnp.where(hit & ~found, (k + 1).astype(jnp.float32), dist)
         found = found | hit
-        items = (nf, visited | nf, found, dist, targets, bound, tgt_blocked)
+        items = (nf, visited | nf, found, dist, targets, bound, tgt_blocked, free)
         return items, alive(nf, found, k + 1, bound, tgt_blocked), k + 1
 
     # Probes finish at different depths; finished ones drop out of the work (bit-identical).
     k0 = jnp.int32(0)
-    items = (src, src | blocked, found0, dist0, targets, bound, tgt_blocked)
+    per_probe = jnp.broadcast_to(free, src.shape)  # the step reads only its arguments
+    items = (src, src | blocked, found0, dist0, targets, bound, tgt_blocked, per_probe)
     items, _, _ = cost2go.staged_while(step, items, alive(src, found0, k0, bound, tgt_blocked), k0)
     found, dist = items[2], items[3]
     return jnp.where(found & ~tgt_blocked, dist, jnp.inf)
