@@ -87,6 +87,7 @@ def probe(
     cells: Array,
     valid: Array,
     penalty: Array,
+    prev: Array | None = None,
 ) -> tuple[Array, Array]:
     """Probe every (agent, vertex) pair of the buffer.
 
@@ -94,6 +95,10 @@ def probe(
       obstacles: (H, W) bool. fields: (N, H, W) static unit cost-to-go. positions, goals: (N, 2).
       agents: (P,) int32 probed agents. cells: (P, 2) probed vertices (each on that agent's path).
       valid: (P,) bool. penalty: () Lambda.
+      prev: optional (P, 2), the cell before ``cells`` on the agent's predicted shortest path. When
+        it has another neighbour one step nearer the goal, a path of the same length J(p) passes
+        that neighbour instead (a shortest path meets each distance from the goal once), so
+        ``d_{G-v}(p, g) = J(p)`` without a search. Speed only: the results are the same.
     Returns:
       changed: (P,) bool, the penalised shortest path avoids the vertex.
       detour: (P,) float32 ``D = J^(w^)(p, g) - J(p)`` (``Lambda`` where unchanged).
@@ -113,9 +118,17 @@ def probe(
     head = jnp.concatenate([jnp.ones((1,), bool), sk[1:] != sk[:-1]])
     rep = jnp.zeros_like(order).at[order].set(order[lax.cummax(jnp.where(head, pos, 0))])
     first = ok & (rep == pos)
+    if prev is None:
+        side = jnp.zeros_like(ok)
+    else:  # another neighbour of prev one step nearer the goal: an equal-length path avoids v
+        f = fields[agents]
+        nbr = cost2go.next_cells(obstacles, prev)[:, 1:]  # (P, 4, 2); a blocked move stays on prev
+        j_prev = f[jnp.arange(f.shape[0]), prev[:, 0], prev[:, 1]]
+        j_nbr = f[jnp.arange(f.shape[0])[:, None], nbr[..., 0], nbr[..., 1]]
+        side = jnp.isfinite(j_prev) & (jnp.sum(j_nbr == (j_prev - 1.0)[:, None], axis=1) >= 2)
     # BFS from p towards g: the hop count equals the cost of the cells entered (unit weights).
-    bound = jnp.where(first, j_here + penalty, 0.0)
-    d_avoid = avoid_distance(obstacles, p, g, cells, bound)[rep]
+    bound = jnp.where(first & ~side, j_here + penalty, 0.0)
+    d_avoid = jnp.where(side, j_here, avoid_distance(obstacles, p, g, cells, bound)[rep])
     changed = ok & (d_avoid < j_here + penalty)
     j_hat = jnp.minimum(d_avoid, j_here + penalty)
     detour = jnp.where(changed, j_hat - j_here, penalty)

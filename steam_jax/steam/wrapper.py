@@ -185,6 +185,7 @@ def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) 
             pts.cells.reshape(-1, 2),
             jnp.repeat(pts.valid, 2),
             sparams.penalty,
+            paths[pts.agents, pts.h[:, None] - 1].reshape(-1, 2),  # each probed vertex's predecessor
         )
         changed, detour = changed.reshape(k, 2), detour.reshape(k, 2)
         spatial_pt, choice = sp_mod.choose_interventions(changed, detour)

@@ -349,8 +349,9 @@ def test_congestion_points_match_brute_force():
     assert len(expect) > 3
 
 
-def _probe_one_by_one(obstacles, fields, positions, goals, agents, cells, valid, penalty):
-    """The probe without de-duplication: every (agent, vertex) entry searched on its own."""
+def _probe_one_by_one(obstacles, fields, positions, goals, agents, cells, valid, penalty, prev=None):
+    """The probe without de-duplication or the side-step rule (``prev`` unused): every (agent,
+    vertex) entry searched on its own."""
     p, g = positions[agents], goals[agents]
     j_here = fields[agents, p[:, 0], p[:, 1]]
     ok = valid & jnp.isfinite(j_here) & ~jnp.all(p == cells, axis=-1)
@@ -375,7 +376,8 @@ def test_probe_searches_each_pair_once_with_the_same_results():
     rng = np.random.default_rng(0)
     agents = jnp.asarray(rng.integers(0, 24, 40), jnp.int32)
     paths = paths_jit(obs.fields, obs.obstacles, obs.positions, 12)
-    cells = paths[agents, jnp.asarray(rng.integers(1, 8, 40))]  # vertices on the agents' own paths
+    steps = rng.integers(1, 8, 40)
+    cells = paths[agents, jnp.asarray(steps)]  # vertices on the agents' own paths
     agents, cells = jnp.concatenate([agents, agents[:10]]), jnp.concatenate([cells, cells[:10]])  # duplicates
     valid = jnp.asarray(rng.random(50) < 0.85)
     args = (obs.obstacles, obs.fields, obs.positions, obs.goals, agents, cells, valid, jnp.float32(1e4))
@@ -384,6 +386,17 @@ def test_probe_searches_each_pair_once_with_the_same_results():
     for a, b in zip(got, ref):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert np.asarray(got[0]).any() and (np.asarray(got[1])[np.asarray(got[0])] > 0).any()
+    # with each vertex's predecessor on the path: equal-length side steps are found without a search
+    prev = paths[agents, jnp.asarray(np.concatenate([steps, steps[:10]])) - 1]
+    side = jax.jit(spatial.probe)(*args, prev)
+    for a, b in zip(side, ref):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    nbr = np.asarray(cost2go.next_cells(obs.obstacles, prev))[:, 1:]
+    f = np.asarray(obs.fields)[np.asarray(agents)]
+    j_prev = f[np.arange(50), np.asarray(prev)[:, 0], np.asarray(prev)[:, 1]]
+    two_ways = (f[np.arange(50)[:, None], nbr[..., 0], nbr[..., 1]] == (j_prev - 1)[:, None]).sum(1) >= 2
+    assert (two_ways & np.asarray(valid)).sum() >= 5  # the rule is exercised, and its results match
+    assert (np.asarray(side[1])[two_ways & np.asarray(valid)] == 0).all()
 
 
 def test_update_equals_the_plain_algorithms(monkeypatch):
