@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import heapq
 from collections import deque
 
 import jax
@@ -10,6 +9,8 @@ import jax.numpy as jnp
 from jax import lax
 import numpy as np
 import pytest
+
+from grid_reference import dijkstra_field
 
 from steam_jax import cost2go, ops
 from steam_jax.types import MOVES_NP
@@ -29,29 +30,6 @@ def py_bfs(obst, goal):
             if 0 <= rr < h and 0 <= cc < w and not obst[rr, cc] and d[rr, cc] == np.inf:
                 d[rr, cc] = d[r, c] + 1
                 q.append((rr, cc))
-    return d
-
-
-def py_dijkstra(obst, goal, wts):
-    """J(v) = min sum of weights of cells entered on a path v -> goal (goal paid, v not)."""
-    h, w = obst.shape
-    d = np.full((h, w), np.inf)
-    if obst[goal]:
-        return d
-    d[goal] = 0.0
-    pq = [(0.0, goal)]
-    while pq:
-        dv, (r, c) = heapq.heappop(pq)
-        if dv > d[r, c]:
-            continue
-        for dr, dc in MOVES_NP[1:]:
-            rr, cc = r + dr, c + dc
-            # reverse edge: from (rr,cc) we enter (r,c) paying wts[r,c]
-            if 0 <= rr < h and 0 <= cc < w and not obst[rr, cc]:
-                nd = dv + wts[r, c]
-                if nd < d[rr, cc]:
-                    d[rr, cc] = nd
-                    heapq.heappush(pq, (nd, (rr, cc)))
     return d
 
 
@@ -158,7 +136,7 @@ def test_weighted_fields_match_dijkstra(kind, obst):
     wts += rng.random(wts.shape).astype(np.float32) * (rng.random(wts.shape) < 0.1) * 30
     got = np.asarray(cost2go.weighted_distance_fields_jit(jnp.asarray(obst), jnp.asarray(goals), jnp.asarray(wts)))
     for i, g in enumerate(goals):
-        np.testing.assert_allclose(got[i], py_dijkstra(obst, tuple(g), wts[i]), rtol=1e-6)
+        np.testing.assert_allclose(got[i], dijkstra_field(obst, tuple(g), wts[i]), rtol=1e-6)
 
 
 def test_unit_weights_reproduce_bfs_exactly():

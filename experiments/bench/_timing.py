@@ -20,10 +20,13 @@ first on ``sys.path``. jax is imported only when a function is measured, so a sc
 
 from __future__ import annotations
 
+import argparse
 import datetime
+import json
 import os
 import platform
 import statistics
+import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -155,3 +158,21 @@ def ratio(value: float, base: float, fmt: str = "{:.2f}x") -> str:
     if base is None or value is None or base == 0:
         return "n/a"
     return fmt.format(value / base)
+
+
+def add_child_flags(ap) -> None:
+    """The hidden ``--child --cell C --arm A`` flags of a script that runs each (cell, arm) in its own
+    process (``run_child``)."""
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--cell", help=argparse.SUPPRESS)
+    ap.add_argument("--arm", help=argparse.SUPPRESS)
+
+
+def run_child(script, cell: str, arm: str, args, *, cwd, env=None) -> dict:
+    """Run ``script --child --cell cell --arm arm *args`` in a fresh interpreter; its last stdout line,
+    parsed as JSON (a failure raises with the child's stderr)."""
+    cmd = [sys.executable, str(script), "--child", "--cell", cell, "--arm", arm, *map(str, args)]
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=cwd)
+    if out.returncode != 0:
+        raise RuntimeError(f"{cell}/{arm} under {cwd} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import subprocess
 import sys
 from pathlib import Path
 
@@ -64,9 +63,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cells", default="maze160,warehouse192", help="comma-separated, of " + ", ".join(CELLS))
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--chunk", type=int, default=4, help="episodes per jitted batch")
-    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--cell", help=argparse.SUPPRESS)
-    ap.add_argument("--arm", help=argparse.SUPPRESS)
+    _timing.add_child_flags(ap)
     a = ap.parse_args(argv)
     if a.child:
         _child(a)
@@ -84,12 +81,8 @@ def main(argv=None) -> int:
     for cell in cells:
         out = {}
         for arm in ("fixed", "auto"):
-            cmd = [sys.executable, __file__, "--child", "--cell", cell, "--arm", arm, "--policy", a.policy,
-                   "--episodes", str(a.episodes), "--chunk", str(a.chunk)]
-            res = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
-            if res.returncode != 0:
-                raise RuntimeError(f"{cell}/{arm} failed:\n{res.stderr[-3000:]}")
-            out[arm] = json.loads(res.stdout.strip().splitlines()[-1])
+            out[arm] = _timing.run_child(__file__, cell, arm, ["--policy", a.policy, "--episodes", a.episodes,
+                                                               "--chunk", a.chunk], cwd=REPO)
         for arm in ("fixed", "auto"):
             o = out[arm]
             tot = report.steam_counter_sums(o["records"])

@@ -22,6 +22,9 @@ Per call: one jitted ``runner.batch_rollout`` of all E episodes (compile exclude
 The table prints the ratio of greedy + STEAM to greedy alone, and of the baseline to this version; the
 last column says whether every episode's metrics are identical between the two sources.
 
+``--curve 16,32,64``: one update's CPU time against its number of congestion points (every buffer
+'auto', so nothing is dropped), more agents on one ``--curve-size`` map.
+
 ``--profile``: the parts of one congestion-aware update (prediction, points, probes, corrected fields)
 on the first observation of the cell's episodes, vmapped over them, with the iterations the weighted
 relaxation needs per field against the batch maximum.
@@ -33,8 +36,6 @@ import argparse
 import hashlib
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import _timing
@@ -111,15 +112,10 @@ def _same(a: dict, b: dict) -> str:
 
 
 def _run_child(src, a, cell, arm) -> dict:
-    env = dict(os.environ, PYTHONPATH=os.path.abspath(src))
-    cmd = [sys.executable, __file__, "--child", "--cell", cell, "--arm", arm, "--episodes", str(a.episodes),
-           "--max-steps", str(a.max_steps), "--repeats", str(a.repeats)]
+    args = ["--episodes", a.episodes, "--max-steps", a.max_steps, "--repeats", a.repeats]
     if a.policy != "greedy":
-        cmd += ["--policy", a.policy] + (["--dtype", a.dtype] if a.dtype else [])
-    out = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=src)
-    if out.returncode != 0:
-        raise RuntimeError(f"{cell}/{arm} under {src} failed:\n{out.stderr[-3000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+        args += ["--policy", a.policy] + (["--dtype", a.dtype] if a.dtype else [])
+    return _timing.run_child(__file__, cell, arm, args, cwd=src, env=dict(os.environ, PYTHONPATH=os.path.abspath(src)))
 
 
 def _profile(a) -> None:
@@ -198,6 +194,46 @@ def _profile(a) -> None:
                   f"{(w_it > 8).mean() if w_it.size else 0:.2f}")
 
 
+def _curve(a) -> None:
+    """One update's cost against the number of congestion points: every buffer 'auto' (nothing
+    dropped), more agents on one map size, the first observation of each episode, vmapped."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from steam_jax import cost2go, env, runner
+    from steam_jax.steam import SteamConfig, make_params
+    from steam_jax.steam.wrapper import congestion_update
+
+    size = a.curve_size
+    cfg = env.EnvConfig(max_episode_steps=a.max_steps)
+    print(f"\n## one update against its congestion points: {size}x{size} random maps (density 0.3), {a.episodes} "
+          f"episodes, first observation, every buffer 'auto'; CPU ms per episode (min of {a.repeats})")
+    print("| agents | points found (mean / max) | K | re-routed (mean) | delayed (mean) | CPU ms / update | "
+          "CPU us / point |")
+    print("|---|---|---|---|---|---|---|")
+    for n in a.curve:
+        tb = _tasks(a.episodes, size, n)
+
+        def obs_of(task, n=n):
+            st = env.reset(cfg, task)
+            return runner.observation(st, cost2go.distance_fields(st.obstacles, st.goals), jnp.zeros((n,), jnp.int32))
+
+        obs = jax.jit(jax.vmap(obs_of))(tb)
+        scfg = SteamConfig(episode_steps=a.max_steps, max_points="auto", pair_group="auto", max_rerouted="auto",
+                           max_delayed="auto")
+        sp = make_params(scfg)
+        fn = jax.jit(jax.vmap(lambda o: congestion_update(scfg, sp, o)))
+        t = _timing.measure({"update": lambda: fn(obs)}, repeats=a.repeats)["update"]
+        u = jax.device_get(fn(obs))
+        found = np.asarray(u["points"].num_found)
+        rer = np.asarray(u["rerouted"]).sum(1).mean()
+        dly = (np.asarray(u["slot"]) >= 0).sum(1).mean()
+        ms = t.cpu_min * 1e3 / a.episodes
+        print(f"| {n} | {found.mean():.0f} / {found.max()} | {scfg.sizes(n)[0]} | {rer:.1f} | {dly:.1f} | {ms:.1f} | "
+              f"{1e3 * ms / max(found.mean(), 1):.0f} |", flush=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cells", default="scaling64,scaling20", help="comma-separated, of " + ", ".join(CELLS))
@@ -210,9 +246,9 @@ def main(argv=None) -> int:
                     "(e.g. mapf-gpt, its default checkpoint; default: %(default)s)")
     ap.add_argument("--dtype", default=None, help="network dtype of --policy (default: the policy's)")
     ap.add_argument("--profile", action="store_true", help="the parts of one update (this version only)")
-    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--cell", help=argparse.SUPPRESS)
-    ap.add_argument("--arm", help=argparse.SUPPRESS)
+    ap.add_argument("--curve", help="comma-separated agent counts: one update's cost against its congestion points")
+    ap.add_argument("--curve-size", type=int, default=32, help="map side of --curve (default %(default)s)")
+    _timing.add_child_flags(ap)
     a = ap.parse_args(argv)
     if a.child:
         _child(a)
@@ -226,6 +262,15 @@ def main(argv=None) -> int:
     print(_timing.provenance("steam_speed", f"{a.episodes} episodes per cell, {a.max_steps} steps, policy {a.policy}"))
     if a.profile:
         _profile(a)
+        return 0
+    if a.curve:
+        try:
+            a.curve = [int(x) for x in a.curve.split(",") if x]
+        except ValueError:
+            ap.error(f"--curve takes comma-separated agent counts, got {a.curve!r}")
+        if not a.curve or min(a.curve) < 2:
+            ap.error("--curve needs agent counts >= 2")
+        _curve(a)
         return 0
     here = str(Path(__file__).resolve().parents[2])
     sources = {"this": here} | ({"baseline": a.baseline_src} if a.baseline_src else {})

@@ -92,20 +92,25 @@ def _window_pairs(keys: Array, ids: Array, group: int, bound: int | None = None)
     order = stable_argsort(keys, bound)
     sk = jnp.take_along_axis(keys, order, axis=1)
     sid = jnp.take_along_axis(ids, order, axis=1)
-    n = keys.shape[1]
+    return (*_pairs_apart(lambda d: sk[:, :-d] == sk[:, d:], sid, group), sk)
+
+
+def _pairs_apart(eq_at, ids: Array, group: int):
+    """(mask, a, b), each (H, N, group - 1): entries t and t + d of each row for d = 1 .. group - 1,
+    paired where ``eq_at(d)`` ((H, N - d) bool) holds; ``a`` / ``b`` their ``ids`` (0 past the row)."""
+    n = ids.shape[1]
     masks, a, b = [], [], []
     for d in range(1, group):
         if d < n:
-            eq = sk[:, :-d] == sk[:, d:]
             pad = lambda x, fill: jnp.pad(x, ((0, 0), (0, d)), constant_values=fill)  # noqa: E731
-            masks.append(pad(eq, False))
-            a.append(pad(sid[:, :-d], 0))
-            b.append(pad(sid[:, d:], 0))
+            masks.append(pad(eq_at(d), False))
+            a.append(pad(ids[:, :-d], 0))
+            b.append(pad(ids[:, d:], 0))
         else:
-            masks.append(jnp.zeros_like(sk, bool))
-            a.append(jnp.zeros_like(sid))
-            b.append(jnp.zeros_like(sid))
-    return jnp.stack(masks, -1), jnp.stack(a, -1), jnp.stack(b, -1), sk
+            masks.append(jnp.zeros(ids.shape, bool))
+            a.append(jnp.zeros_like(ids))
+            b.append(jnp.zeros_like(ids))
+    return jnp.stack(masks, -1), jnp.stack(a, -1), jnp.stack(b, -1)
 
 
 def _num_equal_pairs(sk: Array) -> Array:
@@ -195,21 +200,12 @@ def congestion_points(
         sprev = jnp.take_along_axis(prev, o2, 1)
         snxt = jnp.take_along_axis(nxt, o2, 1)
         num_found = num_found + _num_swap_pairs(slo, shi, smov & (sprev == slo), smov & (sprev == shi))
-        masks, a, b = [], [], []
-        for d in range(1, group):
-            if d < n:
-                eq = (slo[:, :-d] == slo[:, d:]) & (shi[:, :-d] == shi[:, d:]) & smov[:, :-d] & smov[:, d:]
-                eq = eq & (sprev[:, :-d] == snxt[:, d:])  # opposite directions (same direction = vertex)
-                pad = lambda x, fill: jnp.pad(x, ((0, 0), (0, d)), constant_values=fill)  # noqa: E731
-                masks.append(pad(eq, False))
-                a.append(pad(o2[:, :-d], 0))
-                b.append(pad(o2[:, d:], 0))
-            else:
-                masks.append(jnp.zeros_like(slo, bool))
-                a.append(jnp.zeros_like(o2))
-                b.append(jnp.zeros_like(o2))
-        m_s = jnp.stack(masks, -1)
-        kinds.append((m_s, jnp.stack(a, -1).astype(jnp.int32), jnp.stack(b, -1).astype(jnp.int32)))
+        def opposite(d):  # the same undirected edge, crossed in opposite directions (same direction = vertex)
+            eq = (slo[:, :-d] == slo[:, d:]) & (shi[:, :-d] == shi[:, d:]) & smov[:, :-d] & smov[:, d:]
+            return eq & (sprev[:, :-d] == snxt[:, d:])
+
+        m_s, a, b = _pairs_apart(opposite, o2, group)
+        kinds.append((m_s, a.astype(jnp.int32), b.astype(jnp.int32)))
     mask = jnp.stack([k[0] for k in kinds], axis=1)  # (H, kinds, N, G-1): flat order = earliest first
     a_all = jnp.stack([k[1] for k in kinds], axis=1).reshape(-1)
     b_all = jnp.stack([k[2] for k in kinds], axis=1).reshape(-1)

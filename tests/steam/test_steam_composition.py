@@ -9,13 +9,13 @@ correction each break one assertion.
 
 from __future__ import annotations
 
-import heapq
 import itertools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from grid_reference import dijkstra_field
 
 from steam_jax import cost2go
 from steam_jax.policies.greedy import make_greedy_policy
@@ -55,22 +55,8 @@ def make_obs(obstacles, positions, goals, step=0, active=None):
 def ref_field(obst, goal, pen=None, form=None):
     """Cost-to-go by Dijkstra: entering cell u costs 1 + pen[u]; 'exit' adds the cell's own pen."""
     form = FORM if form is None else form
-    h, w = obst.shape
-    pen = np.zeros((h, w)) if pen is None else pen
-    dist = np.full((h, w), np.inf)
-    dist[goal] = 0.0
-    heap = [(0.0, goal)]
-    while heap:
-        d, (r, c) = heapq.heappop(heap)
-        if d > dist[r, c]:
-            continue
-        for dr, dc in MOVES[1:]:
-            u = (r + dr, c + dc)
-            if 0 <= u[0] < h and 0 <= u[1] < w and not obst[u]:
-                nd = d + 1.0 + pen[r, c]  # moving u -> (r, c) enters (r, c)
-                if nd < dist[u]:
-                    dist[u] = nd
-                    heapq.heappush(heap, (nd, u))
+    pen = np.zeros(obst.shape) if pen is None else pen
+    dist = dijkstra_field(obst, goal, 1.0 + pen)  # entering u costs 1 + pen[u]
     if form == "exit":
         dist = dist + pen - pen[goal]
     return dist
