@@ -12,8 +12,8 @@ REPO = Path(__file__).resolve().parents[1]
 # tests start as subprocesses:
 # - TEST_XLA_FLAGS: XLA:CPU's classic fusion emitters instead of the MLIR ones, and LLVM at O1 without
 #   its expensive passes. A STEAM + CS-PIBT rollout compiles ~2.3x faster (24.7 s -> 10.8 s here) and
-#   computes bit-identical values (test_test_settings.py checks rollouts and MAPF-GPT / PRIMAL2 logits
-#   byte for byte against default flags). O0 compiles faster still but rounds some floats differently
+#   computes bit-identical values (test_test_settings.py, in the slow tier, checks rollouts and
+#   MAPF-GPT / PRIMAL2 logits byte for byte against default flags). O0 compiles faster still but rounds some floats differently
 #   (1 ulp in MAPF-GPT's logits), so the suite would no longer test what users run.
 # - a persistent compilation cache shared by the xdist workers and subprocesses: one module's programs
 #   are sometimes another's (the same rollout at the same shapes).

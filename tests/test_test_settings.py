@@ -60,6 +60,7 @@ def _run(ckpt, env):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow  # two fresh processes, one compiling at XLA's defaults: run it when the flags or the stack change
 @pytest.mark.skipif(not SUITE_SETTINGS, reason="STEAM_JAX_TEST_DEFAULT_XLA=1: the suite runs at default flags")
 def test_suite_compiler_settings_compute_what_default_flags_compute(tiny_checkpoint):
     assert TEST_XLA_FLAGS in os.environ["XLA_FLAGS"] and os.environ.get("JAX_COMPILATION_CACHE_DIR")

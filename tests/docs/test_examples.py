@@ -1,4 +1,5 @@
-"""Every script in examples/ runs at its --tiny size and prints what it promises."""
+"""Every script in examples/ runs at its --tiny size and prints what it promises (the slow tier: each
+script compiles its own programs in a fresh process)."""
 
 from __future__ import annotations
 
@@ -29,21 +30,25 @@ def test_every_example_is_tested():
                                                               "steam_sweep.py"]
 
 
+@pytest.mark.slow
 def test_quickstart(tmp_path):
     assert _rows(_run("quickstart.py", tmp_path)) == ["greedy", "greedy+steam", "mapf-gpt-2L2H64", "mapf-gpt-2L2H64+steam"]
 
 
+@pytest.mark.slow
 def test_steam_sweep(tmp_path):
     out = _run("steam_sweep.py", tmp_path)
     assert "4 settings x 2 episodes in one compiled function" in out
     assert len(_rows(out)) == 4 and "best: greedy-STEAM[alpha=" in out
 
 
+@pytest.mark.slow
 def test_own_policy(tmp_path):
     out = _run("own_policy.py", tmp_path)
     assert _rows(out) == ["polite-greedy", "polite-greedy+steam", "polite-greedy", "polite-greedy-STEAM"]  # API, CLI
 
 
+@pytest.mark.slow
 def test_official_checkpoint(tmp_path):
     pytest.importorskip("torch")
     out = _run("official_checkpoint.py", tmp_path, "--out-dir", str(tmp_path))
