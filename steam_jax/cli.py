@@ -79,6 +79,28 @@ _STEAM_SWITCHES = {"no_spatial": ("spatial", False), "no_temporal": ("temporal",
                    "no_emergent": ("emergent", False), "steam_swaps": ("detect_swaps", True)}
 
 
+def _steam_value_flags() -> dict:
+    """dest -> (argparse keywords, help without its default) of the valued STEAM flags."""
+    return {
+        "steam_alpha": (dict(type=float), "emergent (crowding) correction strength alpha"),
+        "steam_gamma_time": (dict(type=float), "temporal correction coefficient gamma_time"),
+        "steam_gamma_dist": (dict(type=float), "temporal correction coefficient gamma_dist"),
+        "steam_interval": (dict(type=int), "steps between congestion-aware updates"),
+        "steam_horizon": (dict(type=_horizon_arg), "prediction horizon H (static): an int or 'full' (whole path, "
+                          "bounded by --max-steps)"),
+        "steam_parked": (dict(choices=["include", "exclude"]), "agents on their goal: in points but never "
+                         "delayed (include) or in no point (exclude)"),
+        "steam_field": (dict(choices=["enter", "exit"]), "form of the corrected cost-to-go, docs/steam.md"),
+        "steam_pair_group": (dict(type=_size_arg), "agents sharing a (cell, h) paired by the window scan, or "
+                             "auto (static)"),
+        "steam_max_points": (dict(type=_size_arg), "congestion-point buffer K, or auto = 16 per agent (static)"),
+        "steam_max_rerouted": (dict(type=_size_arg), "re-routed fields per update, or auto = every agent (static)"),
+        "steam_max_delayed": (dict(type=_size_arg), "delay slots per update, or auto = every agent (static)"),
+        "steam_window": (dict(type=int), "emergent neighbourhood radius, Chebyshev"),
+        "steam_tie_margin": (dict(type=float), "added to every spatial penalty (0 is the paper's)"),
+    }
+
+
 def _flag(dest: str) -> str:
     return "--" + dest.replace("_", "-")
 
@@ -669,35 +691,13 @@ def _add_policy(e) -> None:
     st.add_argument("--steam-config", default=None, metavar="FILE",
                     help="the whole STEAM setting from a file 'steam-jax tune --out' wrote (every SteamConfig field; "
                          "its episode length and on_target follow the env); refused together with any other STEAM flag")
-    st.add_argument("--steam-alpha", type=float, default=None,
-                    help="emergent (crowding) correction strength alpha (default: 0.3)")
-    st.add_argument("--steam-gamma-time", type=float, default=None,
-                    help="temporal correction coefficient gamma_time (default: 4.0)")
-    st.add_argument("--steam-gamma-dist", type=float, default=None,
-                    help="temporal correction coefficient gamma_dist (default: 4.0)")
-    st.add_argument("--steam-interval", type=int, default=None,
-                    help="steps between congestion-aware updates (default: 5)")
-    st.add_argument("--steam-horizon", type=_horizon_arg, default=None,
-                    help="prediction horizon H (static): an int or 'full' (whole path, bounded by --max-steps); "
-                         "default: full")
-    st.add_argument("--steam-parked", choices=["include", "exclude"], default=None,
-                    help="agents on their goal: in points but never delayed (include) or in no point (exclude) "
-                         "(default: include)")
-    st.add_argument("--steam-field", choices=["enter", "exit"], default=None,
-                    help="form of the corrected cost-to-go, docs/steam.md (default: exit)")
-    st.add_argument("--steam-pair-group", type=_size_arg, default=None,
-                    help="agents sharing a (cell, h) paired by the window scan, or auto (static; default: 4)")
-    st.add_argument("--steam-max-points", type=_size_arg, default=None,
-                    help="congestion-point buffer K, or auto = 16 per agent (static; default: 128)")
-    st.add_argument("--steam-max-rerouted", type=_size_arg, default=None,
-                    help="re-routed fields per update, or auto = every agent (static; default: 64)")
-    st.add_argument("--steam-max-delayed", type=_size_arg, default=None,
-                    help="delay slots per update, or auto = every agent (static; default: 16)")
-    st.add_argument("--steam-window", type=int, default=None,
-                    help="emergent neighbourhood radius, Chebyshev (default: 5)")
+    from steam_jax.steam.config import SteamConfig
+
+    defaults = SteamConfig()
+    for dest, (kw, text) in _steam_value_flags().items():  # default None: SteamConfig's own, stated here
+        st.add_argument(_flag(dest), default=None, **kw,
+                        help=f"{text} (default: {getattr(defaults, _STEAM_VALUES[dest])})")
     st.add_argument("--steam-swaps", action="store_true", help="also predict edge-swap conflicts (default: off, as the paper)")
-    st.add_argument("--steam-tie-margin", type=float, default=None,
-                    help="added to every spatial penalty (default: 0.0, the paper's)")
     st.add_argument("--no-spatial", action="store_true", help="switch off STEAM's spatial re-routing (default: on)")
     st.add_argument("--no-temporal", action="store_true", help="switch off STEAM's temporal delays (default: on)")
     st.add_argument("--no-emergent", action="store_true",
