@@ -68,37 +68,53 @@ def _select_maps(args) -> dict[str, str]:
     return found
 
 
-#: the valued STEAM flags (default None: SteamConfig's own) -> SteamConfig field
-_STEAM_VALUES = {"steam_alpha": "alpha", "steam_gamma_time": "gamma_time", "steam_gamma_dist": "gamma_dist",
-                 "steam_interval": "update_interval", "steam_horizon": "horizon", "steam_parked": "parked_agents",
-                 "steam_field": "corrected_field", "steam_pair_group": "pair_group", "steam_max_points": "max_points",
-                 "steam_max_rerouted": "max_rerouted", "steam_max_delayed": "max_delayed", "steam_window": "window",
-                 "steam_tie_margin": "tie_margin"}
+def _int_or(word: str):
+    """An argparse type: an int, or the literal ``word`` (STEAM's 'auto' buffer sizes, see
+    SteamConfig.sizes; its 'full' horizon, the paper's whole shortest path)."""
+    def parse(text: str):
+        if text == word:
+            return text
+        try:
+            return int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an int or {word!r}, got {text!r}") from None
+
+    parse.__name__ = f"int or {word!r}"
+    return parse
+
+
+_size_arg, _horizon_arg = _int_or("auto"), _int_or("full")
+
+
+#: the valued STEAM flags (default None: SteamConfig's own): dest -> (SteamConfig field, argparse
+#: keywords, help without its default, which the parser reads from SteamConfig)
+_STEAM_VALUE_FLAGS = {
+    "steam_alpha": ("alpha", dict(type=float), "emergent (crowding) correction strength alpha"),
+    "steam_gamma_time": ("gamma_time", dict(type=float), "temporal correction coefficient gamma_time"),
+    "steam_gamma_dist": ("gamma_dist", dict(type=float), "temporal correction coefficient gamma_dist"),
+    "steam_interval": ("update_interval", dict(type=int), "steps between congestion-aware updates"),
+    "steam_horizon": ("horizon", dict(type=_horizon_arg), "prediction horizon H (static): an int or 'full' "
+                      "(whole path, bounded by --max-steps)"),
+    "steam_parked": ("parked_agents", dict(choices=["include", "exclude"]), "agents on their goal: in points but "
+                     "never delayed (include) or in no point (exclude)"),
+    "steam_field": ("corrected_field", dict(choices=["enter", "exit"]), "form of the corrected cost-to-go, "
+                    "docs/steam.md"),
+    "steam_pair_group": ("pair_group", dict(type=_size_arg), "agents sharing a (cell, h) paired by the window "
+                         "scan, or auto (static)"),
+    "steam_max_points": ("max_points", dict(type=_size_arg), "congestion-point buffer K, or auto = 16 per agent "
+                         "(static)"),
+    "steam_max_rerouted": ("max_rerouted", dict(type=_size_arg), "re-routed fields per update, or auto = every "
+                           "agent (static)"),
+    "steam_max_delayed": ("max_delayed", dict(type=_size_arg), "delay slots per update, or auto = every agent "
+                          "(static)"),
+    "steam_window": ("window", dict(type=int), "emergent neighbourhood radius, Chebyshev"),
+    "steam_tie_margin": ("tie_margin", dict(type=float), "added to every spatial penalty (0 is the paper's)"),
+}
+#: the valued STEAM flags -> SteamConfig field
+_STEAM_VALUES = {dest: field for dest, (field, _, _) in _STEAM_VALUE_FLAGS.items()}
 #: the STEAM switches (store_true) -> (SteamConfig field, its value when given)
 _STEAM_SWITCHES = {"no_spatial": ("spatial", False), "no_temporal": ("temporal", False),
                    "no_emergent": ("emergent", False), "steam_swaps": ("detect_swaps", True)}
-
-
-def _steam_value_flags() -> dict:
-    """dest -> (argparse keywords, help without its default) of the valued STEAM flags."""
-    return {
-        "steam_alpha": (dict(type=float), "emergent (crowding) correction strength alpha"),
-        "steam_gamma_time": (dict(type=float), "temporal correction coefficient gamma_time"),
-        "steam_gamma_dist": (dict(type=float), "temporal correction coefficient gamma_dist"),
-        "steam_interval": (dict(type=int), "steps between congestion-aware updates"),
-        "steam_horizon": (dict(type=_horizon_arg), "prediction horizon H (static): an int or 'full' (whole path, "
-                          "bounded by --max-steps)"),
-        "steam_parked": (dict(choices=["include", "exclude"]), "agents on their goal: in points but never "
-                         "delayed (include) or in no point (exclude)"),
-        "steam_field": (dict(choices=["enter", "exit"]), "form of the corrected cost-to-go, docs/steam.md"),
-        "steam_pair_group": (dict(type=_size_arg), "agents sharing a (cell, h) paired by the window scan, or "
-                             "auto (static)"),
-        "steam_max_points": (dict(type=_size_arg), "congestion-point buffer K, or auto = 16 per agent (static)"),
-        "steam_max_rerouted": (dict(type=_size_arg), "re-routed fields per update, or auto = every agent (static)"),
-        "steam_max_delayed": (dict(type=_size_arg), "delay slots per update, or auto = every agent (static)"),
-        "steam_window": (dict(type=int), "emergent neighbourhood radius, Chebyshev"),
-        "steam_tie_margin": (dict(type=float), "added to every spatial penalty (0 is the paper's)"),
-    }
 
 
 def _flag(dest: str) -> str:
@@ -133,22 +149,6 @@ def _steam_config(args):
     return dataclasses.replace(tune.load_steam_config(path), **env)
 
 
-def _int_or(word: str):
-    """An argparse type: an int, or the literal ``word`` (STEAM's 'auto' buffer sizes, see
-    SteamConfig.sizes; its 'full' horizon, the paper's whole shortest path)."""
-    def parse(text: str):
-        if text == word:
-            return text
-        try:
-            return int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an int or {word!r}, got {text!r}") from None
-
-    parse.__name__ = f"int or {word!r}"
-    return parse
-
-
-_size_arg, _horizon_arg = _int_or("auto"), _int_or("full")
 
 
 def _policy_option(text: str):
@@ -348,9 +348,7 @@ def _sweep_grid(args) -> dict:
 def cmd_sweep(args) -> int:
     import os
 
-    from steam_jax import distributed, evaluation, sweep
-
-    from steam_jax import resumable
+    from steam_jax import distributed, evaluation, resumable, sweep
 
     if args.resume and not args.out_dir:
         raise ValueError("--resume needs --out-dir (the interrupted sweep's directory)")
@@ -694,9 +692,8 @@ def _add_policy(e) -> None:
     from steam_jax.steam.config import SteamConfig
 
     defaults = SteamConfig()
-    for dest, (kw, text) in _steam_value_flags().items():  # default None: SteamConfig's own, stated here
-        st.add_argument(_flag(dest), default=None, **kw,
-                        help=f"{text} (default: {getattr(defaults, _STEAM_VALUES[dest])})")
+    for dest, (field, kw, text) in _STEAM_VALUE_FLAGS.items():  # default None: SteamConfig's own, stated here
+        st.add_argument(_flag(dest), default=None, **kw, help=f"{text} (default: {getattr(defaults, field)})")
     st.add_argument("--steam-swaps", action="store_true", help="also predict edge-swap conflicts (default: off, as the paper)")
     st.add_argument("--no-spatial", action="store_true", help="switch off STEAM's spatial re-routing (default: on)")
     st.add_argument("--no-temporal", action="store_true", help="switch off STEAM's temporal delays (default: on)")

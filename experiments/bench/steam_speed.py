@@ -44,12 +44,15 @@ CELLS = {"scaling64": (64, 64), "scaling20": (20, 64), "sweep27": (20, 64),
          "mazes64": ("mazes", 64), "warehouse192": ("warehouse", 192)}
 
 
-def _tasks(episodes, size, agents):
+def make_tasks(episodes, size, agents, kind="random"):
+    """E tasks of ``agents`` agents: on a POGEMA benchmark set when ``size`` names one (its first maps,
+    the exact pogema tasks), else on E distinct generated size x size maps of density 0.3, ``kind``
+    'random' or 'maze' (a map whose components cannot hold the agents is skipped)."""
     import jax
 
     from steam_jax import maps, tasks
 
-    if isinstance(size, str):  # a POGEMA benchmark set: its first maps, the exact pogema tasks
+    if isinstance(size, str):
         from steam_jax import evaluation
         from steam_jax.env import EnvConfig
 
@@ -57,15 +60,34 @@ def _tasks(episodes, size, agents):
         names = sorted(sets)[:episodes] if size != "warehouse" else [next(iter(sets))] * episodes
         specs = [evaluation.EpisodeSpec(name, sets[name], agents, e) for e, name in enumerate(names)]
         return tasks.batch_tasks([evaluation.task_for_spec(sp, EnvConfig()) for sp in specs])
+    generate = {"random": maps.random_map, "maze": maps.maze_map}[kind]
     batch, seed = [], 0
-    while len(batch) < episodes:  # E distinct tasks (a map whose components cannot hold N is skipped)
-        m = maps.random_map(seed, size, size, 0.3)
+    while len(batch) < episodes:
         try:
-            batch.append(tasks.sample_task(jax.random.fold_in(jax.random.PRNGKey(1), seed), m, agents))
+            batch.append(tasks.sample_task(jax.random.fold_in(jax.random.PRNGKey(1), seed),
+                                           generate(seed, size, size, 0.3), agents))
         except ValueError:
             pass
         seed += 1
+        if seed > 50 * episodes + 50:
+            raise ValueError(f"could not place {agents} agents on {kind} {size}x{size} maps")
     return tasks.batch_tasks(batch)
+
+
+def _first_observations(tb, agents, max_steps):
+    """Each episode's first observation, batched, with its static cost-to-go fields."""
+    import jax
+    import jax.numpy as jnp
+
+    from steam_jax import cost2go, env, runner
+
+    cfg = env.EnvConfig(max_episode_steps=max_steps)
+
+    def obs_of(task):
+        st = env.reset(cfg, task)
+        return runner.observation(st, cost2go.distance_fields(st.obstacles, st.goals), jnp.zeros((agents,), jnp.int32))
+
+    return jax.jit(jax.vmap(obs_of))(tb)
 
 
 def _child(a) -> None:
@@ -79,7 +101,7 @@ def _child(a) -> None:
 
     size, agents = CELLS[a.cell]
     cfg = EnvConfig("soft", "nothing", a.max_steps, 5)
-    tb = _tasks(a.episodes, size, agents)
+    tb = make_tasks(a.episodes, size, agents)
     keys = jax.random.split(jax.random.PRNGKey(0), a.episodes)
     if a.policy == "greedy":
         inner = make_greedy_policy()
@@ -124,21 +146,14 @@ def _profile(a) -> None:
     import numpy as np
     from jax import lax
 
-    from steam_jax import cost2go, env, runner
+    from steam_jax import cost2go
     from steam_jax.steam import SteamConfig, make_params
     from steam_jax.steam import predict, spatial
     from steam_jax.steam.wrapper import congestion_update
 
     for cell in a.cells:
         size, n = CELLS[cell]
-        cfg = env.EnvConfig(max_episode_steps=a.max_steps)
-        tb = _tasks(a.episodes, size, n)
-
-        def obs_of(task):
-            st = env.reset(cfg, task)
-            return runner.observation(st, cost2go.distance_fields(st.obstacles, st.goals), jnp.zeros((n,), jnp.int32))
-
-        obs = jax.jit(jax.vmap(obs_of))(tb)
+        obs = _first_observations(make_tasks(a.episodes, size, n), n, a.max_steps)
         scfg = SteamConfig(episode_steps=a.max_steps)
         sp = make_params(scfg)
         u = jax.jit(jax.vmap(lambda o: congestion_update(scfg, sp, o)))(obs)
@@ -198,28 +213,19 @@ def _curve(a) -> None:
     """One update's cost against the number of congestion points: every buffer 'auto' (nothing
     dropped), more agents on one map size, the first observation of each episode, vmapped."""
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
-    from steam_jax import cost2go, env, runner
     from steam_jax.steam import SteamConfig, make_params
     from steam_jax.steam.wrapper import congestion_update
 
     size = a.curve_size
-    cfg = env.EnvConfig(max_episode_steps=a.max_steps)
     print(f"\n## one update against its congestion points: {size}x{size} random maps (density 0.3), {a.episodes} "
           f"episodes, first observation, every buffer 'auto'; CPU ms per episode (min of {a.repeats})")
     print("| agents | points found (mean / max) | K | re-routed (mean) | delayed (mean) | CPU ms / update | "
           "CPU us / point |")
     print("|---|---|---|---|---|---|---|")
     for n in a.curve:
-        tb = _tasks(a.episodes, size, n)
-
-        def obs_of(task, n=n):
-            st = env.reset(cfg, task)
-            return runner.observation(st, cost2go.distance_fields(st.obstacles, st.goals), jnp.zeros((n,), jnp.int32))
-
-        obs = jax.jit(jax.vmap(obs_of))(tb)
+        obs = _first_observations(make_tasks(a.episodes, size, n), n, a.max_steps)
         scfg = SteamConfig(episode_steps=a.max_steps, max_points="auto", pair_group="auto", max_rerouted="auto",
                            max_delayed="auto")
         sp = make_params(scfg)

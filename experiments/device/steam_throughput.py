@@ -31,6 +31,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 import _timing  # noqa: E402
+from steam_speed import make_tasks  # noqa: E402  (generated maps: the device image has no pogema)
 
 ARMS = ("greedy", "greedy + STEAM", "mapf-gpt-2M", "mapf-gpt-2M + STEAM")
 
@@ -64,25 +65,6 @@ def parse_args(argv=None):
     return a
 
 
-def make_tasks(kind: str, episodes: int, size: int, agents: int):
-    """E distinct generated tasks (a map whose components cannot hold the agents is skipped)."""
-    import jax
-
-    from steam_jax import maps, tasks
-
-    batch, seed = [], 0
-    while len(batch) < episodes:
-        text = maps.random_map(seed, size, size, 0.3) if kind == "random" else maps.maze_map(seed, size, size, 0.3)
-        try:
-            batch.append(tasks.sample_task(jax.random.fold_in(jax.random.PRNGKey(1), seed), text, agents))
-        except ValueError:
-            pass
-        seed += 1
-        if seed > 50 * episodes + 50:
-            raise ValueError(f"could not place {agents} agents on {kind} {size}x{size} maps")
-    return tasks.batch_tasks(batch)
-
-
 def make_arm(arm: str, a):
     import jax
 
@@ -114,7 +96,7 @@ def run(a) -> list[dict]:
     for arm in a.arms:
         policy, kind = make_arm(arm, a)
         if kind not in task_sets:
-            task_sets[kind] = make_tasks(kind, a.episodes, a.size, a.agents)
+            task_sets[kind] = make_tasks(a.episodes, a.size, a.agents, kind)
         tb = task_sets[kind]
         keys = jax.random.split(jax.random.PRNGKey(0), a.episodes)
         fn = jax.jit(lambda p, t, k: runner.batch_rollout(cfg, policy, p, t, k).metrics)

@@ -121,10 +121,9 @@ def probe(
     if prev is None:
         side = jnp.zeros_like(ok)
     else:  # another neighbour of prev one step nearer the goal: an equal-length path avoids v
-        f = fields[agents]
         nbr = cost2go.next_cells(obstacles, prev)[:, 1:]  # (P, 4, 2); a blocked move stays on prev
-        j_prev = f[jnp.arange(f.shape[0]), prev[:, 0], prev[:, 1]]
-        j_nbr = f[jnp.arange(f.shape[0])[:, None], nbr[..., 0], nbr[..., 1]]
+        j_prev = fields[agents, prev[:, 0], prev[:, 1]]
+        j_nbr = fields[agents[:, None], nbr[..., 0], nbr[..., 1]]
         side = jnp.isfinite(j_prev) & (jnp.sum(j_nbr == (j_prev - 1.0)[:, None], axis=1) >= 2)
     # BFS from p towards g: the hop count equals the cost of the cells entered (unit weights).
     bound = jnp.where(first & ~side, j_here + penalty, 0.0)

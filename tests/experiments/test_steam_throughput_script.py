@@ -36,13 +36,13 @@ def test_bad_arguments_stop_before_any_work(st, argv, message, capsys):
 
 
 def test_tasks_are_distinct_generated_maps(st):
-    tb = st.make_tasks("maze", 3, 12, 6)
+    tb = st.make_tasks(3, 12, 6, "maze")
     obst = np.asarray(tb.obstacles)
     assert obst.shape == (3, 12, 12) and len({o.tobytes() for o in obst}) == 3
     starts = np.asarray(tb.starts)
     assert all(len({tuple(c) for c in s}) == 6 for s in starts)  # distinct starts in every episode
     with pytest.raises(ValueError, match="could not place"):
-        st.make_tasks("random", 1, 4, 40)
+        st.make_tasks(1, 4, 40, "random")
 
 
 @pytest.mark.slow
