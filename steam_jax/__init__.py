@@ -5,12 +5,12 @@ says batch, and shapes are N agents, an H x W map, G goals per agent, B episodes
 
     import jax, steam_jax as sj
 
-    cfg = sj.EnvConfig(max_episode_steps=16)                               # static, hashable
-    grid = sj.parse_map(sj.random_map(0, 8, 8, 0.2)).obstacles              # (H, W) bool
-    tasks = sj.batch_tasks([sj.sample_task(jax.random.PRNGKey(s), grid, 4) for s in range(3)])
-    policy = sj.wrap(sj.make_policy("greedy"), sj.SteamConfig(episode_steps=16))
-    out = jax.jit(lambda p, t, k: sj.batch_rollout(cfg, policy, p, t, k))(
-        policy.params, tasks, jax.random.split(jax.random.PRNGKey(0), 3))  # tasks: obstacles (B, H, W) ...
+    cfg = sj.EnvConfig(max_episode_steps=32)                               # static, hashable
+    grids = [sj.random_map(seed, 12, 12, 0.2) for seed in range(4)]        # map strings
+    tasks = sj.batch_tasks([sj.sample_task(jax.random.PRNGKey(i), g, 8) for i, g in enumerate(grids)])
+    policy = sj.wrap(sj.make_policy("greedy"), sj.SteamConfig(episode_steps=32))
+    run = sj.make_batch_rollout_fn(cfg, policy)                            # checks on the host, then jit
+    out = run(policy.params, tasks, jax.random.split(jax.random.PRNGKey(0), 4))  # tasks: obstacles (B, H, W) ...
     out.metrics["CSR"]                                                      # (B,) float32
 
 Names are imported on first use, so ``import steam_jax`` loads no JAX (nor torch / tensorflow /

@@ -345,12 +345,15 @@ def step(config: EnvConfig, state: EnvState, actions: Array) -> tuple[EnvState, 
       config: static ``EnvConfig``.
       state: ``EnvState``.
       actions: (N,) integers in 0..4; other values act as wait and set ``invalid_action``. Floats
-        (or bools) are a ValueError, not truncated (the dtype is known when traced, so this holds
-        under jit too).
+        (or bools), and another shape than (N,), are a ValueError, not truncated or broadcast (dtype
+        and shape are known when traced, so this holds under jit too).
     Returns:
       (new_state, info). After ``state.done`` the state is returned unchanged.
     """
     actions = jnp.asarray(_integer_actions(actions), jnp.int32)
+    if actions.shape != state.positions.shape[:1]:
+        raise ValueError(f"actions must have shape (N,) = {state.positions.shape[:1]}, one per agent; got "
+                         f"{actions.shape}")
     invalid = (actions < 0) | (actions >= NUM_ACTIONS)
     a = jnp.where(invalid, 0, actions)
     live = ~state.done

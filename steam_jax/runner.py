@@ -1,9 +1,10 @@
 """Policy x environment rollouts as one jitted function.
 
-``rollout`` runs ONE episode to the end inside a ``lax.while_loop`` (so a ``vmap`` over episodes stops
-as soon as every episode in the batch is done); ``batch_rollout`` vmaps it over a batch of tasks and
-keys, and ``sweep_rollout`` additionally vmaps over a leading axis of policy params (hyper-parameter
-sweeps in one compiled function).
+``rollout`` runs ONE episode to the end inside a ``lax.while_loop``; ``batch_rollout`` is its ``vmap``
+over a batch of tasks and keys (one loop until every episode in the batch is done, the vmapped step
+inside it: the same values as ``vmap(rollout)``, traced in a fraction of the time), and
+``sweep_rollout`` additionally runs a leading axis of policy params (hyper-parameter sweeps in one
+compiled function).
 
 Per step::
 
@@ -31,6 +32,7 @@ caller passes (``accumulators=``), e.g. PRIMAL2's reward
 
 from __future__ import annotations
 
+import dataclasses
 from functools import partial
 from typing import Any, Callable, Sequence
 
@@ -177,74 +179,94 @@ def rollout(
         filter_params = tuple(f.params for f in filters)
     filter_params = tuple(filter_params)
     check_static(env_config, policy, filters, filter_params, accumulators)
+    _check_key(key, (2,), "key must be one raw PRNG key of shape (2,) (e.g. jax.random.PRNGKey(0))",
+               "; batch_rollout takes a batch of keys")
     if _concrete(task):
         env.check_task(env_config, task)
     if _concrete(params):
         _check_params(policy, params)
-    t_max = env_config.max_episode_steps
-    accs = (metrics.step_counters(env_config.obs_radius), *accumulators)
+    ep = _Episode(env_config, policy, filters, filter_params, action_mode, temperature, record, trace, accumulators)
+    carry = lax.while_loop(lambda c: ~c.env_state.done, lambda c: ep.step(params, c), ep.init(params, task, key))
+    return ep.finish(carry)
 
-    state = env.reset(env_config, task)
-    n = state.positions.shape[0]
-    fields = cost2go.distance_fields(state.obstacles, state.goals)
-    last_actions = jnp.full((n,), -1, jnp.int32)
-    key, k_init = jax.random.split(key)
-    obs0 = observation(state, fields, last_actions)
-    pstate, fstates = init_states(policy, params, filters, filter_params, obs0, k_init)
 
-    traj_len = t_max + 1 if record else 0
-    act_len = t_max if record else 0
-    positions_buf = jnp.zeros((traj_len, n, 2), jnp.int32)
-    actions_buf = jnp.full((act_len, n), -1, jnp.int32)
-    if record:
-        positions_buf = positions_buf.at[0].set(state.positions)
+@dataclasses.dataclass(frozen=True)
+class _Episode:
+    """``rollout`` in three pure parts over one episode: ``init(params, task, key) -> RolloutCarry``,
+    ``step(params, carry) -> carry`` (one env step) and ``finish(carry) -> RolloutOutput``, so that
+    ``batch_rollout`` can run its loop outside the ``vmap`` (see there)."""
 
-    trace_buf = None
-    if record and trace is not None:
-        trace_buf = jax.tree_util.tree_map(lambda x: jnp.zeros((t_max,) + jnp.shape(x), jnp.asarray(x).dtype), trace(pstate))
+    env_config: env.EnvConfig
+    policy: Policy
+    filters: tuple
+    filter_params: tuple
+    action_mode: str
+    temperature: float
+    record: bool
+    trace: Any
+    accumulators: tuple
 
-    def cond(c: RolloutCarry):
-        return ~c.env_state.done
+    @property
+    def accs(self):
+        return (metrics.step_counters(self.env_config.obs_radius), *self.accumulators)
 
-    def body(c: RolloutCarry) -> RolloutCarry:
+    def init(self, params, task: Task, key) -> RolloutCarry:
+        t_max = self.env_config.max_episode_steps
+        state = env.reset(self.env_config, task)
+        n = state.positions.shape[0]
+        fields = cost2go.distance_fields(state.obstacles, state.goals)
+        last_actions = jnp.full((n,), -1, jnp.int32)
+        key, k_init = jax.random.split(key)
+        obs0 = observation(state, fields, last_actions)
+        pstate, fstates = init_states(self.policy, params, self.filters, self.filter_params, obs0, k_init)
+        positions_buf = jnp.zeros((t_max + 1 if self.record else 0, n, 2), jnp.int32)
+        actions_buf = jnp.full((t_max if self.record else 0, n), -1, jnp.int32)
+        if self.record:
+            positions_buf = positions_buf.at[0].set(state.positions)
+        trace_buf = None
+        if self.record and self.trace is not None:
+            trace_buf = jax.tree_util.tree_map(lambda x: jnp.zeros((t_max,) + jnp.shape(x), jnp.asarray(x).dtype),
+                                               self.trace(pstate))
+        return RolloutCarry(env_state=state, fields=fields, policy_state=pstate, filter_states=fstates,
+                            last_actions=last_actions, key=key, accumulators=tuple(a.init(state) for a in self.accs),
+                            positions=positions_buf, actions=actions_buf, trace=trace_buf)
+
+    def step(self, params, c: RolloutCarry) -> RolloutCarry:
         state = c.env_state
         obs = observation(state, c.fields, c.last_actions)
-        actions, pstate, new_fstates, key = decide(policy, params, c.policy_state, filters, filter_params,
-                                                   c.filter_states, obs, c.key, action_mode, temperature)
-        new_state, info = env.step(env_config, state, actions)
+        actions, pstate, new_fstates, key = decide(self.policy, params, c.policy_state, self.filters, self.filter_params,
+                                                   c.filter_states, obs, c.key, self.action_mode, self.temperature)
+        new_state, info = env.step(self.env_config, state, actions)
         fields = c.fields
-        if env_config.on_target == "restart":
+        if self.env_config.on_target == "restart":
             fields = _refresh_fields(state.goals, new_state, fields)
-        acc_states = tuple(a.update(s, state, info, actions) for a, s in zip(accs, c.accumulators))
+        acc_states = tuple(a.update(s, state, info, actions) for a, s in zip(self.accs, c.accumulators))
         pos_buf, act_buf, tr_buf = c.positions, c.actions, c.trace
-        if record:
+        if self.record:
             pos_buf = pos_buf.at[state.step + 1].set(new_state.positions)
             act_buf = act_buf.at[state.step].set(actions)
             if tr_buf is not None:
-                tr_buf = jax.tree_util.tree_map(lambda b, x: b.at[state.step].set(x), tr_buf, trace(pstate))
+                tr_buf = jax.tree_util.tree_map(lambda b, x: b.at[state.step].set(x), tr_buf, self.trace(pstate))
         return RolloutCarry(env_state=new_state, fields=fields, policy_state=pstate, filter_states=new_fstates,
                             last_actions=actions, key=key, accumulators=acc_states, positions=pos_buf,
                             actions=act_buf, trace=tr_buf)
 
-    carry = RolloutCarry(env_state=state, fields=fields, policy_state=pstate, filter_states=fstates,
-                         last_actions=last_actions, key=key, accumulators=tuple(a.init(state) for a in accs),
-                         positions=positions_buf, actions=actions_buf, trace=trace_buf)
-    carry = lax.while_loop(cond, body, carry)
-    state, positions_buf = carry.env_state, carry.positions
-    if record:  # rows after the end repeat the final positions
-        positions_buf = _write_from(positions_buf, state.step + 1, state.positions)
-    m = dict(metrics.episode_metrics(env_config, state))
-    m["steps"] = state.step.astype(jnp.float32)
-    for a, s in zip(accs, carry.accumulators):
-        out = a.finalize(s, state)
-        clash = sorted(set(out) & set(m))
-        if clash:
-            raise ValueError(f"accumulator {a.name!r} reports metric(s) {clash}, which another metric already has")
-        m.update(out)
-    return RolloutOutput(
-        final_state=state, metrics=m, positions=positions_buf, actions=carry.actions, policy_state=carry.policy_state,
-        trace=carry.trace,
-    )
+    def finish(self, carry: RolloutCarry) -> RolloutOutput:
+        state, positions_buf = carry.env_state, carry.positions
+        if self.record:  # rows after the end repeat the final positions
+            positions_buf = _write_from(positions_buf, state.step + 1, state.positions)
+        m = dict(metrics.episode_metrics(self.env_config, state))
+        m["steps"] = state.step.astype(jnp.float32)
+        for a, s in zip(self.accs, carry.accumulators):
+            out = a.finalize(s, state)
+            clash = sorted(set(out) & set(m))
+            if clash:
+                raise ValueError(f"accumulator {a.name!r} reports metric(s) {clash}, which another metric already has")
+            m.update(out)
+        return RolloutOutput(
+            final_state=state, metrics=m, positions=positions_buf, actions=carry.actions,
+            policy_state=carry.policy_state, trace=carry.trace,
+        )
 
 
 def init_states(policy: Policy, params, filters, filter_params, obs: Observation, key: PRNGKey):
@@ -296,8 +318,36 @@ def batch_rollout(
     e.g. plans of a centralised planner). ``kwargs``: those of ``rollout``. Unequal batch sizes are a
     ValueError naming them; concrete tasks and params are checked as in ``rollout``."""
     batch_rollout_checks(env_config, policy, params, tasks, keys, params_axis=params_axis)
-    fn = partial(rollout, env_config, policy, **kwargs)
-    return jax.vmap(fn, in_axes=(params_axis, 0, 0))(params, tasks, keys)
+    return _batched_episodes(env_config, policy, params, tasks, keys, params_axis, **kwargs)
+
+
+def _batched_episodes(env_config, policy, params, tasks, keys, params_axis, *, grid=False, filters=(),
+                      filter_params=None, action_mode=None, temperature=1.0, record=False, trace=None,
+                      accumulators=()):
+    """The loop of ``vmap(rollout)`` written out: one ``while any episode is running`` loop around
+    the vmapped step, finished episodes kept as they are (what ``vmap`` of a ``while_loop`` does).
+    The same values; but vmap batches the step once, where batching the loop of ``rollout`` batches
+    its body two or three times (a fixpoint over the carry) and every loop nested in it as often.
+    ``grid``: one more leading axis P of ``params`` (``sweep_rollout``), carried by the same loop."""
+    action_mode = resolve_action_mode(policy, action_mode)
+    filter_params = tuple(f.params for f in filters) if filter_params is None else tuple(filter_params)
+    check_static(env_config, policy, filters, filter_params, accumulators)
+    ep = _Episode(env_config, policy, tuple(filters), filter_params, action_mode, temperature, record, trace,
+                  tuple(accumulators))
+    init, step, finish = (jax.vmap(ep.init, in_axes=(params_axis, 0, 0)), jax.vmap(ep.step, in_axes=(params_axis, 0)),
+                          jax.vmap(ep.finish))
+    if grid:
+        init, step, finish = (jax.vmap(init, in_axes=(0, None, None)), jax.vmap(step, in_axes=(0, 0)),
+                              jax.vmap(finish))
+
+    def body(c):
+        new = step(params, c)
+        done = c.env_state.done
+        return jax.tree_util.tree_map(
+            lambda n, o: jnp.where(done.reshape(done.shape + (1,) * (jnp.ndim(n) - done.ndim)), o, n), new, c)
+
+    carry = lax.while_loop(lambda c: jnp.any(~c.env_state.done), body, init(params, tasks, keys))
+    return finish(carry)
 
 
 def sweep_rollout(
@@ -314,10 +364,8 @@ def sweep_rollout(
     if len(sizes) > 1 or sizes == {()}:
         raise ValueError("params_grid must carry one leading axis P (the settings) on every leaf, got leading "
                          f"shapes {sorted(sizes)}; build it with steam_jax.sweep.make_param_grid")
-    if _concrete(params_grid):
-        _check_params(policy, params_grid)
-    fn = partial(batch_rollout, env_config, policy, **kwargs)
-    return jax.vmap(fn, in_axes=(0, None, None))(params_grid, tasks, keys)
+    batch_rollout_checks(env_config, policy, params_grid, tasks, keys)  # the whole grid's params, when concrete
+    return _batched_episodes(env_config, policy, params_grid, tasks, keys, None, grid=True, **kwargs)
 
 
 def make_batch_rollout_fn(env_config, policy, **kwargs):
@@ -342,6 +390,12 @@ def make_batch_rollout_fn(env_config, policy, **kwargs):
 def _concrete(tree) -> bool:
     """True when no leaf of ``tree`` is a tracer (the caller runs outside jit / vmap)."""
     return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+
+
+def _check_key(key, raw_shape, what: str, hint: str = "") -> None:
+    """Typed keys pass; raw uint32 keys must have ``raw_shape`` (shapes only: valid under jit)."""
+    if not jax.dtypes.issubdtype(jnp.result_type(key), jax.dtypes.prng_key) and jnp.shape(key) != raw_shape:
+        raise ValueError(f"{what}, got shape {jnp.shape(key)}{hint}")
 
 
 def _check_params(policy: Policy, params) -> None:
@@ -388,6 +442,7 @@ def check_batch(tasks: Task, keys, episode_params=None) -> int:
     kshape = jnp.shape(keys)
     if len(kshape) < 1:
         raise ValueError(f"keys must have a leading batch axis B (e.g. jax.random.split(key, B)), got shape {kshape}")
+    _check_key(keys, kshape[:1] + (2,), "keys must be (B, 2) raw PRNG keys (e.g. jax.random.split(key, B))")
     sizes["keys"] = kshape[0]
     if episode_params is not None:
         for path, leaf in jax.tree_util.tree_flatten_with_path(episode_params)[0]:

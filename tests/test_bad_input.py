@@ -42,6 +42,15 @@ def test_float_actions_are_refused_not_truncated(task):
     env.step(CFG, state, [1, 0, 4])  # Python / numpy integers stay fine
 
 
+def test_actions_of_another_shape_are_refused_not_broadcast(task):
+    state = env.reset(CFG, task)  # 3 agents
+    for bad in ([0, 1], 2, [[0, 1, 2]]):
+        with pytest.raises(ValueError, match=r"actions must have shape \(N,\) = \(3,\)"):
+            env.step(CFG, state, jnp.asarray(bad, jnp.int32))
+    with pytest.raises(ValueError, match="one per agent"):  # the shape is static, so jit refuses it too
+        jax.jit(lambda s, a: env.step(CFG, s, a))(state, jnp.zeros((4,), jnp.int32))
+
+
 def test_rollout_refuses_a_hand_built_task_with_a_goal_on_a_wall(no_compile):
     obst = np.zeros((3, 3), bool)
     obst[1, 1] = True
@@ -120,3 +129,14 @@ def test_mismatched_batch_sizes_name_the_sizes(task, no_compile):
                              params_axis=0)
     with pytest.raises(ValueError, match="leading axis P"):
         runner.sweep_rollout(CFG, greedy, {"beta": jnp.float32(2.0)}, batch, jax.random.split(keys[0], 3))
+
+
+def test_keys_of_the_wrong_shape_name_the_expected_shape(task, no_compile):
+    greedy = make_greedy_policy()
+    batch = tasks.batch_tasks([task, task])
+    with pytest.raises(ValueError, match=r"keys must be \(B, 2\) raw PRNG keys.*\(2, 3\)"):
+        runner.batch_rollout(CFG, greedy, greedy.params, batch, jnp.zeros((2, 3), jnp.uint32))
+    with pytest.raises(ValueError, match=r"key must be one raw PRNG key of shape \(2,\).*\(2, 2\)"):
+        runner.rollout(CFG, greedy, greedy.params, task, jax.random.split(jax.random.PRNGKey(0), 2))
+    typed = jax.random.split(jax.random.key(0), 2)  # new-style typed keys pass the check
+    assert runner.check_batch(batch, typed) == 2

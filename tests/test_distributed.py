@@ -45,14 +45,15 @@ def _strip(records):  # wall-clock fields differ between runs
 
 
 def test_two_processes_give_the_single_process_records(tmp_path):
-    """Sampled greedy + STEAM + CS-PIBT: 3 episodes (an odd count, padded to 4 over the 2-device
-    mesh), two of them the same task, so identical records need each episode's own key."""
+    """Sampled greedy + CS-PIBT: 3 episodes (an odd count, padded to 4 over the 2-device mesh), two
+    of them the same task, so identical records need each episode's own key (STEAM over two
+    processes: the config test below)."""
     from steam_jax import maps
 
     a, b = maps.random_map(1, 8, 8, 0.3), maps.random_map(2, 8, 8, 0.3)
     (tmp_path / "maps.yaml").write_text(f"A: |-\n{textwrap.indent(a, '  ')}\nB: |-\n{textwrap.indent(b, '  ')}\n"
                                         f"A2: |-\n{textwrap.indent(a, '  ')}\n")
-    args = ["eval", "--maps", "../maps.yaml", *TINY, "--action-mode", "sample", "--steam", "--shield", "cs-pibt",
+    args = ["eval", "--maps", "../maps.yaml", *TINY, "--action-mode", "sample", "--shield", "cs-pibt",
             "--seed", "3", "--out", "r.json"]
     dirs = [tmp_path / d for d in ("one", "p0", "p1")]
     for d in dirs:

@@ -39,7 +39,8 @@ def test_package_docstring_example_runs():
     block = doc[doc.index("::\n") + 3:doc.index("\nNames are")]
     namespace = {}
     exec(compile(textwrap.dedent(block), "steam_jax.__doc__", "exec"), namespace)
-    assert namespace["out"].metrics["CSR"].shape == (3,)
+    # the README quickstart's STEAM arm at its shapes: one compiled program for both tests
+    assert namespace["out"].metrics["CSR"].shape == (4,)
 
 
 def test_design_documents_every_public_name():
