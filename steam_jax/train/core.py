@@ -79,7 +79,27 @@ def _tuples(v):
 class Config:
     """``to_dict`` / ``from_dict`` of a frozen dataclass config, as stored in manifests, run files and
     train states: tuple fields are stored as (nested) lists and read back as tuples; unknown keys are
-    refused, naming them."""
+    refused, naming them.
+
+    A subclass sets the defaults of fields it inherits with class keywords,
+    ``class TrainConfig(RunConfig, lr=6e-4, beta2=0.95)``: each field is written once, in its base, and
+    keeps its place there (the same as declaring it again, without the copy)."""
+
+    def __init_subclass__(cls, **defaults):
+        super().__init_subclass__()
+        if not defaults:
+            return
+        inherited = {}
+        for base in reversed(cls.__mro__[1:]):
+            inherited.update(getattr(base, "__dataclass_fields__", {}))
+        own = cls.__dict__.get("__annotations__", {})
+        wrong = sorted(k for k in defaults if k not in inherited or k in own)
+        if wrong:
+            raise TypeError(f"{cls.__name__}: class keywords set the defaults of inherited fields only, not {wrong}")
+        # the dataclass decorator then sees each as a field declared again, at its inherited place
+        cls.__annotations__ = {**{k: inherited[k].type for k in defaults}, **own}
+        for k, v in defaults.items():
+            setattr(cls, k, v)
 
     def to_dict(self) -> dict:
         return {f.name: _lists(getattr(self, f.name)) for f in dataclasses.fields(self)}
@@ -135,7 +155,7 @@ CADENCE = ("ckpt_every_s", "log_every")
 @dataclasses.dataclass(frozen=True)
 class RunConfig(Config):
     """The fields every trainer's config has, with one meaning. A trainer's config adds its own fields
-    and sets its recipe's defaults by declaring a field again (it keeps its place: these come first).
+    and sets its recipe's defaults of these as class keywords (:class:`Config`; these come first).
     Configs are stored and read by field name (:meth:`Config.to_dict`), never by position.
 
     Attributes:

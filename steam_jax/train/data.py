@@ -34,9 +34,8 @@ from typing import Sequence
 
 import numpy as np
 
-from steam_jax._checks import check_at_least, check_positive, check_range, counts
+from steam_jax._checks import check_at_least, check_range, counts
 from steam_jax.train import shards
-from steam_jax.train.core import Config
 
 SEQ_LEN = 256
 NUM_HISTORY = 5
@@ -46,20 +45,17 @@ VERSION = 1
 
 
 @dataclasses.dataclass(frozen=True)
-class DataConfig(Config):
+class DataConfig(shards.ExpertConfig):
     """What a dataset is made of (stored in the manifest; a resumed generation must match it).
 
-    Attributes:
+    Attributes (beyond ``shards.ExpertConfig``'s time_limit, expert_seed and pad_to; pad_to >= the
+    largest side, 21):
       maps_per_shard: maps per shard file (each map gets ``len(agents) * tasks_per_map`` instances).
       maze_fraction: share of maze maps (the rest random), spread evenly over map indices.
       agents: agent counts of the instances on each map.
       tasks_per_map: task seeds per (map, agent count).
       map_seed_offset: map ``j`` uses generator seed ``map_seed_offset + j``; keep >= 128 (seeds
         0..127 are the benchmark's validation maps) and use disjoint ranges for train / validation.
-      time_limit: expert time limit per instance, seconds.
-      expert_seed: LaCAM seed.
-      pad_to: maps are padded bottom/right with obstacles to ``pad_to x pad_to`` (changes no token;
-        keeps jitted shapes fixed). Must be >= the largest side (21).
       shuffle_seed: seed of the within-shard shuffle.
     """
 
@@ -68,15 +64,12 @@ class DataConfig(Config):
     agents: tuple = (16, 24, 32)
     tasks_per_map: int = 1
     map_seed_offset: int = 128
-    time_limit: float = 10.0
-    expert_seed: int = 0
-    pad_to: int = 21
     shuffle_seed: int = 0
 
     def __post_init__(self):
+        super().__post_init__()
         counts(self, "agents")
         check_at_least(self, 1, ("maps_per_shard", "tasks_per_map"))
-        check_positive(self, ("time_limit",))
         check_maps(self)
 
 

@@ -60,9 +60,8 @@ from typing import Sequence
 
 import numpy as np
 
-from steam_jax._checks import check_at_least, check_positive, check_range, check_span, counts
+from steam_jax._checks import check_at_least, check_range, check_span, counts
 from steam_jax.train import shards
-from steam_jax.train.core import Config
 
 FORMAT = "steam_jax.primal2_data"
 VERSION = 1
@@ -70,10 +69,11 @@ MANIFEST = shards.MANIFEST
 
 
 @dataclasses.dataclass(frozen=True)
-class Primal2DataConfig(Config):
+class Primal2DataConfig(shards.ExpertConfig, time_limit=20.0, pad_to=61):
     """What a PRIMAL2 imitation dataset is made of (stored in the manifest; a resumed run must match).
 
-    Attributes:
+    Attributes (beyond ``shards.ExpertConfig``'s time_limit, expert_seed and pad_to: expert seconds
+    per instance, LaCAM + refinement; pad_to >= the largest side, 61 for world 60):
       episodes_per_shard: episode *seeds* per shard (unsolved or skipped ones leave gaps).
       world_min, world_max: PRIMAL2 world size range (inclusive); the maze interior side is
         ``2 * (w // 2) + 1``. PRIMAL2 trains on 10..60.
@@ -84,12 +84,9 @@ class Primal2DataConfig(Config):
       max_agent_fraction: at most this share of the map's free cells is occupied by agents.
       map_seed_offset: episode ``j`` uses seeds from ``[map_seed_offset, j]``; use disjoint offsets for
         training and validation sets (the closed-loop validation of the trainer uses its own).
-      time_limit: expert seconds per instance (LaCAM + refinement).
       refine_iters: LNS iterations after LaCAM's first plan (0 = LaCAM's first plan, which is often
         far from optimal in dense mazes: 58 % above the lower bound vs 18 % after 100 iterations on a
         41x41 maze with 64 agents).
-      expert_seed: LaCAM seed.
-      pad_to: maps are padded to ``pad_to x pad_to`` (>= the largest side: 61 for world 60).
     """
 
     episodes_per_shard: int = 16
@@ -103,12 +100,10 @@ class Primal2DataConfig(Config):
     agents: tuple = (8, 16, 32, 64)
     max_agent_fraction: float = 0.15
     map_seed_offset: int = 0
-    time_limit: float = 20.0
     refine_iters: int = 100
-    expert_seed: int = 0
-    pad_to: int = 61
 
     def __post_init__(self):
+        super().__post_init__()
         counts(self, "agents", distinct_sorted=True)
         check_at_least(self, 1, ("episodes_per_shard",))
         check_span(self, "world_min", "world_max", 2)
@@ -117,7 +112,6 @@ class Primal2DataConfig(Config):
         check_range(self, "warehouse_fraction", 0.0, 1.0)
         check_range(self, "max_agent_fraction", 0.0, 0.5, low_open=True)
         check_at_least(self, 0, ("map_seed_offset", "refine_iters"))
-        check_positive(self, ("time_limit",))
         side = 2 * (self.world_max // 2) + 1
         if self.warehouse_fraction > 0:
             side = max(side, WAREHOUSE_MAX_SIDE)

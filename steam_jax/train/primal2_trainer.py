@@ -86,7 +86,7 @@ _RESUME_FREE = ("val_every_s", "val_episodes", "val_agents", "val_world", "val_m
 
 
 @dataclasses.dataclass(frozen=True)
-class Primal2TrainConfig(core.RunConfig):
+class Primal2TrainConfig(core.RunConfig, lr=2e-4, grad_clip=10.0):
     """Hyper-parameters (static; stored in every checkpoint).
 
     Attributes (beyond ``core.RunConfig``'s lr, beta1, beta2, grad_clip, dtype, data_seed, param_seed,
@@ -107,11 +107,9 @@ class Primal2TrainConfig(core.RunConfig):
     chunk_len: int = 16
     replay_on_target: str = "finish"
     optimizer: str = "nadam"
-    lr: float = 2e-4
     warmup_steps: int = 20
     lr_decay: float = 0.0
     eps: float = 1e-8
-    grad_clip: float = 10.0
     max_steps: int = 100_000
     val_every_s: float = 1800.0
     val_episodes: int = 8

@@ -21,10 +21,34 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from steam_jax._checks import check_positive
 from steam_jax._io import atomic_write, atomic_write_json
+from steam_jax.train.core import Config
 
 MANIFEST = "manifest.json"
 _OLD_COUNT = "samples"  # PRIMAL2 datasets written before the count was num_samples
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertConfig(Config):
+    """The expert's settings, in every config whose samples come from expert plans: the MAPF-GPT
+    (``data.DataConfig``) and PRIMAL2 (``primal2_data.Primal2DataConfig``) imitation data and DDG's
+    failures (``ddg.DDGConfig``). A config sets its own defaults as class keywords (``Config``).
+
+    Attributes:
+      time_limit: the expert's (LaCAM's) seconds per instance.
+      expert_seed: LaCAM's seed.
+      pad_to: maps are padded bottom/right with obstacles to ``pad_to x pad_to`` (changes no
+        observation; keeps jitted shapes fixed); at least the largest map side (each config checks
+        its own maps).
+    """
+
+    time_limit: float = 10.0
+    expert_seed: int = 0
+    pad_to: int = 21
+
+    def __post_init__(self):
+        check_positive(self, ("time_limit",))
 
 
 @dataclasses.dataclass(frozen=True)

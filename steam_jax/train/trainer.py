@@ -45,7 +45,7 @@ _RESUME_FREE = ("eval_every", "eval_samples", "eval_batch", *core.CADENCE)
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig(core.RunConfig):
+class TrainConfig(core.RunConfig, lr=6e-4, beta2=0.95, dtype="bfloat16"):
     """Training hyper-parameters (static; stored in every checkpoint).
 
     Attributes (beyond ``core.RunConfig``'s lr, beta1, beta2, grad_clip, dtype, data_seed, param_seed,
@@ -63,13 +63,10 @@ class TrainConfig(core.RunConfig):
     n_embd: int = 128
     batch_size: int = 256
     micro_batch: int = 32
-    lr: float = 6e-4
     min_lr_ratio: float = 0.1
     warmup_iters: int = 50
     max_iters: int = 2000
     weight_decay: float = 0.1
-    beta2: float = 0.95
-    dtype: str = "bfloat16"
     eval_every: int = 50
     eval_samples: int = 2048
     eval_batch: int = 128

@@ -70,10 +70,11 @@ PHASES = ("collect", "train", "eval")
 
 
 @dataclasses.dataclass(frozen=True)
-class DDGConfig(core.Config):
+class DDGConfig(shards.ExpertConfig):
     """One active fine-tuning run (stored in ``RUN/ddg.json``; a resumed run must match it).
 
-    Attributes:
+    Attributes (beyond ``shards.ExpertConfig``'s time_limit, expert_seed and pad_to: the expert's
+    seconds and seed per failure, maps padded to ``pad_to x pad_to``):
       episodes_per_round: training episodes rolled out per round (each on a fresh map).
       agents: agent counts, cycled over a round's episodes.
       maze_fraction: share of maze maps (the rest random), as in ``DataConfig``.
@@ -94,7 +95,6 @@ class DDGConfig(core.Config):
       probe_refine_iters: ``gap``: LNS iterations on LaCAM's plan when the expert's cost is probed.
       label_refine_iters: LNS iterations on the labelled plan (0 = LaCAM's first plan, as the
         imitation data).
-      time_limit, expert_seed: LaCAM time limit (s) and seed per failure.
       label_steps: expert steps turned into samples from the failure point (0 = the whole plan).
       workers: expert processes (does not change the result).
       steps_per_round: fine-tuning optimiser steps per round.
@@ -108,7 +108,6 @@ class DDGConfig(core.Config):
       rollout_dtype: matmul compute of the policy in the rollouts and the evaluation ('float32', or
         'bfloat16': about 5x cheaper on an AMX CPU, docs/cpu_stack.md). Runs stored before the field
         existed ran float32 and resume as such.
-      pad_to: maps are padded to ``pad_to x pad_to`` (one compiled shape; tokens unchanged).
     """
 
     episodes_per_round: int = 32
@@ -125,8 +124,6 @@ class DDGConfig(core.Config):
     min_gain: int = 3
     probe_refine_iters: int = 50
     label_refine_iters: int = 0
-    time_limit: float = 10.0
-    expert_seed: int = 0
     label_steps: int = 32
     workers: int = 1
     steps_per_round: int = 100
@@ -139,9 +136,9 @@ class DDGConfig(core.Config):
     eval_seed: int = 0
     eval_chunk: int = 16
     rollout_dtype: str = "float32"
-    pad_to: int = 21
 
     def __post_init__(self):
+        super().__post_init__()
         counts(self, "agents")
         counts(self, "eval_agents")
         check_at_least(self, 1, ("episodes_per_round", "max_episode_steps", "rollout_chunk", "window", "workers",
@@ -152,7 +149,7 @@ class DDGConfig(core.Config):
         check_choice(self, "detector", ("gap", "progress"))
         check_choice(self, "rollout_dtype", ("float32", "bfloat16"))
         check_at_least(self, 0, ("probe_refine_iters", "label_refine_iters", "label_steps", "min_gain"))
-        check_positive(self, ("temperature", "time_limit", "lr"))
+        check_positive(self, ("temperature", "lr"))
         check_range(self, "new_fraction", 0.0, 1.0, low_open=True)
         data_lib.check_maps(self, ("map_seed_offset", "eval_map_seed_offset"))
 
