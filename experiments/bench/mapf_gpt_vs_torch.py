@@ -3,7 +3,6 @@
     python experiments/bench/mapf_gpt_vs_torch.py forward  [--config 2M] [--batches 32 256] [--official-src DIR]
     python experiments/bench/mapf_gpt_vs_torch.py pipeline [--config 2M] [--episodes 8] [--agents 32]
                                                            [--steps 8] [--official-src DIR] [--steam]
-    python experiments/bench/mapf_gpt_vs_torch.py profile  [--configs 2M 6M] [--chunk 16]
 
 ``forward``: the network alone on one batch of random tokens. steam_jax (``model.apply``, each
 ``--chunks`` size and ``--dtypes``) against torch: the official ``mapf_gpt/model.py`` when
@@ -23,11 +22,7 @@ maps of the MAPF-GPT 02-mazes set (``validation-mazes-seed-000...``), pogema see
 collisions, ``on_target='nothing'``, ``--steps`` steps. Rates are agent-steps (episodes x agents x
 steps executed) per second.
 
-``profile``: one policy step split into jitted parts at one chunk of ``--chunk`` sequences (the
-model's own functions: embedding, LayerNorm + fused qkv, head-major split, q.k, softmax, p.v,
-c_proj, LayerNorm + c_fc + GELU, MLP c_proj, head), the whole chunk, the ``lax.map`` chunk-size
-curve at ``--batch`` sequences, and the tokenizer on ``--episodes`` x ``--agents``; FLOPs, GFLOP/s
-and the fraction of ``--peak-gflops`` (one core).
+Where the time of one policy step goes: ``mapf_gpt_profile.py`` (XLA's profiler).
 
 Weights are random (official init, ``model.init_params``; weights do not change the time), handed
 to torch through the project's exporter, so both sides compute the same logits: every mode checks
@@ -41,7 +36,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import math
 import os
 import sys
 import tempfile
@@ -51,20 +45,23 @@ import _timing
 
 REPO = Path(__file__).resolve().parents[2]
 
-# one core, AVX2: 2 FMA units x 8 float32 lanes x 2 FLOP per cycle at the 2.45 GHz that /proc/cpuinfo
-# reports for the AMD EPYC VM (boost clocks would raise it; a large float32 GEMM reaches ~74 GFLOP/s)
-DEFAULT_PEAK_GFLOPS = 2.45 * 32
 
+def forward_flops(cfg, batch: int = 1) -> dict:
+    """Multiply-add FLOPs (2 per MAC) of one 256-token sequence in a forward of ``batch`` sequences,
+    by part, as model.py computes it: the last block only for position 255, its key and value
+    projections folded into the query and the probabilities (``model._attend_last``: q, ``W_k q`` and
+    the scores under q.k; ``sum_j p_j h_j`` and ``W_v`` under p.v); layer 0's qkv from the (position,
+    token) table when the batch takes it (its cost shared by the batch)."""
+    from steam_jax.policies.mapf_gpt.model import _uses_qkv0_table
 
-def forward_flops(cfg) -> dict:
-    """Multiply-add FLOPs (2 per MAC) of one 256-token sequence, by part, as model.py computes it:
-    the last block only for position 255 (its keys and values for all 256)."""
-    t, d, v, n = cfg.block_size, cfg.n_embd, cfg.vocab_size, cfg.n_layer
+    t, d, v, n, nh = cfg.block_size, cfg.n_embd, cfg.vocab_size, cfg.n_layer, cfg.n_head
     full = {"qkv": 2 * t * d * 3 * d, "q.k": 2 * t * t * d, "p.v": 2 * t * t * d, "c_proj": 2 * t * d * d,
-            "mlp": 2 * 2 * t * d * 4 * d}
-    last = {"qkv": 2 * t * d * 2 * d + 2 * d * d, "q.k": 2 * t * d, "p.v": 2 * t * d, "c_proj": 2 * d * d,
-            "mlp": 2 * 2 * d * 4 * d}
+            "mlp_fc": 2 * t * d * 4 * d, "mlp_proj": 2 * t * d * 4 * d}
+    last = {"qkv": 0, "q.k": 2 * d * d * 2 + 2 * t * d * nh, "p.v": 2 * t * d * nh + 2 * d * d, "c_proj": 2 * d * d,
+            "mlp_fc": 2 * d * 4 * d, "mlp_proj": 2 * d * 4 * d}
     out = {k: (n - 1) * full[k] + last[k] for k in full}
+    if _uses_qkv0_table(cfg, batch):
+        out["qkv"] += 2 * t * v * d * 3 * d / batch - full["qkv"]
     out["head"] = 2 * d * v
     out["total"] = sum(out.values())
     return out
@@ -187,8 +184,8 @@ def cmd_forward(a):
         base = max(b / t[k].wall for k in fns if k.startswith("official"))
         _print_table(f"forward, MAPF-GPT-{a.config}, {b} sequences, {_timing.describe()}", fns, t,
                      dict.fromkeys(fns, b), "sequences", base)
-    gf = forward_flops(cfg)["total"] / 1e9
-    print(f"# {gf:.3f} GFLOP per sequence")
+    print("# GFLOP per sequence: " + ", ".join(f"{forward_flops(cfg, b)['total'] / 1e9:.3f} at {b} sequences"
+                                                for b in a.batches))
     return 0
 
 
@@ -316,122 +313,6 @@ def cmd_pipeline(a):
     return 0
 
 
-# ----------------------------------------------------------------------------------------------------
-# profile
-# ----------------------------------------------------------------------------------------------------
-def profile_parts(cfg, c):
-    """name -> (jitted fn, args, FLOPs of one call) of one block's parts at one chunk of ``c``."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from steam_jax.policies.mapf_gpt import init_params
-    from steam_jax.policies.mapf_gpt import model as gpt
-
-    p = init_params(cfg, jax.random.PRNGKey(0))
-    blk = p["h_0"]
-    t, d, nh, hd = cfg.block_size, cfg.n_embd, cfg.n_head, cfg.head_dim
-    rng = np.random.default_rng(0)
-
-    def r(*s):
-        return jnp.asarray(rng.standard_normal(s), jnp.float32)
-
-    def ln(name, w):
-        return lambda x: gpt._ln(name).apply({"params": {"scale": w}}, x)
-
-    ln1, ln2 = ln("ln_1", blk["ln_1"]["scale"]), ln("ln_2", blk["ln_2"]["scale"])
-    w_qkv, w_p = blk["attn"]["c_attn"]["kernel"], blk["attn"]["c_proj"]["kernel"]
-    w_fc, w_fp = blk["mlp"]["c_fc"]["kernel"], blk["mlp"]["c_proj"]["kernel"]
-    tok = jnp.asarray(rng.integers(0, cfg.vocab_size, (c, t)), jnp.int32)
-    x, qkv, q, s = r(c, t, d), r(c, t, 3, nh, hd), r(c, nh, t, hd), r(c, nh, t, t)
-    y, h4 = r(c, nh, t, hd), r(c * t, 4 * d)
-    module = gpt.make_module(cfg)
-    mm = 2 * c * t * d
-    parts = {
-        "embedding (wte + wpe)": (lambda tk: p["wte"]["embedding"][tk] + p["wpe"][None], (tok,), 0),
-        "ln_1 + qkv matmul": (lambda x: ln1(x) @ w_qkv, (x,), mm * 3 * d),
-        "q, k, v to head-major": (lambda a: [a[:, :, i].transpose(0, 2, 1, 3) for i in range(3)], (qkv,), 0),
-        "q.k (scale on q)": (lambda q, k: gpt._plain_einsum("zyqc,zykc->zyqk", q * (1 / math.sqrt(hd)), k),
-                             (q, q), 2 * c * nh * t * t * hd),
-        "softmax numerator + sum": (lambda s: (lambda e: (e, e.sum(-1)))(jnp.exp(s - s.max(-1, keepdims=True))),
-                                    (s,), 0),
-        "p.v + normalise": (lambda e, v: gpt._plain_einsum("zyqk,zykc->zyqc", e, v) / e.sum(-1, keepdims=True),
-                            (s, q), 2 * c * nh * t * t * hd),
-        "attention core (_attend)": (lambda q, k, v: gpt._attend(q, k, v, gpt._plain_einsum, jnp.float32),
-                                     (q, q, q), 4 * c * nh * t * t * hd),
-        "heads back + c_proj + residual": (lambda y, x: x + y.transpose(0, 2, 1, 3).reshape(c, t, d) @ w_p,
-                                           (y, x), mm * d),
-        "ln_2 + c_fc + GELU": (lambda x: gpt._gelu(ln2(x) @ w_fc), (x,), mm * 4 * d),
-        "  GELU alone": (gpt._gelu, (h4,), 0),
-        "MLP c_proj + residual": (lambda h, x: x + (h @ w_fp).reshape(c, t, d), (h4, x), mm * 4 * d),
-        "ln_f + tied head (last position)": (lambda x: gpt._ln("ln_f").apply({"params": p["ln_f"]}, x[:, -1])
-                                             @ p["wte"]["embedding"].T, (x,), 2 * c * d * cfg.vocab_size),
-        "whole chunk (module.apply)": (lambda tk: module.apply({"params": p}, tk), (tok,),
-                                       c * forward_flops(cfg)["total"]),
-    }
-    return {k: (jax.jit(f), args, fl) for k, (f, args, fl) in parts.items()}, p
-
-
-def cmd_profile(a):
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from steam_jax import cost2go, pogema_bridge, tasks
-    from steam_jax.policies.mapf_gpt import get_config
-    from steam_jax.policies.mapf_gpt import model as gpt
-    from steam_jax.policies.mapf_gpt.tokenizer import _tokenize_batch
-
-    print(_timing.provenance("mapf_gpt_vs_torch profile", f"chunk {a.chunk}, chunk curve at {a.batch} sequences, "
-                             f"tokenizer {a.episodes} x {a.agents}, {a.rounds} rounds; peak {a.peak_gflops:.1f} "
-                             f"GFLOP/s per core assumed"), flush=True)
-    for name in a.configs:
-        cfg = get_config(name)
-        fl = forward_flops(cfg)
-        print(f"\n## MAPF-GPT-{name} {cfg}: {fl['total'] / 1e6:.0f} MFLOP per sequence ("
-              + ", ".join(f"{k} {v / fl['total']:.0%}" for k, v in fl.items() if k != "total") + ")")
-        parts, params = profile_parts(cfg, a.chunk)
-        t = _timing.measure({k: (lambda f=f, args=args: f(*args)) for k, (f, args, _) in parts.items()}, a.rounds,
-                            warmup=1)
-        print(f"| part, one chunk of {a.chunk} | per call ms (CPU, median) | per sequence ms | x per step | "
-              f"GFLOP/s | of peak |")
-        print("|---|---|---|---|---|---|")
-        for k, (_, _, flops) in parts.items():
-            ms = t[k].cpu * 1e3
-            per_step = {"embedding (wte + wpe)": 1, "ln_f + tied head (last position)": 1,
-                        "whole chunk (module.apply)": 1}.get(k, cfg.n_layer - 1)
-            g = f"{flops / t[k].cpu / 1e9:.1f}" if flops else ""
-            frac = f"{flops / t[k].cpu / 1e9 / a.peak_gflops:.0%}" if flops else ""
-            print(f"| {k} | {ms:.2f} | {ms / a.chunk:.3f} | {per_step if not k.startswith('  ') else ''} | {g} | "
-                  f"{frac} |", flush=True)
-        toks = jnp.asarray(np.random.default_rng(1).integers(0, cfg.vocab_size, (a.batch, cfg.block_size)), jnp.int32)
-        curve = {c: jax.jit(lambda p, x, c=c: gpt._forward_chunked(gpt.make_module(cfg), p, x, c))
-                 for c in a.curve}
-        tc = _timing.measure({c: (lambda f=f: f(params, toks)) for c, f in curve.items()}, a.rounds)
-        print(f"\n| chunk ({a.batch} sequences, lax.map) | sequences per CPU-s (median) | GFLOP/s | of peak |")
-        print("|---|---|---|---|")
-        for c in a.curve:
-            gfs = a.batch * fl["total"] / tc[c].cpu / 1e9
-            print(f"| {c} | {a.batch / tc[c].cpu:.1f} | {gfs:.1f} | {gfs / a.peak_gflops:.0%} |", flush=True)
-
-    gcs = grid_configs(a.episodes, a.agents, 8)
-    batch = tasks.batch_tasks([pogema_bridge.task_from_grid_config(gc) for gc in gcs])
-    obst = jnp.asarray(batch.obstacles)
-    starts, goals = jnp.asarray(batch.starts), jnp.asarray(batch.goals[:, :, 0])
-    fields = jax.jit(jax.vmap(cost2go.distance_fields))(obst, goals)
-    hist = jnp.full(starts.shape[:2] + (5,), -1, jnp.int32)
-    tok_fn = jax.jit(lambda o, p, g, f, h: _tokenize_batch(o, p, g, f, h, None, "inference"))
-    bfs_fn = jax.jit(jax.vmap(cost2go.distance_fields))
-    tt = _timing.measure({"tokenize": lambda: tok_fn(obst, starts, goals, fields, hist),
-                          "cost-to-go fields (BFS, once per episode)": lambda: bfs_fn(obst, goals)}, a.rounds,
-                         warmup=1)
-    print(f"\n| {a.episodes} mazes x {a.agents} agents | ms per call (CPU, median) | per agent ms |")
-    print("|---|---|---|")
-    for k, x in tt.items():
-        print(f"| {k} | {x.cpu * 1e3:.2f} | {x.cpu * 1e3 / (a.episodes * a.agents):.4f} |")
-    return 0
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -456,16 +337,8 @@ def main(argv=None):
                    choices=["lockstep", "sequential"],
                    help="the official episodes in lockstep (one act_batch per step) and/or one at a time "
                         "(one act per step, as pogema-toolbox's run_episode plays them)")
-    q = sub.add_parser("profile", parents=[common])
-    q.add_argument("--configs", nargs="+", default=["2M", "6M"])
-    q.add_argument("--chunk", type=int, default=16)
-    q.add_argument("--batch", type=int, default=64)
-    q.add_argument("--curve", type=int, nargs="+", default=[4, 8, 16, 32, 64])
-    q.add_argument("--episodes", type=int, default=8)
-    q.add_argument("--agents", type=int, default=32)
-    q.add_argument("--peak-gflops", type=float, default=DEFAULT_PEAK_GFLOPS)
     a = ap.parse_args(argv)
-    for k in ("rounds", "batch", "batches", "chunks", "curve", "episodes", "batched_episodes", "agents", "steps",
+    for k in ("rounds", "batches", "chunks", "episodes", "batched_episodes", "agents", "steps",
               "chunk"):
         v = getattr(a, k, None)
         if v is not None and min(v if isinstance(v, list) else [v]) < 1:
@@ -475,7 +348,7 @@ def main(argv=None):
     if a.official_src:
         _official_path(a.official_src)
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-    return {"forward": cmd_forward, "pipeline": cmd_pipeline, "profile": cmd_profile}[a.cmd](a)
+    return {"forward": cmd_forward, "pipeline": cmd_pipeline}[a.cmd](a)
 
 
 if __name__ == "__main__":

@@ -14,10 +14,16 @@ docs/mapf_gpt.md):
   position only and the first 5 of the 67 logits are the actions 0..4.
 
 Only position 255 feeds the output, so the last block computes its query, attention output and MLP
-for that position alone (keys/values still come from all 256 positions). This is the same function,
-up to float rounding, and saves ~1/n_layer of the work. Attention runs head-major with the scale on
+for that position alone, with the key and value projections folded into the query and the
+probabilities (:func:`_attend_last`): the same function up to float rounding, and ~1/n_layer less
+work. Attention runs head-major with the scale on
 q and the softmax normalised after ``p @ v`` (:func:`_attend`): the same math, ~2x faster on XLA:CPU
 than the head-interleaved form it replaced; float32 logits stay within 1e-5 of the official model.
+
+Layer 0's input is ``wte[token] + wpe[position]``, so its q, k, v are rows of a (position, token)
+table (:func:`qkv0_table`, 256 x 67 rows). Batches of at least 134 sequences read them from it
+instead of running layer 0's LayerNorm and qkv matmul; inside a rollout XLA hoists the table out of
+the step loop, since the params do not change.
 
 Public entry point: :func:`apply` ``(config, params, tokens (B, 256) int32) -> (B, 67) float32``, which
 splits large batches into chunks inside the jitted function (``lax.map`` over chunks, the batch padded
@@ -228,8 +234,44 @@ def _attend(q, k, v, dot, act):
     return y / e.sum(axis=-1, keepdims=True)
 
 
+def _attend_last(h, w, n_head, dot, act):
+    """Attention of the last position alone, with the key and value projections folded into the query
+    and the probabilities: ``h`` (b, t, d) the normalised block input, ``w`` (d, 3d) the fused qkv kernel
+    -> (b, 1, d) float32, head h in channels ``[h*hd, (h+1)*hd)``.
+
+    The same function as projecting all t keys and values (``q.k_j = (W_k q).h_j``, ``sum_j p_j v_j =
+    W_v^T sum_j p_j h_j``) without the (t, d) x (d, 2d) projection: the final block then costs ~3 % of
+    the 2M forward's FLOPs less. Every dot is canonical (see :func:`_attend`).
+    """
+    b, t, d = h.shape
+    hd = d // n_head
+
+    def heads(wx):  # (d, d) -> (n_head, d, hd): head h's columns
+        return wx.reshape(d, n_head, hd).transpose(1, 0, 2)
+
+    q = dot("mk,kn->mn", h[:, -1], w[:, :d]).astype(jnp.float32) * (1.0 / math.sqrt(hd))
+    q = q.reshape(b, n_head, hd).transpose(1, 0, 2).astype(act)  # (heads, b, hd)
+    u = dot("zyc,zjc->zyj", q, heads(w[:, d:2 * d])).transpose(1, 0, 2).astype(act)  # (b, heads, d): W_k q
+    s = dot("zyj,zkj->zyk", u, h).astype(jnp.float32)  # (b, heads, t)
+    e = jnp.exp(s - lax.stop_gradient(s.max(axis=-1, keepdims=True)))
+    g = dot("zyk,zkj->zyj", e.astype(act), h).transpose(1, 0, 2).astype(act)  # (heads, b, d): sum_j e_j h_j
+    y = dot("zyj,zjc->zyc", g, heads(w[:, 2 * d:])).transpose(1, 0, 2).astype(jnp.float32)  # (b, heads, hd)
+    return (y / e.sum(axis=-1, keepdims=True)).reshape(b, 1, d)
+
+
 def _plain_einsum(spec, a, b):
     return jnp.einsum(spec, a, b)
+
+
+class _Kernel(nn.Module):
+    """A bias-free Dense layer's ``kernel`` param alone (same name, shape and init as ``nn.Dense``'s)."""
+
+    shape: tuple
+    std: float
+
+    @nn.compact
+    def __call__(self):
+        return self.param("kernel", nn.initializers.normal(stddev=self.std), self.shape, jnp.float32)
 
 
 class _Attention(nn.Module):
@@ -241,18 +283,23 @@ class _Attention(nn.Module):
     f32_out: bool = False  # bf16 x bf16 -> f32 matmuls (bf16_dot='f32-out'); activations stay f32
 
     @nn.compact
-    def __call__(self, h):  # h (B, T, d) in compute dtype (float32 when f32_out)
+    def __call__(self, h, qkv=None):  # h (B, T, d) in compute dtype (float32 when f32_out)
         cfg = self.config
         d, nh, hd = cfg.n_embd, cfg.n_head, cfg.head_dim
         b, t, _ = h.shape
         f32o = self.f32_out
-        qkv = _dense(3 * d, "c_attn", self.dtype, 0.02, f32o)(h)  # Flax kernel (d, 3d) = torch weight.T
-        qkv = qkv.reshape(b, t, 3, nh, hd)  # q, k, v in that order; head h = channels [h*hd, (h+1)*hd)
-        q = qkv[:, -1:, 0] if self.last_only else qkv[:, :, 0]
-        q, k, v = (a.transpose(0, 2, 1, 3) for a in (q, qkv[:, :, 1], qkv[:, :, 2]))  # head-major
         act = jnp.float32 if f32o else self.dtype
-        y = _attend(q, k, v, _einsum_bf16_f32 if f32o else _plain_einsum, act)
-        y = y.transpose(0, 2, 1, 3).reshape(b, q.shape[2], d).astype(act)
+        dot = _einsum_bf16_f32 if f32o else _plain_einsum
+        if self.last_only:
+            w = _Kernel((d, 3 * d), 0.02, name="c_attn")()  # the same param as the Dense below
+            y = _attend_last(h, w if f32o else w.astype(self.dtype), nh, dot, act).astype(act)
+        else:
+            if qkv is None:  # else given: layer 0's rows of the (position, token) table, qkv0_table
+                qkv = _dense(3 * d, "c_attn", self.dtype, 0.02, f32o)(h)  # Flax kernel (d, 3d) = torch weight.T
+            qkv = qkv.reshape(b, t, 3, nh, hd)  # q, k, v in that order; head h = channels [h*hd, (h+1)*hd)
+            q, k, v = (qkv[:, :, i].transpose(0, 2, 1, 3) for i in range(3))  # head-major
+            y = _attend(q, k, v, dot, act)
+            y = y.transpose(0, 2, 1, 3).reshape(b, t, d).astype(act)
         return _dense(d, "c_proj", self.dtype, 0.02 / math.sqrt(2 * cfg.n_layer), f32o)(y)
 
 
@@ -265,10 +312,10 @@ class Block(nn.Module):
     f32_out: bool = False
 
     @nn.compact
-    def __call__(self, x):  # x (B, T, d) float32
+    def __call__(self, x, qkv=None):  # x (B, T, d) float32; qkv: this block's ln_1 + c_attn, if known
         cfg = self.config
         act = jnp.float32 if self.f32_out else self.dtype  # dtype of the matmul inputs handed over
-        a = _Attention(cfg, self.dtype, self.last_only, self.f32_out, name="attn")(_ln("ln_1")(x).astype(act))
+        a = _Attention(cfg, self.dtype, self.last_only, self.f32_out, name="attn")(_ln("ln_1")(x).astype(act), qkv)
         if self.last_only:
             x = x[:, -1:]
         x = x + a.astype(jnp.float32)
@@ -296,7 +343,11 @@ class _Mlp(nn.Module):
 
 
 class MapfGPT(nn.Module):
-    """tokens (B, 256) int32 -> logits (B, vocab) float32 at the last position."""
+    """tokens (B, 256) int32 -> logits (B, vocab) float32 at the last position.
+
+    ``qkv0``: optionally :func:`qkv0_table` of the same params, from which layer 0 reads its q, k, v
+    instead of computing them.
+    """
 
     config: GPTConfig
     dtype: Any = jnp.float32
@@ -304,7 +355,7 @@ class MapfGPT(nn.Module):
     bf16_dot: str = "bf16-out"
 
     @nn.compact
-    def __call__(self, tokens):
+    def __call__(self, tokens, qkv0=None):
         cfg = self.config
         init = nn.initializers.normal(stddev=0.02)
         wte = nn.Embed(cfg.vocab_size, cfg.n_embd, name="wte", embedding_init=init)
@@ -313,7 +364,10 @@ class MapfGPT(nn.Module):
         x = wte(tokens).astype(jnp.float32) + wpe[None, :t]
         f32o = self.dtype == jnp.bfloat16 and self.bf16_dot == "f32-out"
         for i in range(cfg.n_layer):
-            x = Block(cfg, self.dtype, last_only=(i == cfg.n_layer - 1), f32_out=f32o, name=f"h_{i}")(x)
+            qkv = None
+            if i == 0 and qkv0 is not None and cfg.n_layer > 1:
+                qkv = qkv0[jnp.arange(t) * cfg.vocab_size + tokens]  # rows (position, token)
+            x = Block(cfg, self.dtype, last_only=(i == cfg.n_layer - 1), f32_out=f32o, name=f"h_{i}")(x, qkv)
         x = _ln("ln_f")(x[:, -1])  # (B, d)
         # Tied head: logits = x @ wte^T.
         if f32o:
@@ -426,17 +480,42 @@ def check_tokens(tokens, block_size: int = BLOCK_SIZE, vocab_size: int = VOCAB_S
             f"({len(bad)} out-of-range ids, range seen {int(arr.min())}..{int(arr.max())})")
 
 
+def qkv0_table(module: MapfGPT, params) -> jax.Array:
+    """Layer 0's ``c_attn(ln_1(wte[token] + wpe[position]))`` for every (position, token) pair:
+    ``(block_size * vocab_size, 3 n_embd)``, row ``position * vocab_size + token``.
+
+    Layer 0's input depends on the token and its position alone, so its q, k, v are rows of this
+    table, computed with the module's own LayerNorm and dense layer (the same values).
+    """
+    cfg = module.config
+    f32o = module.dtype == jnp.bfloat16 and module.bf16_dot == "f32-out"
+    act = jnp.float32 if f32o else module.dtype
+    x = params["wte"]["embedding"][None, :, :].astype(jnp.float32) + params["wpe"][:, None, :]  # (T, V, d)
+    h = _ln("ln_1").apply({"params": params["h_0"]["ln_1"]}, x).astype(act)
+    dense = _dense(3 * cfg.n_embd, "c_attn", module.dtype, 0.02, f32o)
+    return dense.apply({"params": params["h_0"]["attn"]["c_attn"]}, h.reshape(-1, cfg.n_embd))
+
+
+def _uses_qkv0_table(config: GPTConfig, batch: int) -> bool:
+    """The table costs ``vocab_size`` sequences' worth of layer-0 work per call and saves layer 0's
+    LayerNorm, qkv matmul and their layout per sequence: from ``2 * vocab_size`` sequences it pays
+    within one call. Inside a rollout XLA hoists it out of the step loop (the params are loop
+    invariant), so there it is computed once (experiments/results/mapf_gpt.md)."""
+    return config.n_layer > 1 and batch >= 2 * config.vocab_size
+
+
 def _forward_chunked(module, params, tokens, chunk_size: int):
     """(B, T) -> (B, V) float32, running at most ``chunk_size`` sequences at a time."""
     b = tokens.shape[0]
+    table = qkv0_table(module, params) if _uses_qkv0_table(module.config, b) else None
     if b <= chunk_size:
-        return module.apply({"params": params}, tokens)
+        return module.apply({"params": params}, tokens, table)
     n_chunks = -(-b // chunk_size)
     pad = n_chunks * chunk_size - b
     # Pad with the pad token; padded rows are dropped after the map.
     tok = jnp.pad(tokens, ((0, pad), (0, 0)), constant_values=VOCAB_SIZE - 1)
     tok = tok.reshape(n_chunks, chunk_size, tokens.shape[1])
-    out = lax.map(lambda t: module.apply({"params": params}, t), tok)
+    out = lax.map(lambda t: module.apply({"params": params}, t, table), tok)
     return out.reshape(n_chunks * chunk_size, -1)[:b]
 
 

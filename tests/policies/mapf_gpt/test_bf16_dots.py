@@ -12,9 +12,11 @@ import pytest
 from steam_jax.policies.mapf_gpt import model as gpt
 
 TINY = gpt.GPTConfig(n_layer=2, n_head=2, n_embd=16)
-# every spec the model uses (dense, head-major attention, tied head)
+# every spec the model uses (dense, head-major attention, the last block's folded attention, tied head)
 SPECS = [("mk,kn->mn", (24, 16), (16, 48)), ("zyqc,zykc->zyqk", (2, 2, 8, 8), (2, 2, 8, 8)),
-         ("zyqk,zykc->zyqc", (2, 2, 1, 8), (2, 2, 8, 8)), ("bd,vd->bv", (3, 16), (67, 16))]
+         ("zyqk,zykc->zyqc", (2, 2, 8, 8), (2, 2, 8, 8)), ("zyc,zjc->zyj", (2, 3, 8), (2, 16, 8)),
+         ("zyj,zkj->zyk", (3, 2, 16), (3, 8, 16)), ("zyk,zkj->zyj", (3, 2, 8), (3, 8, 16)),
+         ("zyj,zjc->zyc", (2, 3, 16), (2, 16, 8)), ("bd,vd->bv", (3, 16), (67, 16))]
 
 
 def _bf(x):

@@ -101,6 +101,22 @@ def test_forward_matches_numpy_restatement(tiny_params):
     np.testing.assert_allclose(got, want, atol=2e-5, rtol=0)
 
 
+def test_last_block_attention_folds_the_key_and_value_projections():
+    """``_attend_last`` (keys/values folded into q and p) = projecting every key and value, then
+    attending from the last position (head h in channels [h*hd, (h+1)*hd))."""
+    from steam_jax.policies.mapf_gpt import model as gpt
+
+    b, t, d, nh = 3, 256, 24, 3
+    kh, kw = jax.random.split(jax.random.PRNGKey(5))
+    h = jax.random.normal(kh, (b, t, d))
+    w = jax.random.normal(kw, (d, 3 * d)) * 0.3
+    q, k, v = (jnp.einsum("btd,de->bte", h, w[:, i * d:(i + 1) * d]).reshape(b, t, nh, d // nh).transpose(0, 2, 1, 3)
+               for i in range(3))
+    want = gpt._attend(q[:, :, -1:], k, v, gpt._plain_einsum, jnp.float32).transpose(0, 2, 1, 3).reshape(b, 1, d)
+    got = gpt._attend_last(h, w, nh, gpt._plain_einsum, jnp.float32)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5, rtol=1e-5)
+
+
 def test_official_init_statistics():
     p = init_params(GPTConfig(n_layer=2, n_head=2, n_embd=128), jax.random.PRNGKey(1))
     assert np.std(np.asarray(p["h_0"]["attn"]["c_attn"]["kernel"])) == pytest.approx(0.02, rel=0.05)
@@ -128,6 +144,24 @@ def test_chunked_equals_monolithic_and_pads_remainder(tiny_params):
     mono = np.asarray(apply(TINY, tiny_params, toks, chunk_size=64))
     for chunk in (8,):
         np.testing.assert_allclose(np.asarray(apply(TINY, tiny_params, toks, chunk_size=chunk)), mono, atol=1e-6)
+
+
+def test_layer0_from_the_position_token_table(tiny_params):
+    """A batch large enough for the layer-0 table gives the restatement's logits, and the table's rows
+    are layer 0's ln_1 + c_attn of wte[token] + wpe[position]."""
+    from steam_jax.policies.mapf_gpt import model as gpt
+
+    toks = rand_tokens(7, 2 * TINY.vocab_size)
+    assert gpt._uses_qkv0_table(TINY, toks.shape[0]) and not gpt._uses_qkv0_table(TINY, toks.shape[0] - 1)
+    np.testing.assert_allclose(np.asarray(apply(TINY, tiny_params, toks)), np_forward(TINY, tiny_params, toks),
+                               atol=2e-5, rtol=0)
+    module = gpt.make_module(TINY)
+    table = np.asarray(gpt.qkv0_table(module, tiny_params))
+    p = jax.tree_util.tree_map(np.asarray, tiny_params)
+    pos, tok = 200, 45
+    x = p["wte"]["embedding"][tok] + p["wpe"][pos]
+    h = (x - x.mean()) / np.sqrt(x.var() + 1e-5) * p["h_0"]["ln_1"]["scale"]
+    np.testing.assert_allclose(table[pos * TINY.vocab_size + tok], h @ p["h_0"]["attn"]["c_attn"]["kernel"], atol=1e-5)
 
 
 # jax >= 0.8 moved it to jax.extend.core (the jax.core name warns); jax 0.7.1 has only jax.core's.
