@@ -68,11 +68,15 @@ def write_tiny_dataset(path, n=40, seed=0):
 
 def load_experiment(rel: str, name: str):
     """Import a script under experiments/ (not a package) as module ``name``, registered in
-    ``sys.modules`` so dataclasses and pickling inside it resolve."""
+    ``sys.modules`` so dataclasses and pickling inside it resolve. Its folder goes on ``sys.path``,
+    as when the script runs, so the sibling modules it imports by name (``_timing``, ...) resolve."""
     import importlib.util
     import sys
 
-    spec = importlib.util.spec_from_file_location(name, REPO / "experiments" / rel)
+    path = REPO / "experiments" / rel
+    if str(path.parent) not in sys.path:
+        sys.path.insert(0, str(path.parent))
+    spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[name] = mod
     spec.loader.exec_module(mod)

@@ -87,6 +87,7 @@ class Timing:
     compile_s: float
     walls: list = field(default_factory=list)
     cpus: list = field(default_factory=list)
+    compile_cpu_s: float | None = None  # process CPU seconds of the first call
 
     @property
     def wall(self) -> float:
@@ -136,7 +137,8 @@ def measure(fns: dict, repeats: int, *, warmup: int = 0, prepare=None, on_round=
     for name, fn in fns.items():
         if prepare:
             prepare(name)
-        out[name] = Timing(compile_s=call_once(fn)[0])
+        w, c = call_once(fn)
+        out[name] = Timing(compile_s=w, compile_cpu_s=c)
         for _ in range(warmup):
             if prepare:
                 prepare(name)
@@ -166,6 +168,21 @@ def add_child_flags(ap) -> None:
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--cell", help=argparse.SUPPRESS)
     ap.add_argument("--arm", help=argparse.SUPPRESS)
+
+
+def parse_cells(ap, argv, known, child):
+    """Parse ``argv`` with ``ap`` (which has ``--cells`` and the ``add_child_flags`` flags). In a child
+    process run ``child(args)`` and return None; else return the args with ``cells`` as a list, every
+    name one of ``known`` (else ``ap.error`` naming the unknown ones)."""
+    a = ap.parse_args(argv)
+    if a.child:
+        child(a)
+        return None
+    a.cells = [c for c in a.cells.split(",") if c]
+    unknown = [c for c in a.cells if c not in known]
+    if unknown or not a.cells:
+        ap.error(f"unknown cells {unknown}; expected some of {sorted(known)}")
+    return a
 
 
 def run_child(script, cell: str, arm: str, args, *, cwd, env=None) -> dict:

@@ -64,14 +64,12 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--chunk", type=int, default=4, help="episodes per jitted batch")
     _timing.add_child_flags(ap)
-    a = ap.parse_args(argv)
-    if a.child:
-        _child(a)
+    a = _timing.parse_cells(ap, argv, CELLS, _child)
+    if a is None:
         return 0
-    cells = a.cells.split(",")
-    bad = [c for c in cells if c not in CELLS]
-    if bad or a.episodes < 1 or a.chunk < 1:
-        ap.error(f"unknown cells {bad}" if bad else "--episodes and --chunk must be >= 1")
+    cells = a.cells
+    if a.episodes < 1 or a.chunk < 1:
+        ap.error("--episodes and --chunk must be >= 1")
 
     from steam_jax import evaluation, report
 

@@ -122,7 +122,7 @@ def _child(a) -> None:
     t = _timing.measure({"run": lambda: fn(params, tb, keys)}, repeats=a.repeats)["run"]
     metrics = jax.device_get(fn(params, tb, keys))
     digest = {k: hashlib.sha256(np.ascontiguousarray(np.asarray(v)).tobytes()).hexdigest() for k, v in metrics.items()}
-    print(json.dumps({"compile_s": t.compile_s, "wall": t.wall_min, "cpu": t.cpu_min,
+    print(json.dumps({"compile_s": t.compile_s, "compile_cpu_s": t.compile_cpu_s, "wall": t.wall_min, "cpu": t.cpu_min,
                       "csr": float(np.mean(metrics["CSR"])), "digest": digest}))
 
 
@@ -255,14 +255,9 @@ def main(argv=None) -> int:
     ap.add_argument("--curve", help="comma-separated agent counts: one update's cost against its congestion points")
     ap.add_argument("--curve-size", type=int, default=32, help="map side of --curve (default %(default)s)")
     _timing.add_child_flags(ap)
-    a = ap.parse_args(argv)
-    if a.child:
-        _child(a)
+    a = _timing.parse_cells(ap, argv, CELLS, _child)
+    if a is None:
         return 0
-    a.cells = [c for c in a.cells.split(",") if c]
-    unknown = [c for c in a.cells if c not in CELLS]
-    if unknown:
-        ap.error(f"unknown cells {unknown}; expected some of {sorted(CELLS)}")
     if a.baseline_src and not (Path(a.baseline_src) / "steam_jax" / "__init__.py").is_file():
         ap.error(f"--baseline-src {a.baseline_src!r} holds no steam_jax package")
     print(_timing.provenance("steam_speed", f"{a.episodes} episodes per cell, {a.max_steps} steps, policy {a.policy}"))
@@ -280,7 +275,7 @@ def main(argv=None) -> int:
         return 0
     here = str(Path(__file__).resolve().parents[2])
     sources = {"this": here} | ({"baseline": a.baseline_src} if a.baseline_src else {})
-    print(f"| cell | arm | source | compile s | wall s | CPU s | / {a.policy} (wall) | / {a.policy} (CPU) "
+    print(f"| cell | arm | source | first call s (CPU s) | wall s | CPU s | / {a.policy} (wall) | / {a.policy} (CPU) "
           "| baseline / this (wall) | metrics identical |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for cell in a.cells:
@@ -290,7 +285,7 @@ def main(argv=None) -> int:
                 for name, src in sources.items():
                     r = _run_child(src, a, cell, arm)
                     best = res.get((arm, name))
-                    res[(arm, name)] = r if best is None or r["wall"] < best["wall"] else {**best, "compile_s": r["compile_s"]}
+                    res[(arm, name)] = r if best is None or r["wall"] < best["wall"] else best
         for arm in ("greedy", "steam"):
             for name in sources:
                 r = res[(arm, name)]
@@ -298,7 +293,7 @@ def main(argv=None) -> int:
                 same = "n/a" if base is None or name == "baseline" else _same(base["digest"], r["digest"])
                 label = a.policy if arm == "greedy" else f"{a.policy} + STEAM" + (" x 27" if cell == "sweep27" else "")
                 print(f"| {cell} | {label} | {name} "
-                      f"| {r['compile_s']:.1f} | {r['wall']:.2f} | {r['cpu']:.2f} "
+                      f"| {r['compile_s']:.1f} ({r['compile_cpu_s']:.1f}) | {r['wall']:.2f} | {r['cpu']:.2f} "
                       f"| {_timing.ratio(r['wall'], res[('greedy', name)]['wall'])} "
                       f"| {_timing.ratio(r['cpu'], res[('greedy', name)]['cpu'])} "
                       f"| {_timing.ratio(base['wall'], r['wall']) if base and name != 'baseline' else ''} | {same} |", flush=True)

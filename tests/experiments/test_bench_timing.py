@@ -39,3 +39,21 @@ def test_ratio_and_provenance(timing):
     line = timing.provenance("bench", "4 tasks")
     assert line.startswith("# bench ") and "UTC" in line and "jax " in line and line.endswith("; 4 tasks")
     assert timing.describe().split(",")[0] == timing.cpu()["model"]
+
+
+def test_parse_cells_runs_the_child_or_checks_the_cell_names(timing):
+    import argparse
+
+    def parser():
+        ap = argparse.ArgumentParser()
+        ap.add_argument("--cells", default="a,b")
+        timing.add_child_flags(ap)
+        return ap
+
+    ran = []
+    assert timing.parse_cells(parser(), ["--child", "--cell", "a", "--arm", "x"], {"a"}, ran.append) is None
+    assert [(r.cell, r.arm) for r in ran] == [("a", "x")]
+    assert timing.parse_cells(parser(), ["--cells", "b,a"], {"a", "b"}, ran.append).cells == ["b", "a"]
+    with pytest.raises(SystemExit):  # argparse's error: "unknown cells ['c']"
+        timing.parse_cells(parser(), ["--cells", "a,c"], {"a", "b"}, ran.append)
+    assert len(ran) == 1

@@ -9,7 +9,7 @@ import subprocess
 import sys
 
 import pytest
-from conftest import REPO  # the repository root
+from conftest import REPO, load_experiment  # REPO: the repository root
 
 
 
@@ -18,8 +18,7 @@ def test_gpu_train_primal2_script_tiny(tmp_path):
     from steam_jax.train import primal2_data as pd
     from steam_jax.train import primal2_trainer as tr
 
-    sys.path.insert(0, str(REPO / "experiments" / "device"))
-    import gpu_train_primal2 as g
+    g = load_experiment("device/gpu_train_primal2.py", "gpu_train_primal2")
 
     seed = tmp_path / "cpu_data"  # stands for the CPU run's dataset: same config, one shard
     pd.generate_dataset(seed, pd.Primal2DataConfig(**g.TINY_DATA), budget=1, max_shards=1, progress=False)
@@ -48,8 +47,7 @@ def test_gpu_train_primal2_script_tiny(tmp_path):
 
 
 def test_gpu_train_primal2_script_bad_arguments(tmp_path):
-    sys.path.insert(0, str(REPO / "experiments" / "device"))
-    import gpu_train_primal2 as g
+    g = load_experiment("device/gpu_train_primal2.py", "gpu_train_primal2")
 
     with pytest.raises(SystemExit):
         g._args(["--out", str(tmp_path), "--init-data", str(tmp_path / "missing")])

@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import REPO  # the repository root
+from conftest import REPO, load_experiment  # REPO: the repository root
 
 
 
@@ -40,8 +40,7 @@ def test_gpu_train_script_tiny(tmp_path):
 def test_task_bundle_carries_the_benchmark_cells_to_a_machine_without_pogema(tmp_path, tiny_checkpoint, monkeypatch):
     """--make-task-bundle here, then the device side: every cell read (and checked) before any work,
     and the grid run on the bundle's tasks with pogema out of reach."""
-    sys.path.insert(0, str(REPO / "experiments" / "device"))
-    import gpu_train as g
+    g = load_experiment("device/gpu_train.py", "gpu_train")
     from steam_jax import evaluation
 
     bundle = tmp_path / "cells.npz"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import types
 
 import pytest
 from conftest import load_experiment
@@ -79,12 +80,18 @@ def test_resume_refuses_other_settings_and_writes_nothing_without_cells(proto, t
             proto.main(["--policy", "greedy", "--out", str(tmp_path / "r.json"), *bad])
 
 
-def test_a_rerun_resumes_the_finished_cells(proto, tmp_path, capsys):
+def test_a_rerun_resumes_the_finished_cells(proto, tmp_path, capsys, monkeypatch):
     """The stored setting round-trips through JSON (tuples come back as lists) and still matches."""
     out = tmp_path / "p.json"
     args = ["--policy", "greedy", "--episodes", "1", "--agents", "4", "--sets", "dense_mazes", "--max-steps", "8",
             "--shield-cells", "none", "--out", str(out)]
+    # a clock that stands still until the first cell has started, then jumps by 100 s: the budget stops
+    # the second cell whatever the machine's speed (a warm compile cache finishes a cell in under 0.5 s)
+    calls = []
+    clock = types.SimpleNamespace(time=lambda: 0.0 if calls.append(1) or len(calls) <= 2 else 100.0)
+    monkeypatch.setattr(proto, "time", clock)  # the script's own clock only
     proto.main([*args, "--time-budget", "0.5"])  # the first cell starts at once; the budget stops the second
+    monkeypatch.undo()
     first = json.loads(out.read_text())
     assert [c["algorithm"] for c in first["cells"]] == ["greedy"]
     proto.main([*args, "--time-budget", "-1"])  # resumes: keeps the cell, starts none

@@ -10,17 +10,14 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import REPO  # the repository root
+from conftest import REPO, load_experiment  # REPO: the repository root
 
 SCRIPT = REPO / "experiments" / "device" / "steam_throughput.py"
 
 
 @pytest.fixture(scope="module")
 def st():
-    sys.path.insert(0, str(SCRIPT.parent))
-    import steam_throughput
-
-    return steam_throughput
+    return load_experiment("device/steam_throughput.py", "steam_throughput")
 
 
 @pytest.mark.parametrize("argv, message", [
