@@ -35,6 +35,7 @@ import sys
 import tempfile
 import time
 
+import _hlo
 import _timing
 from mapf_gpt_vs_torch import forward_flops, grid_configs
 
@@ -50,38 +51,20 @@ PART_FLOPS = {"qkv matmul": ("qkv",), "attention core (q.k, softmax, p.v)": ("q.
               "head": ("head",)}
 
 
-def _computations(hlo: str) -> dict:
-    """name -> text of every computation in a compiled module's HLO text."""
-    out = {}
-    for block in re.split(r"\n(?=\S)", hlo):
-        m = re.match(r"(?:ENTRY )?%(\S+) ", block)
-        if m:
-            out[m.group(1)] = block
-    return out
-
-
-def _instructions(block: str):
-    """(name, opcode, line) of a computation's instructions."""
-    for line in block.split("\n")[1:]:
-        m = re.match(r"\s*(?:ROOT )?%(\S+) = .*? ([\w\-]+)\(", line)
-        if m:
-            yield m.group(1), m.group(2), line
-
-
 def classify(hlo: str) -> dict:
     """Thunk name -> part, for every instruction of the compiled module (fusions by what they hold)."""
-    comps = _computations(hlo)
+    comps, _ = _hlo.parse(hlo)
 
-    def content(line, depth=0):
+    def content(ins, depth=0):
         ops, names = set(), set()
-        m = re.search(r"op_name=\"([^\"]+)\"", line)
+        m = re.search(r"op_name=\"([^\"]+)\"", ins.attrs)
         if m:
             names.add(m.group(1))
-        for called in re.findall(r"calls=%([\w.\-]+)", line):
+        for called in _hlo.called(ins.attrs, "calls"):
             if depth < 3 and called in comps:
-                for _, op, ln in _instructions(comps[called]):
-                    ops.add(op)
-                    o, n = content(ln, depth + 1)
+                for sub in comps[called]:
+                    ops.add(sub.op)
+                    o, n = content(sub, depth + 1)
                     ops |= o
                     names |= n
         return ops, names
@@ -110,12 +93,11 @@ def classify(hlo: str) -> dict:
         return "other thunks"
 
     out = {}
-    for block in comps.values():
-        for name, opcode, line in _instructions(block):
-            if opcode in ("parameter", "constant", "get-tuple-element", "tuple", "bitcast", "while"):
+    for instrs in comps.values():
+        for ins in instrs:
+            if ins.op in ("parameter", "constant", "get-tuple-element", "tuple", "bitcast", "while"):
                 continue
-            ops, names = content(line)
-            out[name] = part(opcode, ops, names)
+            out[ins.name] = part(ins.op, *content(ins))
     return out
 
 

@@ -46,11 +46,10 @@ from __future__ import annotations
 import argparse
 import collections
 import functools
-import math
-import re
 import sys
 from pathlib import Path
 
+import _hlo
 import _timing
 from steam_speed import make_tasks
 
@@ -241,53 +240,10 @@ def stage_iterations(alive: list[int], sizes: list[int]) -> list[int]:
     return out
 
 
-_DTYPE_BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2, "s32": 4, "u32": 4, "f32": 4,
-                "s64": 8, "u64": 8, "f64": 8}
 _SAME_SHAPE = {"add", "subtract", "multiply", "divide", "maximum", "minimum", "and", "or", "xor", "not", "negate",
                "select", "compare", "convert", "exponential", "log", "sqrt", "rsqrt", "abs", "sign", "floor", "ceil",
                "shift-left", "shift-right-logical", "shift-right-arithmetic", "clamp", "remainder", "power", "tanh",
                "popcnt", "is-finite", "bitcast", "reshape", "copy", "bitcast-convert", "round-nearest-even"}
-_INSTR = re.compile(r"^\s*(?:ROOT )?%([\w.\-]+) = (.*)$")
-
-
-def _shape_bytes(text: str) -> int:
-    total = 0
-    for dt, dims in re.findall(r"\b(" + "|".join(_DTYPE_BYTES) + r")\[([\d,]*)\]", text):
-        total += _DTYPE_BYTES[dt] * math.prod(int(d) for d in dims.split(",") if d)
-    return total
-
-
-def _parse_hlo(text: str) -> tuple[dict, str]:
-    """{computation: [(name, op, bytes, operands, attrs)]} of an HLO module's text, and the entry's name."""
-    comps, entry, cur = {}, None, None
-    for line in text.splitlines():
-        head = re.match(r"^(ENTRY )?%([\w.\-]+) .*\{$", line)
-        if head:
-            cur = comps.setdefault(head.group(2), [])
-            entry = head.group(2) if head.group(1) else entry
-            continue
-        m = _INSTR.match(line) if cur is not None else None
-        if not m:
-            continue
-        rest = m.group(2)
-        if rest.startswith("("):  # a tuple shape: up to its matching parenthesis
-            depth = 0
-            for i, ch in enumerate(rest):
-                depth += {"(": 1, ")": -1}.get(ch, 0)
-                if depth == 0:
-                    break
-            shape, rest = rest[:i + 1], rest[i + 1:].lstrip()
-        else:
-            shape, _, rest = rest.partition(" ")
-        op, _, rest = rest.partition("(")
-        args, _, attrs = rest.partition(")")
-        cur.append((m.group(1), op, _shape_bytes(shape), re.findall(r"%([\w.\-]+)", args), attrs))
-    return comps, entry
-
-
-def _called(attrs: str, key: str) -> list[str]:
-    m = re.search(key + r"=\{?([^}]*?)\}?(?:, [a-z_]+=|$)", attrs)
-    return re.findall(r"%([\w.\-]+)", m.group(1)) if m else []
 
 
 def _kernel_io(instrs: list) -> int:
@@ -349,7 +305,9 @@ def traffic(compiled) -> tuple[int, int]:
     its output (``_kernel_io``); kernels counts the entry's alone (a loop's iterations are counted
     apart). XLA's own bytes accessed count a gather's whole operand and a scatter's operand twice,
     which a GPU, gathering the elements it needs and scattering in place, does not move."""
-    comps, entry = _parse_hlo(compiled.as_text())
+    parsed, entry = _hlo.parse(compiled.as_text())
+    comps = {c: [(x.name, x.op, _hlo.shape_bytes(x.shape), x.operands, x.attrs) for x in instrs]
+             for c, instrs in parsed.items()}
     skip = _NOT_KERNELS | {"while", "conditional", "call"}
 
     def walk(name: str) -> tuple[int, int]:
@@ -359,12 +317,12 @@ def traffic(compiled) -> tuple[int, int]:
             if op in ("while", "conditional", "call"):  # the computations it runs, each once
                 keys = ("to_apply",) if op == "call" else ("body", "condition", "branch_computations",
                                                            "true_computation", "false_computation")
-                total += sum(walk(c)[0] for k in keys for c in _called(attrs, k))
+                total += sum(walk(c)[0] for k in keys for c in _hlo.called(attrs, k))
             if op in skip:
                 continue
             count += 1
             if op == "fusion":
-                total += _kernel_io(comps[_called(attrs, "calls")[0]])
+                total += _kernel_io(comps[_hlo.called(attrs, "calls")[0]])
             else:
                 lone = {o: (o, "parameter", size.get(o, 0), [], "") for o in operands}
                 total += _kernel_io([*lone.values(), (iname, op, out, operands, attrs)])

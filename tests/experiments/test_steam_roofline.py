@@ -1,6 +1,7 @@
 """experiments/bench/steam_roofline.py (the H100 estimate on paper): its arguments are checked before any
 work, the stage iterations it derives from live counts follow ``cost2go.staged_while``'s rule, and its
-loop counters count what the real loops run."""
+loop counters count what the real loops run; the HLO text parser it shares with
+``mapf_gpt_profile`` (``_hlo``) reads a hand-written module."""
 
 from __future__ import annotations
 
@@ -79,6 +80,48 @@ def test_a_vmapped_loop_counts_its_batched_iterations(rl):
         jax.effects_barrier()
     assert list(loops.iterations.values()) == [5] and list(loops.executions.values()) == [1]
     assert lax.while_loop is orig  # restored on exit
+
+
+HLO = """HloModule jit_f, entry_computation_layout={(f32[4]{0}, s32[2]{0})->(f32[4]{0}, s32[])}
+
+%fused_add (param_0: f32[4], param_1: f32[4]) -> f32[4] {
+  %param_0 = f32[4]{0} parameter(0)
+  %param_1 = f32[4]{0} parameter(1)
+  ROOT %add.1 = f32[4]{0} add(f32[4]{0} %param_0, f32[4]{0} %param_1), metadata={op_name="jit(f)/add"}
+}
+
+%pick (p: bf16[2,3]) -> bf16[2,3] {
+  ROOT %p = bf16[2,3]{1,0} parameter(0)
+}
+
+ENTRY %main.9 (x: f32[4], i: s32[2]) -> (f32[4], s32[]) {
+  %x = f32[4]{0} parameter(0)
+  %i = s32[2]{0} parameter(1)
+  %fusion = f32[4]{0} fusion(f32[4]{0} %x, f32[4]{0} %x), kind=kLoop, calls=%fused_add, metadata={op_name="jit(f)/add"}
+  %c = s32[] constant(3)
+  %cond = pred[] compare(s32[] %c, s32[] %c), direction=LT
+  %sel = bf16[2,3]{1,0} conditional(pred[] %cond), branch_computations={%pick, %pick.1}
+  ROOT %tuple.2 = (f32[4]{0}, s32[]) tuple(f32[4]{0} %fusion, s32[] %c)
+}
+"""
+
+
+def test_hlo_parser_reads_a_hand_written_module(rl):
+    import _hlo  # beside the script, on sys.path once it is loaded
+
+    comps, entry = _hlo.parse(HLO)
+    assert list(comps) == ["fused_add", "pick", "main.9"] and entry == "main.9"
+    assert [x.name for x in comps["fused_add"]] == ["param_0", "param_1", "add.1"]
+    fusion = comps["main.9"][2]
+    assert (fusion.name, fusion.op, fusion.shape, fusion.operands) == ("fusion", "fusion", "f32[4]{0}", ["x", "x"])
+    assert _hlo.called(fusion.attrs, "calls") == ["fused_add"] and 'op_name="jit(f)/add"' in fusion.attrs
+    assert _hlo.called(comps["main.9"][5].attrs, "branch_computations") == ["pick", "pick.1"]
+    assert _hlo.called(fusion.attrs, "body") == []
+    root = comps["main.9"][-1]
+    assert (root.op, root.shape, root.operands) == ("tuple", "(f32[4]{0}, s32[])", ["fusion", "c"])
+    assert root.line.startswith("  ROOT %tuple.2 = ")
+    # f32[4] + s32[] = 16 + 4 bytes; bf16[2,3] = 12; pred[] = 1; a token holds none
+    assert [_hlo.shape_bytes(s) for s in (root.shape, "bf16[2,3]{1,0}", "pred[]", "token[]")] == [20, 12, 1, 0]
 
 
 def test_traffic_reads_what_a_kernel_touches(rl):
