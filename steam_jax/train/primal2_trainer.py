@@ -97,27 +97,26 @@ class Primal2TrainConfig(core.RunConfig, lr=2e-4, grad_clip=10.0):
         first arrival: it is invisible to the others and has no more samples; PRIMAL2's one-shot
         setting and the paper protocol's) or 'nothing' (agents stay on their goals, occupy them and
         keep a "stay" label, the project's benchmark setting).
-      optimizer: 'nadam' (PRIMAL2's) or 'adam'. lr, warmup_steps, lr_decay: the schedule above.
-      eps: the optimiser's epsilon.
+      optimizer: 'nadam' (PRIMAL2's) or 'adam', on the schedule of the module docstring.
       max_steps: stop after this many optimiser steps.
-      val_*: closed-loop validation (see the module docstring); val_every_s <= 0 disables it.
+      warmup_steps, lr_decay, eps and the closed-loop validation's val_* fields: at their lines.
     """
 
     lanes: tuple = ((8, 2), (16, 1), (32, 1), (64, 1))
     chunk_len: int = 16
     replay_on_target: str = "finish"
     optimizer: str = "nadam"
-    warmup_steps: int = 20
-    lr_decay: float = 0.0
-    eps: float = 1e-8
+    warmup_steps: int = 20  # steps of the linear warm-up, lr * min(1, (step + 1) / warmup_steps); 0 = none
+    lr_decay: float = 0.0  # the lr is divided by sqrt(1 + lr_decay * step); 0 = no decay
+    eps: float = 1e-8  # the optimiser's epsilon
     max_steps: int = 100_000
-    val_every_s: float = 1800.0
-    val_episodes: int = 8
-    val_agents: int = 32
-    val_world: int = 40
-    val_max_steps: int = 256
-    val_on_target: str = "finish"
-    val_seed: int = 1_000_000
+    val_every_s: float = 1800.0  # seconds between closed-loop validations; <= 0 = none
+    val_episodes: int = 8  # held-out PRIMAL2 mazes, their obstacle densities spread over 0.3..0.8
+    val_agents: int = 32  # agents on each maze
+    val_world: int = 40  # the mazes' world size (at least 6)
+    val_max_steps: int = 256  # episode length
+    val_on_target: str = "finish"  # arrived agents leave the map ('finish') or stay on their goals ('nothing')
+    val_seed: int = 1_000_000  # maze i is generated from seed val_seed + i; PRNG seed of its task and rollout
 
     def __post_init__(self):
         super().__post_init__()
