@@ -57,6 +57,8 @@ class SteamDiagnostics:
       cover_size: () int32; cover_exact: () bool (False if the greedy fallback was used).
       delayed_overflow: () int32 cover members without a slot.
       total_rerouted, total_delayed: () int32 running sums of agents re-routed / delayed per update.
+      total_spatial: () int32 running sum of the points handled spatially (``point_spatial``);
+        total_detour: () float32 running sum of their detour costs D (``point_detour``).
       total_kept, total_rerouted_dropped, total_delayed_overflow: () int32 running sums of
         ``sum(points.valid)``, ``rerouted_dropped`` and ``delayed_overflow`` (what ``episode_counters``
         reports).
@@ -83,6 +85,8 @@ class SteamDiagnostics:
     delayed_overflow: Array
     total_rerouted: Array
     total_delayed: Array
+    total_spatial: Array
+    total_detour: Array
     total_kept: Array
     total_rerouted_dropped: Array
     total_delayed_overflow: Array
@@ -142,6 +146,7 @@ def _empty_diag(cfg: SteamConfig, n: int) -> SteamDiagnostics:
         delay_cell=jnp.zeros((n, 2), jnp.int32),
         delay_h=jnp.zeros((n,), jnp.int32),
         cover_exact=jnp.bool_(True),
+        total_detour=jnp.float32(0.0),
     )
     return SteamDiagnostics(**{f.name: start.get(f.name, zi) for f in dataclasses.fields(SteamDiagnostics)})
 
@@ -261,6 +266,8 @@ def _apply_update(cfg: SteamConfig, sparams: SteamParams, state: SteamState, obs
         delayed_overflow=u["overflow"] if cfg.temporal else d.delayed_overflow,
         total_rerouted=d.total_rerouted + jnp.sum(rerouted, dtype=jnp.int32),
         total_delayed=d.total_delayed + jnp.sum(delayed, dtype=jnp.int32),
+        total_spatial=d.total_spatial + jnp.sum(u["point_spatial"], dtype=jnp.int32),
+        total_detour=d.total_detour + jnp.sum(u["point_detour"].astype(jnp.float32)),
         total_kept=d.total_kept + jnp.sum(pts.valid, dtype=jnp.int32),
         total_rerouted_dropped=d.total_rerouted_dropped + rerouted_dropped,
         total_delayed_overflow=d.total_delayed_overflow + delayed_overflow,
@@ -380,9 +387,10 @@ def diagnostics(state: SteamState) -> SteamDiagnostics | None:
     return state.diag
 
 
-#: per-episode counters of an evaluation record (``episode_counters``), each summed over the updates
+#: per-episode counters of an evaluation record (``episode_counters``), each summed over the updates:
+#: what was dropped (the first five; the tables warn when any is non-zero), then what STEAM did
 COUNTERS = ("steam_points_found", "steam_points_kept", "steam_reroutes_dropped", "steam_delays_dropped",
-            "steam_pairs_unformed")
+            "steam_pairs_unformed", "steam_reroutes", "steam_delays", "steam_spatial_points", "steam_detour")
 
 
 def find_diagnostics(tree) -> SteamDiagnostics | None:
@@ -416,13 +424,19 @@ def episode_counters(diag: SteamDiagnostics) -> dict[str, Array]:
     """``COUNTERS`` of the episode(s) ``diag`` describes, summed over their updates: points found
     (every pair), points kept (the K buffer's valid rows; ``found - kept - pairs_unformed`` points
     were dropped because the buffer was full), re-routes dropped (``max_rerouted``), delays dropped
-    (cover members without one of the ``max_delayed`` slots) and pairs never formed (``pair_group``)."""
+    (cover members without one of the ``max_delayed`` slots) and pairs never formed (``pair_group``);
+    then agents re-routed (fields recomputed) and delayed, points handled spatially and the sum of
+    their detour costs D (``steam_detour / steam_spatial_points`` is the mean detour of a re-route)."""
     return {
         "steam_points_found": diag.total_points,
         "steam_points_kept": diag.total_kept,
         "steam_reroutes_dropped": diag.total_rerouted_dropped,
         "steam_delays_dropped": diag.total_delayed_overflow,
         "steam_pairs_unformed": diag.total_unpaired,
+        "steam_reroutes": diag.total_rerouted,
+        "steam_delays": diag.total_delayed,
+        "steam_spatial_points": diag.total_spatial,
+        "steam_detour": diag.total_detour,
     }
 
 

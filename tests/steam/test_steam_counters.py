@@ -44,7 +44,8 @@ def test_counters_of_one_update_by_hand():
                                    [(2, 2)] * 6)
     assert int(diag.cover_size) >= 3
     assert c == {"steam_points_found": 21, "steam_points_kept": 10, "steam_reroutes_dropped": 0,
-                 "steam_delays_dropped": int(diag.cover_size) - 1, "steam_pairs_unformed": 3}
+                 "steam_delays_dropped": int(diag.cover_size) - 1, "steam_pairs_unformed": 3,
+                 "steam_reroutes": 0, "steam_delays": 1, "steam_spatial_points": 0, "steam_detour": 0}
     rec = {"algorithm": "greedy+steam", "env_grid_search": {"num_agents": 6}, "metrics": c}
     (line,) = report.steam_warnings([rec])
     assert line.startswith("WARNING: STEAM dropped 8 of 21 congestion points")
@@ -52,16 +53,20 @@ def test_counters_of_one_update_by_hand():
     assert "re-routes" not in line and "greedy+steam (1 episodes; at 6 agents)" in line
 
     # Two re-routable agents (tests/steam/test_steam_composition.py, TWIN) and a buffer for one field.
+    # Agents 0 and 1 meet on (2, 2) at h = 2; 1 cannot avoid it (its goal is behind the one-cell
+    # column (3, 2)), 0 can by row 0 in 8 moves instead of 4: D = 4. The same on the right: two
+    # points, both spatial, detours 4 + 4.
     twin = np.array([[ch == "#" for ch in r] for r in ["...........", ".#.#...#.#.", "...........", "##.#####.##",
                                                        "##.#####.##"]])
     starts, goals = [(2, 0), (0, 2), (2, 10), (0, 8)], [(2, 4), (4, 2), (2, 6), (4, 8)]
     capped = SteamConfig(temporal=False, emergent=False, max_points=8, max_rerouted=1, episode_steps=3)
     c, _ = _one_update_counters(capped, twin, starts, goals)
     assert c["steam_reroutes_dropped"] == 1 and c["steam_points_found"] == c["steam_points_kept"] == 2
+    assert (c["steam_reroutes"], c["steam_spatial_points"], c["steam_detour"], c["steam_delays"]) == (1, 2, 8, 0)
     (line,) = report.steam_warnings([{"algorithm": "a", "env_grid_search": {"num_agents": 4}, "metrics": c}])
     assert line.startswith("WARNING: STEAM dropped 1 re-routes (raise max_rerouted) in a")
     c, _ = _one_update_counters(SteamConfig(temporal=False, emergent=False, max_points=8, episode_steps=3), twin, starts, goals)
-    assert c["steam_reroutes_dropped"] == 0
+    assert c["steam_reroutes_dropped"] == 0 and c["steam_reroutes"] == 2
     assert report.steam_warnings([{"algorithm": "a", "env_grid_search": {"num_agents": 4}, "metrics": c}]) == []
 
 
@@ -76,7 +81,8 @@ def test_auto_sizes_drop_nothing_on_the_hand_scene():
                                    [(2, 2)] * 6)
     assert int(diag.cover_size) >= 3
     assert c == {"steam_points_found": 21, "steam_points_kept": 21, "steam_reroutes_dropped": 0,
-                 "steam_delays_dropped": 0, "steam_pairs_unformed": 0}
+                 "steam_delays_dropped": 0, "steam_pairs_unformed": 0, "steam_reroutes": 0,
+                 "steam_delays": int(diag.cover_size), "steam_spatial_points": 0, "steam_detour": 0}
     for bad in ({"max_points": "many"}, {"max_rerouted": 0}, {"pair_group": 1}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             SteamConfig(**bad)
@@ -107,6 +113,10 @@ def _traced_sums(pol, task, key):
         "steam_reroutes_dropped": int(tr.rerouted_dropped[new].sum()),
         "steam_delays_dropped": int(tr.delayed_overflow[new].sum()),
         "steam_pairs_unformed": int(tr.unpaired[new].sum()),
+        "steam_reroutes": int(tr.rerouted[new].sum()),
+        "steam_delays": int(tr.delayed[new].sum()),
+        "steam_spatial_points": int(tr.point_spatial[new].sum()),
+        "steam_detour": float(tr.point_detour[new].sum()),
     }
 
 
@@ -123,7 +133,7 @@ def test_evaluation_records_carry_the_episode_sums(cell, cfg):
     total = report.steam_counter_sums(recs)
     table = evaluation.format_table(evaluation.summarize(recs, keys=("ISR",)), keys=("ISR",))
     if cfg is SMALL:
-        assert all(total[c] > 0 for c in COUNTERS)
+        assert all(total[c] > 0 for c in COUNTERS)  # a drop of every kind, and work of every kind
         assert total["steam_points_found"] - total["steam_points_kept"] > total["steam_pairs_unformed"]
         (line,) = report.steam_warnings(recs)
         assert table.splitlines()[-1] == line
