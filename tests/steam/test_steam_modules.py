@@ -356,7 +356,8 @@ def _probe_one_by_one(obstacles, fields, positions, goals, agents, cells, valid,
     j_here = fields[agents, p[:, 0], p[:, 1]]
     ok = valid & jnp.isfinite(j_here) & ~jnp.all(p == cells, axis=-1)
     bound = jnp.where(ok, j_here + penalty, 0.0)
-    d = jnp.stack([spatial.avoid_distance(obstacles, p[k:k + 1], g[k:k + 1], cells[k:k + 1], bound[k:k + 1])[0]
+    one = jax.jit(spatial.avoid_distance)  # one search per call, compiled once for all of them
+    d = jnp.stack([one(obstacles, p[k:k + 1], g[k:k + 1], cells[k:k + 1], bound[k:k + 1])[0]
                    for k in range(agents.shape[0])])
     changed = ok & (d < j_here + penalty)
     detour = jnp.where(changed, jnp.minimum(d, j_here + penalty) - j_here, penalty)
