@@ -109,12 +109,15 @@ _STEAM_VALUE_FLAGS = {
                           "(static)"),
     "steam_window": ("window", dict(type=int), "emergent neighbourhood radius, Chebyshev"),
     "steam_tie_margin": ("tie_margin", dict(type=float), "added to every spatial penalty (0 is the paper's)"),
+    "steam_conflict_cost": ("conflict_cost", dict(type=float), "with --steam-reroute-check: the steps one "
+                            "predicted congestion point is taken to cost"),
 }
 #: the valued STEAM flags -> SteamConfig field
 _STEAM_VALUES = {dest: field for dest, (field, _, _) in _STEAM_VALUE_FLAGS.items()}
 #: the STEAM switches (store_true) -> (SteamConfig field, its value when given)
 _STEAM_SWITCHES = {"no_spatial": ("spatial", False), "no_temporal": ("temporal", False),
-                   "no_emergent": ("emergent", False), "steam_swaps": ("detect_swaps", True)}
+                   "no_emergent": ("emergent", False), "steam_swaps": ("detect_swaps", True),
+                   "steam_reroute_check": ("reroute_check", True)}
 
 
 def _flag(dest: str) -> str:
@@ -561,7 +564,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(tu, maps=False)
     _add_grid(tu)
     tu.add_argument("--grid", type=_grid_entry, action="append", default=None, metavar="FIELD=A,B,...",
-                    help="sweep another traced STEAM param too: penalty, phi_scale, tie_margin or eps (repeatable)")
+                    help="sweep another traced STEAM param too: penalty, phi_scale, tie_margin, eps or conflict_cost (repeatable)")
     tu.add_argument("--modules", default=None, metavar="SETS",
                     help="module sets to try, comma-separated, each 'all' or '+'-joined spatial/temporal/emergent, e.g. "
                          "all,spatial+emergent (one compiled arm each; default: the default setting's)")
@@ -696,6 +699,8 @@ def _add_policy(e) -> None:
         st.add_argument(_flag(dest), default=None, **kw, help=f"{text} (default: {getattr(defaults, field)})")
     st.add_argument("--steam-swaps", action="store_true", help="also predict edge-swap conflicts (default: off, as the paper)")
     st.add_argument("--no-spatial", action="store_true", help="switch off STEAM's spatial re-routing (default: on)")
+    st.add_argument("--steam-reroute-check", action="store_true",
+                    help="keep a re-route only if it pays in the predicted paths (docs/steam.md; default: off, as the paper)")
     st.add_argument("--no-temporal", action="store_true", help="switch off STEAM's temporal delays (default: on)")
     st.add_argument("--no-emergent", action="store_true",
                     help="switch off STEAM's emergent (crowding) correction (default: on)")

@@ -65,10 +65,12 @@ def steam_warnings(records) -> list[str]:
 
 
 def steam_counter_sums(records) -> dict[str, int]:
-    """The ``steam.COUNTERS`` summed over ``records`` (every one must carry them)."""
-    from steam_jax.steam.wrapper import COUNTERS
+    """The ``steam.COUNTERS`` summed over ``records``: the drop counters (every record must carry
+    them), and each of the others that every record carries (older files lack the newer ones)."""
+    from steam_jax.steam.wrapper import COUNTERS, DROP_COUNTERS
 
-    return {k: int(sum(r["metrics"][k] for r in records)) for k in COUNTERS}
+    return {k: int(sum(r["metrics"][k] for r in records)) for k in COUNTERS
+            if k in DROP_COUNTERS or all(k in r["metrics"] for r in records)}
 
 
 def _steam_drops(c) -> list[str]:
@@ -89,13 +91,13 @@ def _steam_drops(c) -> list[str]:
 
 def _steam_warning_lines(items) -> list[str]:
     """``items``: (algorithm, agents or None, episodes, counters) per record or summary row."""
-    from steam_jax.steam.wrapper import COUNTERS
+    from steam_jax.steam.wrapper import DROP_COUNTERS
 
     arms: dict[str, dict] = {}
     for alg, agents, episodes, c in items:
-        a = arms.setdefault(alg, {"episodes": 0, "agents": set(), **{k: 0 for k in COUNTERS}})
+        a = arms.setdefault(alg, {"episodes": 0, "agents": set(), **{k: 0 for k in DROP_COUNTERS}})
         a["episodes"] += episodes
-        for k in COUNTERS:
+        for k in DROP_COUNTERS:
             a[k] += int(c[k])
         if agents is not None and _steam_drops(c):
             a["agents"].add(agents)

@@ -39,6 +39,8 @@ class SteamConfig:
       tie_margin: constant added to every spatial penalty (0 = paper). A positive value makes an
         equal-cost alternative (D = 0, phi = 0) actually win the tie-break.
       eps: the paper's epsilon in lambda = gamma_time/(h+eps) + gamma_dist/(J(p,v)+eps).
+      conflict_cost: with ``reroute_check``, what one predicted congestion point is taken to cost
+        in steps (the wait it would take to resolve).
 
     Static:
       update_interval: congestion-aware update every this many env steps (paper: 5).
@@ -93,6 +95,11 @@ class SteamConfig:
         vertices is solved exactly by enumeration (2**limit subsets); larger ones fall back to greedy
         max-degree (recorded in ``diagnostics.cover_exact``).
       phi: 'square' (paper) or 'linear'.
+      reroute_check: keep a re-route only if it pays in the prediction: after the corrected fields,
+        the paths are predicted again and agent i keeps its field iff ``conflict_cost * (points of
+        i before - points of i after) > (its predicted arrival after - before)``, the steps its
+        detour costs; the others get their static field back (counted in
+        ``diagnostics.total_rejected``). False (default): the paper, every re-route kept.
     """
 
     alpha: float = 0.3
@@ -102,6 +109,7 @@ class SteamConfig:
     phi_scale: float = 1.0
     tie_margin: float = 0.0
     eps: float = 1e-3
+    conflict_cost: float = 1.0
     update_interval: int = 5
     spatial: bool = True
     temporal: bool = True
@@ -121,6 +129,7 @@ class SteamConfig:
     max_rerouted: int | str = 64
     cover_exact_limit: int = 10
     phi: str = "square"
+    reroute_check: bool = False
 
     def __post_init__(self):
         validate_config(self)
@@ -170,6 +179,7 @@ class SteamParams:
     phi_scale: jnp.ndarray
     tie_margin: jnp.ndarray
     eps: jnp.ndarray
+    conflict_cost: jnp.ndarray
 
 
 def _check_nonneg(name, value):
@@ -181,7 +191,7 @@ def _check_nonneg(name, value):
 
 def validate_config(cfg: SteamConfig) -> None:
     """Raise ``ValueError`` naming the first invalid field."""
-    for name in ("alpha", "gamma_time", "gamma_dist", "phi_scale", "tie_margin"):
+    for name in ("alpha", "gamma_time", "gamma_dist", "phi_scale", "tie_margin", "conflict_cost"):
         _check_nonneg(name, getattr(cfg, name))
     for name in ("penalty", "eps"):
         _check_nonneg(name, getattr(cfg, name))
@@ -198,7 +208,7 @@ def validate_config(cfg: SteamConfig) -> None:
     check_at_least(cfg, 0, ("window", "cover_exact_limit"), integer=True)
     if cfg.cover_exact_limit > 16:
         raise ValueError(f"SteamConfig.cover_exact_limit must be <= 16 (2**limit subsets), got {cfg.cover_exact_limit}")
-    for name in ("spatial", "temporal", "emergent", "detect_swaps", "temporal_aging"):
+    for name in ("spatial", "temporal", "emergent", "detect_swaps", "temporal_aging", "reroute_check"):
         if not isinstance(getattr(cfg, name), bool):
             raise ValueError(f"SteamConfig.{name} must be a bool, got {getattr(cfg, name)!r}")
     if cfg.temporal_points not in _TEMPORAL_POINTS:
@@ -223,6 +233,7 @@ def make_params(cfg: SteamConfig, **overrides) -> SteamParams:
         "phi_scale": cfg.phi_scale,
         "tie_margin": cfg.tie_margin,
         "eps": cfg.eps,
+        "conflict_cost": cfg.conflict_cost,
     }
     unknown = set(overrides) - set(values)
     if unknown:

@@ -57,8 +57,10 @@ class SteamDiagnostics:
       cover_size: () int32; cover_exact: () bool (False if the greedy fallback was used).
       delayed_overflow: () int32 cover members without a slot.
       total_rerouted, total_delayed: () int32 running sums of agents re-routed / delayed per update.
-      total_spatial: () int32 running sum of the points handled spatially (``point_spatial``);
-        total_detour: () float32 running sum of their detour costs D (``point_detour``).
+      total_spatial: () int32 running sum of the points a probe found avoidable (``point_spatial``;
+        re-routed when the spatial module is on); total_detour: () float32 running sum of their
+        detour costs D (``point_detour``).
+      total_rejected: () int32 running sum of the re-routes ``reroute_check`` turned down.
       total_kept, total_rerouted_dropped, total_delayed_overflow: () int32 running sums of
         ``sum(points.valid)``, ``rerouted_dropped`` and ``delayed_overflow`` (what ``episode_counters``
         reports).
@@ -87,6 +89,7 @@ class SteamDiagnostics:
     total_delayed: Array
     total_spatial: Array
     total_detour: Array
+    total_rejected: Array
     total_kept: Array
     total_rerouted_dropped: Array
     total_delayed_overflow: Array
@@ -216,13 +219,21 @@ def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) 
         vals = sp_mod.phi(chosen_d, sparams.phi_scale, cfg.phi) + sparams.tie_margin
         pen = sp_mod.penalty_weights(n, (hm, wm), chosen_agent, chosen_cell, vals, spatial_pt)
         big = jnp.iinfo(jnp.int32).max
-        priority = jnp.full((n,), big, jnp.int32).at[jnp.where(spatial_pt, chosen_agent, n)].min(
+        # earliest point first (points are sorted by h). A zero penalty (D = 0 and no tie margin)
+        # changes no weight: unit weights give the static field bit for bit, so such an agent is
+        # not recomputed (nor counted as re-routed) unless another of its points has a penalty.
+        weighs = spatial_pt & (vals > 0)
+        priority = jnp.full((n,), big, jnp.int32).at[jnp.where(weighs, chosen_agent, n)].min(
             jnp.arange(k, dtype=jnp.int32), mode="drop"
-        )  # earliest point first (points are sorted by h)
+        )
         fields, rerouted, dropped = sp_mod.corrected_fields(
             obs.obstacles, obs.goals, obs.fields, pen, priority, min(n, k, max_rerouted), cfg.corrected_field
         )
-        out.update(fields=fields, penalties=pen, rerouted=rerouted, rerouted_dropped=dropped)
+        rejected = jnp.zeros((n,), bool)
+        if cfg.reroute_check:
+            fields, rerouted, rejected = _check_reroutes(
+                cfg, sparams, obs, paths, pts, fields, rerouted, in_points, horizon, h_limit)
+        out.update(fields=fields, penalties=pen, rerouted=rerouted, rerouted_dropped=dropped, rejected=rejected)
 
     if cfg.temporal:
         residual = pts.valid & ~spatial_pt if cfg.temporal_points == "residual" else pts.valid
@@ -233,6 +244,30 @@ def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) 
         )
         out.update(residual=residual, **sel)
     return out
+
+
+def _points_per_agent(pts: CongestionPoints, n: int) -> Array:
+    """(N,) int32: the kept points each agent takes part in."""
+    rows = jnp.where(pts.valid[:, None], pts.agents, n)
+    return jnp.zeros((n,), jnp.int32).at[rows.reshape(-1)].add(1, mode="drop")
+
+
+def _check_reroutes(cfg, sparams, obs, paths, pts, fields, rerouted, in_points, horizon, h_limit):
+    """``SteamConfig.reroute_check``: predict again with the corrected fields and keep agent i's
+    re-route iff ``conflict_cost * (its points before - after) > its predicted arrival after -
+    before``. Returns (fields, kept (N,) bool, rejected (N,) bool)."""
+    n = obs.positions.shape[0]
+    hm, wm = obs.obstacles.shape
+    k, group, _, _ = cfg.sizes(n)
+    new_paths = predict_paths(fields, obs.obstacles, obs.positions, horizon)
+    new_until = arrival_offsets(new_paths, obs.goals) if cfg.on_target == "finish" else None
+    new_pts = congestion_points(new_paths, in_points, wm, k, cfg.detect_swaps, group, h_limit, hm * wm, new_until)
+    longer = arrival_offsets(new_paths, obs.goals) - arrival_offsets(paths, obs.goals)  # H when not there
+    saved = (_points_per_agent(pts, n) - _points_per_agent(new_pts, n)).astype(jnp.float32)
+    pays = sparams.conflict_cost * saved > longer.astype(jnp.float32)
+    keep = rerouted & pays
+    fields = jnp.where(keep[:, None, None], fields, obs.fields)  # not re-routed: already the static field
+    return fields, keep, rerouted & ~pays
 
 
 def _apply_update(cfg: SteamConfig, sparams: SteamParams, state: SteamState, obs: Observation) -> SteamState:
@@ -268,6 +303,7 @@ def _apply_update(cfg: SteamConfig, sparams: SteamParams, state: SteamState, obs
         total_delayed=d.total_delayed + jnp.sum(delayed, dtype=jnp.int32),
         total_spatial=d.total_spatial + jnp.sum(u["point_spatial"], dtype=jnp.int32),
         total_detour=d.total_detour + jnp.sum(u["point_detour"].astype(jnp.float32)),
+        total_rejected=d.total_rejected + jnp.sum(u.get("rejected", jnp.zeros((n,), bool)), dtype=jnp.int32),
         total_kept=d.total_kept + jnp.sum(pts.valid, dtype=jnp.int32),
         total_rerouted_dropped=d.total_rerouted_dropped + rerouted_dropped,
         total_delayed_overflow=d.total_delayed_overflow + delayed_overflow,
@@ -372,7 +408,7 @@ def wrap(policy: Policy, steam_config: SteamConfig | None = None) -> Policy:
 
 def validate_params(sparams: SteamParams) -> None:
     """Host-side check of concrete (possibly batched) STEAM params; ``ValueError`` names the field."""
-    for name in ("alpha", "gamma_time", "gamma_dist", "phi_scale", "tie_margin"):
+    for name in ("alpha", "gamma_time", "gamma_dist", "phi_scale", "tie_margin", "conflict_cost"):
         v = np.asarray(getattr(sparams, name))
         if not np.all(np.isfinite(v)) or np.any(v < 0):
             raise ValueError(f"STEAM param {name} must be finite and >= 0, got {v}")
@@ -388,9 +424,12 @@ def diagnostics(state: SteamState) -> SteamDiagnostics | None:
 
 
 #: per-episode counters of an evaluation record (``episode_counters``), each summed over the updates:
-#: what was dropped (the first five; the tables warn when any is non-zero), then what STEAM did
-COUNTERS = ("steam_points_found", "steam_points_kept", "steam_reroutes_dropped", "steam_delays_dropped",
-            "steam_pairs_unformed", "steam_reroutes", "steam_delays", "steam_spatial_points", "steam_detour")
+#: what was dropped (the tables warn when any drop is non-zero; every STEAM record has these) ...
+DROP_COUNTERS = ("steam_points_found", "steam_points_kept", "steam_reroutes_dropped", "steam_delays_dropped",
+                 "steam_pairs_unformed")
+#: ... then what STEAM did (records written before a counter existed lack it)
+COUNTERS = (*DROP_COUNTERS, "steam_reroutes", "steam_delays", "steam_spatial_points", "steam_detour",
+            "steam_reroutes_rejected")
 
 
 def find_diagnostics(tree) -> SteamDiagnostics | None:
@@ -425,8 +464,9 @@ def episode_counters(diag: SteamDiagnostics) -> dict[str, Array]:
     (every pair), points kept (the K buffer's valid rows; ``found - kept - pairs_unformed`` points
     were dropped because the buffer was full), re-routes dropped (``max_rerouted``), delays dropped
     (cover members without one of the ``max_delayed`` slots) and pairs never formed (``pair_group``);
-    then agents re-routed (fields recomputed) and delayed, points handled spatially and the sum of
-    their detour costs D (``steam_detour / steam_spatial_points`` is the mean detour of a re-route)."""
+    then agents re-routed (fields recomputed, and kept) and delayed, points a probe found avoidable
+    and the sum of their detour costs D (``steam_detour / steam_spatial_points`` is the mean detour),
+    and re-routes that ``reroute_check`` turned down."""
     return {
         "steam_points_found": diag.total_points,
         "steam_points_kept": diag.total_kept,
@@ -437,6 +477,7 @@ def episode_counters(diag: SteamDiagnostics) -> dict[str, Array]:
         "steam_delays": diag.total_delayed,
         "steam_spatial_points": diag.total_spatial,
         "steam_detour": diag.total_detour,
+        "steam_reroutes_rejected": diag.total_rejected,
     }
 
 

@@ -6,6 +6,8 @@ against the per-update diagnostics traced step by step."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,7 +17,9 @@ from steam_jax import cost2go, evaluation, maps, report, runner
 from steam_jax.env import EnvConfig
 from steam_jax.policies.greedy import make_greedy_policy
 from steam_jax.steam import COUNTERS, SteamConfig, config_record, episode_counters, find_diagnostics, policy_record, wrap
-from steam_jax.types import Task
+from steam_jax.steam.config import make_params
+from steam_jax.steam.wrapper import congestion_update
+from steam_jax.types import Observation, Task
 
 
 def _task(obstacles, starts, goals):
@@ -45,7 +49,8 @@ def test_counters_of_one_update_by_hand():
     assert int(diag.cover_size) >= 3
     assert c == {"steam_points_found": 21, "steam_points_kept": 10, "steam_reroutes_dropped": 0,
                  "steam_delays_dropped": int(diag.cover_size) - 1, "steam_pairs_unformed": 3,
-                 "steam_reroutes": 0, "steam_delays": 1, "steam_spatial_points": 0, "steam_detour": 0}
+                 "steam_reroutes": 0, "steam_delays": 1, "steam_spatial_points": 0, "steam_detour": 0,
+                 "steam_reroutes_rejected": 0}
     rec = {"algorithm": "greedy+steam", "env_grid_search": {"num_agents": 6}, "metrics": c}
     (line,) = report.steam_warnings([rec])
     assert line.startswith("WARNING: STEAM dropped 8 of 21 congestion points")
@@ -65,8 +70,28 @@ def test_counters_of_one_update_by_hand():
     assert (c["steam_reroutes"], c["steam_spatial_points"], c["steam_detour"], c["steam_delays"]) == (1, 2, 8, 0)
     (line,) = report.steam_warnings([{"algorithm": "a", "env_grid_search": {"num_agents": 4}, "metrics": c}])
     assert line.startswith("WARNING: STEAM dropped 1 re-routes (raise max_rerouted) in a")
-    c, _ = _one_update_counters(SteamConfig(temporal=False, emergent=False, max_points=8, episode_steps=3), twin, starts, goals)
-    assert c["steam_reroutes_dropped"] == 0 and c["steam_reroutes"] == 2
+    free = SteamConfig(temporal=False, emergent=False, max_points=8, episode_steps=3)
+    c, diag = _one_update_counters(free, twin, starts, goals)
+    assert c["steam_reroutes_dropped"] == 0 and c["steam_reroutes"] == 2 and c["steam_reroutes_rejected"] == 0
+    # reroute_check (a horizon that sees the arrivals: 4 steps, 8 re-routed): each re-route saves its
+    # one point and arrives 4 steps later, so it pays iff conflict_cost * 1 > 4; kept, the update is
+    # the unchecked one
+    seen = dataclasses.replace(free, horizon=12)
+    c, diag = _one_update_counters(seen, twin, starts, goals)
+    assert (c["steam_reroutes"], c["steam_spatial_points"], c["steam_detour"]) == (2, 2, 8)
+    for cost, kept in ((4.0, 0), (5.0, 2)):
+        cc, dd = _one_update_counters(dataclasses.replace(seen, reroute_check=True, conflict_cost=cost), twin, starts, goals)
+        assert (cc["steam_reroutes"], cc["steam_reroutes_rejected"]) == (kept, 2 - kept)
+        assert np.asarray(dd.rerouted).sum() == kept
+    assert cc == c
+    # what the policy then sees: the static field for a turned-down re-route, the corrected one else
+    obs = Observation(obstacles=jnp.asarray(twin), positions=jnp.asarray(starts, jnp.int32),
+                      goals=jnp.asarray(goals, jnp.int32), fields=cost2go.distance_fields(jnp.asarray(twin), jnp.asarray(goals, jnp.int32)),
+                      active=jnp.ones(4, bool), last_actions=jnp.full(4, -1, jnp.int32), step=jnp.int32(0))
+    for cost, same in ((4.0, True), (5.0, False)):
+        checked = dataclasses.replace(seen, reroute_check=True, conflict_cost=cost)
+        u = congestion_update(checked, make_params(checked), obs)  # the traced cost is the params
+        assert np.array_equal(np.asarray(u["fields"]), np.asarray(obs.fields)) == same
     assert report.steam_warnings([{"algorithm": "a", "env_grid_search": {"num_agents": 4}, "metrics": c}]) == []
 
 
@@ -82,7 +107,8 @@ def test_auto_sizes_drop_nothing_on_the_hand_scene():
     assert int(diag.cover_size) >= 3
     assert c == {"steam_points_found": 21, "steam_points_kept": 21, "steam_reroutes_dropped": 0,
                  "steam_delays_dropped": 0, "steam_pairs_unformed": 0, "steam_reroutes": 0,
-                 "steam_delays": int(diag.cover_size), "steam_spatial_points": 0, "steam_detour": 0}
+                 "steam_delays": int(diag.cover_size), "steam_spatial_points": 0, "steam_detour": 0,
+                 "steam_reroutes_rejected": 0}
     for bad in ({"max_points": "many"}, {"max_rerouted": 0}, {"pair_group": 1}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             SteamConfig(**bad)
@@ -117,6 +143,7 @@ def _traced_sums(pol, task, key):
         "steam_delays": int(tr.delayed[new].sum()),
         "steam_spatial_points": int(tr.point_spatial[new].sum()),
         "steam_detour": float(tr.point_detour[new].sum()),
+        "steam_reroutes_rejected": 0,  # no reroute_check in these configs
     }
 
 
@@ -133,7 +160,7 @@ def test_evaluation_records_carry_the_episode_sums(cell, cfg):
     total = report.steam_counter_sums(recs)
     table = evaluation.format_table(evaluation.summarize(recs, keys=("ISR",)), keys=("ISR",))
     if cfg is SMALL:
-        assert all(total[c] > 0 for c in COUNTERS)  # a drop of every kind, and work of every kind
+        assert all(total[c] > 0 for c in COUNTERS if c != "steam_reroutes_rejected")  # drops and work of every kind
         assert total["steam_points_found"] - total["steam_points_kept"] > total["steam_pairs_unformed"]
         (line,) = report.steam_warnings(recs)
         assert table.splitlines()[-1] == line
@@ -178,9 +205,22 @@ def test_policy_record_holds_every_field_and_the_traced_values():
     rec = policy_record(pol, pol.params)
     assert rec["config"] == {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
     assert rec["params"] == {"alpha": float(np.float32(0.3)), "gamma_time": 4.0, "gamma_dist": 4.0, "penalty": 1e4,
-                             "phi_scale": 1.0, "tie_margin": 0.0, "eps": float(np.float32(1e-3))}
+                             "phi_scale": 1.0, "tie_margin": 0.0, "eps": float(np.float32(1e-3)), "conflict_cost": 1.0}
     grid, labels, _ = sweep.make_param_grid(pol.params, {"alpha": [0.0, 1.0]})
     assert policy_record(pol, grid, 1)["params"]["alpha"] == 1.0 and policy_record(pol, grid, 0)["params"]["alpha"] == 0.0
     wrapped = filtered_policy(pol, [])
     assert policy_record(wrapped, wrapped.params) == rec  # found however nested
     assert policy_record(make_greedy_policy(), None) is None
+
+
+def test_records_older_than_a_counter_still_sum_and_warn():
+    """A results file written before the newer counters existed: the drop counters are summed and
+    warned on as before, a counter that not every record carries is left out (not taken as 0)."""
+    drops = {"steam_points_found": 5, "steam_points_kept": 4, "steam_reroutes_dropped": 0, "steam_delays_dropped": 0,
+             "steam_pairs_unformed": 0}
+    new = {**drops, **{k: 1 for k in COUNTERS if k not in drops}}
+    recs = [{"algorithm": "a", "env_grid_search": {"num_agents": 4}, "metrics": m} for m in (drops, new)]
+    assert report.steam_counter_sums(recs) == {k: 2 * v for k, v in drops.items()}
+    assert report.steam_counter_sums(recs[1:]) == new
+    (line,) = report.steam_warnings(recs)
+    assert line.startswith("WARNING: STEAM dropped 2 of 10 congestion points")

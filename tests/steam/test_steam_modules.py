@@ -364,6 +364,29 @@ def _probe_one_by_one(obstacles, fields, positions, goals, agents, cells, valid,
     return changed, detour
 
 
+def test_zero_penalty_reroutes_are_not_recomputed_and_keep_the_same_fields():
+    """An agent whose every intervention has phi(D) = 0 (D = 0, no tie margin) changes no weight: it is
+    not recomputed nor counted as re-routed, and recomputing it (the plain rule: every agent with an
+    intervention) gives the same fields bit for bit."""
+    n = 40
+    obs = _dense_obs(1, 14, n)
+    cfg = SteamConfig(max_points=48, max_rerouted="auto")
+    u = jax.jit(lambda o: congestion_update(cfg, make_params(cfg), o))(obs)
+    sp, agent = np.asarray(u["point_spatial"]), np.asarray(u["point_agent"])
+    weighted = np.asarray(u["penalties"]).reshape(n, -1).max(1) > 0
+    zero_only = sorted(set(agent[sp & (np.asarray(u["point_detour"]) == 0)]) - set(np.flatnonzero(weighted)))
+    assert zero_only and weighted.sum() >= 3  # both kinds occur
+    rerouted = np.asarray(u["rerouted"])
+    assert not rerouted[zero_only].any() and np.array_equal(rerouted, weighted)
+    every = np.full(n, np.iinfo(np.int32).max, np.int32)
+    for i in np.flatnonzero(sp)[::-1]:  # each agent's earliest intervention
+        every[agent[i]] = i
+    ref, applied, _ = spatial.corrected_fields(obs.obstacles, obs.goals, obs.fields, u["penalties"], jnp.asarray(every), n,
+                                               cfg.corrected_field)
+    assert np.asarray(applied)[zero_only].all()
+    np.testing.assert_array_equal(np.asarray(ref), np.asarray(u["fields"]))
+
+
 def _dense_obs(seed, size, n, steps=128):
     from steam_jax import env, maps, runner, tasks
 
