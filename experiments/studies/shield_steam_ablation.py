@@ -6,7 +6,7 @@ The 4-episode model-card grid showed model+CS-PIBT+STEAM *below* model+CS-PIBT o
 
 Arms (same episodes and, per episode index, the same PRNG key): model+CS-PIBT, +STEAM (all modules),
 and +STEAM without its temporal, its emergent or its spatial module (``--arms`` picks a subset).
-Benchmark mazes (first E maps, seed 0) or, with ``--set warehouse``, the warehouse (seeds 0..E-1);
+Benchmark mazes (first E maps, seed 0; ``--set random``: random maps), or with ``--set warehouse`` the warehouse (seeds 0..E-1);
 soft collisions, on_target nothing, 128 steps, sampled actions, STEAM at the paper defaults.
 Prints the table (mean ± 95% CI), each arm's ISR minus model+CS-PIBT's, paired by episode, and what
 STEAM did per episode (its counters). ``--shield none`` runs the same arms without the shield.
@@ -110,7 +110,7 @@ def main(argv=None):
     ap.add_argument("--policy", default="mapf-gpt", choices=["mapf-gpt", "greedy"], help="'model' in the aliases")
     ap.add_argument("--checkpoint", default=None, help="MAPF-GPT msgpack (default: the package default)")
     ap.add_argument("--episodes", type=int, default=16)
-    ap.add_argument("--set", default="mazes", choices=["mazes", "warehouse"])
+    ap.add_argument("--set", default="mazes", choices=["mazes", "random", "warehouse"])
     ap.add_argument("--agents", default="48,64")
     ap.add_argument("--arms", default="all", help="comma-separated aliases, or 'all'")
     ap.add_argument("--action-mode", default="sample", choices=["sample", "argmax"])
