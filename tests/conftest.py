@@ -144,3 +144,10 @@ def primal2_noisy_params():
             p[head]["kernel"] = (k * 10 / np.linalg.norm(k, axis=0, keepdims=True)).astype(np.float32)
         return p
     return build
+
+
+def assert_refused(parse, argv, message: str, capsys) -> None:
+    """``parse(argv)`` (a script's argument parser) exits with ``message`` on stderr."""
+    with pytest.raises(SystemExit):
+        parse(argv)
+    assert message in capsys.readouterr().err

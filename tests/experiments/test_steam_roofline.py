@@ -6,7 +6,7 @@ loop counters count what the real loops run; the HLO text parser it shares with
 from __future__ import annotations
 
 import pytest
-from conftest import load_experiment
+from conftest import assert_refused, load_experiment
 
 
 @pytest.fixture(scope="module")
@@ -23,9 +23,7 @@ def rl():
     (["--gpt-trip-model", "wide"], "--gpt-trip-model takes"),
 ])
 def test_bad_arguments_stop_before_any_work(rl, argv, message, capsys):
-    with pytest.raises(SystemExit):
-        rl.parse_args(argv)
-    assert message in capsys.readouterr().err
+    assert_refused(rl.parse_args, argv, message, capsys)
 
 
 def test_stage_iterations_by_hand(rl):

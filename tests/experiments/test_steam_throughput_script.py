@@ -10,7 +10,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import REPO, load_experiment  # REPO: the repository root
+from conftest import REPO, assert_refused, load_experiment  # REPO: the repository root
 
 SCRIPT = REPO / "experiments" / "device" / "steam_throughput.py"
 
@@ -27,9 +27,7 @@ def st():
     (["--chunk", "0"], "--chunk must be >= 1"),
 ])
 def test_bad_arguments_stop_before_any_work(st, argv, message, capsys):
-    with pytest.raises(SystemExit):
-        st.parse_args(argv)
-    assert message in capsys.readouterr().err
+    assert_refused(st.parse_args, argv, message, capsys)
 
 
 def test_tasks_are_distinct_generated_maps(st):
