@@ -84,6 +84,13 @@ def test_negative_steam_params_are_refused_where_they_enter(task, no_compile):
         evaluation.evaluate_policy(CFG, pol, grid, specs, algorithm="x", sweep_labels=labels, progress=False)
     with pytest.raises(ValueError, match="alpha"):
         runner.sweep_rollout(CFG, pol, grid, batch, keys)
+    cost = {**pol.params, "steam": pol.params["steam"].replace(conflict_cost=jnp.float32(-2.0))}
+    with pytest.raises(ValueError, match="STEAM param conflict_cost must be finite and >= 0"):
+        runner.rollout(CFG, pol, cost, task, key)
+    with pytest.raises(ValueError, match="SteamConfig.conflict_cost must be >= 0"):
+        steam.SteamConfig(conflict_cost=-2.0)
+    with pytest.raises(ValueError, match="SteamConfig.reroute_check must be a bool"):
+        steam.SteamConfig(reroute_check=1)
 
 
 def test_steam_flags_are_validated_without_steam(monkeypatch, capsys):
@@ -94,6 +101,8 @@ def test_steam_flags_are_validated_without_steam(monkeypatch, capsys):
     small = ["--generator", "random", "--size", "8", "--num-maps", "1", "--agents", "2", "--quiet"]
     assert cli.main(["eval", *small, "--steam-alpha", "-1"]) == 2
     assert "SteamConfig.alpha must be >= 0" in capsys.readouterr().err
+    assert cli.main(["eval", *small, "--steam-reroute-check", "--steam-conflict-cost", "-1"]) == 2
+    assert "SteamConfig.conflict_cost must be >= 0" in capsys.readouterr().err
     assert cli.main(["render", *small, "--steam-interval", "0", "--out", "x.svg"]) == 2
     assert "update_interval" in capsys.readouterr().err
 
