@@ -22,15 +22,17 @@ from steam_jax.evaluation import mean_ci
 
 
 def grid_settings(grid: dict[str, Sequence[float]], fields: Sequence[str] | None = None):
-    """The Cartesian product of ``grid`` (field -> values), checked: -> (labels, [{field: value}]).
-    ``fields``: the names a grid may sweep (default: ``SteamParams``'s)."""
+    """The Cartesian product of ``grid`` (field -> values), checked: -> (labels, [{field: value}]),
+    over the fields in sorted order, the order an ``eval_plan.Arm`` stores its sweep in, so a label
+    made here is the one the arm's records carry. ``fields``: the names a grid may sweep (default:
+    ``SteamParams``'s)."""
     if not grid:
         raise ValueError("a sweep needs at least one swept hyper-parameter")
     if fields is None:
         from steam_jax.steam import SteamParams
 
         fields = [f.name for f in dataclasses.fields(SteamParams)]
-    names = list(grid)
+    names = sorted(grid)
     for n in names:
         if n not in fields:
             raise ValueError(f"unknown STEAM hyper-parameter {n!r} in the sweep grid")

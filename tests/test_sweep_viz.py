@@ -49,6 +49,21 @@ def test_sweep_equals_separate_runs(setup):
     assert sweep.best_setting(rows)["label"] in labels
 
 
+def test_labels_match_the_records_whatever_the_grid_order(setup):
+    """The CLI builds ``{alpha, gamma_time, gamma_dist}`` in flag order; an ``Arm`` stores its sweep
+    sorted, and its records carry the labels of that order. ``grid_settings`` (the CLI's and tune's
+    table rows) gives the same labels, so no setting is left without its episodes."""
+    from steam_jax.eval_plan import Arm
+
+    _, pol = setup
+    grid = {"alpha": [0.0, 0.3], "gamma_time": [4.0], "gamma_dist": [2.0, 4.0], "conflict_cost": [8.0]}
+    arm = Arm("a", "greedy", steam=pol.config, sweep=grid)
+    _, recorded, _ = sweep.make_param_grid(pol.params, dict(arm.sweep))
+    labels, settings = sweep.grid_settings(grid)
+    assert labels == recorded and labels[0] == "[alpha=0,conflict_cost=8,gamma_dist=2,gamma_time=4]"
+    assert [s["gamma_dist"] for s in settings] == [2.0, 4.0, 2.0, 4.0]
+
+
 def test_sweep_rejects_bad_grid(setup):
     _, pol = setup
     with pytest.raises(ValueError, match="unknown STEAM hyper-parameter"):
