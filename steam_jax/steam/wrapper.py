@@ -177,9 +177,13 @@ def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) 
     if cfg.full_horizon:
         left = (cfg.episode_steps - obs.step).astype(jnp.int32)
         h_limit = jnp.where(left >= 1, left, horizon)
-    # 'finish': an agent predicted to arrive leaves the map at that offset, as in POGEMA
-    until = arrival_offsets(paths, obs.goals) if cfg.on_target == "finish" else None
-    pts = congestion_points(paths, in_points, wm, k, cfg.detect_swaps, group, h_limit, hm * wm, until)
+
+    def points_of(paths):
+        # 'finish': an agent predicted to arrive leaves the map at that offset, as in POGEMA
+        until = arrival_offsets(paths, obs.goals) if cfg.on_target == "finish" else None
+        return congestion_points(paths, in_points, wm, k, cfg.detect_swaps, group, h_limit, hm * wm, until)
+
+    pts = points_of(paths)
     out = {"points": pts, "paths": paths, "parked": parked}
 
     need_probe = cfg.spatial or cfg.temporal_points == "residual"
@@ -231,8 +235,7 @@ def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) 
         )
         rejected = jnp.zeros((n,), bool)
         if cfg.reroute_check:
-            fields, rerouted, rejected = _check_reroutes(
-                cfg, sparams, obs, paths, pts, fields, rerouted, in_points, horizon, h_limit)
+            fields, rerouted, rejected = _check_reroutes(sparams, obs, paths, pts, fields, rerouted, points_of)
         out.update(fields=fields, penalties=pen, rerouted=rerouted, rerouted_dropped=dropped, rejected=rejected)
 
     if cfg.temporal:
@@ -252,18 +255,15 @@ def _points_per_agent(pts: CongestionPoints, n: int) -> Array:
     return jnp.zeros((n,), jnp.int32).at[rows.reshape(-1)].add(1, mode="drop")
 
 
-def _check_reroutes(cfg, sparams, obs, paths, pts, fields, rerouted, in_points, horizon, h_limit):
-    """``SteamConfig.reroute_check``: predict again with the corrected fields and keep agent i's
-    re-route iff ``conflict_cost * (its points before - after) > its predicted arrival after -
-    before``. Returns (fields, kept (N,) bool, rejected (N,) bool)."""
+def _check_reroutes(sparams, obs, paths, pts, fields, rerouted, points_of):
+    """``SteamConfig.reroute_check``: predict again with the corrected fields (``points_of``: the
+    update's own paths -> points) and keep agent i's re-route iff ``conflict_cost * (its points
+    before - after) > its predicted arrival after - before``. Returns (fields, kept (N,) bool,
+    rejected (N,) bool)."""
     n = obs.positions.shape[0]
-    hm, wm = obs.obstacles.shape
-    k, group, _, _ = cfg.sizes(n)
-    new_paths = predict_paths(fields, obs.obstacles, obs.positions, horizon)
-    new_until = arrival_offsets(new_paths, obs.goals) if cfg.on_target == "finish" else None
-    new_pts = congestion_points(new_paths, in_points, wm, k, cfg.detect_swaps, group, h_limit, hm * wm, new_until)
+    new_paths = predict_paths(fields, obs.obstacles, obs.positions, paths.shape[1] - 1)
     longer = arrival_offsets(new_paths, obs.goals) - arrival_offsets(paths, obs.goals)  # H when not there
-    saved = (_points_per_agent(pts, n) - _points_per_agent(new_pts, n)).astype(jnp.float32)
+    saved = (_points_per_agent(pts, n) - _points_per_agent(points_of(new_paths), n)).astype(jnp.float32)
     pays = sparams.conflict_cost * saved > longer.astype(jnp.float32)
     keep = rerouted & pays
     fields = jnp.where(keep[:, None, None], fields, obs.fields)  # not re-routed: already the static field
