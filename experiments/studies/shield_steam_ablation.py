@@ -40,7 +40,7 @@ RESULTS = HERE.parent / "results"  # experiments/results: every script's outputs
 # The 2026-12-15 arms ran STEAM's defaults of then: H = 16 and the 'enter' corrected field (pinned
 # here; studies/steam_fidelity.md also deduplicated the cover's pairs and stopped the cover from choosing parked agents).
 OLD = SteamConfig(horizon=16, corrected_field="enter")
-ARMS = [  # (alias, STEAM config or None); the shield is on in every arm
+ARMS = [  # (alias, STEAM config or None); the shield is on in every arm (``--shield none``: see arms_for)
     ("model+CS-PIBT", None),
     ("model+CS-PIBT+STEAM", OLD),
     ("model+CS-PIBT+STEAM-temporal", dataclasses.replace(OLD, temporal=False)),
@@ -73,11 +73,16 @@ ARMS = [  # (alias, STEAM config or None); the shield is on in every arm
 MECHANISM = ("steam_spatial_points", "steam_reroutes", "steam_reroutes_rejected", "steam_delays")
 
 
-def paired_table(records, ref_alias=None, prefix=None) -> str:
-    """ISR of each arm minus the reference arm's (default: the first, model+CS-PIBT) on the same
+def arms_for(shield: str) -> list:
+    """ARMS, or without the shield the same arms aliased 'model...' instead of 'model+CS-PIBT...'."""
+    return ARMS if shield == "cs-pibt" else [(a.replace("model+CS-PIBT", "model", 1), c) for a, c in ARMS]
+
+
+def paired_table(records, all_arms=ARMS, ref_alias=None, prefix=None) -> str:
+    """ISR of each arm minus the reference arm's (default: the first of ``all_arms``) on the same
     episode (same map, same key), mean ± 95% CI; ``prefix``: only the arms whose alias starts so."""
-    ref_alias = ref_alias or ARMS[0][0]
-    arms = [a for a, _ in ARMS if a != ref_alias and (prefix is None or a.startswith(prefix))]
+    ref_alias = ref_alias or all_arms[0][0]
+    arms = [a for a, _ in all_arms if a != ref_alias and (prefix is None or a.startswith(prefix))]
     rows = []
     for n in sorted({r["env_grid_search"]["num_agents"] for r in records}):
         cell = [r for r in records if r["env_grid_search"]["num_agents"] == n]
@@ -87,11 +92,11 @@ def paired_table(records, ref_alias=None, prefix=None) -> str:
                                header=lambda p, k: f"{k} {p}", count_head="episodes")
 
 
-def mechanism_table(records) -> str:
+def mechanism_table(records, all_arms=ARMS) -> str:
     """Per arm and agent count: what STEAM did per episode (mean ± 95% CI of its counters) and the
     mean detour D of a point a probe found avoidable (pooled over the arm's episodes). Records written
     before ``steam_reroutes_rejected`` existed come from arms without ``reroute_check``: 0."""
-    order = {a[0]: i for i, a in enumerate(ARMS)}
+    order = {a[0]: i for i, a in enumerate(all_arms)}
     groups = {}
     for r in records:
         if "steam_spatial_points" in r["metrics"]:
@@ -119,14 +124,13 @@ def main(argv=None):
     ap.add_argument("--shield", default="cs-pibt", choices=["cs-pibt", "none"],
                     help="'none': the same arms without the shield (aliases 'model...' instead of 'model+CS-PIBT...')")
     args = ap.parse_args(argv)
-    if args.shield == "none":
-        ARMS[:] = [(alias.replace("model+CS-PIBT", "model", 1), c) for alias, c in ARMS]
+    all_arms = arms_for(args.shield)
     ckpt = (args.checkpoint or default_checkpoint()) if args.policy == "mapf-gpt" else None
-    arms = ARMS if args.arms == "all" else [a for a in ARMS if a[0] in args.arms.split(",")]
-    unknown = set(args.arms.split(",")) - {a[0] for a in ARMS} if args.arms != "all" else set()
-    if unknown or not arms or arms[0][0] != ARMS[0][0]:
-        raise SystemExit(f"--arms: unknown {sorted(unknown)} or missing the reference arm {ARMS[0][0]!r}; "
-                         f"choose from {[a[0] for a in ARMS]}")
+    arms = all_arms if args.arms == "all" else [a for a in all_arms if a[0] in args.arms.split(",")]
+    unknown = set(args.arms.split(",")) - {a[0] for a in all_arms} if args.arms != "all" else set()
+    if unknown or not arms or arms[0][0] != all_arms[0][0]:
+        raise SystemExit(f"--arms: unknown {sorted(unknown)} or missing the reference arm {all_arms[0][0]!r}; "
+                         f"choose from {[a[0] for a in all_arms]}")
     policy = ({"checkpoint": Path(ckpt).name, "sha256": resumable.file_digest(ckpt)} if ckpt else {"policy": args.policy})
     setting = {**policy, "episodes": args.episodes,
                "action_mode": args.action_mode, "set": args.set, **({"shield": "none"} if args.shield == "none" else {})}
@@ -148,17 +152,17 @@ def main(argv=None):
             evaluation.write_json_atomic(str(out), {"setting": setting, "records": records})
             row = evaluation.summarize(res, keys=("CSR", "ISR"))[0]
             print(f"[{args.set}-{n}] {alias}: CSR {row['CSR'][0]:.3f} ISR {row['ISR'][0]:.3f} ({time.time() - t0:.0f} s)", flush=True)
-    order = {a[0]: i for i, a in enumerate(ARMS)}
+    order = {a[0]: i for i, a in enumerate(all_arms)}
     rows = sorted(evaluation.summarize(records, keys=KEYS), key=lambda r: (r["num_agents"], order[r["algorithm"]]))
     who = (f"Checkpoint `{setting['checkpoint']}` (sha256 {setting['sha256'][:12]}…)" if ckpt else f"Policy {args.policy}")
     text = (f"{who}, {'CS-PIBT shield' if args.shield == 'cs-pibt' else 'no shield'}, benchmark {args.set}, "
             f"{args.episodes} episodes per cell, {'sampled' if args.action_mode == 'sample' else 'argmax'} actions; "
             "± = 95% CI over episodes.\n\n" + report.summary_table(rows, keys=KEYS)
-            + "\n\n" + paired_table(records))
-    default = next((a for a, _ in ARMS if a.endswith("+STEAM(defaults)")), None)
+            + "\n\n" + paired_table(records, all_arms))
+    default = next((a for a, _ in all_arms if a.endswith("+STEAM(defaults)")), None)
     if any(r["algorithm"] == default for r in records):  # the re-route check against the paper's STEAM
-        text += "\n\n" + paired_table(records, default, prefix=default + "+check")
-    text += "\n\n" + mechanism_table(records)
+        text += "\n\n" + paired_table(records, all_arms, default, prefix=default + "+check")
+    text += "\n\n" + mechanism_table(records, all_arms)
     print("\n" + text)
     if args.md:
         Path(args.md).write_text(text + "\n")
