@@ -168,11 +168,16 @@ def _policy_option(text: str):
 
 
 def _arm(args, alias: str, steam_cfg=None, sweep=()):
-    """One arm from the policy, filter and action flags (``--policy``, ``--policy-option``, ...)."""
+    """One arm from the policy, filter and action flags (``--policy``, ``--policy-option``, ...). A network
+    policy without ``--dtype`` gets 'auto' (``registry.resolve_dtype``: bf16 on a CPU with bf16 arithmetic)."""
     from steam_jax.eval_plan import Arm
+    from steam_jax.policies import registry
 
+    dtype = args.dtype
+    if dtype is None and registry.get(args.policy).dtypes:
+        dtype = registry.AUTO
     return Arm(alias, policy=args.policy, options=dict(args.policy_option or ()), checkpoint=args.checkpoint,
-               dtype=args.dtype, steam=steam_cfg, sweep=sweep, shield=args.shield, stall_escape=args.stall_escape,
+               dtype=dtype, steam=steam_cfg, sweep=sweep, shield=args.shield, stall_escape=args.stall_escape,
                action_mode=args.action_mode, temperature=args.temperature, seed=args.seed)
 
 
@@ -670,9 +675,10 @@ def _add_policy(e) -> None:
     e.add_argument("--policy-option", type=_policy_option, action="append", default=None, metavar="KEY=VALUE",
                    help="a keyword of the policy's builder, e.g. beta=1.5 for greedy (repeatable; the value is read "
                         "as YAML)")
-    e.add_argument("--dtype", default=None, choices=["float32", "bfloat16"],
-                   help="MAPF-GPT / PRIMAL2 network compute dtype (default float32; bfloat16 = bf16 x bf16 -> f32 "
-                        "matmuls, docs/cpu_stack.md); refused for greedy / lacam")
+    e.add_argument("--dtype", default=None, choices=["float32", "bfloat16", "auto"],
+                   help="MAPF-GPT / PRIMAL2 network compute dtype (default auto: MAPF-GPT in bfloat16 = bf16 x bf16 "
+                        "-> f32 matmuls on a CPU with AVX512-BF16 / AMX-BF16, float32 otherwise and for PRIMAL2; "
+                        "docs/cpu_stack.md); refused for greedy / lacam")
     e.add_argument("--max-steps", type=int, default=128, help="episode length limit (default: %(default)s)")
     e.add_argument("--collision", default="soft", choices=["soft", "priority", "block_both"],
                    help="POGEMA collision system (default: %(default)s)")

@@ -152,9 +152,9 @@ def parse_config(data: dict, base_dir: str | Path = ".") -> EvalConfig:
             raise ValueError(f"algorithms.{alias}.chunk_size (episodes per jitted call) must be an integer >= 1, "
                              f"got {chunk!r}")
         dtype = a.get("dtype")
-        if dtype not in (None, "float32", "bfloat16"):
-            raise ValueError(f"algorithms.{alias}.dtype must be 'float32' or 'bfloat16' (the network's compute dtype), "
-                             f"got {dtype!r}")
+        if dtype not in (None, "float32", "bfloat16", "auto"):
+            raise ValueError(f"algorithms.{alias}.dtype must be 'float32', 'bfloat16' or 'auto' (the network's compute "
+                             f"dtype), got {dtype!r}")
         if dtype is not None and not registry.get(policy).dtypes:
             raise ValueError(f"algorithms.{alias}.dtype: policy {policy!r} has no network, hence no compute "
                              f"dtype; drop the key (dtype applies to {[n for n in registry.names() if registry.get(n).dtypes]})")

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping
 
 from steam_jax.env import EnvConfig
+from steam_jax.policies import registry
 
 
 @dataclass(frozen=True)
@@ -68,7 +69,8 @@ class Arm:
       options: the builder's own keywords (``make_policy(name, **options)``), as ``{key: value}``
         or sorted pairs; values are JSON scalars or lists of them.
       checkpoint, dtype: for policies with weights / a network (None: the default checkpoint,
-        float32).
+        float32). ``dtype="auto"`` is resolved when the arm is made (``registry.resolve_dtype``), so
+        the plan and its records hold the dtype that ran.
       steam: wrap the policy with STEAM (``SteamConfig``; the plan sets its ``episode_steps`` and
         ``on_target`` to the env's), or None.
       sweep: ``{SteamParams field: values}``, the grid ``sweep.make_param_grid`` runs in one
@@ -99,6 +101,8 @@ class Arm:
                                                 for k, v in _frozen_items(self.sweep, f"arm {self.alias!r} sweep")))
         if self.shield in ("none", "off"):
             object.__setattr__(self, "shield", None)
+        if self.dtype == registry.AUTO:
+            object.__setattr__(self, "dtype", registry.resolve_dtype(self.policy, self.dtype))
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ import pytest
 from steam_jax import cli, evaluation, maps, runner, viz
 from steam_jax.env import EnvConfig
 from steam_jax.eval_plan import Arm, arm_record
+from steam_jax.policies import registry
 from steam_jax.policies.registry import make_policy
 
 from jaxpr_walk import primitives  # tests/ helper
@@ -96,10 +97,44 @@ def test_config_dtype_key_per_algorithm(tiny_checkpoint, tmp_path, capsys):
     cfg.write_text(base + f"  b16: {{name: mapf-gpt, checkpoint: {tiny_checkpoint}, action_mode: argmax}}\n")
     assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--resume", "--quiet"]) == 2
     assert "holds results of another config" in capsys.readouterr().err
-    for bad, msg in (("{name: mapf-gpt, dtype: float16}", "must be 'float32' or 'bfloat16'"),
+    for bad, msg in (("{name: mapf-gpt, dtype: float16}", "must be 'float32', 'bfloat16' or 'auto'"),
                      ("{name: greedy, dtype: bfloat16}", "policy 'greedy' has no network")):
         cfg.write_text(base.replace(f"  f32: {{name: mapf-gpt, checkpoint: {tiny_checkpoint}, action_mode: argmax}}\n",
                                     f"  x: {bad}\n"))
         assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(tmp_path / "o2"), "--quiet"]) == 2
         assert msg in capsys.readouterr().err
     assert not (tmp_path / "o2").exists()
+
+
+def test_cpu_bf16_flags_are_read_from_cpuinfo(tmp_path):
+    cpuinfo = tmp_path / "cpuinfo"
+    for flags, has in (("fpu sse avx2 avx512f", False), ("fpu avx2 avx512f avx512_bf16", True),
+                       ("fpu avx2 amx_tile amx_bf16", True), ("avx512_bf16x", False)):
+        cpuinfo.write_text(f"processor\t: 0\nmodel name\t: X\nflags\t\t: {flags}\n\nprocessor\t: 1\nflags\t: {flags}\n")
+        registry.cpu_has_bf16.cache_clear()
+        assert registry.cpu_has_bf16(str(cpuinfo)) is has, flags
+    assert registry.cpu_has_bf16(str(tmp_path / "absent")) is False  # no /proc/cpuinfo (macOS): float32
+    registry.cpu_has_bf16.cache_clear()
+
+
+@pytest.mark.parametrize("bf16_cpu", [True, False])
+def test_auto_dtype_picks_by_cpu_and_records_what_ran(bf16_cpu, tiny_checkpoint, tmp_path, monkeypatch):
+    """'auto' (the CLI's default for a network policy): MAPF-GPT in bf16 on a CPU with bf16 arithmetic, else
+    float32; PRIMAL2 always float32; the arm, the policy and every record hold the resolved dtype."""
+    monkeypatch.setattr(registry, "cpu_has_bf16", lambda *a: bf16_cpu)
+    want = "bfloat16" if bf16_cpu else "float32"
+    assert registry.resolve_dtype("mapf-gpt", "auto") == want
+    assert registry.resolve_dtype("primal2", "auto") == "float32"
+    assert registry.resolve_dtype("mapf-gpt", None) is None and registry.resolve_dtype("mapf-gpt", "float32") == "float32"
+    assert Arm("a", "mapf-gpt", dtype="auto").dtype == want
+    assert Arm("a", "mapf-gpt").dtype is None  # the library's default stays float32
+    assert make_policy("mapf-gpt", checkpoint=str(tiny_checkpoint), dtype="auto").dtype == want
+    with pytest.raises(ValueError, match="policy 'greedy' has no compute dtype"):
+        Arm("g", "greedy", dtype="auto")
+    out = tmp_path / "r.json"
+    assert cli.main(["eval", *SMALL, "--policy", "mapf-gpt", "--checkpoint", str(tiny_checkpoint),
+                     "--action-mode", "argmax", "--out", str(out)]) == 0
+    assert [r["dtype"] for r in json.loads(out.read_text())] == [want] * 2
+    # greedy gets no dtype from the default (it runs no network)
+    assert cli.main(["eval", *SMALL, "--out", str(tmp_path / "g.json")]) == 0
+    assert all("dtype" not in r for r in json.loads((tmp_path / "g.json").read_text()))

@@ -19,15 +19,35 @@ Installed packages can register through the ``steam_jax.policies`` entry-point g
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Callable
 
 from steam_jax._registry import Registry, call_builder
 from steam_jax.policies.base import Policy
 
-#: compute dtypes of the network policies (``--dtype``); float32 is the default (published tables are
-#: float32, docs/cpu_stack.md). Policies without a network have no dtype: giving one is an error.
+#: compute dtypes of the network policies (``--dtype``); float32 is the library's default. Policies
+#: without a network have no dtype: giving one is an error.
 DTYPES = ("float32", "bfloat16")
+#: ``dtype="auto"`` (the CLI's default for network policies) resolves to one of DTYPES on this machine
+AUTO = "auto"
+# /proc/cpuinfo flags of bf16 arithmetic: XLA:CPU runs bf16 x bf16 -> f32 dots on them (docs/cpu_stack.md)
+BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")
+
+
+@functools.lru_cache(maxsize=4)
+def cpu_has_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """Whether this CPU reports bf16 arithmetic (AVX512-BF16 or AMX-BF16) in ``cpuinfo`` (False
+    where there is no such file, e.g. macOS)."""
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "flags":
+                    return any(flag in value.split() for flag in BF16_CPU_FLAGS)
+    except OSError:
+        pass
+    return False
 
 
 @dataclass(frozen=True)
@@ -42,6 +62,9 @@ class PolicyEntry:
         ``checkpoint=None``). It may raise ``policies.checkpoints.MissingCheckpointError``.
       dtypes: network compute dtypes it accepts (``()``: no network, so a dtype is an error).
       description: one line, for listings.
+      auto_bf16: ``dtype="auto"`` picks bfloat16 on a CPU with bf16 arithmetic (``cpu_has_bf16``);
+        set only where bf16 was measured faster there and argmax-agreeing with float32. Otherwise,
+        and on every other backend, "auto" is float32.
     """
 
     builder: Callable[..., Policy]
@@ -49,6 +72,7 @@ class PolicyEntry:
     default_checkpoint: Callable[[], str] | None = None
     dtypes: tuple[str, ...] = ()
     description: str = ""
+    auto_bf16: bool = False
 
 
 _POLICIES: Registry[PolicyEntry] = Registry("policy", "steam_jax.policies")
@@ -56,7 +80,7 @@ _POLICIES: Registry[PolicyEntry] = Registry("policy", "steam_jax.policies")
 
 def register(name: str, builder: Callable[..., Policy], *, weights: bool = False,
              default_checkpoint: Callable[[], str] | None = None, dtypes: tuple[str, ...] = (),
-             description: str = "", replace: bool = False) -> None:
+             description: str = "", auto_bf16: bool = False, replace: bool = False) -> None:
     """Make ``builder`` available as policy ``name`` (CLI ``--policy name``, eval configs, ``make_policy``).
 
     ValueError if ``name`` is taken (unless ``replace``) or a dtype is not one of ``DTYPES``."""
@@ -67,8 +91,10 @@ def register(name: str, builder: Callable[..., Policy], *, weights: bool = False
         raise ValueError(f"policy {name!r}: unknown dtype(s) {bad}; expected a subset of {DTYPES}")
     if default_checkpoint is not None and not weights:
         raise ValueError(f"policy {name!r}: a default_checkpoint needs weights=True")
-    _POLICIES.add(name, PolicyEntry(builder, bool(weights), default_checkpoint, tuple(dtypes), description),
-                  replace=replace)
+    if auto_bf16 and "bfloat16" not in dtypes:
+        raise ValueError(f"policy {name!r}: auto_bf16 needs 'bfloat16' among its dtypes")
+    _POLICIES.add(name, PolicyEntry(builder, bool(weights), default_checkpoint, tuple(dtypes), description,
+                                    bool(auto_bf16)), replace=replace)
 
 
 def unregister(name: str) -> None:
@@ -92,6 +118,22 @@ def canonical_name(name: str) -> str:
     return _POLICIES.canonical(name)
 
 
+def resolve_dtype(name: str, dtype: str | None) -> str | None:
+    """``dtype`` for policy ``name`` with ``"auto"`` resolved on this machine: bfloat16 where the
+    entry is ``auto_bf16``, JAX runs on the CPU and the CPU has bf16 arithmetic, else float32.
+    Other values are returned as they are (``make_policy`` validates them)."""
+    if dtype != AUTO:
+        return dtype
+    import jax
+
+    entry = get(name)
+    if not entry.dtypes:
+        raise ValueError(f"policy {name!r} has no compute dtype (it runs no network), but dtype 'auto' was given; "
+                         "drop it")
+    fast = entry.auto_bf16 and jax.default_backend() == "cpu" and cpu_has_bf16()
+    return "bfloat16" if fast else "float32"
+
+
 def default_checkpoint(name: str) -> str | None:
     """The checkpoint policy ``name`` loads when none is given (None for policies without weights).
 
@@ -108,13 +150,15 @@ def make_policy(name: str, *, checkpoint: str | None = None, dtype: str | None =
     Flax PRIMAL2 port from a project checkpoint) and ``lacam`` (the centralised expert's plan,
     replayed; a reference, not a decentralised policy).
 
-    ``dtype``: network compute dtype ('float32' or 'bfloat16'; None = float32), recorded in
-    ``policy.dtype``; refused for policies without a network. ``checkpoint``: refused for policies
+    ``dtype``: network compute dtype ('float32', 'bfloat16' or 'auto', see ``resolve_dtype``; None =
+    float32), recorded resolved in ``policy.dtype``; refused for policies without a network. ``checkpoint``: refused for policies
     without weights; None = the entry's default checkpoint. ``max_episode_steps``: the episode length,
     for builders that need it (lacam's plan buffer). ``options``: the builder's own keywords."""
-    if dtype is not None and dtype not in DTYPES:
-        raise ValueError(f"unknown dtype {dtype!r}; expected one of {DTYPES}")
+    if dtype is not None and dtype not in DTYPES + (AUTO,):
+        raise ValueError(f"unknown dtype {dtype!r}; expected one of {DTYPES + (AUTO,)}")
     entry = get(name)
+    if dtype == AUTO and entry.dtypes:
+        dtype = resolve_dtype(name, dtype)
     if dtype is not None and not entry.dtypes:
         raise ValueError(f"policy {name!r} has no compute dtype (it runs no network), but --dtype {dtype} was given; "
                          "drop --dtype (or choose a network policy: "
@@ -183,8 +227,9 @@ def _lacam(*, max_episode_steps: int = 128) -> Policy:
 
 
 register("greedy", _greedy, description="cost-to-go descent, the training-free baseline")
+# MAPF-GPT: bf16 measured faster on AVX512-BF16 / AMX CPUs and argmax-agreeing (experiments/results/mapf_gpt.md)
 register("mapf-gpt", _mapf_gpt, weights=True, default_checkpoint=_mapf_gpt_default, dtypes=DTYPES,
-         description="MAPF-GPT (Andreychuk et al. 2025) from a project checkpoint")
+         description="MAPF-GPT (Andreychuk et al. 2025) from a project checkpoint", auto_bf16=True)
 register("lacam", _lacam, description="the LaCAM expert's plan, replayed (centralised reference)")
 register("primal2", _primal2, weights=True, default_checkpoint=_primal2_default, dtypes=DTYPES,
          description="PRIMAL2 (Damani et al. 2021), the Flax port, from a project checkpoint")
