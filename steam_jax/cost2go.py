@@ -377,11 +377,11 @@ def greedy_actions(fields: Array, obstacles: Array, positions: Array, weights: A
     return jnp.where(ok, best, 0)
 
 
-def greedy_successors(fields: Array, obstacles: Array) -> Array:
-    """The cell ``greedy_actions`` (unit weights) moves to from every cell, for every agent.
+def greedy_moves(fields: Array, obstacles: Array) -> Array:
+    """The action ``greedy_actions`` (unit weights) takes from every cell, for every agent.
 
-    Returns (N, H * W) int32 flat cell ids (``row * W + col``); a cell where the agent would wait maps
-    to itself. Same costs and tie-break as ``greedy_actions``, on whole fields at once.
+    Returns (N, H * W) uint8 action ids (``MOVES`` order: 0 = wait, 1..4 = up, down, left, right),
+    one byte per cell. Same costs and tie-break as ``greedy_actions``, on whole fields at once.
     """
     n, h, w = fields.shape
     inf = jnp.array(jnp.inf, fields.dtype)
@@ -392,13 +392,17 @@ def greedy_successors(fields: Array, obstacles: Array) -> Array:
     cost = jnp.where(blocked[None], inf, cost)
     best = jnp.argmin(cost, axis=1)  # first minimiser = lowest action id
     ok = (fields > 0) & jnp.isfinite(fields) & jnp.isfinite(jnp.min(cost, axis=1))
-    step = jnp.array([-w, w, -1, 1], jnp.int32)[best]
-    cells = jnp.arange(h * w, dtype=jnp.int32).reshape(h, w)
-    return jnp.where(ok, cells + step, cells).reshape(n, h * w)
+    return jnp.where(ok, best + 1, 0).astype(jnp.uint8).reshape(n, h * w)
+
+
+def _flat_steps(w: int) -> Array:
+    """(5,) int32 flat cell offset of each action of ``MOVES`` on a map ``w`` wide."""
+    return jnp.array([0, -w, w, -1, 1], jnp.int32)
 
 
 def shortest_path_rollout(
-    fields: Array, obstacles: Array, positions: Array, horizon: int, weights: Array | None = None
+    fields: Array, obstacles: Array, positions: Array, horizon: int, weights: Array | None = None,
+    moves: Array | None = None,
 ) -> Array:
     """Roll every agent ``horizon`` steps down its own field, ignoring other agents.
 
@@ -410,23 +414,28 @@ def shortest_path_rollout(
       positions: (N, 2) int32 start cells.
       horizon: static int, number of steps.
       weights: optional (N, H, W) entering costs that ``fields`` was computed with.
+      moves: optional ``greedy_moves(fields, obstacles)`` (unit weights), computed once by a caller
+        whose fields do not change (the rollout then reads only it).
     Returns:
       (N, horizon + 1, 2) int32, ``out[:, 0] = positions``.
     """
 
-    if weights is None:  # one gather per step from the successor table
+    if weights is None:  # one gather per step from the move table
         w = obstacles.shape[1]
-        succ = greedy_successors(fields, obstacles)
+        table = greedy_moves(fields, obstacles) if moves is None else moves
+        steps = _flat_steps(w)
         rows = jnp.arange(positions.shape[0])
 
         def body_table(cell, _):
-            nxt = succ[rows, cell]
+            nxt = cell + steps[table[rows, cell]]
             return nxt, nxt
 
         start = positions[:, 0] * w + positions[:, 1]
         _, flat = lax.scan(body_table, start, None, length=horizon)
         flat = jnp.concatenate([start[None], flat], axis=0).T
         return jnp.stack([flat // w, flat % w], axis=-1).astype(jnp.int32)
+    if moves is not None:
+        raise ValueError("moves is the unit-weight move table; a weighted rollout derives its own")
 
     def body(pos, _):
         a = greedy_actions(fields, obstacles, pos, weights)

@@ -347,6 +347,18 @@ def test_successor_table_rollout_equals_action_loop():
         ref.append(np.asarray(pos))
     np.testing.assert_array_equal(got, np.stack(ref, 1))
     assert (got[0] == starts[0]).all() and (got[1] == starts[1]).all()
+    # the move table at every free cell is greedy_actions' choice there, and a rollout handed the
+    # table walks the same paths
+    moves = cost2go.greedy_moves(f, jnp.asarray(obst))
+    assert moves.dtype == jnp.uint8
+    cells = jnp.asarray(free)
+    for a in range(8):
+        acts = cost2go.greedy_actions(f[a:a + 1].repeat(len(free), 0), jnp.asarray(obst), cells)
+        np.testing.assert_array_equal(np.asarray(moves[a])[free[:, 0] * obst.shape[1] + free[:, 1]], np.asarray(acts))
+    np.testing.assert_array_equal(
+        np.asarray(cost2go.shortest_path_rollout(f, jnp.asarray(obst), jnp.asarray(starts), 30, moves=moves)), got)
+    with pytest.raises(ValueError, match="unit-weight move table"):
+        cost2go.shortest_path_rollout(f, jnp.asarray(obst), jnp.asarray(starts), 3, weights=jnp.ones_like(f), moves=moves)
 
 
 def test_successor_table_never_enters_a_wall_with_a_finite_value():

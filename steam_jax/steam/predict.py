@@ -64,9 +64,10 @@ class CongestionPoints:
         return self.num_found - self.num_paired
 
 
-def predict_paths(fields: Array, obstacles: Array, positions: Array, horizon: int) -> Array:
-    """(N, H + 1, 2) int32 predicted cells; ``out[:, 0] = positions`` (static unit weights)."""
-    return cost2go.shortest_path_rollout(fields, obstacles, positions, horizon)
+def predict_paths(fields: Array, obstacles: Array, positions: Array, horizon: int, moves: Array | None = None) -> Array:
+    """(N, H + 1, 2) int32 predicted cells; ``out[:, 0] = positions`` (static unit weights). ``moves``:
+    ``cost2go.greedy_moves(fields, obstacles)`` when the caller holds it (the same paths)."""
+    return cost2go.shortest_path_rollout(fields, obstacles, positions, horizon, moves=moves)
 
 
 def arrival_offsets(paths: Array, goals: Array) -> Array:

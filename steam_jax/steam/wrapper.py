@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from steam_jax import ops
+from steam_jax import cost2go, ops
 from steam_jax.policies.base import Policy
 from steam_jax.steam import spatial as sp_mod
 from steam_jax.steam.config import SteamConfig, SteamParams, config_record, make_params
@@ -107,6 +107,9 @@ class SteamState:
       slot: (N,) int32 delay slot (-1 = not delayed); vfields: (S, H, W) distance to each slot's
         vertex; delay_h: (N,) offset at the update (``None`` when temporal is off).
       diag: ``SteamDiagnostics`` (``None`` when neither spatial nor temporal is on).
+      moves: (N, H * W) uint8 ``cost2go.greedy_moves`` of the static fields, which the prediction
+        walks: computed once per episode, since goals never change outside ``on_target='restart'``
+        (``None`` there, and when neither spatial nor temporal is on).
     """
 
     inner: Any
@@ -117,6 +120,7 @@ class SteamState:
     vfields: Any
     delay_h: Any
     diag: Any
+    moves: Any = None
 
 
 def _num_slots(cfg: SteamConfig, n: int) -> int:
@@ -154,8 +158,11 @@ def _empty_diag(cfg: SteamConfig, n: int) -> SteamDiagnostics:
     return SteamDiagnostics(**{f.name: start.get(f.name, zi) for f in dataclasses.fields(SteamDiagnostics)})
 
 
-def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) -> dict:
+def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation, moves: Array | None = None) -> dict:
     """One congestion-aware update from the current observation (pure; the wrapper's core).
+
+    ``moves``: ``cost2go.greedy_moves(obs.fields, obs.obstacles)``, when the caller holds it (the
+    wrapper computes it once per episode where goals never change); the same result either way.
 
     Returns a dict with ``points``, ``paths``, ``changed``/``detour`` (K, 2) probe results,
     ``point_spatial``, ``point_agent``, ``point_detour`` and, per enabled module, ``fields``,
@@ -166,7 +173,7 @@ def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation) 
     hm, wm = obs.obstacles.shape
     k, group, max_rerouted, _ = cfg.sizes(n)
     horizon = cfg.resolved_horizon((hm, wm))
-    paths = predict_paths(obs.fields, obs.obstacles, obs.positions, horizon)
+    paths = predict_paths(obs.fields, obs.obstacles, obs.positions, horizon, moves)
     # Parked: standing on the goal while still active (on_target='nothing'); see SteamConfig.parked_agents.
     parked = obs.active & jnp.all(obs.positions == obs.goals, axis=-1)
     in_points = obs.active & ~parked if cfg.parked_agents == "exclude" else obs.active
@@ -271,7 +278,7 @@ def _check_reroutes(sparams, obs, paths, pts, fields, rerouted, points_of):
 
 
 def _apply_update(cfg: SteamConfig, sparams: SteamParams, state: SteamState, obs: Observation) -> SteamState:
-    u = congestion_update(cfg, sparams, obs)
+    u = congestion_update(cfg, sparams, obs, state.moves)
     d = state.diag
     n = obs.positions.shape[0]
     pts = u["points"]
@@ -347,6 +354,8 @@ def wrap(policy: Policy, steam_config: SteamConfig | None = None) -> Policy:
             vfields=jnp.zeros((s, hm, wm), jnp.float32) if cfg.temporal else None,
             delay_h=jnp.zeros((n,), jnp.int32) if cfg.temporal else None,
             diag=_empty_diag(cfg, n) if cfg.needs_update else None,
+            moves=cost2go.greedy_moves(obs.fields, obs.obstacles)
+            if cfg.needs_update and cfg.on_target != "restart" else None,
         )
 
     def apply(params, state, obs, key):
@@ -361,10 +370,13 @@ def wrap(policy: Policy, steam_config: SteamConfig | None = None) -> Policy:
             state = ops.at_most_once(due, lambda st, o: _apply_update(cfg, sparams, st, o), state, obs,
                                      name="steam_update")
 
-        same_goal = jnp.all(state.goals == obs.goals, axis=-1)  # (N,)
+        # Goals change only under 'restart' (the runner holds the env to cfg.on_target): elsewhere the
+        # per-step select of whole (N, H, W) fields would copy the corrected fields for nothing.
+        lifelong = cfg.on_target == "restart"
+        same_goal = jnp.all(state.goals == obs.goals, axis=-1) if lifelong else jnp.ones(obs.active.shape, bool)
         fields = obs.fields
         if cfg.spatial:
-            fields = jnp.where(same_goal[:, None, None], state.fields, obs.fields)
+            fields = jnp.where(same_goal[:, None, None], state.fields, obs.fields) if lifelong else state.fields
         inner_obs = obs.replace(fields=fields) if cfg.spatial else obs
         logits, inner_state = inner.apply(params["inner"], state.inner, inner_obs, key)
 

@@ -503,7 +503,7 @@ def test_full_horizon_resolution_and_episode_bound():
 
 # ----------------------------------------------------------------- lifelong: a goal change
 def test_goal_change_drops_exactly_that_agents_corrections():
-    cfg = SteamConfig(emergent=False, max_points=8)
+    cfg = SteamConfig(emergent=False, max_points=8, on_target="restart")  # goals change only when lifelong
     greedy = make_greedy_policy(beta=BETA)
     pol = wrap(greedy, cfg)
     goals1 = [(0, 4)] + GOALS[1:]  # step 1: agent 0 (re-routed) gets a new goal
@@ -539,7 +539,7 @@ def test_goal_change_drops_exactly_that_agents_corrections():
 def test_goal_change_drops_a_live_delay():
     # With a delay still live (h = 2 at step 0, aged to 1 at step 1), changing only agent 2's goal
     # at step 1 removes its delay and nothing else.
-    cfg = SteamConfig(spatial=False, emergent=False, max_points=8)
+    cfg = SteamConfig(spatial=False, emergent=False, max_points=8, on_target="restart")
     pol = wrap(make_greedy_policy(beta=BETA), cfg)
     goals1 = GOALS[:2] + [(6, 1), GOALS[3]]
     (l0, l1), _ = run_apply(pol, [make_obs(SCENE, POS, GOALS, 0), make_obs(SCENE, POS, goals1, 1)])

@@ -225,6 +225,41 @@ def test_emergent_crowd_exact_penalty():
     np.testing.assert_allclose(logits[0], [-0.96, -2.96, -2.96, -2.96, 2.0 - 1.44], rtol=1e-6)
 
 
+def test_density_counts_match_their_definition_on_random_scenes():
+    """count_i(a) = #{j != i active in i's Chebyshev window, i active: J_j(next(p_i, a)) < J_j(p_j)}, by loops,
+    on random maps with walls (a blocked move stays), inactive agents and unreachable (+inf) fields."""
+    from steam_jax import cost2go
+
+    rng = np.random.default_rng(3)
+    fn = jax.jit(emergent.density_counts, static_argnums=4)
+    total = 0
+    for trial in range(6):
+        h, w, n, r = int(rng.integers(5, 12)), int(rng.integers(5, 12)), int(rng.integers(2, 12)), int(rng.integers(1, 4))
+        obst = rng.random((h, w)) < 0.25
+        free = np.argwhere(~obst)
+        pick = free[rng.choice(len(free), size=min(2 * n, len(free)), replace=False)]
+        n = len(pick) // 2
+        pos, goals = pick[:n], pick[n:2 * n]
+        fields = np.asarray(cost2go.distance_fields(jnp.asarray(obst), jnp.asarray(goals)))
+        fields = fields + rng.integers(0, 3, size=fields.shape) * (trial % 2)  # not only BFS fields
+        active = rng.random(n) < 0.8
+        got = np.asarray(fn(jnp.asarray(obst), jnp.asarray(pos), jnp.asarray(active), jnp.asarray(fields, jnp.float32), r))
+        want = np.zeros((n, 5), np.int32)
+        for i in range(n):
+            for a, (dr, dc) in enumerate([(0, 0), (-1, 0), (1, 0), (0, -1), (0, 1)]):
+                u = (pos[i, 0] + dr, pos[i, 1] + dc)
+                if not (0 <= u[0] < h and 0 <= u[1] < w) or obst[u]:
+                    u = tuple(pos[i])
+                for j in range(n):
+                    near = max(abs(pos[i, 0] - pos[j, 0]), abs(pos[i, 1] - pos[j, 1])) <= r
+                    own = fields[j, pos[j, 0], pos[j, 1]]
+                    if j != i and active[i] and active[j] and near and np.isfinite(own) and fields[j][u] < own:
+                        want[i, a] += 1
+        np.testing.assert_array_equal(got, want, err_msg=f"trial {trial}")
+        total += want.sum()
+    assert total > 20  # the scenes do hold neighbours pulled downhill
+
+
 def test_finite_std_ignores_minus_inf():
     x = jnp.array([[0.0, -2.0, -jnp.inf, 2.0, 0.0]])
     np.testing.assert_allclose(emergent.finite_std(x), [np.std([0.0, -2.0, 2.0, 0.0])], rtol=1e-6)
