@@ -58,8 +58,10 @@ class SteamConfig:
         the CLI set it, and the runner refuses an env with another one). Under 'finish' an agent
         predicted to reach its goal at offset h occupies that cell at h and nothing after it, as
         POGEMA removes it on arrival; under 'nothing' and 'restart' it stays on its goal in the
-        prediction (under 'restart' the next goal is not known to the agents). Unused without the
-        spatial and temporal modules.
+        prediction (under 'restart' the next goal is not known to the agents). Goals change only
+        under 'restart': in the other modes the wrapper holds them fixed (its move table and
+        corrected fields are not checked against new goals). Unused without the spatial and
+        temporal modules.
       max_points: K, congestion points kept per update, earliest first (by offset h, then vertex
         before swap conflicts, then agent ids); the rest are counted in ``diagnostics.overflow``.
         ``'auto'``: ``AUTO_POINTS_PER_AGENT * N`` (see ``sizes``).
