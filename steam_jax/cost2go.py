@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from steam_jax.types import MOVES, Array
+from steam_jax.types import MOVES, MOVES_NP, Array
 
 UNREACHABLE = jnp.inf
 # Action order used for tie-breaking: up, down, left, right (POGEMA action ids 1..4).
@@ -385,8 +385,8 @@ def greedy_moves(fields: Array, obstacles: Array) -> Array:
     """
     n, h, w = fields.shape
     inf = jnp.array(jnp.inf, fields.dtype)
-    # action order up, down, left, right: the neighbour each action enters (+inf off the grid)
-    moves = ((-1, 0), (1, 0), (0, -1), (0, 1))
+    # the moves of actions 1..4 (MOVES: up, down, left, right): the neighbour each enters (+inf off the grid)
+    moves = [(int(dr), int(dc)) for dr, dc in MOVES_NP[1:]]
     blocked = jnp.stack([_shift(obstacles, dr, dc, True) for dr, dc in moves])  # a move into a wall or off the map
     cost = jnp.stack([_shift(fields, dr, dc, inf) for dr, dc in moves], 1) + 1.0
     cost = jnp.where(blocked[None], inf, cost)
@@ -397,7 +397,7 @@ def greedy_moves(fields: Array, obstacles: Array) -> Array:
 
 def _flat_steps(w: int) -> Array:
     """(5,) int32 flat cell offset of each action of ``MOVES`` on a map ``w`` wide."""
-    return jnp.array([0, -w, w, -1, 1], jnp.int32)
+    return (MOVES[:, 0] * w + MOVES[:, 1]).astype(jnp.int32)
 
 
 def shortest_path_rollout(
