@@ -109,7 +109,7 @@ _STEAM_VALUE_FLAGS = {
                           "(static)"),
     "steam_window": ("window", dict(type=int), "emergent neighbourhood radius, Chebyshev"),
     "steam_tie_margin": ("tie_margin", dict(type=float), "added to every spatial penalty (0 is the paper's)"),
-    "steam_conflict_cost": ("conflict_cost", dict(type=float), "with --steam-reroute-check: the steps one "
+    "steam_conflict_cost": ("conflict_cost", dict(type=float), "for the re-route check: the steps one "
                             "predicted congestion point is taken to cost"),
 }
 #: the valued STEAM flags -> SteamConfig field
@@ -117,7 +117,7 @@ _STEAM_VALUES = {dest: field for dest, (field, _, _) in _STEAM_VALUE_FLAGS.items
 #: the STEAM switches (store_true) -> (SteamConfig field, its value when given)
 _STEAM_SWITCHES = {"no_spatial": ("spatial", False), "no_temporal": ("temporal", False),
                    "no_emergent": ("emergent", False), "steam_swaps": ("detect_swaps", True),
-                   "steam_reroute_check": ("reroute_check", True)}
+                   "steam_paper_rule": ("reroute_check", False)}
 
 
 def _flag(dest: str) -> str:
@@ -694,7 +694,7 @@ def _add_policy(e) -> None:
     e.add_argument("--chunk-size", type=int, default=64, help="episodes per jitted call (default: %(default)s)")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.add_argument("--devices", default=None, help="'all' (or a count): shard episodes over devices")
-    st = e.add_argument_group("STEAM (unset: SteamConfig's default, the paper's)")
+    st = e.add_argument_group("STEAM (unset: SteamConfig's default)")
     st.add_argument("--steam-config", default=None, metavar="FILE",
                     help="the whole STEAM setting from a file 'steam-jax tune --out' wrote (every SteamConfig field; "
                          "its episode length and on_target follow the env); refused together with any other STEAM flag")
@@ -705,8 +705,9 @@ def _add_policy(e) -> None:
         st.add_argument(_flag(dest), default=None, **kw, help=f"{text} (default: {getattr(defaults, field)})")
     st.add_argument("--steam-swaps", action="store_true", help="also predict edge-swap conflicts (default: off, as the paper)")
     st.add_argument("--no-spatial", action="store_true", help="switch off STEAM's spatial re-routing (default: on)")
-    st.add_argument("--steam-reroute-check", action="store_true",
-                    help="keep a re-route only if it pays in the predicted paths (docs/steam.md; default: off, as the paper)")
+    st.add_argument("--steam-paper-rule", action="store_true",
+                    help="keep every re-route, as the paper (default: keep a re-route only if it pays in the predicted "
+                         "paths, docs/steam.md)")
     st.add_argument("--no-temporal", action="store_true", help="switch off STEAM's temporal delays (default: on)")
     st.add_argument("--no-emergent", action="store_true",
                     help="switch off STEAM's emergent (crowding) correction (default: on)")

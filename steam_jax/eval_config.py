@@ -50,7 +50,8 @@ ENV_IGNORED = {"name", "with_animation", "observation_type"}  # toolbox-only; ob
 ALGO_KEYS = {"name", "checkpoint", "path_to_weights", "steam", "shield", "stall_escape", "action_mode", "temperature", "seed", "chunk_size",
              "dtype", "options"}
 ALGO_IGNORED = {"parallel_backend", "num_process", "device"}
-STEAM_KEYS = {"alpha", "gamma_time", "gamma_dist", "update_interval", "spatial", "temporal", "emergent"}
+STEAM_KEYS = {"alpha", "gamma_time", "gamma_dist", "update_interval", "spatial", "temporal", "emergent",
+              "reroute_check", "conflict_cost"}
 TOP_KEYS = {"environment", "algorithms", "maps", "results_views"}
 
 

@@ -101,7 +101,7 @@ def test_steam_flags_are_validated_without_steam(monkeypatch, capsys):
     small = ["--generator", "random", "--size", "8", "--num-maps", "1", "--agents", "2", "--quiet"]
     assert cli.main(["eval", *small, "--steam-alpha", "-1"]) == 2
     assert "SteamConfig.alpha must be >= 0" in capsys.readouterr().err
-    assert cli.main(["eval", *small, "--steam-reroute-check", "--steam-conflict-cost", "-1"]) == 2
+    assert cli.main(["eval", *small, "--steam-conflict-cost", "-1"]) == 2
     assert "SteamConfig.conflict_cost must be >= 0" in capsys.readouterr().err
     assert cli.main(["render", *small, "--steam-interval", "0", "--out", "x.svg"]) == 2
     assert "update_interval" in capsys.readouterr().err

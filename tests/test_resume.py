@@ -144,16 +144,16 @@ def test_resume_refuses_another_steam_setting(tmp_path, capsys, monkeypatch):
     part = resumable.partial_path(out)
     stored = json.loads(part.read_text())
     setting = stored["config"]["arms"][0]["steam"]
-    assert setting["config"]["max_points"] == 128 and setting["config"]["episode_steps"] == 12
+    assert setting["config"]["max_points"] == "auto" and setting["config"]["episode_steps"] == 12
     assert setting["config"]["on_target"] == "nothing" and set(setting["params"]) >= {"alpha", "penalty", "eps"}
     assert cli.main([*STEAM_ARGS, "--steam-max-points", "64", "--out", str(out), "--resume"]) == 2
-    assert "arms[0].steam.config.max_points: stored 128, requested 64" in capsys.readouterr().err
+    assert "arms[0].steam.config.max_points: stored 'auto', requested 64" in capsys.readouterr().err
     setting["config"]["pair_group"] = 3  # as if the default had been 3 when the run was interrupted
     setting["params"]["alpha"] = 0.5
     part.write_text(json.dumps(stored))
     assert cli.main([*STEAM_ARGS, "--out", str(out), "--resume"]) == 2
     err = capsys.readouterr().err
-    assert "arms[0].steam.config.pair_group: stored 3, requested 4" in err
+    assert "arms[0].steam.config.pair_group: stored 3, requested 'auto'" in err
     assert "arms[0].steam.params.alpha: stored 0.5, requested 0.30000001192092896" in err
 
 
@@ -185,7 +185,7 @@ def test_config_resume_refuses_a_directory_of_another_steam_setting(tmp_path, ca
     manifest["plan"]["arms"][0]["steam"]["config"]["max_rerouted"] = 32  # a default that has changed since
     marker.write_text(json.dumps(manifest))
     assert cli.main(["eval", "--config", str(cfg), "--out-dir", str(out), "--quiet", "--resume"]) == 2
-    assert "arms[0].steam.config.max_rerouted: stored 32, requested 64" in capsys.readouterr().err
+    assert "arms[0].steam.config.max_rerouted: stored 32, requested 'auto'" in capsys.readouterr().err
     assert calls == ["s"] and json.loads((out / "s.json").read_text()) == recs
 
 

@@ -203,3 +203,24 @@ def test_steam_flag_help_states_steam_configs_defaults():
         if dest in cli._STEAM_VALUES:
             assert a.default is None
             assert f"default: {defaults[cli._STEAM_VALUES[dest]]}" in a.help, (dest, a.help)
+
+
+def test_the_default_is_the_check_and_the_paper_rule_is_one_flag(tmp_path):
+    """SteamConfig() processes everything ('auto' buffers) and keeps the re-routes that pay; the paper's
+    rule is SteamConfig.paper() = the defaults with reroute_check off, and --steam-paper-rule /
+    `reroute_check: false` in a config are that rule."""
+    from steam_jax import eval_config
+
+    default, paper = SteamConfig(), SteamConfig.paper()
+    assert default.reroute_check and default.conflict_cost == 16.0
+    assert (default.max_points, default.pair_group, default.max_rerouted, default.max_delayed) == ("auto",) * 4
+    assert not paper.reroute_check and dataclasses.replace(paper, reroute_check=True) == default
+    assert SteamConfig.paper(max_points=64, reroute_check=True) == SteamConfig(max_points=64)
+    ev = cli.build_parser().parse_args(["eval", "--steam-paper-rule", "--steam-alpha", "0.5"])
+    assert cli._steam_config(ev) == SteamConfig.paper(alpha=0.5)
+    assert cli._steam_config(cli.build_parser().parse_args(["eval"])) == default
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("environment: {num_agents: 2, max_episode_steps: 128}\nalgorithms:\n"
+                   "  p: {name: greedy, steam: {reroute_check: false, conflict_cost: 4}}\n  d: {name: greedy, steam: true}\n")
+    arms = {a.alias: a.steam for a in eval_config.load_config(cfg).algorithms}
+    assert arms == {"p": SteamConfig.paper(conflict_cost=4.0), "d": default}

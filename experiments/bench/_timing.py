@@ -35,6 +35,10 @@ from dataclasses import dataclass, field
 # several times faster with AMX / AVX512-BF16 than with AVX2 alone, so every timing names them
 FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
 
+# The STEAM work the speed benchmarks time: fixed buffers and every re-route kept, written out so a
+# baseline checkout (whose SteamConfig defaults may differ) does the same work. SteamConfig(**STEAM_WORK).
+STEAM_WORK = dict(max_points=128, pair_group=4, max_rerouted=64, max_delayed=16, reroute_check=False)
+
 
 def cpu() -> dict:
     """{'model', 'cores', 'flags'}; model 'unknown' where /proc/cpuinfo is absent (macOS)."""

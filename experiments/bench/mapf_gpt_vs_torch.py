@@ -290,7 +290,7 @@ def cmd_pipeline(a):
             arm(f"steam_jax {dt}, {a.batched_episodes} episodes in one batch", pol, a.batched_episodes)
         if a.steam:
             arm(f"steam_jax {dt} + STEAM, {a.episodes} episodes",
-                steam.wrap(pol, steam.SteamConfig(episode_steps=a.steps)), a.episodes)
+                steam.wrap(pol, steam.SteamConfig(episode_steps=a.steps, **_timing.STEAM_WORK)), a.episodes)
 
     counts = {}
 

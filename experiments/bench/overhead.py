@@ -77,7 +77,7 @@ def task(map_str, n, env_cfg, seed=0):
 
 
 def steam_parts(args):
-    cfg = SteamConfig(episode_steps=args.steps)  # STEAM's horizon is the episode's
+    cfg = SteamConfig(episode_steps=args.steps, **_timing.STEAM_WORK)  # STEAM's horizon is the episode's
     greedy = make_greedy_policy()
     env_cfg = env.EnvConfig(max_episode_steps=args.steps)
 
@@ -97,7 +97,7 @@ def steam_parts(args):
         gpt = mapf_gpt.make_mapf_gpt_policy(gcfg, mapf_gpt.init_params(gcfg, jax.random.PRNGKey(0)))
         genv = env.EnvConfig(max_episode_steps=args.gpt_steps)
         zero = zero_policy()
-        gcfg_steam = SteamConfig(episode_steps=args.gpt_steps)
+        gcfg_steam = SteamConfig(episode_steps=args.gpt_steps, **_timing.STEAM_WORK)
         print(f"\n## MAPF-GPT-2M (random weights), {args.gpt_steps}-step episodes, min of interleaved repeats")
         print("STEAM's own cost is also measured on a zero-logit inner policy over the same episode "
               "(direct GPT vs GPT+STEAM differences are within a loaded CPU's noise).")
@@ -131,7 +131,8 @@ def steam_parts(args):
         print("|---|---|---|---|---|")
         t = task(wh, 192, env_cfg)
         ks = [32, 128, 512] if args.quick else [16, 32, 64, 128, 256, 512]
-        times, outs = time_pair(env_cfg, [wrap(greedy, SteamConfig(max_points=k, episode_steps=args.steps)) for k in ks], t, args.repeats)
+        pols = [wrap(greedy, SteamConfig(episode_steps=args.steps, **{**_timing.STEAM_WORK, "max_points": k})) for k in ks]
+        times, outs = time_pair(env_cfg, pols, t, args.repeats)
         base = times[ks.index(128)]
         for k, s, out in zip(ks, times, outs):
             d = out.policy_state.diag

@@ -88,7 +88,7 @@ def _child(a) -> int:
     pol = make_greedy_policy()
     settings = 1
     if a.arm != "greedy":
-        pol = steam.wrap(pol, steam.SteamConfig(episode_steps=a.max_steps))
+        pol = steam.wrap(pol, steam.SteamConfig(episode_steps=a.max_steps, **_timing.STEAM_WORK))
     params = pol.params
     if a.arm == "sweep27":
         params, labels, _ = sweep.make_param_grid(pol.params, {"alpha": [0.0, 0.3, 1.0], "gamma_time": [0.0, 4.0, 8.0],

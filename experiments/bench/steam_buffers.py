@@ -7,8 +7,8 @@ cells of the STEAM paper's Table I: what the fixed buffers drop, what processing
 
 Cells (``finish``, 256 steps, soft collisions, as the paper's PRIMAL2 protocol): ``maze160``, PRIMAL2
 mazes of side 40 (43x43) with 160 agents (``experiments/paper/primal2_protocol.py``'s maps), and
-``warehouse192``, the POGEMA ``wfi_warehouse`` with 192 agents. Arms: ``fixed`` (SteamConfig's
-defaults: K = 128, pair_group 4, 64 re-routes, 16 delays) and ``auto`` (all four 'auto'). Each
+``warehouse192``, the POGEMA ``wfi_warehouse`` with 192 agents. Arms: ``fixed`` (``_timing.STEAM_WORK``,
+the former defaults: K = 128, pair_group 4, 64 re-routes, 16 delays) and ``auto`` (all four 'auto'); both keep every re-route. Each
 (cell, arm) runs in its own process, so its peak resident memory is its own. "rollout s" is the
 records' wall ``runtime`` (after compiling); the process CPU seconds include the compile.
 """
@@ -44,7 +44,7 @@ def _child(a) -> None:
     set_name, n = CELLS[a.cell]
     env = EnvConfig("soft", "finish", STEPS, 5)
     specs = primal2_protocol.cell_specs(set_name, n, a.episodes)
-    cfg = steam.SteamConfig(episode_steps=STEPS, on_target="finish", **(AUTO if a.arm == "auto" else {}))
+    cfg = steam.SteamConfig(episode_steps=STEPS, on_target="finish", **{**_timing.STEAM_WORK, **(AUTO if a.arm == "auto" else {})})
     pol = steam.wrap(make_policy(a.policy, max_episode_steps=STEPS), cfg)
     t0 = time.process_time()
     recs = evaluation.evaluate_policy(env, pol, pol.params, specs, algorithm=f"{a.policy}+steam-{a.arm}",

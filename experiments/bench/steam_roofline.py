@@ -371,7 +371,7 @@ def make_policy(arm: str, a, trip: bool):
         cfg = get_config(a.gpt_trip_model if trip else "2M")
         inner = make_mapf_gpt_policy(cfg, init_params(cfg, jax.random.PRNGKey(0)), chunk_size=GPT_CHUNK,
                                      dtype="float32" if trip else a.dtype)
-    return wrap(inner, SteamConfig(episode_steps=a.max_steps)) if arm.endswith("STEAM") else inner
+    return wrap(inner, SteamConfig(episode_steps=a.max_steps, **_timing.STEAM_WORK)) if arm.endswith("STEAM") else inner
 
 
 def trip_counts(arm: str, tasks, a) -> Loops:

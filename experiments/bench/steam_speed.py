@@ -6,7 +6,7 @@
     # where the update's time goes (this version only)
     python experiments/bench/steam_speed.py --profile --episodes 16
 
-Cells (greedy, argmax, soft collisions, ``--max-steps`` 128; E distinct random maps of density 0.3 with
+Cells (greedy, argmax, soft collisions, ``--max-steps`` 128, STEAM at ``--setting``; E distinct random maps of density 0.3 with
 ``tasks.sample_task`` tasks, as in ``scaling.py``):
 
 * ``scaling64``: 64 agents on 64x64; ``scaling20``: 64 agents on 20x20;
@@ -109,7 +109,7 @@ def _child(a) -> None:
         from steam_jax.policies.registry import make_policy
 
         inner = make_policy(a.policy, dtype=a.dtype, max_episode_steps=a.max_steps)
-    policy = inner if a.arm == "greedy" else wrap(inner, SteamConfig(episode_steps=a.max_steps))
+    policy = inner if a.arm == "greedy" else wrap(inner, SteamConfig(episode_steps=a.max_steps, **_setting(a)))
     if a.cell == "sweep27" and a.arm != "greedy":
         from steam_jax import sweep
 
@@ -133,8 +133,13 @@ def _same(a: dict, b: dict) -> str:
     return f"NO ({', '.join(diff)})" if diff else f"yes ({len(common)} metrics)"
 
 
+def _setting(a) -> dict:
+    """The STEAM fields ``--setting`` names: the reference work, or the source's own defaults."""
+    return _timing.STEAM_WORK if a.setting == "work" else {}
+
+
 def _run_child(src, a, cell, arm) -> dict:
-    args = ["--episodes", a.episodes, "--max-steps", a.max_steps, "--repeats", a.repeats]
+    args = ["--episodes", a.episodes, "--max-steps", a.max_steps, "--repeats", a.repeats, "--setting", a.setting]
     if a.policy != "greedy":
         args += ["--policy", a.policy] + (["--dtype", a.dtype] if a.dtype else [])
     return _timing.run_child(__file__, cell, arm, args, cwd=src, env=dict(os.environ, PYTHONPATH=os.path.abspath(src)))
@@ -154,18 +159,19 @@ def _profile(a) -> None:
     for cell in a.cells:
         size, n = CELLS[cell]
         obs = _first_observations(make_tasks(a.episodes, size, n), n, a.max_steps)
-        scfg = SteamConfig(episode_steps=a.max_steps)
+        scfg = SteamConfig(episode_steps=a.max_steps, **_setting(a))
         sp = make_params(scfg)
+        kept, group, reroutes, _ = scfg.sizes(n)
         u = jax.jit(jax.vmap(lambda o: congestion_update(scfg, sp, o)))(obs)
         horizon = scfg.resolved_horizon((size, size))
-        m = min(n, scfg.max_points, scfg.max_rerouted)
+        m = min(n, kept, reroutes)
         big = jnp.iinfo(jnp.int32).max
 
         def parts(o, u):
             return {
                 "predict": lambda: predict.predict_paths(o.fields, o.obstacles, o.positions, horizon),
-                "points": lambda: predict.congestion_points(u["paths"], o.active, size, scfg.max_points, False,
-                                                            scfg.pair_group, jnp.int32(a.max_steps), size * size),
+                "points": lambda: predict.congestion_points(u["paths"], o.active, size, kept, False,
+                                                            group, jnp.int32(a.max_steps), size * size),
                 "probes": lambda: spatial.probe(o.obstacles, o.fields, o.positions, o.goals,
                                                 u["points"].agents.reshape(-1), u["points"].cells.reshape(-1, 2),
                                                 jnp.repeat(u["points"].valid, 2), sp.penalty),
@@ -226,8 +232,8 @@ def _curve(a) -> None:
     print("|---|---|---|---|---|---|---|")
     for n in a.curve:
         obs = _first_observations(make_tasks(a.episodes, size, n), n, a.max_steps)
-        scfg = SteamConfig(episode_steps=a.max_steps, max_points="auto", pair_group="auto", max_rerouted="auto",
-                           max_delayed="auto")
+        scfg = SteamConfig(episode_steps=a.max_steps, **{**_timing.STEAM_WORK, **dict(
+            max_points="auto", pair_group="auto", max_rerouted="auto", max_delayed="auto")})
         sp = make_params(scfg)
         fn = jax.jit(jax.vmap(lambda o: congestion_update(scfg, sp, o)))
         t = _timing.measure({"update": lambda: fn(obs)}, repeats=a.repeats)["update"]
@@ -251,6 +257,9 @@ def main(argv=None) -> int:
     ap.add_argument("--policy", default="greedy", help="the policy STEAM wraps: greedy, or a registered name "
                     "(e.g. mapf-gpt, its default checkpoint; default: %(default)s)")
     ap.add_argument("--dtype", default=None, help="network dtype of --policy (default: the policy's)")
+    ap.add_argument("--setting", default="work", choices=["work", "defaults"],
+                    help="STEAM's setting: work = fixed buffers, every re-route kept (_timing.STEAM_WORK, the same work "
+                         "in every version); defaults = each source's own SteamConfig() defaults")
     ap.add_argument("--profile", action="store_true", help="the parts of one update (this version only)")
     ap.add_argument("--curve", help="comma-separated agent counts: one update's cost against its congestion points")
     ap.add_argument("--curve-size", type=int, default=32, help="map side of --curve (default %(default)s)")

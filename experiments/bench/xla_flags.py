@@ -55,10 +55,11 @@ def worker(a) -> dict:
     keys = jax.random.split(jax.random.PRNGKey(0), a.episodes)
     greedy = registry.make_policy("greedy")
     gcfg = GPTConfig(n_layer=2, n_head=2, n_embd=64)
+    with_steam = steam.wrap(greedy, steam.SteamConfig(episode_steps=a.steps, **_timing.STEAM_WORK))
     arms = {
         "greedy": (greedy, ()),
-        "greedy+STEAM": (steam.wrap(greedy, steam.SteamConfig(episode_steps=a.steps)), ()),
-        "greedy+STEAM+CS-PIBT": (steam.wrap(greedy, steam.SteamConfig(episode_steps=a.steps)), (make_cs_pibt("soft"),)),
+        "greedy+STEAM": (with_steam, ()),
+        "greedy+STEAM+CS-PIBT": (with_steam, (make_cs_pibt("soft"),)),
         "mapf-gpt-2l64": (make_mapf_gpt_policy(gcfg, init_params(gcfg, jax.random.PRNGKey(0))), ()),
     }
     out = {}

@@ -79,7 +79,7 @@ def make_arm(arm: str, a):
         cfg = get_config(a.model)
         inner = make_mapf_gpt_policy(cfg, init_params(cfg, jax.random.PRNGKey(0)), dtype=a.dtype)
         kind = "maze"
-    policy = wrap(inner, SteamConfig(episode_steps=a.max_steps)) if arm.endswith("STEAM") else inner
+    policy = wrap(inner, SteamConfig(episode_steps=a.max_steps, **_timing.STEAM_WORK)) if arm.endswith("STEAM") else inner
     return policy, kind
 
 

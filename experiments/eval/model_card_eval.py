@@ -41,7 +41,7 @@ import json
 import time
 from pathlib import Path
 
-from steam_jax import evaluation, maps, report, resumable
+from steam_jax import evaluation, maps, report, resumable, tune
 from steam_jax.env import EnvConfig
 from steam_jax.eval_plan import Arm
 from steam_jax.policies.mapf_gpt.checkpoint import default_checkpoint
@@ -239,6 +239,8 @@ def main(argv=None):
                     help="an earlier checkpoint's model_card_eval output: its model CSR becomes a column, and this "
                          "checkpoint's paired difference from it over the episodes both played another")
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="MAPF-GPT compute dtype")
+    ap.add_argument("--steam-config", default=None, metavar="FILE",
+                    help="the STEAM arms' setting, a file `steam-jax tune` writes (default: SteamConfig())")
     args = ap.parse_args(argv)
     if args.chunk_size is not None and args.chunk_size < 1:
         raise SystemExit(f"--chunk-size must be >= 1, got {args.chunk_size}")
@@ -258,6 +260,12 @@ def main(argv=None):
                "action_mode": args.action_mode}
     if args.dtype != "float32":  # float32 files written before the flag existed stay resumable
         setting["dtype"] = args.dtype
+    try:
+        steam = tune.load_steam_config(args.steam_config) if args.steam_config else SteamConfig()
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    if args.steam_config:  # every field, so a file made with another setting is refused on resume
+        setting["steam_config"] = tune.config_fields(steam)
     out = Path(args.out)
     records = load_records(out, setting)
     done = {cell_key(r) for r in records}
@@ -283,7 +291,7 @@ def main(argv=None):
             continue
         arm = evaluation.build_arm(Arm(alias, policy, checkpoint=ckpt if policy == "mapf-gpt" else None,
                                        dtype=args.dtype if policy == "mapf-gpt" else None,
-                                       steam=SteamConfig() if steam_on else None, shield=shield), cfg)
+                                       steam=steam if steam_on else None, shield=shield), cfg)
         t0 = time.time()
         name = f"{set_name}-{n} {alias}"
         earlier = partial.done(name)

@@ -252,7 +252,7 @@ def parse_counts(text: str, flag: str) -> tuple:
 
 def cell_plan(cfg: EnvConfig, args, ckpt, set_name: str, n: int, alias: str, steam_on: bool, shield) -> EvalPlan:
     """One (set, agents, arm) cell: every arm of a set plays the same episodes with the same keys."""
-    arm = Arm(alias, policy=args.policy, checkpoint=ckpt, steam=SteamConfig() if steam_on else None, shield=shield)
+    arm = Arm(alias, policy=args.policy, checkpoint=ckpt, steam=SteamConfig.paper() if steam_on else None, shield=shield)
     return EvalPlan(cfg, cell_specs(set_name, n, args.episodes), (arm,), chunk_size=min(args.chunk_size, args.episodes))
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 from steam_jax import evaluation, maps, report
 from steam_jax.env import EnvConfig
 from steam_jax.eval_plan import Arm, EvalPlan
-from steam_jax.steam import SteamConfig
+from steam_jax.steam import FIXED_BUFFERS, SteamConfig
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE.parent / "results"  # experiments/results: every script's outputs
@@ -62,7 +62,8 @@ def main(argv=None):
         set_records = []
         for suffix, steam_on, shield, stall in variants:
             alias = args.policy + suffix
-            arm = Arm(alias, args.policy, checkpoint=args.checkpoint, steam=SteamConfig() if steam_on else None,
+            arm = Arm(alias, args.policy, checkpoint=args.checkpoint,
+                      steam=SteamConfig.paper(**FIXED_BUFFERS) if steam_on else None,
                       shield=shield, stall_escape=stall, action_mode=args.action_mode)
             t0 = time.time()
             res = evaluation.evaluate(EvalPlan(cfg, specs, (arm,), chunk_size=args.chunk_size))

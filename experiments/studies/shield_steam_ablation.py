@@ -33,13 +33,13 @@ from steam_jax import evaluation, report, resumable  # noqa: E402
 from steam_jax.env import EnvConfig  # noqa: E402
 from steam_jax.eval_plan import Arm, EvalPlan  # noqa: E402
 from steam_jax.policies.mapf_gpt.checkpoint import default_checkpoint  # noqa: E402
-from steam_jax.steam import SteamConfig  # noqa: E402
+from steam_jax.steam import FIXED_BUFFERS, SteamConfig  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE.parent / "results"  # experiments/results: every script's outputs
 # The 2026-12-15 arms ran STEAM's defaults of then: H = 16 and the 'enter' corrected field (pinned
 # here; studies/steam_fidelity.md also deduplicated the cover's pairs and stopped the cover from choosing parked agents).
-OLD = SteamConfig(horizon=16, corrected_field="enter")
+OLD = SteamConfig.paper(**FIXED_BUFFERS, horizon=16, corrected_field="enter")
 ARMS = [  # (alias, STEAM config or None); the shield is on in every arm (``--shield none``: see arms_for)
     ("model+CS-PIBT", None),
     ("model+CS-PIBT+STEAM", OLD),
@@ -56,17 +56,17 @@ ARMS = [  # (alias, STEAM config or None); the shield is on in every arm (``--sh
     # finite probe penalty Lambda: a probed path changes only if its detour D is below Lambda, so
     # Lambda is the price of the wait a re-route would save; points dearer than that go to the
     # temporal module instead (Section III of the paper, with Lambda no longer "large").
-    ("model+CS-PIBT+STEAM(defaults)", SteamConfig()),
-    ("model+CS-PIBT+STEAM(defaults)-spatial", SteamConfig(spatial=False)),
-    *((f"model+CS-PIBT+STEAM(defaults)-L{lam:g}", SteamConfig(penalty=lam)) for lam in (16.0, 8.0, 4.0, 2.0)),
+    ("model+CS-PIBT+STEAM(defaults)", SteamConfig.paper(**FIXED_BUFFERS)),
+    ("model+CS-PIBT+STEAM(defaults)-spatial", SteamConfig.paper(**FIXED_BUFFERS, spatial=False)),
+    *((f"model+CS-PIBT+STEAM(defaults)-L{lam:g}", SteamConfig.paper(**FIXED_BUFFERS, penalty=lam)) for lam in (16.0, 8.0, 4.0, 2.0)),
     # the size and form of the field's bump: the least penalty that still re-routes (phi = D + 1),
     # a quarter of the paper's D**2, and the 'enter' form
-    ("model+CS-PIBT+STEAM(defaults)-linear", SteamConfig(phi="linear", tie_margin=1.0)),
-    ("model+CS-PIBT+STEAM(defaults)-phi0.25", SteamConfig(phi_scale=0.25)),
-    ("model+CS-PIBT+STEAM(defaults)-enter", SteamConfig(corrected_field="enter")),
+    ("model+CS-PIBT+STEAM(defaults)-linear", SteamConfig.paper(**FIXED_BUFFERS, phi="linear", tie_margin=1.0)),
+    ("model+CS-PIBT+STEAM(defaults)-phi0.25", SteamConfig.paper(**FIXED_BUFFERS, phi_scale=0.25)),
+    ("model+CS-PIBT+STEAM(defaults)-enter", SteamConfig.paper(**FIXED_BUFFERS, corrected_field="enter")),
     # a re-route is kept only if it pays in the prediction (SteamConfig.reroute_check), a predicted
     # point taken to cost c steps
-    *((f"model+CS-PIBT+STEAM(defaults)+check-c{c:g}", SteamConfig(reroute_check=True, conflict_cost=c))
+    *((f"model+CS-PIBT+STEAM(defaults)+check-c{c:g}", SteamConfig.paper(**FIXED_BUFFERS, reroute_check=True, conflict_cost=c))
       for c in (1.0, 2.0, 4.0, 8.0, 16.0)),
 ]
 # what STEAM did, per episode (its counters in the records)

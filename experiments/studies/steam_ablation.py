@@ -31,20 +31,20 @@ import numpy as np
 from steam_jax import cost2go, env, maps, report, runner
 from steam_jax.evaluation import EpisodeSpec, mean_ci, stack_tasks, task_for_spec
 from steam_jax.policies.greedy import make_greedy_policy
-from steam_jax.steam import SteamConfig, congestion_update, make_params, wrap
+from steam_jax.steam import FIXED_BUFFERS, SteamConfig, congestion_update, make_params, wrap
 from steam_jax.steam.vertex_cover import milp_cover_size
 
 VARIANTS = {
     "greedy": None,
-    "+STEAM": SteamConfig(),
-    "+S only": SteamConfig(temporal=False, emergent=False),
-    "+T only": SteamConfig(spatial=False, emergent=False),
-    "+E only": SteamConfig(spatial=False, temporal=False),
+    "+STEAM": SteamConfig.paper(**FIXED_BUFFERS),
+    "+S only": SteamConfig.paper(**FIXED_BUFFERS, temporal=False, emergent=False),
+    "+T only": SteamConfig.paper(**FIXED_BUFFERS, spatial=False, emergent=False),
+    "+E only": SteamConfig.paper(**FIXED_BUFFERS, spatial=False, temporal=False),
 }
 EXTRA = {
-    "+STEAM swap": SteamConfig(detect_swaps=True),
-    "+STEAM tie0.5": SteamConfig(tie_margin=0.5),
-    "+T only (all points)": SteamConfig(spatial=False, emergent=False, temporal_points="all"),
+    "+STEAM swap": SteamConfig.paper(**FIXED_BUFFERS, detect_swaps=True),
+    "+STEAM tie0.5": SteamConfig.paper(**FIXED_BUFFERS, tie_margin=0.5),
+    "+T only (all points)": SteamConfig.paper(**FIXED_BUFFERS, spatial=False, emergent=False, temporal_points="all"),
 }
 
 
@@ -79,8 +79,8 @@ def cover_gap(env_cfg, tasks_list, out_rec, cfg, n_eps):
     """Recorded conflict graphs at every update step of ``n_eps`` episodes: jitted cover vs MILP."""
     rows = []
     for mode in ("residual", "all"):
-        c = SteamConfig(spatial=False, emergent=False, temporal_points=mode, max_points=cfg.max_points,
-                        cover_exact_limit=cfg.cover_exact_limit)
+        c = SteamConfig.paper(**{**FIXED_BUFFERS, "max_points": cfg.max_points}, spatial=False, emergent=False,
+                              temporal_points=mode, cover_exact_limit=cfg.cover_exact_limit)
         upd = jax.jit(lambda o: congestion_update(c, make_params(c), o))
         sizes, opt, exact_flags, nodes = [], [], [], []
         for e in range(n_eps):

@@ -44,14 +44,14 @@ from steam_ablation import cell_specs  # noqa: E402
 from steam_jax import env, report, runner  # noqa: E402
 from steam_jax.evaluation import mean_ci, stack_tasks, task_for_spec  # noqa: E402
 from steam_jax.policies.greedy import make_greedy_policy  # noqa: E402
-from steam_jax.steam import SteamConfig, wrap  # noqa: E402
+from steam_jax.steam import FIXED_BUFFERS, SteamConfig, wrap  # noqa: E402
 
-BASE = SteamConfig(horizon=16, corrected_field="enter")  # the defaults before the study
+BASE = SteamConfig.paper(**FIXED_BUFFERS, horizon=16, corrected_field="enter")  # the defaults before the study
 VARIANTS = {
     "greedy": None,  # no STEAM (the name is historical: the base policy, whichever --policy is)
     "base": None,
-    "STEAM": SteamConfig(),  # the current defaults (horizon 'full', 'exit' field, parked 'include')
-    "STEAM-parked-exclude": SteamConfig(parked_agents="exclude"),
+    "STEAM": SteamConfig.paper(**FIXED_BUFFERS),  # the defaults the study chose (horizon 'full', 'exit' field, parked 'include')
+    "STEAM-parked-exclude": SteamConfig.paper(**FIXED_BUFFERS, parked_agents="exclude"),
     "old": BASE,
     "parked-exclude": dataclasses.replace(BASE, parked_agents="exclude"),
     "H-full": dataclasses.replace(BASE, horizon="full"),

@@ -36,7 +36,7 @@ from steam_jax import cost2go, env, runner  # noqa: E402
 from steam_jax.evaluation import stack_tasks, task_for_spec  # noqa: E402
 from steam_jax.policies.greedy import make_greedy_policy  # noqa: E402
 from steam_jax.policies.mapf_gpt import tokenizer  # noqa: E402
-from steam_jax.steam import SteamConfig, congestion_update, make_params, wrap  # noqa: E402
+from steam_jax.steam import FIXED_BUFFERS, SteamConfig, congestion_update, make_params, wrap  # noqa: E402
 
 
 def main(argv=None):
@@ -48,7 +48,7 @@ def main(argv=None):
     specs = cell_specs(args.cell, args.episodes)
     tlist = [task_for_spec(s, env_cfg) for s in specs]
     tasks = stack_tasks(tlist)
-    base = SteamConfig(horizon=16, corrected_field="enter")
+    base = SteamConfig.paper(**FIXED_BUFFERS, horizon=16, corrected_field="enter")
     pol = wrap(make_greedy_policy(beta=2.0), base)
     keys = jax.random.split(jax.random.PRNGKey(0), len(specs))
     out = jax.jit(partial(runner.batch_rollout, env_cfg, pol, record=True, action_mode="argmax"))(pol.params, tasks, keys)

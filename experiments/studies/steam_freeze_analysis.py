@@ -19,7 +19,7 @@ import numpy as np
 from steam_jax import cost2go, env
 from steam_jax.evaluation import stack_tasks, task_for_spec
 from steam_jax.policies.greedy import make_greedy_policy
-from steam_jax.steam import SteamConfig, wrap
+from steam_jax.steam import FIXED_BUFFERS, SteamConfig, wrap
 
 from steam_ablation import cell_specs, run_variant  # noqa: E402 (same folder)
 
@@ -59,7 +59,7 @@ def main():
     print(f"## {args.cell}, {args.episodes} episodes: end-state of off-goal agents (fraction of off-goal agents)")
     print("| variant | off-goal agents | head-on | behind parked | queued | free | points h<=2 at last update |")
     print("|---|---|---|---|---|---|---|")
-    for name, pol in (("greedy", greedy), ("+STEAM", wrap(greedy, SteamConfig()))):
+    for name, pol in (("greedy", greedy), ("+STEAM", wrap(greedy, SteamConfig.paper(**FIXED_BUFFERS)))):
         out, _ = run_variant(env_cfg, pol, tasks)
         tot = {"head-on": 0, "behind parked": 0, "queued": 0, "free": 0}
         off = 0

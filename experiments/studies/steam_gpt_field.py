@@ -30,9 +30,9 @@ from steam_jax import evaluation, report  # noqa: E402
 from steam_jax.env import EnvConfig  # noqa: E402
 from steam_jax.eval_plan import Arm  # noqa: E402
 from steam_jax.policies.mapf_gpt.checkpoint import default_checkpoint  # noqa: E402
-from steam_jax.steam import SteamConfig  # noqa: E402
+from steam_jax.steam import FIXED_BUFFERS, SteamConfig  # noqa: E402
 
-OLD = SteamConfig(horizon=16, corrected_field="enter")
+OLD = SteamConfig.paper(**FIXED_BUFFERS, horizon=16, corrected_field="enter")
 ARMS = {
     "shield": ("model+CS-PIBT", None),
     "enter": ("model+CS-PIBT+STEAM[enter,H16]", OLD),

@@ -20,6 +20,9 @@ from steam_jax.env import ON_TARGET_MODES
 #: ``'auto'`` buffer sizes (``SteamConfig.sizes``)
 AUTO_POINTS_PER_AGENT = 16
 AUTO_PAIR_GROUP = 16
+#: fixed buffer sizes (SteamConfig's defaults were these before 'auto'): the speed benchmarks' work
+#: and the setting of the studies recorded with them. ``SteamConfig(**FIXED_BUFFERS)``.
+FIXED_BUFFERS = dict(max_points=128, pair_group=4, max_rerouted=64, max_delayed=16)
 
 _TEMPORAL_POINTS = ("residual", "all")
 _PHI = ("square", "linear")
@@ -40,7 +43,8 @@ class SteamConfig:
         equal-cost alternative (D = 0, phi = 0) actually win the tie-break.
       eps: the paper's epsilon in lambda = gamma_time/(h+eps) + gamma_dist/(J(p,v)+eps).
       conflict_cost: with ``reroute_check``, what one predicted congestion point is taken to cost
-        in steps (the wait it would take to resolve).
+        in steps (the wait it would take to resolve). Default 16, tuned on generated mazes
+        (docs/steam.md, "The defaults").
 
     Static:
       update_interval: congestion-aware update every this many env steps (paper: 5).
@@ -101,7 +105,11 @@ class SteamConfig:
         the paths are predicted again and agent i keeps its field iff ``conflict_cost * (points of
         i before - points of i after) > (its predicted arrival after - before)``, the steps its
         detour costs; the others get their static field back (counted in
-        ``diagnostics.total_rejected``). False (default): the paper, every re-route kept.
+        ``diagnostics.total_rejected``). True (default): STEAM never adds a detour that its own
+        prediction says does not pay. False: the paper's rule, every re-route kept (``SteamConfig.paper()``).
+
+    The defaults process every congestion point, re-route and delay (``'auto'`` buffers) and keep
+    the re-routes that pay (``reroute_check``); ``SteamConfig.paper()`` is the paper's rule.
     """
 
     alpha: float = 0.3
@@ -111,7 +119,7 @@ class SteamConfig:
     phi_scale: float = 1.0
     tie_margin: float = 0.0
     eps: float = 1e-3
-    conflict_cost: float = 1.0
+    conflict_cost: float = 16.0
     update_interval: int = 5
     spatial: bool = True
     temporal: bool = True
@@ -119,22 +127,28 @@ class SteamConfig:
     horizon: int | str = "full"
     episode_steps: int = 128
     on_target: str = "nothing"
-    max_points: int | str = 128
-    pair_group: int | str = 4
+    max_points: int | str = "auto"
+    pair_group: int | str = "auto"
     parked_agents: str = "include"
     corrected_field: str = "exit"
     window: int = 5
     detect_swaps: bool = False
     temporal_points: str = "residual"
     temporal_aging: bool = True
-    max_delayed: int | str = 16
-    max_rerouted: int | str = 64
+    max_delayed: int | str = "auto"
+    max_rerouted: int | str = "auto"
     cover_exact_limit: int = 10
     phi: str = "square"
-    reroute_check: bool = False
+    reroute_check: bool = True
 
     def __post_init__(self):
         validate_config(self)
+
+    @classmethod
+    def paper(cls, **overrides) -> "SteamConfig":
+        """The STEAM paper's rule (every re-route kept: ``reroute_check=False``), other fields at
+        their defaults unless overridden."""
+        return cls(**{"reroute_check": False, **overrides})
 
     @property
     def any_module(self) -> bool:

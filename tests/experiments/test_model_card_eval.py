@@ -115,3 +115,31 @@ def test_a_run_killed_mid_cell_resumes_from_its_last_episode(card, tmp_path, tin
     card.resumable.PartialRun(out, {"checkpoint": "other.msgpack"}).add("random-8 greedy", {(0, 0): {}})
     with pytest.raises(SystemExit, match="another evaluation"):
         card.main(argv + [str(out)])
+
+
+def test_the_steam_arms_setting_comes_from_a_file_and_is_part_of_the_runs_setting(card, tmp_path, tiny_checkpoint):
+    """--steam-config FILE sets the STEAM arms' SteamConfig; every field goes into the file's setting, so
+    a run made with another STEAM setting is refused (and a bad file is an error naming it)."""
+    import dataclasses
+
+    from steam_jax import tune
+    from steam_jax.steam import SteamConfig
+
+    def config_file(name, cfg):
+        path = tmp_path / name
+        path.write_text(json.dumps({"format": tune.FORMAT, "steam_config": tune.config_fields(cfg)}))
+        return path
+
+    paper, checked = config_file("paper.json", SteamConfig.paper()), config_file("check.json", SteamConfig())
+    out = tmp_path / "card.json"
+    setting = {"checkpoint": tiny_checkpoint.name, "sha256": card.resumable.file_digest(tiny_checkpoint), "episodes": 1,
+               "action_mode": "sample", "steam_config": tune.config_fields(SteamConfig.paper())}
+    out.write_text(json.dumps({"setting": setting, "records": []}))
+    argv = ["--checkpoint", str(tiny_checkpoint), "--episodes", "1", "--cells", "random-8", "--time-budget", "0",
+            "--out", str(out), "--steam-config"]
+    card.main(argv + [str(paper)])  # the same setting: resumes (nothing to run in a zero budget)
+    with pytest.raises(SystemExit, match="was made with"):
+        card.main(argv + [str(checked)])
+    assert dataclasses.asdict(tune.load_steam_config(checked)) == tune.config_fields(SteamConfig())
+    with pytest.raises(SystemExit, match="not a STEAM config file"):
+        card.main(argv + [str(out)])

@@ -134,6 +134,6 @@ def test_a_partial_set_of_another_steam_setting_is_refused(paper, tmp_path, monk
     path.write_text(json.dumps(part))
     calls = []
     monkeypatch.setattr(paper.evaluation, "run_arm", _fake_evaluate(calls))
-    with pytest.raises(SystemExit, match=r"arms\[1\]\.steam\.config\.max_points: stored 64, requested 128"):
+    with pytest.raises(SystemExit, match=r"arms\[1\]\.steam\.config\.max_points: stored 64, requested 'auto'"):
         paper.main(argv)
     assert calls == [] and json.loads(path.read_text()) == part

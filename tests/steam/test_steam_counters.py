@@ -16,7 +16,7 @@ import pytest
 from steam_jax import cost2go, evaluation, maps, report, runner
 from steam_jax.env import EnvConfig
 from steam_jax.policies.greedy import make_greedy_policy
-from steam_jax.steam import COUNTERS, SteamConfig, config_record, episode_counters, find_diagnostics, policy_record, wrap
+from steam_jax.steam import COUNTERS, FIXED_BUFFERS, SteamConfig, config_record, episode_counters, find_diagnostics, policy_record, wrap
 from steam_jax.steam.config import make_params
 from steam_jax.steam.wrapper import congestion_update
 from steam_jax.types import Observation, Task
@@ -101,7 +101,8 @@ def test_auto_sizes_drop_nothing_on_the_hand_scene():
     auto = dict(max_points="auto", pair_group="auto", max_rerouted="auto", max_delayed="auto")
     cfg = SteamConfig(spatial=False, emergent=False, horizon=2, **auto)
     assert cfg.sizes(6) == (96, 6, 6, 6) and cfg.sizes(160) == (2560, 16, 160, 160)
-    assert SteamConfig().sizes(160) == (128, 4, 64, 16)  # fixed sizes stay as given
+    assert SteamConfig().sizes(160) == cfg.sizes(160)  # 'auto' is the default
+    assert SteamConfig(**FIXED_BUFFERS).sizes(160) == (128, 4, 64, 16)  # fixed sizes stay as given
     c, diag = _one_update_counters(cfg, np.zeros((5, 5), bool), [(1, 2), (3, 2), (2, 1), (2, 3), (0, 2), (2, 0)],
                                    [(2, 2)] * 6)
     assert int(diag.cover_size) >= 3
@@ -143,7 +144,7 @@ def _traced_sums(pol, task, key):
         "steam_delays": int(tr.delayed[new].sum()),
         "steam_spatial_points": int(tr.point_spatial[new].sum()),
         "steam_detour": float(tr.point_detour[new].sum()),
-        "steam_reroutes_rejected": 0,  # no reroute_check in these configs
+        "steam_reroutes_rejected": int(tr.total_rejected.max()),  # a running total
     }
 
 
@@ -205,7 +206,7 @@ def test_policy_record_holds_every_field_and_the_traced_values():
     rec = policy_record(pol, pol.params)
     assert rec["config"] == {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
     assert rec["params"] == {"alpha": float(np.float32(0.3)), "gamma_time": 4.0, "gamma_dist": 4.0, "penalty": 1e4,
-                             "phi_scale": 1.0, "tie_margin": 0.0, "eps": float(np.float32(1e-3)), "conflict_cost": 1.0}
+                             "phi_scale": 1.0, "tie_margin": 0.0, "eps": float(np.float32(1e-3)), "conflict_cost": 16.0}
     grid, labels, _ = sweep.make_param_grid(pol.params, {"alpha": [0.0, 1.0]})
     assert policy_record(pol, grid, 1)["params"]["alpha"] == 1.0 and policy_record(pol, grid, 0)["params"]["alpha"] == 0.0
     wrapped = filtered_policy(pol, [])

@@ -405,7 +405,7 @@ def test_zero_penalty_reroutes_are_not_recomputed_and_keep_the_same_fields():
     intervention) gives the same fields bit for bit."""
     n = 40
     obs = _dense_obs(1, 14, n)
-    cfg = SteamConfig(max_points=48, max_rerouted="auto")
+    cfg = SteamConfig.paper(max_points=48, max_rerouted="auto")  # every re-route kept
     u = jax.jit(lambda o: congestion_update(cfg, make_params(cfg), o))(obs)
     sp, agent = np.asarray(u["point_spatial"]), np.asarray(u["point_agent"])
     weighted = np.asarray(u["penalties"]).reshape(n, -1).max(1) > 0

@@ -4,4 +4,4 @@ environment: {on_target: nothing, collision_system: soft, max_episode_steps: 128
               num_agents: {grid_search: [64, 96]}, map_name: {grid_search: ['validation-random-seed-.*']}}
 algorithms:
   POLICY: {name: POLICY}
-  POLICY-STEAM: {name: POLICY, steam: {alpha: 0.3, gamma_time: 4.0, gamma_dist: 4.0, update_interval: 5}}
+  POLICY-STEAM: {name: POLICY, steam: {alpha: 0.3, gamma_time: 4.0, gamma_dist: 4.0, update_interval: 5, reroute_check: false}}

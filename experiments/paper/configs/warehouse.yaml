@@ -8,4 +8,4 @@ environment: {on_target: nothing, collision_system: soft, max_episode_steps: 128
               num_agents: {grid_search: [32, 64, 96, 128, 160, 192]}, map_name: {grid_search: [wfi_warehouse]}}
 algorithms:
   POLICY: {name: POLICY}
-  POLICY-STEAM: {name: POLICY, steam: {alpha: 0.3, gamma_time: 4.0, gamma_dist: 4.0, update_interval: 5}}
+  POLICY-STEAM: {name: POLICY, steam: {alpha: 0.3, gamma_time: 4.0, gamma_dist: 4.0, update_interval: 5, reroute_check: false}}
