@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from steam_jax.ops import stable_argsort
 from steam_jax.types import MOVES, MOVES_NP, Array
 
 UNREACHABLE = jnp.inf
@@ -156,7 +157,7 @@ def _staged_while(step, items, alive: Array, shared, shrink: int, stages: int):
 
     items, alive, shared = run(items, alive, shared, sizes[1])
     for size, nxt in zip(sizes[1:-1], sizes[2:]):
-        idx = jnp.argsort(~alive, stable=True)[:size]  # the live items first
+        idx = stable_argsort((~alive).astype(jnp.int32), 2)[:size]  # the live items first
         sub, sub_alive, shared = run(jax.tree.map(lambda x: x[idx], items), alive[idx], shared, nxt)
         items = jax.tree.map(lambda x, y: x.at[idx].set(y), items, sub)
         alive = alive.at[idx].set(sub_alive)

@@ -184,6 +184,11 @@ def congestion_points(
     if until is not None:
         live = live & (jnp.arange(1, hp1)[:, None] <= until[None, :])
     cur = jnp.where(live, cid[:, 1:].T, sentinel)  # (H, N) cell at offset h = 1..H
+    if not detect_swaps:
+        order = stable_argsort(cur, None if num_cells is None else num_cells + n)
+        sk = jnp.take_along_axis(cur, order, axis=1)
+        valid, h, ai, bi, num_paired = _first_run_pairs(sk, order.astype(jnp.int32), group, max_points)
+        return _points(paths, valid, h, ai, bi, jnp.zeros_like(valid), _num_equal_pairs(sk), num_paired)
     m_v, a_v, b_v, sk = _window_pairs(cur, ids, group, None if num_cells is None else num_cells + n)
     num_found = _num_equal_pairs(sk)
     kinds = [(m_v, a_v, b_v)]
@@ -217,7 +222,11 @@ def congestion_points(
     valid = jnp.arange(max_points) < num_paired
     h = (idx // per_h + 1).astype(jnp.int32)
     kind = (idx % per_h) // (n * (group - 1))
-    ai, bi = a_all[idx], b_all[idx]
+    return _points(paths, valid, h, a_all[idx], b_all[idx], kind == 1, num_found, num_paired)
+
+
+def _points(paths, valid, h, ai, bi, swap, num_found, num_paired) -> CongestionPoints:
+    """The buffer of the K chosen pairs ``(ai, bi)`` at offsets ``h``, padding rows zeroed."""
     agents = jnp.stack([jnp.minimum(ai, bi), jnp.maximum(ai, bi)], axis=-1).astype(jnp.int32)
     cells = paths[agents, h[:, None]]  # (K, 2, 2): each agent's own cell at offset h
     zero = jnp.zeros_like
@@ -225,8 +234,28 @@ def congestion_points(
         agents=jnp.where(valid[:, None], agents, zero(agents)),
         cells=jnp.where(valid[:, None, None], cells, zero(cells)),
         h=jnp.where(valid, h, 1),
-        swap=valid & (kind == 1),
+        swap=valid & swap,
         valid=valid,
         num_found=num_found,
         num_paired=num_paired,
     )
+
+
+def _first_run_pairs(sk: Array, sid: Array, group: int, size: int):
+    """The first ``size`` pairs of the window scan over rows ``sk`` (H, N) sorted per row (``sid``:
+    the agent at each sorted position), in the scan's order (offset, position t, distance d),
+    without its (H, N, group - 1) mask: equal keys are contiguous, so t pairs with t + 1 .. t +
+    min(end(t) - t - 1, group - 1), end(t) the end of its run. Pair k is found by a binary search
+    in the running count of pairs per position. Returns (valid, h, a, b) each (size,) and the
+    number of pairs formed."""
+    hh, n = sk.shape
+    t = jnp.arange(n, dtype=jnp.int32)
+    heads = jnp.where(sk[:, 1:] != sk[:, :-1], t[1:], n)  # (H, N - 1): the run starting at t + 1
+    end = jnp.concatenate([lax.cummin(heads, axis=1, reverse=True), jnp.full((hh, 1), n, jnp.int32)], 1)
+    count = jnp.minimum(end - t - 1, group - 1).reshape(-1)  # pairs opened at each (h, t)
+    upto = jnp.cumsum(count, dtype=jnp.int32)
+    k = jnp.arange(size, dtype=jnp.int32)
+    p = jnp.minimum(jnp.searchsorted(upto, k, side="right"), hh * n - 1).astype(jnp.int32)
+    d = k - (upto[p] - count[p]) + 1
+    row, col = p // n, p % n
+    return k < upto[-1], row + 1, sid[row, col], sid[row, jnp.minimum(col + d, n - 1)], upto[-1]

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from steam_jax import cost2go
+from steam_jax.ops import stable_argsort
 from steam_jax.types import Array
 
 
@@ -111,8 +112,9 @@ def probe(
     # A probe depends only on (agent, vertex): a pair that occurs several times (several partners
     # at one cell, or one cell at several offsets) is searched once, by its first occurrence.
     h, w = obstacles.shape
-    key = jnp.where(ok, agents * (h * w) + cells[:, 0] * w + cells[:, 1], jnp.iinfo(jnp.int32).max)
-    order = jnp.argsort(key, stable=True)
+    n = fields.shape[0]
+    key = jnp.where(ok, agents * (h * w) + cells[:, 0] * w + cells[:, 1], n * h * w)
+    order = stable_argsort(key, n * h * w + 1)
     sk = key[order]
     pos = jnp.arange(key.shape[0])
     head = jnp.concatenate([jnp.ones((1,), bool), sk[1:] != sk[:-1]])

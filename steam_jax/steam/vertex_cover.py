@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from steam_jax.ops import first_true, stable_argsort
 from steam_jax.types import Array
 
 
@@ -45,7 +46,7 @@ def unique_edges(edges: Array, valid: Array, num_nodes: int) -> Array:
     hi = jnp.maximum(edges[:, 0], edges[:, 1])
     big = jnp.int32(num_nodes * num_nodes)
     pid = jnp.where(valid, lo * num_nodes + hi, big)  # invalid rows sort last
-    order = jnp.argsort(pid, stable=True)  # stable: the earliest row of a pair comes first
+    order = stable_argsort(pid, num_nodes * num_nodes + 1)  # stable: the earliest row of a pair comes first
     sp = pid[order]
     first = jnp.concatenate([jnp.ones((1,), bool), sp[1:] != sp[:-1]]) & (sp < big)
     return jnp.zeros_like(valid).at[order].set(first)
@@ -103,10 +104,15 @@ def min_vertex_cover(
     deg = _degrees(edges, alive, num_nodes)
     (nodes,) = jnp.nonzero(deg > 0, size=exact_limit, fill_value=num_nodes)
     local = jnp.full((num_nodes + 1,), exact_limit, jnp.int32).at[nodes].set(jnp.arange(exact_limit, dtype=jnp.int32))
-    la, lb = local[edges[:, 0]], local[edges[:, 1]]  # (K,) local ids of alive edges' ends
+    # The kernel's edges are distinct pairs of its <= L vertices: at most L (L - 1) / 2 of them, so
+    # the subsets are checked against those rows only, not the whole (K,) buffer.
+    rows = max(1, exact_limit * (exact_limit - 1) // 2)
+    sel = first_true(alive, rows)
+    live = jnp.arange(rows) < jnp.sum(alive, dtype=jnp.int32)
+    la, lb = local[edges[sel, 0]], local[edges[sel, 1]]  # local ids of the alive edges' ends
     masks = jnp.arange(1 << exact_limit, dtype=jnp.int32)
     bit = lambda idx: ((masks[:, None] >> idx[None, :]) & 1).astype(bool)  # noqa: E731
-    ok = jnp.all(bit(la) | bit(lb) | ~alive[None, :], axis=1)  # (2**L,)
+    ok = jnp.all(bit(la) | bit(lb) | ~live[None, :], axis=1)  # (2**L,)
     size = jnp.sum(((masks[:, None] >> jnp.arange(exact_limit)[None]) & 1), axis=1)
     best = jnp.argmin(jnp.where(ok, size, exact_limit + 1)).astype(jnp.int32)
     chosen = ((best >> jnp.arange(exact_limit)) & 1).astype(bool)

@@ -384,6 +384,52 @@ def test_congestion_points_match_brute_force():
     assert len(expect) > 3
 
 
+def _window_scan(paths, active, width, k, group, h_limit):
+    """The window scan by loops: at each offset the agents sorted by (cell, id), inactive ones (and
+    offsets past h_limit) apart; sorted positions t and t + d (1 <= d < group) on one cell pair up, in
+    the order (h, t, d); the first k are kept."""
+    paths = np.asarray(paths)
+    n, hp1, _ = paths.shape
+    pairs, found = [], 0
+    for h in range(1, hp1):
+        live = [i for i in range(n) if active[i] and h <= h_limit]
+        order = sorted(live, key=lambda i: (paths[i, h, 0] * width + paths[i, h, 1], i))
+        cell = [tuple(paths[i, h]) for i in order]
+        found += sum(cell[t] == cell[u] for t in range(len(order)) for u in range(t + 1, len(order)))
+        pairs += [(h, min(order[t], order[t + d]), max(order[t], order[t + d]))
+                  for t in range(len(order)) for d in range(1, group) if t + d < len(order) and cell[t] == cell[t + d]]
+    return pairs[:k], len(pairs), found
+
+
+@pytest.mark.parametrize("group, k", [(2, 300), (4, 7), (4, 300), (16, 40), (16, 300)])
+def test_the_kept_points_are_the_window_scans_first_k_in_its_order(group, k):
+    """Exact buffers (agents, cells, offsets, padding) against the scan written as loops, on crowded
+    paths (every goal in one corner region), with inactive agents and offsets cut by h_limit."""
+    rng = np.random.default_rng(3)
+    obst = np.zeros((6, 6), bool)
+    free = [(r, c) for r in range(6) for c in range(6)]
+    n = 20
+    starts = [free[i] for i in rng.choice(len(free), n, replace=False)]
+    goals = [free[i] for i in rng.choice(8, n)]  # few goal cells: many agents meet
+    obs = make_obs(obst, starts, goals)
+    paths = paths_jit(obs.fields, obs.obstacles, obs.positions, 9)
+    active = np.ones(n, bool)
+    active[[2, 11]] = False
+    pts = jax.jit(predict.congestion_points, static_argnums=(2, 3, 4, 5, 7))(
+        paths, jnp.asarray(active), 6, k, False, group, jnp.int32(7), 36)
+    kept, formed, found = _window_scan(paths, active, 6, k, group, 7)
+    assert formed > 7 and (group == 16 or found > formed)  # truncation and unformed pairs both occur
+    v = np.asarray(pts.valid)
+    assert int(pts.num_found) == found and int(pts.num_paired) == formed and int(v.sum()) == len(kept)
+    assert v[:len(kept)].all()
+    got = [(int(h), int(a), int(b)) for h, (a, b) in zip(np.asarray(pts.h)[v], np.asarray(pts.agents)[v])]
+    assert got == kept
+    cells = np.asarray(pts.cells)[v]
+    assert all((cells[r] == np.asarray(paths)[[a, b], h]).all() for r, (h, a, b) in enumerate(kept))
+    assert not np.asarray(pts.agents)[~v].any() and not np.asarray(pts.cells)[~v].any()
+    assert (np.asarray(pts.h)[~v] == 1).all() and not np.asarray(pts.swap).any()
+
+
 def _probe_one_by_one(obstacles, fields, positions, goals, agents, cells, valid, penalty, prev=None):
     """The probe without de-duplication or the side-step rule (``prev`` unused): every (agent,
     vertex) entry searched on its own."""
