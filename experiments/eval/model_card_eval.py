@@ -216,6 +216,51 @@ def shield_paired_table(records, set_name: str) -> str:
     return report.paired_table(["agents"], rows, names, ("CSR", "ISR"))
 
 
+STEAM_PAIRS = (("model+STEAM", "model"), ("model+CS-PIBT+STEAM", "model+CS-PIBT"))
+
+
+def never_worse(d) -> bool:
+    """The grid's rule for one paired ISR difference (mean, CI half-width): its CI's upper bound is
+    above 0, or its mean is at least -0.01."""
+    return d[0] + d[1] > 0 or d[0] >= -0.01
+
+
+def steam_gain_table(records, against=None) -> str:
+    """What STEAM adds, per cell: paired ISR of STEAM - model and of CS-PIBT + STEAM - CS-PIBT, whether
+    each passes ``never_worse``, and the mean of the per-cell differences over the grid (the cells
+    with both arms). ``against``: another run's records (another STEAM setting, same episodes), whose
+    per-cell means stand beside and whose grid mean is taken over the same cells."""
+    head = ["cell"]
+    for a, b in STEAM_PAIRS:
+        name = f"{a.removeprefix('model+')} − {b.removeprefix('model+')} ISR"
+        head += [name, "never worse"] + ([f"{name}, other run"] if against is not None else [])
+    rows, sums = [], {pair: [[], []] for pair in STEAM_PAIRS}
+    for s, agents in AGENTS.items():
+        for n in agents:
+            row, any_pair = [f"{s}-{n}"], False
+            for pair in STEAM_PAIRS:
+                d = paired_diff(records, s, n, *pair)
+                o = paired_diff(against, s, n, *pair) if against is not None else None
+                if d:
+                    any_pair = True
+                    sums[pair][0].append(d["ISR"][0])
+                    if o:
+                        sums[pair][1].append(o["ISR"][0])
+                row += [report.format_diff(d["ISR"]) if d else report.MISSING,
+                        ("yes" if never_worse(d["ISR"]) else "**NO**") if d else report.MISSING]
+                if against is not None:
+                    row.append(f"{o['ISR'][0]:+.3f}" if o else report.MISSING)
+            if any_pair:
+                rows.append(row)
+    mean = ["grid mean"]
+    for pair in STEAM_PAIRS:
+        this, other = sums[pair]
+        mean += [f"{sum(this) / len(this):+.3f} ({len(this)} cells)" if this else report.MISSING, ""]
+        if against is not None:
+            mean.append(f"{sum(other) / len(other):+.3f} ({len(other)} cells)" if other else report.MISSING)
+    return report.markdown_table(head, rows + [mean])
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", default=None, help="MAPF-GPT msgpack (default: the package default)")
@@ -239,6 +284,9 @@ def main(argv=None):
                     help="an earlier checkpoint's model_card_eval output: its model CSR becomes a column, and this "
                          "checkpoint's paired difference from it over the episodes both played another")
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="MAPF-GPT compute dtype")
+    ap.add_argument("--gain-against", default=None, metavar="FILE",
+                    help="another run of this script (another STEAM setting, same episodes): its STEAM gains per "
+                         "cell and over the grid beside this run's")
     ap.add_argument("--steam-config", default=None, metavar="FILE",
                     help="the STEAM arms' setting, a file `steam-jax tune` writes (default: SteamConfig())")
     args = ap.parse_args(argv)
@@ -326,6 +374,9 @@ def main(argv=None):
             rows = sorted(evaluation.summarize(sub, keys=KEYS), key=lambda r: (r["num_agents"], order[r["algorithm"]]))
             md += [f"### {s}: STEAM vs CS-PIBT\n", report.summary_table(rows, keys=KEYS), "",
                    "Paired (same episodes and keys, mean ± 95% CI):\n", shield_paired_table(records, s), ""]
+    against = json.loads(Path(args.gain_against).read_text())["records"] if args.gain_against else None
+    md += ["### What STEAM adds, per cell (paired ISR; never worse: CI upper bound > 0 or mean >= -0.01)\n",
+           steam_gain_table(records, against), ""]
     if missing:
         md.append("Not run yet (time budget): " + ", ".join(missing))
     text = "\n".join(md)
