@@ -21,7 +21,7 @@ from steam_jax import cost2go
 from steam_jax.policies.greedy import make_greedy_policy
 from steam_jax.steam import SteamConfig, congestion_update, make_params, wrap
 from steam_jax.steam import predict, spatial
-from steam_jax.steam.vertex_cover import min_vertex_cover_jit
+from steam_jax.steam.vertex_cover import brute_force_cover_size, min_vertex_cover_jit
 from steam_jax.types import Observation
 
 EPS = 1e-3
@@ -407,6 +407,20 @@ def test_cover_on_repeated_pairs_spider():
     for c, exact in (once, twice, flipped):
         assert exact and c.sum() == 6
         np.testing.assert_array_equal(np.nonzero(c)[0], [1, 3, 5, 7, 9, 11])
+
+
+def test_cover_solves_a_full_kernel_exactly():
+    """A kernel of exactly L vertices with all L (L - 1) / 2 edges (the most the enumeration's rows hold),
+    each pair listed twice and in both orders, plus a leaf: K_L needs L - 1 vertices, the leaf its
+    neighbour; the same at L = 4 and 6, and one edge short of complete."""
+    for limit in (4, 6):
+        full = [(i, j) for i in range(limit) for j in range(i + 1, limit)]
+        edges = full + [(j, i) for i, j in full] + [(limit, limit + 1)]  # the leaf pair is apart
+        cover, exact = _cover(np.array(edges), limit + 2, k=96, limit=limit)
+        assert exact and cover.sum() == limit - 1 + 1 and cover[:limit].sum() == limit - 1
+        short, exact = _cover(np.array(full[1:]), limit, k=96, limit=limit)  # edge (0, 1) missing
+        assert exact and short.sum() == brute_force_cover_size(np.array(full[1:]), limit) == limit - 2
+        assert all(short[i] or short[j] for i, j in full[1:])
 
 
 def test_cover_ignores_repetition_on_random_graphs():
