@@ -9,7 +9,11 @@ Cells (generated maps: the device image has no pogema; soft collisions, ``--max-
   for greedy and greedy + STEAM;
 * ``maze64``: 64 agents on 64x64 corridor mazes (``maps.maze_map``, density 0.3), for MAPF-GPT at the
   official 2M shape (random weights: a step costs the same whatever the weights) in ``--dtype``, alone
-  and + STEAM (paper defaults).
+  and + STEAM.
+
+STEAM runs at ``--setting``: ``defaults`` (``SteamConfig()``, what users run: 'auto' buffers and the
+re-route check) or ``work`` (``_timing.STEAM_WORK``, the fixed-buffer work of the CPU speed tables
+and of the roofline estimate).
 
 Each arm: one call that compiles, then ``--repeats`` timed calls (the least wall time is kept).
 Episodes run in batches of ``--chunk`` (default: all at once) so that a large E fits in memory.
@@ -46,6 +50,8 @@ def parse_args(argv=None):
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float32"], help="MAPF-GPT compute dtype")
     ap.add_argument("--model", default="2M", choices=["2M", "6M"])
+    ap.add_argument("--setting", default="defaults", choices=["defaults", "work"],
+                    help="STEAM's setting: SteamConfig() or the fixed-buffer work of the CPU tables (_timing.STEAM_WORK)")
     ap.add_argument("--arms", default=",".join(ARMS), help=f"comma-separated subset of {ARMS}")
     ap.add_argument("--out", help="JSON file for the rows")
     ap.add_argument("--tiny", action="store_true", help="toy size (2 episodes, 8 agents, 16x16, 16 steps, float32)")
@@ -79,7 +85,8 @@ def make_arm(arm: str, a):
         cfg = get_config(a.model)
         inner = make_mapf_gpt_policy(cfg, init_params(cfg, jax.random.PRNGKey(0)), dtype=a.dtype)
         kind = "maze"
-    policy = wrap(inner, SteamConfig(episode_steps=a.max_steps, **_timing.STEAM_WORK)) if arm.endswith("STEAM") else inner
+    fields = _timing.STEAM_WORK if a.setting == "work" else {}
+    policy = wrap(inner, SteamConfig(episode_steps=a.max_steps, **fields)) if arm.endswith("STEAM") else inner
     return policy, kind
 
 
