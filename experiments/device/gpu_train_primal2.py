@@ -168,7 +168,10 @@ def main(argv=None) -> int:
         if eval_json.is_file():  # cells of another policy (training went on after them): keep them aside
             from steam_jax.resumable import file_digest
 
-            if json.loads(eval_json.read_text()).get("setting", {}).get("sha256") != file_digest(policy):
+            # primal2_protocol records the checkpoint in each cell's plan (and refuses a file of another one)
+            stored = {a["checkpoint"]["sha256"] for c in json.loads(eval_json.read_text())["cells"]
+                      for a in c["plan"]["arms"] if a.get("checkpoint")}
+            if stored != {file_digest(policy)}:
                 eval_json.replace(out / f"eval.{int(time.time())}.json")
         primal2_protocol.main(["--checkpoint", str(policy), "--sets", "dense_mazes", "--agents", a.eval_agents,
                                "--episodes", str(a.eval_episodes), "--shield-cells", "none", "--out", str(eval_json),

@@ -44,6 +44,7 @@ def test_gpu_train_primal2_script_tiny(tmp_path):
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     s2 = json.loads((out / "summary.json").read_text())
     assert s2["resumed"] and s2["train"]["step"] == 2 and s2["eval"] == s["eval"]
+    assert not list(out.glob("eval.*.json"))  # the cells of the same policy were kept, not set aside
 
 
 def test_gpu_train_primal2_script_bad_arguments(tmp_path):
