@@ -84,15 +84,20 @@ def arrival_offsets(paths: Array, goals: Array) -> Array:
 GROUP = 4  # default window: agents sharing a (vertex, h) that are paired by the sorted-window scan
 
 
+def _sort_rows(keys: Array, ids: Array, bound: int | None):
+    """Each row of ``keys`` (H, N) sorted (stable), and ``ids`` in the same order; ``bound``: static,
+    keys lie in ``[0, bound)`` (None: unknown)."""
+    order = stable_argsort(keys, bound)
+    return jnp.take_along_axis(keys, order, axis=1), jnp.take_along_axis(ids, order, axis=1)
+
+
 def _window_pairs(keys: Array, ids: Array, group: int, bound: int | None = None):
     """Pairs of equal keys within ``group - 1`` positions of each other in sorted order.
 
-    keys, ids: (H, N); ``bound``: static, keys lie in ``[0, bound)`` (None: unknown).
+    keys, ids: (H, N); ``bound`` as in ``_sort_rows``.
     Returns (mask, a, b) each (H, N, group - 1): positions t and t + d (d >= 1).
     """
-    order = stable_argsort(keys, bound)
-    sk = jnp.take_along_axis(keys, order, axis=1)
-    sid = jnp.take_along_axis(ids, order, axis=1)
+    sk, sid = _sort_rows(keys, ids, bound)
     return (*_pairs_apart(lambda d: sk[:, :-d] == sk[:, d:], sid, group), sk)
 
 
@@ -184,12 +189,12 @@ def congestion_points(
     if until is not None:
         live = live & (jnp.arange(1, hp1)[:, None] <= until[None, :])
     cur = jnp.where(live, cid[:, 1:].T, sentinel)  # (H, N) cell at offset h = 1..H
+    bound = None if num_cells is None else num_cells + n
     if not detect_swaps:
-        order = stable_argsort(cur, None if num_cells is None else num_cells + n)
-        sk = jnp.take_along_axis(cur, order, axis=1)
-        valid, h, ai, bi, num_paired = _first_run_pairs(sk, order.astype(jnp.int32), group, max_points)
+        sk, sid = _sort_rows(cur, ids, bound)
+        valid, h, ai, bi, num_paired = _first_run_pairs(sk, sid, group, max_points)
         return _points(paths, valid, h, ai, bi, jnp.zeros_like(valid), _num_equal_pairs(sk), num_paired)
-    m_v, a_v, b_v, sk = _window_pairs(cur, ids, group, None if num_cells is None else num_cells + n)
+    m_v, a_v, b_v, sk = _window_pairs(cur, ids, group, bound)
     num_found = _num_equal_pairs(sk)
     kinds = [(m_v, a_v, b_v)]
     if detect_swaps:
