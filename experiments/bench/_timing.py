@@ -38,6 +38,15 @@ FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
 # The STEAM work the speed benchmarks time: fixed buffers and every re-route kept, written out so a
 # baseline checkout (whose SteamConfig defaults may differ) does the same work. SteamConfig(**STEAM_WORK).
 STEAM_WORK = dict(max_points=128, pair_group=4, max_rerouted=64, max_delayed=16, reroute_check=False)
+SETTINGS = ("work", "defaults")
+
+
+def steam_fields(setting: str) -> dict:
+    """The SteamConfig fields of a benchmark's ``--setting``: ``work`` (``STEAM_WORK``) or
+    ``defaults`` (none: the source's own ``SteamConfig()``)."""
+    if setting not in SETTINGS:
+        raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}")
+    return STEAM_WORK if setting == "work" else {}
 
 
 def cpu() -> dict:

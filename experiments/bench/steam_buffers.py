@@ -45,7 +45,7 @@ def _child(a) -> None:
     set_name, n = CELLS[a.cell]
     env = EnvConfig("soft", "finish", STEPS, 5)
     specs = primal2_protocol.cell_specs(set_name, n, a.episodes)
-    fields = {} if a.arm == "defaults" else {**_timing.STEAM_WORK, **(AUTO if a.arm == "auto" else {})}
+    fields = _timing.steam_fields("defaults" if a.arm == "defaults" else "work") | (AUTO if a.arm == "auto" else {})
     cfg = steam.SteamConfig(episode_steps=STEPS, on_target="finish", **fields)
     pol = steam.wrap(make_policy(a.policy, max_episode_steps=STEPS), cfg)
     t0 = time.process_time()

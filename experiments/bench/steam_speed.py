@@ -109,7 +109,7 @@ def _child(a) -> None:
         from steam_jax.policies.registry import make_policy
 
         inner = make_policy(a.policy, dtype=a.dtype, max_episode_steps=a.max_steps)
-    policy = inner if a.arm == "greedy" else wrap(inner, SteamConfig(episode_steps=a.max_steps, **_setting(a)))
+    policy = inner if a.arm == "greedy" else wrap(inner, SteamConfig(episode_steps=a.max_steps, **_timing.steam_fields(a.setting)))
     if a.cell == "sweep27" and a.arm != "greedy":
         from steam_jax import sweep
 
@@ -133,11 +133,6 @@ def _same(a: dict, b: dict) -> str:
     return f"NO ({', '.join(diff)})" if diff else f"yes ({len(common)} metrics)"
 
 
-def _setting(a) -> dict:
-    """The STEAM fields ``--setting`` names: the reference work, or the source's own defaults."""
-    return _timing.STEAM_WORK if a.setting == "work" else {}
-
-
 def _run_child(src, a, cell, arm) -> dict:
     args = ["--episodes", a.episodes, "--max-steps", a.max_steps, "--repeats", a.repeats, "--setting", a.setting]
     if a.policy != "greedy":
@@ -159,7 +154,7 @@ def _profile(a) -> None:
     for cell in a.cells:
         size, n = CELLS[cell]
         obs = _first_observations(make_tasks(a.episodes, size, n), n, a.max_steps)
-        scfg = SteamConfig(episode_steps=a.max_steps, **_setting(a))
+        scfg = SteamConfig(episode_steps=a.max_steps, **_timing.steam_fields(a.setting))
         sp = make_params(scfg)
         kept, group, reroutes, _ = scfg.sizes(n)
         u = jax.jit(jax.vmap(lambda o: congestion_update(scfg, sp, o)))(obs)
@@ -257,7 +252,7 @@ def main(argv=None) -> int:
     ap.add_argument("--policy", default="greedy", help="the policy STEAM wraps: greedy, or a registered name "
                     "(e.g. mapf-gpt, its default checkpoint; default: %(default)s)")
     ap.add_argument("--dtype", default=None, help="network dtype of --policy (default: the policy's)")
-    ap.add_argument("--setting", default="work", choices=["work", "defaults"],
+    ap.add_argument("--setting", default="work", choices=_timing.SETTINGS,
                     help="STEAM's setting: work = fixed buffers, every re-route kept (_timing.STEAM_WORK, the same work "
                          "in every version); defaults = each source's own SteamConfig() defaults")
     ap.add_argument("--profile", action="store_true", help="the parts of one update (this version only)")

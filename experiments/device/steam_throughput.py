@@ -50,7 +50,7 @@ def parse_args(argv=None):
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float32"], help="MAPF-GPT compute dtype")
     ap.add_argument("--model", default="2M", choices=["2M", "6M"])
-    ap.add_argument("--setting", default="defaults", choices=["defaults", "work"],
+    ap.add_argument("--setting", default="defaults", choices=_timing.SETTINGS,
                     help="STEAM's setting: SteamConfig() or the fixed-buffer work of the CPU tables (_timing.STEAM_WORK)")
     ap.add_argument("--arms", default=",".join(ARMS), help=f"comma-separated subset of {ARMS}")
     ap.add_argument("--out", help="JSON file for the rows")
@@ -85,8 +85,7 @@ def make_arm(arm: str, a):
         cfg = get_config(a.model)
         inner = make_mapf_gpt_policy(cfg, init_params(cfg, jax.random.PRNGKey(0)), dtype=a.dtype)
         kind = "maze"
-    fields = _timing.STEAM_WORK if a.setting == "work" else {}
-    policy = wrap(inner, SteamConfig(episode_steps=a.max_steps, **fields)) if arm.endswith("STEAM") else inner
+    policy = wrap(inner, SteamConfig(episode_steps=a.max_steps, **_timing.steam_fields(a.setting))) if arm.endswith("STEAM") else inner
     return policy, kind
 
 

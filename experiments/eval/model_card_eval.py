@@ -228,12 +228,12 @@ def never_worse(d) -> bool:
 def steam_gain_table(records, against=None) -> str:
     """What STEAM adds, per cell: paired ISR of STEAM - model and of CS-PIBT + STEAM - CS-PIBT, whether
     each passes ``never_worse``, and the mean of the per-cell differences over the grid (the cells
-    with both arms). ``against``: another run's records (another STEAM setting, same episodes), whose
-    per-cell means stand beside and whose grid mean is taken over the same cells."""
+    with both arms). ``against``: the records of another result file (another STEAM setting, same
+    episodes), whose per-cell means stand beside and whose grid mean is taken over the cells both have."""
     head = ["cell"]
     for a, b in STEAM_PAIRS:
         name = f"{a.removeprefix('model+')} − {b.removeprefix('model+')} ISR"
-        head += [name, "never worse"] + ([f"{name}, other run"] if against is not None else [])
+        head += [name, "never worse"] + ([f"{name}, other file"] if against is not None else [])
     rows, sums = [], {pair: [[], []] for pair in STEAM_PAIRS}
     for s, agents in AGENTS.items():
         for n in agents:
@@ -285,8 +285,8 @@ def main(argv=None):
                          "checkpoint's paired difference from it over the episodes both played another")
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="MAPF-GPT compute dtype")
     ap.add_argument("--gain-against", default=None, metavar="FILE",
-                    help="another run of this script (another STEAM setting, same episodes): its STEAM gains per "
-                         "cell and over the grid beside this run's")
+                    help="another result file of this script (another STEAM setting, same episodes): its STEAM gains "
+                         "per cell and over the grid beside these")
     ap.add_argument("--steam-config", default=None, metavar="FILE",
                     help="the STEAM arms' setting, a file `steam-jax tune` writes (default: SteamConfig())")
     args = ap.parse_args(argv)

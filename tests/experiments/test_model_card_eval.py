@@ -119,7 +119,7 @@ def test_a_run_killed_mid_cell_resumes_from_its_last_episode(card, tmp_path, tin
 
 def test_the_steam_arms_setting_comes_from_a_file_and_is_part_of_the_runs_setting(card, tmp_path, tiny_checkpoint):
     """--steam-config FILE sets the STEAM arms' SteamConfig; every field goes into the file's setting, so
-    a run made with another STEAM setting is refused (and a bad file is an error naming it)."""
+    a file made with another STEAM setting is refused (and a bad file is an error naming it)."""
     import dataclasses
 
     from steam_jax import tune
@@ -147,14 +147,14 @@ def test_the_steam_arms_setting_comes_from_a_file_and_is_part_of_the_runs_settin
 
 def test_steam_gain_rule_and_grid_mean_by_hand(card):
     """Per cell the paired ISR gain of each STEAM pair, the never-worse rule (CI upper bound > 0 or
-    mean >= -0.01), and the grid mean of the per-cell means, beside another run's."""
+    mean >= -0.01), and the grid mean of the per-cell means, beside another result file's."""
     isr = {("random", 8): {"model": (0.5, 0.5), "model+STEAM": (1.0, 0.5)},  # +0.25 ± ci
            ("mazes", 32): {"model": (1.0, 1.0), "model+STEAM": (0.9, 0.9),  # -0.1 exactly: worse
                            "model+CS-PIBT": (0.5, 0.5), "model+CS-PIBT+STEAM": (0.495, 0.495)}}  # -0.005: level
     recs = [dict(_rec(s, n, arm, f"m{i}"), metrics={"CSR": 0.0, "ISR": v[i]})
             for (s, n), arms in isr.items() for arm, v in arms.items() for i in range(2)]
     assert card.never_worse((-0.1, 0.2)) and card.never_worse((-0.005, 0.0)) and not card.never_worse((-0.1, 0.05))
-    other = [dict(r, metrics={"CSR": 0.0, "ISR": 0.0}) for r in recs]  # another run: no gain anywhere
+    other = [dict(r, metrics={"CSR": 0.0, "ISR": 0.0}) for r in recs]  # another file's records: no gain anywhere
     lines = card.steam_gain_table(recs, other).splitlines()
     rows = {line.split(" | ")[0].lstrip("| "): line.split(" | ")[1:] for line in lines[2:]}
     assert set(rows) == {"random-8", "mazes-32", "grid mean"}
