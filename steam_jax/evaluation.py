@@ -291,7 +291,9 @@ def evaluate(plan: EvalPlan | Prepared, *, run=None, progress: bool = True, devi
     Episodes are grouped by agent count (one compiled function per group: maps padded to the group's
     largest shape), split into chunks of the arm's chunk size (a progress bar advances per chunk).
     The PRNG key of episode k is ``fold_in(PRNGKey(arm.seed), k)`` with k its index in
-    ``plan.specs``, so results depend neither on chunking nor on the number of devices.
+    ``plan.specs``, so an episode's task and key depend neither on chunking nor on the number of
+    devices (float sums such as STEAM's corrected logits may still round differently in another
+    batch shape: docs/steam.md, "Performance notes").
 
     ``devices``: shard each chunk's episode axis over these devices (``jax.sharding.NamedSharding``
     on a 1-D mesh); the chunk is padded to a multiple of their number. ``None`` = default device.

@@ -315,20 +315,52 @@ def batch_rollout(
     keys (B, 2). Returns a ``RolloutOutput`` whose leaves have a leading axis B (metrics (B,)).
 
     ``params`` are shared by all episodes (``params_axis=None``) or per episode (``params_axis=0``,
-    e.g. plans of a centralised planner). ``kwargs``: those of ``rollout``. Unequal batch sizes are a
+    e.g. plans of a centralised planner). ``kwargs``: those of ``rollout``, and ``chunk``: episodes per
+    sequential chunk inside the call (``resolve_chunk``; default ``'auto'``: chunks sized to a CPU's
+    caches, none on an accelerator; ``None``: the whole batch at once). Unequal batch sizes are a
     ValueError naming them; concrete tasks and params are checked as in ``rollout``."""
     batch_rollout_checks(env_config, policy, params, tasks, keys, params_axis=params_axis)
     return _batched_episodes(env_config, policy, params, tasks, keys, params_axis, **kwargs)
 
 
+# 'auto' chunks keep one chunk's cost-to-go fields (lanes x N x H x W float32) within this many bytes
+# on a CPU, about what its caches hold: past that the batched step's passes over the (lanes, ...)
+# arrays run from memory (experiments/results/steam_cost.md, "Chunked batches").
+AUTO_CHUNK_BYTES = 2**24
+
+
+def resolve_chunk(chunk, lanes_per_episode: int, batch: int, num_agents: int, map_shape) -> int | None:
+    """Episodes per chunk of a batched rollout (``None``: the whole batch at once).
+
+    ``chunk``: ``None`` (no chunking), an int >= 1, or ``'auto'``: on a CPU, the largest power of two
+    of episodes whose lanes (``lanes_per_episode`` per episode: the settings of a sweep) hold at most
+    ``AUTO_CHUNK_BYTES`` of float32 cost-to-go fields (``num_agents`` x ``map_shape`` per lane); on an
+    accelerator no chunking (its parallelism wants the whole batch)."""
+    if chunk is None:
+        return None
+    if chunk == "auto":
+        if jax.default_backend() != "cpu":
+            return None
+        per_episode = 4 * int(num_agents) * int(np.prod(map_shape)) * max(int(lanes_per_episode), 1)
+        fit = max(1, AUTO_CHUNK_BYTES // max(per_episode, 1))
+        chunk = 1 << (fit.bit_length() - 1)
+    elif isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        raise ValueError(f"chunk must be None, 'auto' or an int >= 1 (episodes per chunk), got {chunk!r}")
+    return None if int(chunk) >= batch else int(chunk)
+
+
 def _batched_episodes(env_config, policy, params, tasks, keys, params_axis, *, grid=False, filters=(),
                       filter_params=None, action_mode=None, temperature=1.0, record=False, trace=None,
-                      accumulators=()):
+                      accumulators=(), chunk="auto"):
     """The loop of ``vmap(rollout)`` written out: one ``while any episode is running`` loop around
     the vmapped step, finished episodes kept as they are (what ``vmap`` of a ``while_loop`` does).
     The same values; but vmap batches the step once, where batching the loop of ``rollout`` batches
     its body two or three times (a fixpoint over the carry) and every loop nested in it as often.
-    ``grid``: one more leading axis P of ``params`` (``sweep_rollout``), carried by the same loop."""
+    ``grid``: one more leading axis P of ``params`` (``sweep_rollout``), carried by the same loop.
+
+    ``chunk`` (``resolve_chunk``): the B episodes run as ceil(B / chunk) chunks, one after the other
+    (``lax.map``), the last padded with copies of the last episode whose results are dropped. Each
+    episode's values do not depend on the chunking (tested); a chunk's arrays stay in cache."""
     action_mode = resolve_action_mode(policy, action_mode)
     filter_params = tuple(f.params for f in filters) if filter_params is None else tuple(filter_params)
     check_static(env_config, policy, filters, filter_params, accumulators)
@@ -340,14 +372,42 @@ def _batched_episodes(env_config, policy, params, tasks, keys, params_axis, *, g
         init, step, finish = (jax.vmap(init, in_axes=(0, None, None)), jax.vmap(step, in_axes=(0, 0)),
                               jax.vmap(finish))
 
-    def body(c):
-        new = step(params, c)
-        done = c.env_state.done
-        return jax.tree_util.tree_map(
-            lambda n, o: jnp.where(done.reshape(done.shape + (1,) * (jnp.ndim(n) - done.ndim)), o, n), new, c)
+    def run(params, tasks, keys):
+        def body(c):
+            new = step(params, c)
+            done = c.env_state.done
+            # a leaf the step passes through unchanged (the same traced value) needs no select
+            return jax.tree_util.tree_map(
+                lambda n, o: n if n is o else jnp.where(done.reshape(done.shape + (1,) * (jnp.ndim(n) - done.ndim)), o, n),
+                new, c)
 
-    carry = lax.while_loop(lambda c: jnp.any(~c.env_state.done), body, init(params, tasks, keys))
-    return finish(carry)
+        carry = lax.while_loop(lambda c: jnp.any(~c.env_state.done), body, init(params, tasks, keys))
+        return finish(carry)
+
+    b = int(jnp.shape(keys)[0])
+    lanes = int(jax.tree_util.tree_leaves(params)[0].shape[0]) if grid and jax.tree_util.tree_leaves(params) else 1
+    size = resolve_chunk(chunk, lanes, b, tasks.starts.shape[-2], tasks.obstacles.shape[-2:])
+    if size is None:
+        return run(params, tasks, keys)
+    n_chunks = -(-b // size)
+    size = -(-b // n_chunks)  # balanced chunks: the padding is below one episode per chunk
+    pad = n_chunks * size - b
+
+    def split(x):
+        x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
+        return x.reshape((n_chunks, size) + x.shape[1:])
+
+    per_episode = params_axis == 0
+    xs = (jax.tree_util.tree_map(split, tasks), split(keys), jax.tree_util.tree_map(split, params) if per_episode else None)
+    out = lax.map(lambda x: run(x[2] if per_episode else params, x[0], x[1]), xs)
+
+    def join(x):  # (C, [P,] size, ...) -> ([P,] B, ...)
+        if grid:
+            x = jnp.moveaxis(x, 0, 1)
+            return x.reshape((x.shape[0], n_chunks * size) + x.shape[3:])[:, :b]
+        return x.reshape((n_chunks * size,) + x.shape[2:])[:b]
+
+    return jax.tree_util.tree_map(join, out)
 
 
 def sweep_rollout(

@@ -118,6 +118,58 @@ def test_sweep_rollout_over_params(greedy):
     np.testing.assert_array_equal(np.asarray(out.metrics["SoC"][0]), np.asarray(out.metrics["SoC"][2]))
 
 
+def _assert_same_outputs(a, b):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_chunked_batch_equals_the_whole_batch():
+    """Chunks (the last one padded) run the same episodes: every output of greedy + STEAM, the
+    trajectories and STEAM's state included, equals the unchunked batch bit for bit."""
+    from steam_jax.steam import SteamConfig, wrap
+
+    rng = np.random.default_rng(6)
+    batch = stack_tasks([_random_task(rng, 9, 9, 10) for _ in range(5)])
+    keys = jax.random.split(jax.random.PRNGKey(2), 5)
+    # emergent off: its float logit sum can round differently with the lanes' layout (see the docs)
+    pol = wrap(make_greedy_policy(), SteamConfig(episode_steps=CFG.max_episode_steps, emergent=False))
+    run = jax.jit(lambda p, t, k, c: runner.batch_rollout(CFG, pol, p, t, k, record=True, chunk=c), static_argnums=3)
+    whole = run(pol.params, batch, keys, None)
+    assert float(jnp.sum(whole.metrics["steps"])) > 0
+    for chunk in (2, 4):  # 3 chunks of 2 (one padded); 4 -> 2 balanced chunks of 3 (one padded)
+        _assert_same_outputs(run(pol.params, batch, keys, chunk), whole)
+
+
+def test_chunked_sweep_equals_the_whole_sweep():
+    from steam_jax import sweep
+    from steam_jax.steam import SteamConfig, wrap
+
+    rng = np.random.default_rng(7)
+    batch = stack_tasks([_random_task(rng, 8, 8, 8) for _ in range(3)])
+    keys = jax.random.split(jax.random.PRNGKey(1), 3)
+    pol = wrap(make_greedy_policy(), SteamConfig(episode_steps=CFG.max_episode_steps, emergent=False))
+    grid = sweep.make_param_grid(pol.params, {"gamma_time": [1.0, 8.0], "penalty": [2.0, 1e4]})[0]
+    run = jax.jit(lambda g, t, k, c: runner.sweep_rollout(CFG, pol, g, t, k, chunk=c), static_argnums=3)
+    whole = run(grid, batch, keys, None)
+    assert whole.metrics["SoC"].shape == (4, 3)
+    _assert_same_outputs(run(grid, batch, keys, 2), whole)
+
+
+def test_resolve_chunk():
+    # 'auto' on a CPU: the largest power of two of episodes within the byte budget, lanes included
+    per_episode = 4 * 10 * 9 * 9
+    fit = runner.AUTO_CHUNK_BYTES // per_episode
+    want = 1 << (fit.bit_length() - 1)
+    assert runner.resolve_chunk("auto", 1, 10 * want, 10, (9, 9)) == want
+    assert runner.resolve_chunk("auto", 4, 10 * want, 10, (9, 9)) == want // 4
+    assert runner.resolve_chunk("auto", 1, want, 10, (9, 9)) is None  # the batch fits: one chunk
+    assert runner.resolve_chunk(None, 1, 10**6, 10, (9, 9)) is None
+    assert runner.resolve_chunk(3, 1, 10, 10, (9, 9)) == 3
+    for bad in (0, -2, 1.5, True, "big"):
+        with pytest.raises(ValueError, match="chunk must be"):
+            runner.resolve_chunk(bad, 1, 10, 10, (9, 9))
+
+
 def test_lifelong_batch_refreshes_fields_only_inside_the_guard(greedy):
     """Lifelong (restart) episodes recompute the cost-to-go cache after arrivals; batched, the BFS stays
     guarded in the compiled program and the batch equals the episodes run one by one."""
