@@ -45,11 +45,21 @@ def at_most_once(pred: Array, fn: Callable[..., Any], carry: Any, *operands: Any
     per element). The optimization barrier ties ``fn``'s work to the loop carry: without it, XLA's
     loop-invariant code motion hoists whatever reads only ``operands`` out of the loop, and that runs
     every time. ``name``: the scope of ``fn``'s operations in the compiled program.
+
+    A leaf that ``fn`` returns unchanged (the same traced value it was given) comes back as the
+    carry's own leaf, not as a loop output, so a caller can tell it did not change (the batched
+    runner then keeps it without a per-episode select).
     """
+    passed: list[bool] = []
+
     def body(c):
         _, x = c
         x, ops = lax.optimization_barrier((x, operands))
         with jax.named_scope(name):
-            return jnp.zeros_like(pred), fn(x, *ops)
+            y = fn(x, *ops)
+        passed[:] = [a is b for a, b in zip(jax.tree_util.tree_leaves(y), jax.tree_util.tree_leaves(x))]
+        return jnp.zeros_like(pred), y
 
-    return lax.while_loop(lambda c: c[0], body, (jnp.asarray(pred, bool), carry))[1]
+    out = lax.while_loop(lambda c: c[0], body, (jnp.asarray(pred, bool), carry))[1]
+    leaves, tree = jax.tree_util.tree_flatten(out)
+    return tree.unflatten([c if p else o for o, c, p in zip(leaves, jax.tree_util.tree_leaves(carry), passed)])

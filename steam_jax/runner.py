@@ -385,7 +385,8 @@ def _batched_episodes(env_config, policy, params, tasks, keys, params_axis, *, g
         return finish(carry)
 
     b = int(jnp.shape(keys)[0])
-    lanes = int(jax.tree_util.tree_leaves(params)[0].shape[0]) if grid and jax.tree_util.tree_leaves(params) else 1
+    leaves = jax.tree_util.tree_leaves(params)
+    lanes = int(leaves[0].shape[0]) if grid and leaves else 1  # a sweep's settings run beside each episode
     size = resolve_chunk(chunk, lanes, b, tasks.starts.shape[-2], tasks.obstacles.shape[-2:])
     if size is None:
         return run(params, tasks, keys)

@@ -48,3 +48,20 @@ def test_at_most_once_is_the_conditional_under_vmap_and_stays_guarded():
     # the BFS loop stays inside the guard (it reads only operands, so it is loop-invariant)
     for f, args in ((fn, (pred, x, obstacles, goals)), (jax.jit(_guarded), (True, x[0], obstacles[0], goals[0]))):
         assert hoisted_loops(f.lower(*args).compile().as_text(), "guarded_bfs") == []
+
+
+def test_at_most_once_returns_the_carrys_own_leaves_that_fn_passes_through():
+    """What ``fn`` leaves unchanged comes back as the carry's leaf itself (the batched runner keeps such
+    leaves without a select); the leaf it changes is the guarded result."""
+    seen = {}
+
+    def probe(pred, carry):
+        out = ops.at_most_once(pred, lambda c: {"kept": c["kept"], "changed": c["changed"] + 1}, carry)
+        seen["kept"], seen["changed"] = out["kept"] is carry["kept"], out["changed"] is carry["changed"]
+        return out
+
+    carry = {"kept": jnp.arange(4.0), "changed": jnp.zeros(4)}
+    out = jax.jit(jax.vmap(probe))(jnp.array([True, False, True, False]), carry)
+    assert seen == {"kept": True, "changed": False}
+    np.testing.assert_array_equal(np.asarray(out["changed"]), [1.0, 0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(out["kept"]), np.arange(4.0))

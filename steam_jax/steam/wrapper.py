@@ -367,11 +367,8 @@ def wrap(policy: Policy, steam_config: SteamConfig | None = None) -> Policy:
         if cfg.needs_update:
             due = obs.step >= state.next_update
 
-            new = ops.at_most_once(due, lambda st, o: _apply_update(cfg, sparams, st, o), state, obs,
-                                   name="steam_update")
-            # the update leaves these as they are; the values from before the guard keep them the
-            # same traced arrays, so the batched runner does not select them every step
-            state = new.replace(inner=state.inner, moves=state.moves)
+            state = ops.at_most_once(due, lambda st, o: _apply_update(cfg, sparams, st, o), state, obs,
+                                     name="steam_update")
 
         # Goals change only under 'restart' (the runner holds the env to cfg.on_target): elsewhere the
         # per-step select of whole (N, H, W) fields would copy the corrected fields for nothing.
