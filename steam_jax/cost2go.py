@@ -396,6 +396,37 @@ def greedy_moves(fields: Array, obstacles: Array) -> Array:
     return jnp.where(ok, best + 1, 0).astype(jnp.uint8).reshape(n, h * w)
 
 
+def distance_planes(fields: Array) -> Array:
+    """Unit cost-to-go fields as packed bit planes, from which ``level_sets`` cuts any level cheaply.
+
+    Args:
+      fields: (N, H, W) float32 unit cost-to-go (integer hop counts or ``inf``).
+    Returns:
+      (N, B, H, ceil(W/32)) uint32, B = bits of H * W: plane b holds bit b of each cell's distance,
+      ``inf`` stored as all ones (2**B - 1 > any finite distance). Pad columns hold 0.
+    """
+    n, h, w = fields.shape
+    nbits = (h * w).bit_length()
+    code = jnp.where(jnp.isfinite(fields), fields, 2.0 ** nbits - 1).astype(jnp.uint32)
+    bit = jnp.arange(nbits, dtype=jnp.uint32).reshape((1, nbits, 1, 1))
+    return pack_cols(((code[:, None] >> bit) & jnp.uint32(1)).astype(bool))
+
+
+def level_sets(planes: Array, rows: Array, levels: Array) -> Array:
+    """Packed ``{x : J_rows[i](x) == levels[i]}`` from ``distance_planes``.
+
+    Args:
+      planes: (N, B, H, Wp) uint32. rows: (P,) int32 field of each set. levels: (P,) finite
+        integer-valued distances (float or int).
+    Returns:
+      (P, H, Wp) uint32; pad columns may be set where ``levels`` is 0 (mask them with the free cells).
+    """
+    nbits = planes.shape[1]
+    want = levels.astype(jnp.uint32)[:, None] >> jnp.arange(nbits, dtype=jnp.uint32)
+    flip = jnp.uint32(0) - ((want & jnp.uint32(1)) ^ jnp.uint32(1))  # all ones where the bit must be 0
+    return jnp.bitwise_and.reduce(planes[rows] ^ flip[..., None, None], axis=1)
+
+
 def _flat_steps(w: int) -> Array:
     """(5,) int32 flat cell offset of each action of ``MOVES`` on a map ``w`` wide."""
     return (MOVES[:, 0] * w + MOVES[:, 1]).astype(jnp.int32)

@@ -160,6 +160,11 @@ class SteamConfig:
         return self.spatial or self.temporal
 
     @property
+    def probes(self) -> bool:
+        """An update probes its points: to re-route them, or to keep only the unavoidable ones temporal."""
+        return self.spatial or (self.temporal and self.temporal_points == "residual")
+
+    @property
     def full_horizon(self) -> bool:
         return self.horizon == "full"
 

@@ -10,9 +10,10 @@ because v lies on a shortest path of r. The penalised shortest path *changes* (a
 cost is ``D = J^(w^)(p, g) - J(p)``; an equal-length alternative gives D = 0 (and phi(0) = 0).
 Special cases: ``v == g`` (the goal itself is penalised) and ``v == p`` (a parked agent) never change.
 
-All probes of an update run as ONE batched BFS from the goals on the grid with the probed vertex
-removed (``lax.while_loop`` over layers; a probe stops once it reached p, exhausted its component or
-passed ``J(p) + Lambda``).
+All probes of an update run as ONE batched BFS from the agents' positions on the grid with the
+probed vertex removed (``lax.while_loop`` over layers). A probe stops once it reached the level set
+``{x != v: J(x) = J(v)}`` (from there the goal is J(v) moves away whatever v), exhausted its component
+or passed ``J(p) + Lambda``.
 """
 
 from __future__ import annotations
@@ -46,37 +47,61 @@ def avoid_distance(obstacles: Array, sources: Array, targets: Array, removed: Ar
       than ``bound``, or ``removed`` is the source or the target).
     """
     h, w = obstacles.shape
+    sets = cost2go.packed_onehot(sources.shape[0], h, -(-w // 32), targets)
+    return avoid_set_distance(obstacles, sources, sets, removed, bound, jnp.zeros(bound.shape, jnp.float32))
+
+
+def avoid_set_distance(obstacles: Array, sources: Array, targets: Array, removed: Array, bound: Array,
+                       offset: Array) -> Array:
+    """``offset`` + the batched unit BFS distance from ``sources`` to the nearest cell of a target set,
+    on the grid minus one cell per probe (``avoid_distance`` with sets of targets).
+
+    Args:
+      obstacles: (H, W) bool. sources, removed: (B, 2) int32 cells.
+      targets: (B, H, ceil(W/32)) uint32 packed target sets (``cost2go.pack_cols``); the removed cell
+        is never a target.
+      bound: (B,) float32; a probe stops once ``offset`` + its BFS depth reaches ``bound`` (then
+        reports +inf). offset: (B,) float32, integer-valued.
+    Returns:
+      (B,) float32 ``offset`` + hop count, ``+inf`` if no target is reachable without ``removed`` (or
+      none is nearer than ``bound``, or ``removed`` is the source).
+    """
+    h, w = obstacles.shape
     nw = -(-w // 32)
     b = sources.shape[0]
     free = cost2go.pack_cols(~obstacles)[None]  # (1, H, NW)
     blocked = cost2go.packed_onehot(b, h, nw, removed)
     src = cost2go.packed_onehot(b, h, nw, sources) & free & ~blocked
-    tgt_blocked = jnp.all(targets == removed, axis=-1)
+    targets = targets & free & ~blocked
 
-    found0 = _packed_bit(src, targets)
-    dist0 = jnp.where(found0, 0.0, jnp.inf).astype(jnp.float32)
+    def reached(front, targets):
+        return jnp.any((front & targets) != 0, axis=(1, 2))
 
-    def alive(front, found, k, bound, tgt_blocked):
+    found0 = reached(src, targets)
+    dist0 = jnp.where(found0, offset, jnp.inf).astype(jnp.float32)
+
+    def alive(front, found, k, bound, offset):
         nonempty = jnp.any(front != 0, axis=(1, 2))
-        return ~found & nonempty & (k.astype(jnp.float32) < bound) & ~tgt_blocked
+        return ~found & nonempty & (k.astype(jnp.float32) + offset < bound)
 
     def step(items, run, k):
-        front, visited, found, dist, targets, bound, tgt_blocked, free = items
+        front, visited, found, dist, targets, bound, offset, free = items
         nf = cost2go.dilate4_packed(front) & free & ~visited
         nf = jnp.where(run[:, None, None], nf, jnp.uint32(0))
-        hit = _packed_bit(nf, targets)
-        dist = jnp.where(hit & ~found, (k + 1).astype(jnp.float32), dist)
+        hit = reached(nf, targets)
+        dist = jnp.where(hit & ~found, (k + 1).astype(jnp.float32) + offset, dist)
         found = found | hit
-        items = (nf, visited | nf, found, dist, targets, bound, tgt_blocked, free)
-        return items, alive(nf, found, k + 1, bound, tgt_blocked), k + 1
+        items = (nf, visited | nf, found, dist, targets, bound, offset, free)
+        return items, alive(nf, found, k + 1, bound, offset), k + 1
 
     # Probes finish at different depths; finished ones drop out of the work (bit-identical).
     k0 = jnp.int32(0)
     per_probe = jnp.broadcast_to(free, src.shape)  # the step reads only its arguments
-    items = (src, src | blocked, found0, dist0, targets, bound, tgt_blocked, per_probe)
-    items, _, _ = cost2go.staged_while(step, items, alive(src, found0, k0, bound, tgt_blocked), k0)
+    items = (src, src | blocked, found0, dist0, targets, bound, offset, per_probe)
+    start = alive(src, found0, k0, bound, offset) & jnp.any(targets != 0, axis=(1, 2))  # no target: +inf at once
+    items, _, _ = cost2go.staged_while(step, items, start, k0)
     found, dist = items[2], items[3]
-    return jnp.where(found & ~tgt_blocked, dist, jnp.inf)
+    return jnp.where(found, dist, jnp.inf)
 
 
 def probe(
@@ -89,6 +114,7 @@ def probe(
     valid: Array,
     penalty: Array,
     prev: Array | None = None,
+    planes: Array | None = None,
 ) -> tuple[Array, Array]:
     """Probe every (agent, vertex) pair of the buffer.
 
@@ -100,12 +126,13 @@ def probe(
         it has another neighbour one step nearer the goal, a path of the same length J(p) passes
         that neighbour instead (a shortest path meets each distance from the goal once), so
         ``d_{G-v}(p, g) = J(p)`` without a search. Speed only: the results are the same.
+      planes: optional ``cost2go.distance_planes(fields)``, for a caller whose fields do not change
+        (computed here otherwise). Speed only.
     Returns:
       changed: (P,) bool, the penalised shortest path avoids the vertex.
       detour: (P,) float32 ``D = J^(w^)(p, g) - J(p)`` (``Lambda`` where unchanged).
     """
     p = positions[agents]
-    g = goals[agents]
     j_here = fields[agents, p[:, 0], p[:, 1]]
     at_v = jnp.all(p == cells, axis=-1)
     ok = valid & jnp.isfinite(j_here) & ~at_v
@@ -127,9 +154,18 @@ def probe(
         j_prev = fields[agents, prev[:, 0], prev[:, 1]]
         j_nbr = fields[agents[:, None], nbr[..., 0], nbr[..., 1]]
         side = jnp.isfinite(j_prev) & (jnp.sum(j_nbr == (j_prev - 1.0)[:, None], axis=1) >= 2)
-    # BFS from p towards g: the hop count equals the cost of the cells entered (unit weights).
+    # Every path from p to g crosses the level set L = {x: J(x) = J(v)} (J changes by at most 1 per
+    # move), and from any x != v in L a shortest path of length J(v) avoids v (its other cells are
+    # nearer the goal than v). So for J(v) < J(p): d_{G-v}(p, g) = J(v) + d_{G-v}(p, L - {v}), a BFS
+    # from p that stops J(v) layers before the goal; and none at all where v is the only cell of L
+    # (a cut vertex: no detour), which is common. Otherwise (not on the descent) L = {g}, J(g) = 0.
+    j_v = fields[agents, cells[:, 0], cells[:, 1]]
+    level = jnp.where(j_v < j_here, j_v, 0.0)
+    planes = cost2go.distance_planes(fields) if planes is None else planes
+    sets = cost2go.level_sets(planes, agents, level)
     bound = jnp.where(first & ~side, j_here + penalty, 0.0)
-    d_avoid = jnp.where(side, j_here, avoid_distance(obstacles, p, g, cells, bound)[rep])
+    d_set = avoid_set_distance(obstacles, p, sets, cells, bound, level)
+    d_avoid = jnp.where(side, j_here, d_set[rep])
     changed = ok & (d_avoid < j_here + penalty)
     j_hat = jnp.minimum(d_avoid, j_here + penalty)
     detour = jnp.where(changed, j_hat - j_here, penalty)

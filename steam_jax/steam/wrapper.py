@@ -108,8 +108,10 @@ class SteamState:
         vertex; delay_h: (N,) offset at the update (``None`` when temporal is off).
       diag: ``SteamDiagnostics`` (``None`` when neither spatial nor temporal is on).
       moves: (N, H * W) uint8 ``cost2go.greedy_moves`` of the static fields, which the prediction
-        walks: computed once per episode, since goals never change outside ``on_target='restart'``
-        (``None`` there, and when neither spatial nor temporal is on).
+        walks, and planes: (N, B, H, ceil(W/32)) uint32 ``cost2go.distance_planes`` of them, which the
+        probes cut level sets from: computed once per episode, since goals never change outside
+        ``on_target='restart'`` (``None`` there, when neither spatial nor temporal is on, and planes
+        when no probe runs).
     """
 
     inner: Any
@@ -121,6 +123,7 @@ class SteamState:
     delay_h: Any
     diag: Any
     moves: Any = None
+    planes: Any = None
 
 
 def _num_slots(cfg: SteamConfig, n: int) -> int:
@@ -158,11 +161,13 @@ def _empty_diag(cfg: SteamConfig, n: int) -> SteamDiagnostics:
     return SteamDiagnostics(**{f.name: start.get(f.name, zi) for f in dataclasses.fields(SteamDiagnostics)})
 
 
-def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation, moves: Array | None = None) -> dict:
+def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation, moves: Array | None = None,
+                      planes: Array | None = None) -> dict:
     """One congestion-aware update from the current observation (pure; the wrapper's core).
 
-    ``moves``: ``cost2go.greedy_moves(obs.fields, obs.obstacles)``, when the caller holds it (the
-    wrapper computes it once per episode where goals never change); the same result either way.
+    ``moves``, ``planes``: ``cost2go.greedy_moves(obs.fields, obs.obstacles)`` and
+    ``cost2go.distance_planes(obs.fields)``, when the caller holds them (the wrapper computes them once
+    per episode where goals never change); the same result either way.
 
     Returns a dict with ``points``, ``paths``, ``changed``/``detour`` (K, 2) probe results,
     ``point_spatial``, ``point_agent``, ``point_detour`` and, per enabled module, ``fields``,
@@ -193,8 +198,7 @@ def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation, 
     pts = points_of(paths)
     out = {"points": pts, "paths": paths, "parked": parked}
 
-    need_probe = cfg.spatial or cfg.temporal_points == "residual"
-    if need_probe:
+    if cfg.probes:
         changed, detour = sp_mod.probe(
             obs.obstacles,
             obs.fields,
@@ -205,6 +209,7 @@ def congestion_update(cfg: SteamConfig, sparams: SteamParams, obs: Observation, 
             jnp.repeat(pts.valid, 2),
             sparams.penalty,
             paths[pts.agents, pts.h[:, None] - 1].reshape(-1, 2),  # each probed vertex's predecessor
+            planes,
         )
         changed, detour = changed.reshape(k, 2), detour.reshape(k, 2)
         spatial_pt, choice = sp_mod.choose_interventions(changed, detour)
@@ -278,7 +283,7 @@ def _check_reroutes(sparams, obs, paths, pts, fields, rerouted, points_of):
 
 
 def _apply_update(cfg: SteamConfig, sparams: SteamParams, state: SteamState, obs: Observation) -> SteamState:
-    u = congestion_update(cfg, sparams, obs, state.moves)
+    u = congestion_update(cfg, sparams, obs, state.moves, state.planes)
     d = state.diag
     n = obs.positions.shape[0]
     pts = u["points"]
@@ -345,6 +350,7 @@ def wrap(policy: Policy, steam_config: SteamConfig | None = None) -> Policy:
         hm, wm = obs.obstacles.shape
         s = _num_slots(cfg, n)
         inner_state = inner.init(params["inner"], obs, key)
+        per_episode = cfg.needs_update and cfg.on_target != "restart"  # the static fields' tables
         return SteamState(
             inner=inner_state,
             next_update=jnp.asarray(obs.step, jnp.int32),
@@ -354,8 +360,8 @@ def wrap(policy: Policy, steam_config: SteamConfig | None = None) -> Policy:
             vfields=jnp.zeros((s, hm, wm), jnp.float32) if cfg.temporal else None,
             delay_h=jnp.zeros((n,), jnp.int32) if cfg.temporal else None,
             diag=_empty_diag(cfg, n) if cfg.needs_update else None,
-            moves=cost2go.greedy_moves(obs.fields, obs.obstacles)
-            if cfg.needs_update and cfg.on_target != "restart" else None,
+            moves=cost2go.greedy_moves(obs.fields, obs.obstacles) if per_episode else None,
+            planes=cost2go.distance_planes(obs.fields) if per_episode and cfg.probes else None,
         )
 
     def apply(params, state, obs, key):

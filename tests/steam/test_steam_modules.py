@@ -330,6 +330,15 @@ def test_avoid_distance_matches_python_bfs():
     rem[4:8] = tgt[4:8]  # removed == target
     got = np.asarray(jax.jit(spatial.avoid_distance)(jnp.asarray(obst), jnp.asarray(src, jnp.int32), jnp.asarray(tgt, jnp.int32),
                                             jnp.asarray(rem, jnp.int32), jnp.full((b,), 1e9, jnp.float32)))
+    sets = rng.random((b, 9, 37)) < 0.02
+    sets[:, :, 35:] |= True  # the last columns: some searches reach them, the others stop first
+    offset = rng.integers(0, 6, b).astype(np.float32)
+    bound = rng.integers(5, 40, b).astype(np.float32)
+    got_sets = np.asarray(jax.jit(spatial.avoid_set_distance)(
+        jnp.asarray(obst), jnp.asarray(src, jnp.int32), cost2go.pack_cols(jnp.asarray(sets)), jnp.asarray(rem, jnp.int32),
+        jnp.asarray(bound), jnp.asarray(offset)))
+    sets[np.arange(b), rem[:, 0], rem[:, 1]] = False  # the removed cell is never a target
+    assert np.isfinite(got_sets).sum() >= 8 and np.isinf(got_sets[8:]).sum() >= 2  # both kinds occur
     for k in range(b):
         blocked = obst.copy()
         blocked[tuple(rem[k])] = True
@@ -344,6 +353,10 @@ def test_avoid_distance_matches_python_bfs():
                     q.append(u)
         expect = dist.get(tuple(tgt[k]), np.inf) if not blocked[tuple(tgt[k])] else np.inf
         assert got[k] == expect, k
+        # to a set of targets, from an offset, with a bound: offset + the nearest target's distance
+        near = min([dist[u] for u in map(tuple, np.argwhere(sets[k])) if u in dist], default=np.inf)
+        expect = offset[k] + near if offset[k] + near - 1 < bound[k] else np.inf
+        assert got_sets[k] == expect, k
 
 
 def _brute_points(paths, active, swaps):
@@ -490,6 +503,10 @@ def test_probe_searches_each_pair_once_with_the_same_results():
     ref = _probe_one_by_one(*args)
     for a, b in zip(got, ref):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for lam in (2.0, 3.5):  # a bound that stops searches, counted from J(v) in the level-set search
+        small = args[:-1] + (jnp.float32(lam),)
+        for a, b in zip(probe_jit(*small), _probe_one_by_one(*small)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert np.asarray(got[0]).any() and (np.asarray(got[1])[np.asarray(got[0])] > 0).any()
     # with each vertex's predecessor on the path: equal-length side steps are found without a search
     prev = paths[agents, jnp.asarray(np.concatenate([steps, steps[:10]])) - 1]
