@@ -59,7 +59,8 @@ def _goal_onehot(shape, goals: Array, free: Array) -> Array:
 
 
 def pack_cols(x: Array) -> Array:
-    """(..., H, W) bool -> (..., H, ceil(W/32)) uint32; bit j of word q is column 32q + j (pad bits 0)."""
+    """(..., H, W) bool (or 0 / 1 integers) -> (..., H, ceil(W/32)) uint32; bit j of word q is column
+    32q + j (pad bits 0)."""
     w = x.shape[-1]
     wp = -(-w // 32)
     x = jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, 32 * wp - w)]).reshape(x.shape[:-1] + (wp, 32))
@@ -143,6 +144,65 @@ def staged_while(step, items, alive: Array, shared=(), shrink: int = 4, stages: 
         return out, (jax.tree.map(lambda _: True, out[0]), True, jax.tree.map(lambda _: False, shared))
 
     return run(items, alive, shared)
+
+
+def live_map(fn, items, alive: Array, fill, blocks: int = 8):
+    """``fn`` on the live items only: ``out[i] = fn(items, alive)[i]`` where ``alive[i]``, ``fill``
+    elsewhere, computed on blocks of ``M / blocks`` live items at a time (gathered, live first).
+
+    Args:
+      fn: ``(items, alive) -> outputs`` on M' items (any M'), each output with a leading item axis; it
+        must treat the items independently and read nothing but its arguments. A block's padding comes
+        with ``alive`` False (its outputs are dropped).
+      items: pytree of arrays with a leading item axis M. alive: (M,) bool.
+      fill: the value of every output of a dead item.
+      blocks: static; the block holds ``ceil(M / blocks)`` items, and as many blocks run as the live
+        items need, so the work follows the live items to within a block.
+    Returns:
+      the outputs, (M, ...) each.
+
+    Under ``vmap`` the items of all episodes are pooled (the batch axis folded into the item axis, as
+    in ``staged_while``), so the blocks hold the live items of the whole batch.
+    """
+
+    @jax.custom_batching.custom_vmap
+    def run(items, alive):
+        return _live_map(fn, items, alive, fill, blocks)
+
+    @run.def_vmap
+    def pooled(axis_size, in_batched, items, alive):
+        items_b, alive_b = in_batched
+
+        def fold(x, b):
+            x = x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
+            return x.reshape((-1,) + x.shape[2:])
+
+        out = live_map(fn, jax.tree.map(fold, items, items_b), fold(alive, alive_b), fill, blocks)
+        out = jax.tree.map(lambda x: x.reshape((axis_size, -1) + x.shape[1:]), out)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return run(items, alive)
+
+
+def _live_map(fn, items, alive: Array, fill, blocks: int):
+    m = alive.shape[0]
+    size = -(-m // max(1, int(blocks)))
+    order = stable_argsort((~alive).astype(jnp.int32), 2)  # the live items first
+    order = jnp.concatenate([order, jnp.full((-(-m // size) * size - m,), order[-1])])
+    count = jnp.sum(alive, dtype=jnp.int32)
+    probe = jax.eval_shape(fn, jax.tree.map(lambda x: x[:size], items), alive[:size])
+    out = jax.tree.map(lambda s: jnp.full((m,) + s.shape[1:], fill, s.dtype), probe)
+
+    def body(c):
+        j, out = c
+        pos = j * size + jnp.arange(size, dtype=jnp.int32)
+        sel = lax.dynamic_slice(order, (j * size,), (size,))
+        live = pos < count
+        res = fn(jax.tree.map(lambda x: x[sel], items), live)
+        rows = jnp.where(live, sel, m)  # padding and dead items: dropped
+        return j + 1, jax.tree.map(lambda o, r: o.at[rows].set(r, mode="drop"), out, res)
+
+    return lax.while_loop(lambda c: c[0] * size < count, body, (jnp.int32(0), out))[1]
 
 
 def _staged_while(step, items, alive: Array, shared, shrink: int, stages: int):
@@ -409,7 +469,7 @@ def distance_planes(fields: Array) -> Array:
     nbits = (h * w).bit_length()
     code = jnp.where(jnp.isfinite(fields), fields, 2.0 ** nbits - 1).astype(jnp.uint32)
     bit = jnp.arange(nbits, dtype=jnp.uint32).reshape((1, nbits, 1, 1))
-    return pack_cols(((code[:, None] >> bit) & jnp.uint32(1)).astype(bool))
+    return pack_cols((code[:, None] >> bit) & jnp.uint32(1))  # 0 / 1 words: one fusion, no bool array
 
 
 def level_sets(planes: Array, rows: Array, levels: Array) -> Array:

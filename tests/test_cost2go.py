@@ -287,6 +287,33 @@ def test_staged_while_pools_the_episodes_of_a_vmap():
     np.testing.assert_array_equal(np.asarray(x), np.asarray(limits[0]) * np.asarray([1, 0, 1])[:, None])
 
 
+def test_live_map_computes_the_live_items_only():
+    # fn sees blocks of live items (plus padding marked dead); every live item gets fn of its own
+    # values, every dead one the fill, unbatched, pooled under one or two vmaps, and with none alive
+    rng = np.random.default_rng(4)
+    x = jnp.asarray(rng.normal(size=(2, 3, 10, 2)), jnp.float32)
+    alive = jnp.asarray(rng.random((2, 3, 10)) < 0.4).at[0, 1].set(False)
+    seen = []
+
+    def fn(items, live):
+        (v,) = items
+        seen.append(v.shape[0])
+        return {"sq": jnp.where(live[:, None], v * v, -1.0), "n": jnp.sum(v, axis=1)}
+
+    expect = {"sq": jnp.where(alive[..., None], x * x, jnp.inf), "n": jnp.where(alive, jnp.sum(x, -1), jnp.inf)}
+    for blocks in (1, 3, 8):
+        one = lambda v, a, blocks=blocks: cost2go.live_map(fn, (v,), a, jnp.inf, blocks)  # noqa: E731
+        for f, args, want in ((one, (x[0, 0], alive[0, 0]), jax.tree.map(lambda e: e[0, 0], expect)),
+                              (jax.vmap(one), (x[0], alive[0]), jax.tree.map(lambda e: e[0], expect)),
+                              (jax.vmap(jax.vmap(one)), (x, alive), expect)):
+            got = jax.jit(f)(*args)
+            for k in want:
+                np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]))
+    assert 60 // 8 + 1 in seen  # pooled: a block of the whole batch's items
+    none = jax.jit(lambda v, a: cost2go.live_map(fn, (v,), a, 0.0, 4))(x[0, 1], alive[0, 1])
+    assert not np.asarray(none["sq"]).any() and not np.asarray(none["n"]).any()
+
+
 def test_batched_fields_and_probes_equal_one_episode_at_a_time():
     from steam_jax import maps
     from steam_jax.steam import spatial

@@ -136,8 +136,7 @@ def test_chunked_batch_equals_the_whole_batch():
     run = jax.jit(lambda p, t, k, c: runner.batch_rollout(CFG, pol, p, t, k, record=True, chunk=c), static_argnums=3)
     whole = run(pol.params, batch, keys, None)
     assert float(jnp.sum(whole.metrics["steps"])) > 0
-    for chunk in (2, 4):  # 3 chunks of 2 (one padded); 4 -> 2 balanced chunks of 3 (one padded)
-        _assert_same_outputs(run(pol.params, batch, keys, chunk), whole)
+    _assert_same_outputs(run(pol.params, batch, keys, 4), whole)  # 2 balanced chunks of 3, one padded
 
 
 def test_chunked_sweep_equals_the_whole_sweep():

@@ -167,13 +167,17 @@ def _profile(a) -> None:
                 "predict": lambda: predict.predict_paths(o.fields, o.obstacles, o.positions, horizon),
                 "points": lambda: predict.congestion_points(u["paths"], o.active, size, kept, False,
                                                             group, jnp.int32(a.max_steps), size * size),
+                # as the wrapper calls it: each vertex's predecessor, the distance planes made per episode
                 "probes": lambda: spatial.probe(o.obstacles, o.fields, o.positions, o.goals,
                                                 u["points"].agents.reshape(-1), u["points"].cells.reshape(-1, 2),
-                                                jnp.repeat(u["points"].valid, 2), sp.penalty),
+                                                jnp.repeat(u["points"].valid, 2), sp.penalty,
+                                                u["paths"][u["points"].agents, u["points"].h[:, None] - 1].reshape(-1, 2),
+                                                u["planes"]),
                 "fields": lambda: spatial.corrected_fields(o.obstacles, o.goals, o.fields, u["penalties"],
                                                            jnp.where(u["rerouted"], 0, big), m, scfg.corrected_field),
             }
 
+        u = {**u, "planes": jax.jit(jax.vmap(cost2go.distance_planes))(obs.fields)}
         fns = {name: jax.jit(jax.vmap(lambda o, u, name=name: parts(o, u)[name]())) for name in parts(obs, u)}
         fns["update"] = jax.jit(jax.vmap(lambda o: congestion_update(scfg, sp, o)))
         calls = {k: (lambda f=f, k=k: f(obs) if k == "update" else f(obs, u)) for k, f in fns.items()}

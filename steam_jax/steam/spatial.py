@@ -18,6 +18,7 @@ or passed ``J(p) + Lambda``.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax import lax
 
@@ -232,14 +233,17 @@ def corrected_fields(
     order = jnp.argsort(priority, stable=True)[:m]
     wanted = priority < big
     slot_ok = wanted[order]
-    w = 1.0 + pen[order]
-    new = cost2go.weighted_distance_fields(obstacles, goals[order], w, active=slot_ok)
-    if form == "exit":
-        g = goals[order]
-        pen_g = pen[order][jnp.arange(m), g[:, 0], g[:, 1]]
-        new = new + pen[order] - pen_g[:, None, None]  # +inf stays +inf on obstacles
-    elif form != "enter":
+    if form not in ("enter", "exit"):
         raise ValueError(f"unknown corrected field form {form!r}; expected 'enter' or 'exit'")
+
+    def one(obst, g, p, live):
+        f = cost2go.weighted_distance_fields(obst, g[None], 1.0 + p[None], live[None])[0]
+        return f + p - p[g[0], g[1]] if form == "exit" else f  # +inf stays +inf on obstacles
+
+    # only the re-routed slots are solved, a block of them at a time, pooled over a batch's episodes
+    obst = jnp.broadcast_to(obstacles, (m,) + obstacles.shape)
+    new = cost2go.live_map(lambda it, live: jax.vmap(one)(*it, live), (obst, goals[order], pen[order]), slot_ok,
+                           jnp.inf)
     rows = jnp.where(slot_ok, order, n)
     out = fields.at[rows].set(new, mode="drop")
     applied = jnp.zeros((n,), bool).at[rows].set(True, mode="drop")

@@ -27,14 +27,18 @@ def _task(obstacles, starts, goals):
                 goals=jnp.asarray(goals, jnp.int32)[:, None], map_shape=jnp.asarray(np.shape(obstacles), jnp.int32))
 
 
-def _one_update_counters(cfg, obstacles, starts, goals):
-    """Counters of a 3-step episode: one update (at step 0; the next would be at step 5)."""
+def _one_update_counters(cfg, obstacles, starts, goals, steam_params=None):
+    """Counters of a 3-step episode: one update (at step 0; the next would be at step 5). With a
+    list of ``steam_params``, one (counters, diag) per entry, from one compiled rollout."""
     pol = wrap(make_greedy_policy(), cfg)
-    out = jax.jit(lambda t, k: runner.rollout(EnvConfig("soft", "nothing", 3), pol, pol.params, t, k))(
-        _task(obstacles, starts, goals), jax.random.PRNGKey(0))
-    diag = find_diagnostics(out.policy_state)
-    assert int(diag.num_updates) == 1
-    return {k: int(v) for k, v in episode_counters(diag).items()}, diag
+    fn = jax.jit(lambda p, t, k: runner.rollout(EnvConfig("soft", "nothing", 3), pol, p, t, k))
+    out = []
+    for sp in [pol.params["steam"]] if steam_params is None else steam_params:
+        diag = find_diagnostics(fn({**pol.params, "steam": sp}, _task(obstacles, starts, goals),
+                                   jax.random.PRNGKey(0)).policy_state)
+        assert int(diag.num_updates) == 1
+        out.append(({k: int(v) for k, v in episode_counters(diag).items()}, diag))
+    return out[0] if steam_params is None else out
 
 
 def test_counters_of_one_update_by_hand():
@@ -79,8 +83,9 @@ def test_counters_of_one_update_by_hand():
     seen = dataclasses.replace(free, horizon=12)
     c, diag = _one_update_counters(seen, twin, starts, goals)
     assert (c["steam_reroutes"], c["steam_spatial_points"], c["steam_detour"]) == (2, 2, 8)
-    for cost, kept in ((4.0, 0), (5.0, 2)):
-        cc, dd = _one_update_counters(dataclasses.replace(seen, reroute_check=True, conflict_cost=cost), twin, starts, goals)
+    checked = dataclasses.replace(seen, reroute_check=True)
+    costs = [make_params(dataclasses.replace(checked, conflict_cost=cost)) for cost in (4.0, 5.0)]  # traced
+    for (cc, dd), kept in zip(_one_update_counters(checked, twin, starts, goals, costs), (0, 2)):
         assert (cc["steam_reroutes"], cc["steam_reroutes_rejected"]) == (kept, 2 - kept)
         assert np.asarray(dd.rerouted).sum() == kept
     assert cc == c
@@ -88,10 +93,9 @@ def test_counters_of_one_update_by_hand():
     obs = Observation(obstacles=jnp.asarray(twin), positions=jnp.asarray(starts, jnp.int32),
                       goals=jnp.asarray(goals, jnp.int32), fields=cost2go.distance_fields(jnp.asarray(twin), jnp.asarray(goals, jnp.int32)),
                       active=jnp.ones(4, bool), last_actions=jnp.full(4, -1, jnp.int32), step=jnp.int32(0))
-    for cost, same in ((4.0, True), (5.0, False)):
-        checked = dataclasses.replace(seen, reroute_check=True, conflict_cost=cost)
-        u = congestion_update(checked, make_params(checked), obs)  # the traced cost is the params
-        assert np.array_equal(np.asarray(u["fields"]), np.asarray(obs.fields)) == same
+    update = jax.jit(lambda sp: congestion_update(checked, sp, obs)["fields"])
+    for sp, same in zip(costs, (True, False)):
+        assert np.array_equal(np.asarray(update(sp)), np.asarray(obs.fields)) == same
     assert report.steam_warnings([{"algorithm": "a", "env_grid_search": {"num_agents": 4}, "metrics": c}]) == []
 
 
