@@ -3,8 +3,9 @@
     # side by side with a frozen copy of an earlier commit (``git worktree add BASE <rev>``)
     python experiments/bench/steam_speed.py --cells scaling64,scaling20,sweep27 --episodes 32 \
         --baseline-src BASE
-    # where the update's time goes (this version only)
+    # where the update's time goes, and a whole rollout's (this version only)
     python experiments/bench/steam_speed.py --profile --episodes 16
+    python experiments/bench/steam_speed.py --trace --episodes 16 --cells scaling64
 
 Cells (greedy, argmax, soft collisions, ``--max-steps`` 128, STEAM at ``--setting``; E distinct random maps of density 0.3 with
 ``tasks.sample_task`` tasks, as in ``scaling.py``):
@@ -24,6 +25,10 @@ last column says whether every episode's metrics are identical between the two s
 
 ``--curve 16,32,64``: one update's CPU time against its number of congestion points (every buffer
 'auto', so nothing is dropped), more agents on one ``--curve-size`` map.
+
+``--trace``: one batched rollout of each cell under XLA's profiler, each thunk's own time summed by
+the named scope of STEAM's part (``steam_predict``, ``steam_points``, ``steam_probes``,
+``steam_fields``, ``steam_delays``, ``steam_temporal``, ``steam_emergent``) or outside STEAM.
 
 ``--profile``: the parts of one congestion-aware update (prediction, points, probes, corrected fields)
 on the first observation of the cell's episodes, vmapped over them, with the iterations the weighted
@@ -214,6 +219,71 @@ def _profile(a) -> None:
                   f"{(w_it > 8).mean() if w_it.size else 0:.2f}")
 
 
+def _trace(a) -> None:
+    """Where a whole batched rollout's time goes: XLA's profiler over one call, every thunk's own
+    time (its children's subtracted) attributed to the named scope of STEAM's part it belongs to
+    (``steam_predict``, ``steam_probes``, ...; the compiled program's op metadata)."""
+    import collections
+    import glob
+    import gzip
+    import re
+    import tempfile
+
+    import jax
+
+    from steam_jax import runner
+    from steam_jax.env import EnvConfig
+    from steam_jax.policies.greedy import make_greedy_policy
+    from steam_jax.steam import SteamConfig, wrap
+
+    for cell in a.cells:
+        size, agents = CELLS[cell]
+        tb = make_tasks(a.episodes, size, agents)
+        keys = jax.random.split(jax.random.PRNGKey(0), a.episodes)
+        pol = wrap(make_greedy_policy(), SteamConfig(episode_steps=a.max_steps, **_timing.steam_fields(a.setting)))
+        cfg = EnvConfig("soft", "nothing", a.max_steps, 5)
+        fn = jax.jit(lambda p, t, k: runner.batch_rollout(cfg, pol, p, t, k).metrics)
+        jax.block_until_ready(fn(pol.params, tb, keys))
+        with tempfile.TemporaryDirectory() as d:
+            with jax.profiler.trace(d, create_perfetto_trace=True):
+                jax.block_until_ready(fn(pol.params, tb, keys))
+            (path,) = glob.glob(f"{d}/**/*.trace.json.gz", recursive=True)
+            events = [e for e in json.load(gzip.open(path))["traceEvents"] if e.get("ph") == "X"]
+        own = collections.Counter()
+        threads = collections.defaultdict(list)
+        for e in events:
+            threads[(e.get("pid"), e.get("tid"))].append(e)
+        for evs in threads.values():  # nested events on one thread: a parent's own time excludes its children
+            evs.sort(key=lambda e: (e["ts"], -e["dur"]))
+            stack = []
+            for e in evs:
+                while stack and stack[-1]["ts"] + stack[-1]["dur"] <= e["ts"]:
+                    stack.pop()
+                if stack:
+                    stack[-1]["child"] = stack[-1].get("child", 0) + e["dur"]
+                stack.append(e)
+        for e in events:
+            if not e["name"].startswith("$") and "Thunk" not in e["name"]:
+                own[e["name"]] += e["dur"] - e.get("child", 0)
+        scope = {}
+        for line in fn.lower(pol.params, tb, keys).compile().as_text().splitlines():
+            m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = .*?op_name=\"([^\"]*)\"", line)
+            if m:
+                parts = [x for x in m.group(2).split("/") if x.startswith("steam_")]
+                named = [x for x in parts if x != "steam_update"]
+                scope[m.group(1)] = named[-1] if named else ("steam_update (rest)" if parts else "outside STEAM")
+        by = collections.Counter()
+        for name, us in own.items():
+            by[scope.get(name, "no op metadata (copies, scans)")] += us
+        total = sum(by.values())
+        print(f"\n## {cell}: {agents} agents, {size}x{size}, {a.episodes} episodes, one batched rollout of greedy + STEAM; "
+              f"thunk time {total / 1e3:.0f} ms ({len(events)} events)")
+        print("| part | ms | share |")
+        print("|---|---|---|")
+        for k, v in by.most_common():
+            print(f"| {k} | {v / 1e3:.1f} | {v / total:.1%} |")
+
+
 def _curve(a) -> None:
     """One update's cost against the number of congestion points: every buffer 'auto' (nothing
     dropped), more agents on one map size, the first observation of each episode, vmapped."""
@@ -260,6 +330,8 @@ def main(argv=None) -> int:
                     help="STEAM's setting: work = fixed buffers, every re-route kept (_timing.STEAM_WORK, the same work "
                          "in every version); defaults = each source's own SteamConfig() defaults")
     ap.add_argument("--profile", action="store_true", help="the parts of one update (this version only)")
+    ap.add_argument("--trace", action="store_true", help="the parts of one whole batched rollout, from XLA's "
+                    "profiler (this version only)")
     ap.add_argument("--curve", help="comma-separated agent counts: one update's cost against its congestion points")
     ap.add_argument("--curve-size", type=int, default=32, help="map side of --curve (default %(default)s)")
     _timing.add_child_flags(ap)
@@ -269,8 +341,8 @@ def main(argv=None) -> int:
     if a.baseline_src and not (Path(a.baseline_src) / "steam_jax" / "__init__.py").is_file():
         ap.error(f"--baseline-src {a.baseline_src!r} holds no steam_jax package")
     print(_timing.provenance("steam_speed", f"{a.episodes} episodes per cell, {a.max_steps} steps, policy {a.policy}"))
-    if a.profile:
-        _profile(a)
+    if a.profile or a.trace:
+        (_profile if a.profile else _trace)(a)
         return 0
     if a.curve:
         try:

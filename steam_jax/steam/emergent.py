@@ -15,12 +15,14 @@ too (the prototype showed that exempting it freezes argmax policies).
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from steam_jax import cost2go
 from steam_jax.types import Array
 
 
+@jax.named_scope("steam_emergent")  # the profile's parts (steam_speed.py --trace)
 def density_counts(obstacles: Array, positions: Array, active: Array, fields: Array, window: int) -> Array:
     """(N, 5) int32: for each agent i and action a, the number of window neighbours j with C_j(next(p_i, a)) < 0."""
     n, h, w = fields.shape
@@ -46,6 +48,7 @@ def finite_std(logits: Array) -> Array:
     return jnp.sqrt(var)
 
 
+@jax.named_scope("steam_emergent")  # the profile's parts (steam_speed.py --trace)
 def emergent_correction(logits_time: Array, counts: Array, alpha: Array) -> Array:
     """(N, 5) float32 ``-alpha * sigma_i * count_i(a)``."""
     sigma = finite_std(logits_time)

@@ -21,6 +21,7 @@ under 'finish' an agent predicted to arrive at offset h occupies nothing after h
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from flax import struct
 from jax import lax
@@ -64,6 +65,7 @@ class CongestionPoints:
         return self.num_found - self.num_paired
 
 
+@jax.named_scope("steam_predict")  # the profile's parts (steam_speed.py --trace)
 def predict_paths(fields: Array, obstacles: Array, positions: Array, horizon: int, moves: Array | None = None) -> Array:
     """(N, H + 1, 2) int32 predicted cells; ``out[:, 0] = positions`` (static unit weights). ``moves``:
     ``cost2go.greedy_moves(fields, obstacles)`` when the caller holds it (the same paths)."""
@@ -144,6 +146,7 @@ def _num_swap_pairs(slo: Array, shi: Array, splus: Array, sminus: Array) -> Arra
     return jnp.sum(later_plus + later_minus, dtype=jnp.int32)
 
 
+@jax.named_scope("steam_points")  # the profile's parts (steam_speed.py --trace)
 def congestion_points(
     paths: Array,
     active: Array,

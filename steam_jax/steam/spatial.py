@@ -105,6 +105,7 @@ def avoid_set_distance(obstacles: Array, sources: Array, targets: Array, removed
     return jnp.where(found, dist, jnp.inf)
 
 
+@jax.named_scope("steam_probes")  # the profile's parts (steam_speed.py --trace)
 def probe(
     obstacles: Array,
     fields: Array,
@@ -206,6 +207,7 @@ def penalty_weights(num_agents: int, shape, agents: Array, cells: Array, values:
     return pen.reshape(num_agents, h, w)
 
 
+@jax.named_scope("steam_fields")  # the profile's parts (steam_speed.py --trace)
 def corrected_fields(
     obstacles: Array, goals: Array, fields: Array, pen: Array, priority: Array, max_rerouted: int,
     form: str = "enter",

@@ -15,6 +15,7 @@ the correction is 0). Waits and moves that do not approach v are untouched.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from steam_jax import cost2go
@@ -50,6 +51,7 @@ def earliest_points(num_agents: int, agents: Array, h: Array, residual: Array, p
     return has, jnp.where(has, h_min, big), cell
 
 
+@jax.named_scope("steam_delays")  # the profile's parts (steam_speed.py --trace)
 def select_delayed(
     obstacles: Array,
     agents: Array,
@@ -95,6 +97,7 @@ def select_delayed(
     }
 
 
+@jax.named_scope("steam_temporal")  # the profile's parts (steam_speed.py --trace)
 def temporal_correction(
     obstacles: Array,
     positions: Array,
