@@ -287,6 +287,23 @@ def test_staged_while_pools_the_episodes_of_a_vmap():
     np.testing.assert_array_equal(np.asarray(x), np.asarray(limits[0]) * np.asarray([1, 0, 1])[:, None])
 
 
+def test_level_sets_from_distance_planes():
+    # every level of real BFS fields (unreachable cells included, W > 32 for the word carry) equals
+    # the packed comparison of the float field; pad columns are masked by the free cells
+    rng = np.random.default_rng(8)
+    obst = jnp.asarray(rng.random((7, 37)) < 0.3)
+    free = np.argwhere(~np.asarray(obst))
+    goals = jnp.asarray(free[rng.choice(len(free), 5)], jnp.int32)
+    f = cost2go.distance_fields(obst, goals)
+    planes = cost2go.distance_planes(f)
+    assert planes.shape == (5, (7 * 37).bit_length(), 7, 2)
+    rows = jnp.asarray(np.repeat(np.arange(5), 12), jnp.int32)
+    levels = jnp.asarray(np.tile(np.arange(12), 5), jnp.float32)
+    got = cost2go.level_sets(planes, rows, levels) & cost2go.pack_cols(~obst)[None]
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(cost2go.pack_cols(f[rows] == levels[:, None, None])))
+    assert np.isinf(np.asarray(f)).any() and np.asarray(got).any()
+
+
 def test_live_map_computes_the_live_items_only():
     # fn sees blocks of live items (plus padding marked dead); every live item gets fn of its own
     # values, every dead one the fill, unbatched, pooled under one or two vmaps, and with none alive

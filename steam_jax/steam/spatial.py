@@ -27,12 +27,6 @@ from steam_jax.ops import stable_argsort
 from steam_jax.types import Array
 
 
-def _packed_bit(words: Array, cells: Array) -> Array:
-    b = cells.shape[0]
-    w = words[jnp.arange(b), cells[:, 0], cells[:, 1] // 32]
-    return (jnp.right_shift(w, (cells[:, 1] % 32).astype(jnp.uint32)) & 1).astype(bool)
-
-
 def avoid_distance(obstacles: Array, sources: Array, targets: Array, removed: Array, bound: Array) -> Array:
     """Batched unit BFS distance from ``sources`` to ``targets`` on the grid minus one cell per probe.
 
