@@ -269,7 +269,7 @@ def _trace(a) -> None:
         for line in fn.lower(pol.params, tb, keys).compile().as_text().splitlines():
             m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = .*?op_name=\"([^\"]*)\"", line)
             if m:
-                parts = [x for x in m.group(2).split("/") if x.startswith("steam_")]
+                parts = re.findall(r"steam_[a-z_]+", m.group(2))  # scopes, also inside vmap(...) / jit(...)
                 named = [x for x in parts if x != "steam_update"]
                 scope[m.group(1)] = named[-1] if named else ("steam_update (rest)" if parts else "outside STEAM")
         by = collections.Counter()
