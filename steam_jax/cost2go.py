@@ -94,6 +94,12 @@ def dilate4_packed(f: Array) -> Array:
     return vert | left_nbr | right_nbr
 
 
+def _fold_batch(x: Array, batched: bool, axis_size: int) -> Array:
+    """A pooled batching rule's items: (B, M, ...) -> (B * M, ...), an unbatched (M, ...) broadcast first."""
+    x = x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
+    return x.reshape((-1,) + x.shape[2:])
+
+
 def staged_while(step, items, alive: Array, shared=(), shrink: int = 4, stages: int = 2):
     """``while any(alive): items, alive, shared = step(items, alive, shared)``, with the finished items
     dropped from the work as they finish.
@@ -132,10 +138,7 @@ def staged_while(step, items, alive: Array, shared=(), shrink: int = 4, stages: 
             out = jax.vmap(lambda i, a, s: _staged_while(step, i, a, s, shrink, stages), in_axes=axes)(items, alive, shared)
             return out, jax.tree.map(lambda _: True, out)
 
-        def fold(x, b):
-            x = x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
-            return x.reshape((-1,) + x.shape[2:])
-
+        fold = lambda x, b: _fold_batch(x, b, axis_size)  # noqa: E731
         extra = max(0, round(math.log(axis_size, shrink))) if shrink > 1 and axis_size > 1 else 0
         flat, flat_alive, shared = staged_while(step, jax.tree.map(fold, items, items_b), fold(alive, alive_b),
                                                 shared, shrink, stages + extra)
@@ -172,11 +175,7 @@ def live_map(fn, items, alive: Array, fill, blocks: int = 8):
     @run.def_vmap
     def pooled(axis_size, in_batched, items, alive):
         items_b, alive_b = in_batched
-
-        def fold(x, b):
-            x = x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
-            return x.reshape((-1,) + x.shape[2:])
-
+        fold = lambda x, b: _fold_batch(x, b, axis_size)  # noqa: E731
         out = live_map(fn, jax.tree.map(fold, items, items_b), fold(alive, alive_b), fill, blocks)
         out = jax.tree.map(lambda x: x.reshape((axis_size, -1) + x.shape[1:]), out)
         return out, jax.tree.map(lambda _: True, out)
@@ -190,8 +189,8 @@ def _live_map(fn, items, alive: Array, fill, blocks: int):
     order = stable_argsort((~alive).astype(jnp.int32), 2)  # the live items first
     order = jnp.concatenate([order, jnp.full((-(-m // size) * size - m,), order[-1])])
     count = jnp.sum(alive, dtype=jnp.int32)
-    probe = jax.eval_shape(fn, jax.tree.map(lambda x: x[:size], items), alive[:size])
-    out = jax.tree.map(lambda s: jnp.full((m,) + s.shape[1:], fill, s.dtype), probe)
+    shapes = jax.eval_shape(fn, jax.tree.map(lambda x: x[:size], items), alive[:size])
+    out = jax.tree.map(lambda s: jnp.full((m,) + s.shape[1:], fill, s.dtype), shapes)
 
     def body(c):
         j, out = c
