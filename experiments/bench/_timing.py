@@ -6,6 +6,10 @@ provenance line every benchmark prints first.
     t = _timing.measure({"new": lambda: f(x), "old": lambda: g(x)}, repeats=5)
     print(t["new"].wall, t["old"].wall / t["new"].wall)   # median wall s; ratio against the baseline
 
+``profile_parts`` runs a function under XLA's profiler and sums its thunks' time by part (the
+bench scripts that attribute a compiled program's kernels: ``mapf_gpt_profile``, ``steam_speed
+--trace``).
+
 Every call of a measured function ends in ``jax.block_until_ready`` on what it returns. The first
 call of each function (trace, compile and one run) is timed apart as ``compile_s``; then each of
 ``repeats`` rounds calls every function once, in order, so a change in the machine's speed during
@@ -166,6 +170,35 @@ def measure(fns: dict, repeats: int, *, warmup: int = 0, prepare=None, on_round=
         if on_round:
             on_round(r, out)
     return out
+
+
+def profile_parts(fn, args, calls: int, parts_of: dict):
+    """Run ``fn(*args)`` ``calls`` times under jax.profiler -> (part -> wall ms per call, wall s per call,
+    process CPU s per call). ``parts_of``: HLO instruction name -> part (each thunk is named after its
+    instruction; a thunk whose name is not in it is not counted)."""
+    import collections
+    import glob
+    import tempfile
+
+    import jax
+    from jax.profiler import ProfileData
+
+    jax.block_until_ready(fn(*args))  # compiled and warm
+    with tempfile.TemporaryDirectory() as d:
+        jax.profiler.start_trace(d)
+        t0, c0 = time.perf_counter(), time.process_time()
+        for _ in range(calls):
+            jax.block_until_ready(fn(*args))
+        wall, cpu = (time.perf_counter() - t0) / calls, (time.process_time() - c0) / calls
+        jax.profiler.stop_trace()
+        data = ProfileData.from_file(glob.glob(os.path.join(d, "**", "*.xplane.pb"), recursive=True)[0])
+    ms = collections.Counter()
+    for plane in data.planes:
+        for line in plane.lines:
+            for ev in line.events:
+                if ev.name in parts_of:
+                    ms[parts_of[ev.name]] += ev.duration_ns / 1e6 / calls
+    return ms, wall, cpu
 
 
 def ratio(value: float, base: float, fmt: str = "{:.2f}x") -> str:

@@ -26,14 +26,9 @@ BFS fields it reads.
 from __future__ import annotations
 
 import argparse
-import collections
-import glob
-import os
 import re
 import statistics
 import sys
-import tempfile
-import time
 
 import _hlo
 import _timing
@@ -101,30 +96,6 @@ def classify(hlo: str) -> dict:
     return out
 
 
-def trace_forward(fn, args, calls: int, parts_of: dict):
-    """Run ``fn(*args)`` ``calls`` times under jax.profiler -> (part -> wall ms per call, wall s per call,
-    process CPU s per call)."""
-    import jax
-    from jax.profiler import ProfileData
-
-    jax.block_until_ready(fn(*args))  # compiled and warm
-    with tempfile.TemporaryDirectory() as d:
-        jax.profiler.start_trace(d)
-        t0, c0 = time.perf_counter(), time.process_time()
-        for _ in range(calls):
-            jax.block_until_ready(fn(*args))
-        wall, cpu = (time.perf_counter() - t0) / calls, (time.process_time() - c0) / calls
-        jax.profiler.stop_trace()
-        data = ProfileData.from_file(glob.glob(os.path.join(d, "**", "*.xplane.pb"), recursive=True)[0])
-    ms = collections.Counter()
-    for plane in data.planes:
-        for line in plane.lines:
-            for ev in line.events:
-                if ev.name in parts_of:
-                    ms[parts_of[ev.name]] += ev.duration_ns / 1e6 / calls
-    return ms, wall, cpu
-
-
 def gemm_gflops(rounds: int) -> float:
     """GFLOP per CPU-second of a 2048^2 float32 XLA matmul (the attainable dense rate here)."""
     import jax
@@ -151,7 +122,7 @@ def profile_forward(name, a, gemm):
     toks = jnp.asarray(np.random.default_rng(1).integers(0, cfg.vocab_size, (a.batch, cfg.block_size)), jnp.int32)
     fn = jax.jit(lambda p, x: gpt.apply(cfg, p, x, chunk_size=a.chunk, dtype=a.dtype))
     hlo = fn.lower(params, toks).compile().as_text()
-    ms, wall, cpu = trace_forward(fn, (params, toks), a.calls, classify(hlo))
+    ms, wall, cpu = _timing.profile_parts(fn, (params, toks), a.calls, classify(hlo))
     scale = cpu / wall  # the CPU share the traced calls got
     per_seq = {k: v * scale / a.batch for k, v in ms.items()}
     per_seq["lax.map and launch (outside every thunk)"] = max(wall * 1e3 - sum(ms.values()), 0.0) * scale / a.batch

@@ -220,17 +220,15 @@ def _profile(a) -> None:
 
 
 def _trace(a) -> None:
-    """Where a whole batched rollout's time goes: XLA's profiler over one call, every thunk's own
-    time (its children's subtracted) attributed to the named scope of STEAM's part it belongs to
-    (``steam_predict``, ``steam_probes``, ...; the compiled program's op metadata)."""
-    import collections
-    import glob
-    import gzip
+    """Where a whole batched rollout's time goes: XLA's profiler over one call, the time of every
+    kernel thunk (loops and calls, which hold others, are not counted) attributed to the named scope of
+    STEAM's part it belongs to (``steam_predict``, ``steam_probes``, ...; the op metadata of the
+    compiled program, read with ``_hlo``)."""
     import re
-    import tempfile
 
     import jax
 
+    import _hlo
     from steam_jax import runner
     from steam_jax.env import EnvConfig
     from steam_jax.policies.greedy import make_greedy_policy
@@ -243,45 +241,22 @@ def _trace(a) -> None:
         pol = wrap(make_greedy_policy(), SteamConfig(episode_steps=a.max_steps, **_timing.steam_fields(a.setting)))
         cfg = EnvConfig("soft", "nothing", a.max_steps, 5)
         fn = jax.jit(lambda p, t, k: runner.batch_rollout(cfg, pol, p, t, k).metrics)
-        jax.block_until_ready(fn(pol.params, tb, keys))
-        with tempfile.TemporaryDirectory() as d:
-            with jax.profiler.trace(d, create_perfetto_trace=True):
-                jax.block_until_ready(fn(pol.params, tb, keys))
-            (path,) = glob.glob(f"{d}/**/*.trace.json.gz", recursive=True)
-            events = [e for e in json.load(gzip.open(path))["traceEvents"] if e.get("ph") == "X"]
-        own = collections.Counter()
-        threads = collections.defaultdict(list)
-        for e in events:
-            threads[(e.get("pid"), e.get("tid"))].append(e)
-        for evs in threads.values():  # nested events on one thread: a parent's own time excludes its children
-            evs.sort(key=lambda e: (e["ts"], -e["dur"]))
-            stack = []
-            for e in evs:
-                while stack and stack[-1]["ts"] + stack[-1]["dur"] <= e["ts"]:
-                    stack.pop()
-                if stack:
-                    stack[-1]["child"] = stack[-1].get("child", 0) + e["dur"]
-                stack.append(e)
-        for e in events:
-            if not e["name"].startswith("$") and "Thunk" not in e["name"]:
-                own[e["name"]] += e["dur"] - e.get("child", 0)
-        scope = {}
-        for line in fn.lower(pol.params, tb, keys).compile().as_text().splitlines():
-            m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = .*?op_name=\"([^\"]*)\"", line)
-            if m:
-                parts = re.findall(r"steam_[a-z_]+", m.group(2))  # scopes, also inside vmap(...) / jit(...)
-                named = [x for x in parts if x != "steam_update"]
-                scope[m.group(1)] = named[-1] if named else ("steam_update (rest)" if parts else "outside STEAM")
-        by = collections.Counter()
-        for name, us in own.items():
-            by[scope.get(name, "no op metadata (copies, scans)")] += us
-        total = sum(by.values())
+        comps, _ = _hlo.parse(fn.lower(pol.params, tb, keys).compile().as_text())
+        parts_of = {}
+        for ins in (i for instrs in comps.values() for i in instrs if i.op not in ("while", "conditional", "call")):
+            meta = re.search(r'op_name="([^"]*)"', ins.attrs)
+            scopes = re.findall(r"steam_[a-z_]+", meta.group(1)) if meta else []  # also inside vmap(...)
+            named = [x for x in scopes if x != "steam_update"]
+            parts_of[ins.name] = (named[-1] if named else "steam_update (rest)" if scopes
+                                  else "outside STEAM" if meta else "no op metadata (copies, scans)")
+        ms, _, _ = _timing.profile_parts(fn, (pol.params, tb, keys), 1, parts_of)
+        total = sum(ms.values())
         print(f"\n## {cell}: {agents} agents, {size}x{size}, {a.episodes} episodes, one batched rollout of greedy + STEAM; "
-              f"thunk time {total / 1e3:.0f} ms ({len(events)} events)")
+              f"kernel thunk time {total:.0f} ms")
         print("| part | ms | share |")
         print("|---|---|---|")
-        for k, v in by.most_common():
-            print(f"| {k} | {v / 1e3:.1f} | {v / total:.1%} |")
+        for k, v in ms.most_common():
+            print(f"| {k} | {v:.1f} | {v / total:.1%} |")
 
 
 def _curve(a) -> None:
