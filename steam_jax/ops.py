@@ -3,6 +3,7 @@ and the guard that runs costly work only when some episode of a batch needs it."
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Callable
 
 import jax
@@ -63,3 +64,27 @@ def at_most_once(pred: Array, fn: Callable[..., Any], carry: Any, *operands: Any
     out = lax.while_loop(lambda c: c[0], body, (jnp.asarray(pred, bool), carry))[1]
     leaves, tree = jax.tree_util.tree_flatten(out)
     return tree.unflatten([c if p else o for o, c, p in zip(leaves, jax.tree_util.tree_leaves(carry), passed)])
+
+
+def held_leaves(tree: Any) -> Any:
+    """``tree`` with every leaf replaced by a Python bool: True for a leaf under an attribute that its
+    node's class names in ``held_fields`` (a ``ClassVar`` tuple of attribute names).
+
+    A held attribute is one that changes only inside an update that needs an active agent (STEAM's
+    corrected fields: ``SteamState.held_fields``). The batched runner shows a finished episode's step
+    an observation without active agents, so such a leaf comes back unchanged there and needs no
+    per-episode select against the finished episodes (``runner._batched_episodes``)."""
+
+    def holder(x):
+        return isinstance(getattr(type(x), "held_fields", None), tuple)
+
+    def mark(x, held):
+        if not holder(x):
+            return held
+        return x.replace(**{f.name: visit(getattr(x, f.name), held or f.name in type(x).held_fields)
+                            for f in dataclasses.fields(x) if f.metadata.get("pytree_node", True)})
+
+    def visit(x, held):
+        return jax.tree_util.tree_map(lambda y: mark(y, held), x, is_leaf=holder)
+
+    return visit(tree, False)

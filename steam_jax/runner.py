@@ -233,7 +233,10 @@ class _Episode:
 
     def step(self, params, c: RolloutCarry) -> RolloutCarry:
         state = c.env_state
+        # a finished episode (stepped only beside running ones in a batch, its result dropped) shows
+        # no active agent, so a policy's held state stays as it is (ops.held_leaves)
         obs = observation(state, c.fields, c.last_actions)
+        obs = obs.replace(active=obs.active & ~state.done)
         actions, pstate, new_fstates, key = decide(self.policy, params, c.policy_state, self.filters, self.filter_params,
                                                    c.filter_states, obs, c.key, self.action_mode, self.temperature)
         new_state, info = env.step(self.env_config, state, actions)
@@ -376,10 +379,11 @@ def _batched_episodes(env_config, policy, params, tasks, keys, params_axis, *, g
         def body(c):
             new = step(params, c)
             done = c.env_state.done
-            # a leaf the step passes through unchanged (the same traced value) needs no select
+            # a leaf the step passes through unchanged (the same traced value) needs no select, nor does
+            # a held one (ops.held_leaves): a finished episode's step sees no active agent
             return jax.tree_util.tree_map(
-                lambda n, o: n if n is o else jnp.where(done.reshape(done.shape + (1,) * (jnp.ndim(n) - done.ndim)), o, n),
-                new, c)
+                lambda n, o, h: n if (n is o or h) else jnp.where(done.reshape(done.shape + (1,) * (jnp.ndim(n) - done.ndim)), o, n),
+                new, c, ops.held_leaves(new))
 
         carry = lax.while_loop(lambda c: jnp.any(~c.env_state.done), body, init(params, tasks, keys))
         return finish(carry)

@@ -65,3 +65,25 @@ def test_at_most_once_returns_the_carrys_own_leaves_that_fn_passes_through():
     assert seen == {"kept": True, "changed": False}
     np.testing.assert_array_equal(np.asarray(out["changed"]), [1.0, 0.0, 1.0, 0.0])
     np.testing.assert_array_equal(np.asarray(out["kept"]), np.arange(4.0))
+
+
+def test_held_leaves_marks_the_named_attributes_at_any_depth():
+    """``held_leaves``: True exactly for the leaves under a node's ``held_fields``, nested inside plain
+    containers and inside another holder's held or unheld attributes."""
+    from typing import Any, ClassVar
+
+    from flax import struct
+
+    @struct.dataclass
+    class Holder:
+        held_fields: ClassVar[tuple] = ("big",)
+        big: Any
+        small: Any
+
+    inner = Holder(big=jnp.zeros(3), small=(jnp.zeros(1), None))
+    tree = {"a": jnp.ones(2), "h": Holder(big={"x": jnp.ones(4), "y": inner}, small=inner)}
+    marks = ops.held_leaves(tree)
+    assert marks["a"] is False
+    assert marks["h"].big["x"] is True and marks["h"].big["y"].big is True and marks["h"].big["y"].small == (True, None)
+    assert marks["h"].small.big is True and marks["h"].small.small == (False, None)
+    assert jax.tree_util.tree_structure(marks) == jax.tree_util.tree_structure(tree)

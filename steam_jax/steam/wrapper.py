@@ -21,7 +21,7 @@ With every module off, ``apply`` is the inner policy's ``apply`` (bit-identical 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -112,7 +112,13 @@ class SteamState:
         probes cut level sets from: computed once per episode, since goals never change outside
         ``on_target='restart'`` (``None`` there, when neither spatial nor temporal is on, and planes
         when no probe runs).
+
+    ``fields`` and ``vfields`` are held (``ops.held_leaves``): only an update changes them, and an
+    update needs an active agent, so the batched runner keeps them without a per-step select.
     """
+
+    #: change only in an update, which needs an active agent (``ops.held_leaves``)
+    held_fields: ClassVar[tuple] = ("fields", "vfields")
 
     inner: Any
     next_update: Array
@@ -371,7 +377,9 @@ def wrap(policy: Policy, steam_config: SteamConfig | None = None) -> Policy:
             return logits, state.replace(inner=inner_state)
 
         if cfg.needs_update:
-            due = obs.step >= state.next_update
+            # without an active agent there is nothing to correct: a finished episode of a batch
+            # (the runner shows it no active agent) never triggers the update, so the held fields stay
+            due = (obs.step >= state.next_update) & jnp.any(obs.active)
 
             state = ops.at_most_once(due, lambda st, o: _apply_update(cfg, sparams, st, o), state, obs,
                                      name="steam_update")

@@ -130,6 +130,24 @@ def test_vmap_over_episodes_equals_loop(tasks, greedy):
     assert int(np.sum(out.policy_state.diag.total_points)) > 0
 
 
+def test_batched_episodes_that_finish_early_keep_their_whole_state():
+    """Episodes of one batch that finish at different steps, one of them at a step where its update
+    is due: the batch's final policy state (held corrected fields included, which the batched loop
+    does not select against finished episodes) is each episode's own, leaf for leaf."""
+    cfg = env.EnvConfig(on_target="finish", max_episode_steps=40)
+    pol = wrap(make_greedy_policy(), SteamConfig(on_target="finish", max_points=32, episode_steps=40))
+    ts = [random_task(s, n=6, size=8, density=0.15) for s in range(24)]
+    keys = jax.random.split(jax.random.PRNGKey(3), len(ts))
+    out = jax.jit(partial(runner.batch_rollout, cfg, pol, chunk=None))(pol.params, jax.tree.map(lambda *x: jnp.stack(x), *ts), keys)
+    steps = np.asarray(out.metrics["steps"]).astype(int)
+    assert len(set(steps)) > 1 and any(s < 40 and s % 5 == 0 for s in steps), steps
+    assert int(np.sum(out.policy_state.diag.total_rerouted)) > 0  # the held fields were corrected
+    single = jax.jit(partial(runner.rollout, cfg, pol))
+    for b, t in enumerate(ts):
+        o = single(pol.params, t, keys[b])
+        chex.assert_trees_all_equal(jax.tree.map(lambda x: x[b], out.policy_state), o.policy_state)
+
+
 def test_params_are_traced_and_vmappable(tasks, greedy):
     pol = wrap(greedy, SteamConfig(spatial=False, temporal=False))
     t = tasks[2]
