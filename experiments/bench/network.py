@@ -286,7 +286,7 @@ def _p2_net(spec, out):
 
     base = _p2_train_config(spec)
     groups0, acts, labs, vals = _p2_lane_inputs(spec, base)
-    _, maps, vecs, lab, mask, carry0 = jax.jit(lambda g, a, lb, v: tr._sequences(base.replay_on_target, g, a, lb, v))(
+    _, maps, vecs, lab, mask, carry0, _ = jax.jit(lambda g, a, lb, v: tr._sequences(base.replay_on_target, g, a, lb, v))(
         groups0, acts, labs, vals)
     fns, state = {}, {}
     for dt in P2_DTYPES:

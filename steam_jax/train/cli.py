@@ -299,14 +299,16 @@ PRIMAL2_DATA_HELP = {"world_min": "PRIMAL2 world size range (inclusive)", "densi
                      "max_agent_fraction": "at most this share of a map's free cells holds agents",
                      "map_seed_offset": "episode j uses seeds [offset, j]; use a different offset for a validation set",
                      "time_limit": "expert seconds per episode", "refine_iters": "LNS iterations after LaCAM (0 = none)"}
-PRIMAL2_TRAIN_FIELDS = ("lanes", "chunk_len", "replay_on_target", "optimizer", "lr", "warmup_steps", "lr_decay",
+PRIMAL2_TRAIN_FIELDS = ("lanes", "chunk_len", "replay_on_target", "optimizer", "lr", "warmup_steps", "lr_decay", "interaction_weight",
                         "grad_clip", "max_steps", "dtype", "data_seed", "param_seed", "val_every_s", "val_episodes",
                         "val_agents", "val_world", "val_max_steps", "val_on_target", "ckpt_every_s")
 PRIMAL2_TRAIN_HELP = {
     "lanes": "agents x lanes per group, e.g. 8x2,16x1,32x1,64x1 (the default)",
     "chunk_len": "truncated-BPTT chunk length T",
     "replay_on_target": "replay the plans with arrived agents leaving the map (finish) or staying on their goals",
-    "lr_decay": "lr / sqrt(1 + decay * step)", "val_every_s": "closed-loop validation period (<= 0: off)"}
+    "lr_decay": "lr / sqrt(1 + decay * step)",
+    "interaction_weight": "loss weight of steps whose expert label does not lower the unit cost-to-go (1 = plain mean)",
+    "val_every_s": "closed-loop validation period (<= 0: off)"}
 
 
 @_command

@@ -19,7 +19,12 @@ Lanes of the same N are vmapped; the groups of different N are a static loop ins
 
 **Loss.** Mean over valid (agent, step) pairs of the cross-entropy of the softmax over PRIMAL2's 5
 logits against the expert action (mapped POGEMA -> PRIMAL2 order). The official Keras loss clips
-probabilities at 1e-7; here ``log_softmax`` is used unclipped (equal wherever p > 1e-7).
+probabilities at 1e-7; here ``log_softmax`` is used unclipped (equal wherever p > 1e-7). With
+``interaction_weight`` w != 1 it is the weighted mean, ``sum(v * nll) / sum(v)``, where ``v = w`` on an
+*interaction step* and 1 elsewhere: a step whose expert label does not lower the agent's unit
+cost-to-go (a wait, a yield or a detour off every shortest path; on an open map the expert only does
+that because of other agents). The share of such steps is logged as ``inter``; the validation loss
+stays the plain mean, so runs of different weights compare on it.
 
 **Optimiser.** ``clip_by_global_norm(grad_clip)`` then Nadam (PRIMAL2's) or Adam, learning rate
 ``lr * min(1, (step + 1) / warmup_steps) / sqrt(1 + lr_decay * step)`` (PRIMAL2's schedule form, with
@@ -117,6 +122,7 @@ class Primal2TrainConfig(core.RunConfig, lr=2e-4, grad_clip=10.0):
     val_max_steps: int = 256  # episode length
     val_on_target: str = "finish"  # arrived agents leave the map ('finish') or stay on their goals ('nothing')
     val_seed: int = 1_000_000  # maze i is generated from seed val_seed + i; PRNG seed of its task and rollout
+    interaction_weight: float = 1.0  # loss weight of an interaction step (module docstring); 1 = the plain mean
 
     def __post_init__(self):
         super().__post_init__()
@@ -132,7 +138,7 @@ class Primal2TrainConfig(core.RunConfig, lr=2e-4, grad_clip=10.0):
         check_at_least(self, 1, ("chunk_len", "max_steps", "val_episodes", "val_agents", "val_max_steps"))
         check_at_least(self, 0, ("warmup_steps", "lr_decay"))
         check_at_least(self, 6, ("val_world",))
-        check_positive(self, ("lr", "grad_clip"))
+        check_positive(self, ("lr", "grad_clip", "interaction_weight"))
         check_choice(self, "replay_on_target", ("finish", "nothing"))
         check_choice(self, "optimizer", ("nadam", "adam"))
         check_choice(self, "val_on_target", ("nothing", "finish"))
@@ -199,49 +205,54 @@ def _set_lane(group: LaneState, index, lane: LaneState) -> LaneState:
     return jax.tree_util.tree_map(lambda a, v: a.at[index].set(v), group, lane)
 
 
-def _chunk_observations(on_target: str, lane: LaneState, actions):
+def _chunk_observations(on_target: str, lane: LaneState, actions, labels):
     """Replay ``actions`` (T, N) from the lane's state, observing before each step (as the runner
     does) -> (lane after T steps, maps (T, N, 11, 11, 11), vectors (T, N, 3), active (T, N) before
-    each step)."""
-    from steam_jax import env, runner
+    each step, interaction (T, N): the label ``labels`` (T, N) does not lower the unit cost-to-go)."""
+    from steam_jax import cost2go, env, runner
     from steam_jax.policies.primal2.policy import observe_step
 
     cfg = _replay_config(on_target)
     n = actions.shape[1]
 
-    def body(c, a_t):
+    def body(c, xs):
         st, ps = c
+        a_t, l_t = xs
         obs = runner.observation(st, lane.fields, jnp.zeros((n,), jnp.int32))
         maps, vec, ps = observe_step(obs, ps)
         active = st.active & ~st.done
+        j = cost2go.field_at(lane.fields, cost2go.next_cells(st.obstacles, st.positions))  # (N, 5)
+        inter = jnp.take_along_axis(j, l_t[:, None], axis=1)[:, 0] >= j[:, 0]
         st, _ = env.step(cfg, st, a_t)
-        return (st, ps), (maps, vec, active)
+        return (st, ps), (maps, vec, active, inter)
 
-    (st, ps), (maps, vec, active) = lax.scan(body, (lane.env, lane.policy), actions)
-    return lane.replace(env=st, policy=ps), maps, vec, active
+    (st, ps), (maps, vec, active, inter) = lax.scan(body, (lane.env, lane.policy), (actions, labels))
+    return lane.replace(env=st, policy=ps), maps, vec, active, inter
 
 
 def _sequences(on_target, groups, actions, labels, valid):
     """Observe every group's chunk and flatten (lane, agent) into sequences.
 
     Returns (groups after the chunk, maps (B, T, ...), vectors (B, T, 3), labels (B, T) PRIMAL2 order,
-    mask (B, T) bool: a step of the plan and the agent still on the map, carry (c, h) each (B, 512))."""
+    mask (B, T) bool: a step of the plan and the agent still on the map, carry (c, h) each (B, 512),
+    interaction (B, T) bool: the label does not lower the agent's unit cost-to-go)."""
     from steam_jax.policies.primal2.policy import to_primal2_actions
 
-    new_groups, ms, vs, ls, ks, cs, hs = [], [], [], [], [], [], []
+    new_groups, ms, vs, ls, ks, cs, hs, its = [], [], [], [], [], [], [], []
     for g, a, lab, val in zip(groups, actions, labels, valid):
-        g2, maps, vec, act = jax.vmap(partial(_chunk_observations, on_target))(g, a)  # (L, T, N, ...)
+        g2, maps, vec, act, inter = jax.vmap(partial(_chunk_observations, on_target))(g, a, lab)  # (L, T, N, ...)
         l_, t_, n_ = a.shape
         new_groups.append(g2)
         ms.append(jnp.swapaxes(maps, 1, 2).reshape((l_ * n_, t_) + maps.shape[3:]))
         vs.append(jnp.swapaxes(vec, 1, 2).reshape(l_ * n_, t_, 3))
         ls.append(jnp.swapaxes(to_primal2_actions(lab), 1, 2).reshape(l_ * n_, t_))
         ks.append((val[:, None, :] & jnp.swapaxes(act, 1, 2)).reshape(l_ * n_, t_))
+        its.append(jnp.swapaxes(inter, 1, 2).reshape(l_ * n_, t_))
         c, h = g.policy.carry  # the state before the chunk
         cs.append(c.reshape(l_ * n_, -1))
         hs.append(h.reshape(l_ * n_, -1))
     cat = lambda xs: jnp.concatenate(xs, axis=0)
-    return new_groups, cat(ms), cat(vs), cat(ls), cat(ks), (cat(cs), cat(hs))
+    return new_groups, cat(ms), cat(vs), cat(ls), cat(ks), (cat(cs), cat(hs)), cat(its)
 
 
 def _split_carry(groups, carry):
@@ -277,16 +288,23 @@ def _make_train_step(cfg: Primal2TrainConfig):
     opt = make_optimizer(cfg)
 
     def step(params, opt_state, groups, actions, labels, valid):
-        groups, maps, vecs, labs, mask, carry0 = _sequences(cfg.replay_on_target, groups, actions, labels, valid)
+        groups, maps, vecs, labs, mask, carry0, inter = _sequences(cfg.replay_on_target, groups, actions, labels, valid)
         count = jnp.maximum(jnp.sum(mask), 1)
+        inter = inter & mask
+        if cfg.interaction_weight == 1.0:  # static: the plain mean, unchanged
+            weights, total = None, count
+        else:
+            weights = jnp.where(inter, jnp.float32(cfg.interaction_weight), 1.0)
+            total = jnp.maximum(jnp.sum(jnp.where(mask, weights, 0.0)), 1.0)
 
         def loss_fn(p):
             nll, correct, carry = _nll(cfg.dtype, p, maps, vecs, labs, mask, carry0)
-            return jnp.sum(nll) / count, ({"acc": jnp.sum(correct) / count}, carry)
+            loss = jnp.sum(nll if weights is None else weights * nll) / total
+            return loss, ({"acc": jnp.sum(correct) / count}, carry)
 
         params, opt_state, carry, m = core.optimizer_step(opt, loss_fn, params, opt_state)
         groups = _split_carry(groups, jax.lax.stop_gradient(carry))
-        return params, opt_state, tuple(groups), {**m, "valid": jnp.sum(mask)}
+        return params, opt_state, tuple(groups), {**m, "valid": jnp.sum(mask), "inter": jnp.sum(inter) / count}
 
     return jax.jit(step, donate_argnums=(0, 1, 2))
 
@@ -294,7 +312,7 @@ def _make_train_step(cfg: Primal2TrainConfig):
 @functools.lru_cache(maxsize=8)
 def _make_eval_step(dtype: str, on_target: str):
     def step(params, groups, actions, labels, valid):
-        groups, maps, vecs, labs, mask, carry0 = _sequences(on_target, groups, actions, labels, valid)
+        groups, maps, vecs, labs, mask, carry0, _ = _sequences(on_target, groups, actions, labels, valid)
         nll, correct, carry = _nll(dtype, params, maps, vecs, labs, mask, carry0)
         return tuple(_split_carry(groups, carry)), jnp.sum(nll), jnp.sum(correct), jnp.sum(mask)
 

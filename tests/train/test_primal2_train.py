@@ -254,9 +254,45 @@ def test_finish_replay_masks_agents_after_their_first_arrival(dataset):
     for mode, expect in (("finish", want), ("nothing", np.ones_like(want))):
         lane = jax.tree_util.tree_map(lambda x: x[None], tr.lane_init(ep, mode))
         a = jnp.asarray(ep["actions"][None], jnp.int32)
-        _, _, _, _, mask, _ = jax.jit(tr._sequences, static_argnums=0)(
+        _, _, _, _, mask, _, _ = jax.jit(tr._sequences, static_argnums=0)(
             mode, (lane,), (a,), (a,), (jnp.ones((1, t_len), bool),))
         np.testing.assert_array_equal(np.asarray(mask).reshape(n, t_len).T, expect)
+
+
+def test_interaction_steps_and_their_loss_weight(dataset):
+    """An interaction step is one whose label does not lower the agent's unit cost-to-go along the
+    replayed plan (J(p_{t+1}) >= J(p_t) when the label is the move made); with interaction_weight w the
+    train loss is sum(v * nll) / sum(v), v = w there and 1 elsewhere, and w = 1 is the plain mean."""
+    from steam_jax import cost2go
+
+    eps = pd.load_episodes(dataset[0])
+    ep = eps.episode(0)
+    t_len, n = ep["actions"].shape
+    paths = ep["starts"] + np.concatenate([np.zeros((1, n, 2), int), np.cumsum(MOVES_NP[ep["actions"]], 0)])
+    j = np.asarray(cost2go.distance_fields(jnp.asarray(ep["obstacles"]), jnp.asarray(ep["goals"], jnp.int32)))
+    jp = j[np.arange(n)[None, :], paths[..., 0], paths[..., 1]]  # (T + 1, N)
+    want = jp[1:] >= jp[:-1]
+    lane = jax.tree_util.tree_map(lambda x: x[None], tr.lane_init(ep, "nothing"))
+    a = jnp.asarray(ep["actions"][None], jnp.int32)
+    seq = jax.jit(tr._sequences, static_argnums=0)("nothing", (lane,), (a,), (a,), (jnp.ones((1, t_len), bool),))
+    _, maps, vecs, labs, mask, carry0, inter = seq
+    np.testing.assert_array_equal(np.asarray(inter).reshape(n, t_len).T, want)
+    assert 0 < want.sum() < want.size  # the plan both waits or yields and makes progress
+
+    from steam_jax.policies.primal2.network import init_params
+
+    params = init_params(jax.random.PRNGKey(0))
+    nll = np.asarray(tr._nll("float32", params, maps, vecs, labs, mask, carry0)[0], np.float64)
+    m, it = np.asarray(mask), np.asarray(inter) & np.asarray(mask)
+    for w in (1.0, 3.0):
+        cfg = tr.Primal2TrainConfig(**{**TRAIN, "lanes": ((n, 1),), "chunk_len": t_len, "interaction_weight": w,
+                                       "replay_on_target": "nothing"})
+        opt_state = tr.make_optimizer(cfg).init(params)
+        fresh = jax.tree_util.tree_map(jnp.array, (params, lane))  # the step donates both
+        *_, metrics = tr.make_train_step(cfg)(fresh[0], opt_state, (fresh[1],), (a,), (a,), (jnp.ones((1, t_len), bool),))
+        v = np.where(it, w, 1.0) * m
+        np.testing.assert_allclose(float(metrics["loss"]), (v * nll).sum() / v.sum(), rtol=1e-5)
+        assert float(metrics["inter"]) == pytest.approx(it.sum() / m.sum())
 
 
 def test_validation_rows(dataset, tmp_path):
