@@ -481,6 +481,50 @@ def test_zero_penalty_reroutes_are_not_recomputed_and_keep_the_same_fields():
     np.testing.assert_array_equal(np.asarray(ref), np.asarray(u["fields"]))
 
 
+def test_update_keeps_the_reroutes_that_pay_in_the_prediction():
+    """The update's re-route check composed by hand: ``corrected_fields`` from ``penalty_weights``
+    with 6 slots, all paths predicted again from the corrected fields, a re-route kept iff
+    ``conflict_cost * (points before - after) > arrival after - before``, else the static field; bit
+    for bit, with re-routes kept, rejected and dropped over three conflict costs."""
+    n = 40
+    obs = _dense_obs(1, 14, n)
+    cfg = SteamConfig(max_points=48, max_rerouted=6, horizon=16)
+    k, group, m, _ = cfg.sizes(n)
+    seen = {"kept": 0, "rejected": 0, "dropped": 0}
+    for cost in (0.5, 2.0, 16.0):
+        sp = make_params(cfg).replace(conflict_cost=jnp.float32(cost))
+        u = jax.jit(lambda o, p: congestion_update(cfg, p, o))(obs, sp)
+        pt, agent, det = (np.asarray(u[x]) for x in ("point_spatial", "point_agent", "point_detour"))
+        vals = np.asarray(spatial.phi(jnp.asarray(det), sp.phi_scale, cfg.phi) + sp.tie_margin)
+        priority = np.full(n, np.iinfo(np.int32).max, np.int32)
+        for i in np.flatnonzero(pt & (vals > 0))[::-1]:  # each agent's earliest weighing point
+            priority[agent[i]] = i
+        fields, applied, dropped = spatial.corrected_fields(obs.obstacles, obs.goals, obs.fields, u["penalties"],
+                                                            jnp.asarray(priority), min(n, k, m), cfg.corrected_field)
+        in_points = obs.active & ~u["parked"]
+
+        def points(paths):
+            return predict.congestion_points(paths, in_points, 14, k, cfg.detect_swaps, group, None, 14 * 14, None)
+
+        def per_agent(pts):
+            rows = np.where(np.asarray(pts.valid)[:, None], np.asarray(pts.agents), n).reshape(-1)
+            return np.bincount(rows, minlength=n + 1)[:n]
+
+        paths = u["paths"]
+        again = paths_jit(fields, obs.obstacles, obs.positions, 16)
+        longer = np.asarray(predict.arrival_offsets(again, obs.goals) - predict.arrival_offsets(paths, obs.goals))
+        saved = per_agent(u["points"]) - per_agent(points(again))
+        keep = np.asarray(applied) & (cost * saved > longer)
+        np.testing.assert_array_equal(np.asarray(u["rerouted"]), keep)
+        np.testing.assert_array_equal(np.asarray(u["rejected"]), np.asarray(applied) & ~keep)
+        np.testing.assert_array_equal(np.asarray(u["fields"]), np.where(keep[:, None, None], fields, obs.fields))
+        assert int(u["rerouted_dropped"]) == int(dropped)
+        seen["kept"] += keep.sum()
+        seen["rejected"] += (np.asarray(applied) & ~keep).sum()
+        seen["dropped"] += int(dropped)
+    assert seen["kept"] and seen["rejected"] and seen["dropped"]
+
+
 def _dense_obs(seed, size, n, steps=128):
     from steam_jax import env, maps, runner, tasks
 
