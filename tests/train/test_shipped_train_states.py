@@ -65,7 +65,11 @@ def test_shipped_mapf_gpt_train_state_loads_and_resumes(tmp_path):
 def test_shipped_primal2_train_state_loads_and_resumes(tmp_path):
     raw = _raw(PRIMAL2_STATE)
     cfg, params, opt_state, step, cursor, dynamic, extra = tr.load_train_state(PRIMAL2_STATE)
-    assert cfg.to_dict() == raw["train_config"] and step == raw["step"] == 1283
+    # a field added since the state was written (interaction_weight) loads at its default, which is
+    # what that run trained with
+    stored = cfg.to_dict()
+    assert {k: stored[k] for k in raw["train_config"]} == raw["train_config"] and step == raw["step"] == 1283
+    assert set(stored) - set(raw["train_config"]) == {"interaction_weight"} and cfg.interaction_weight == 1.0
     assert cfg.lanes == ((8, 2), (16, 1), (32, 1), (64, 1)) and cursor == json.loads(raw["cursor"])
     assert sorted(dynamic) == ["0", "1", "2", "3"] and extra == json.loads(raw["extra"])
     _same_leaves(params, raw["params"])
