@@ -490,10 +490,11 @@ def test_update_keeps_the_reroutes_that_pay_in_the_prediction():
     obs = _dense_obs(1, 14, n)
     cfg = SteamConfig(max_points=48, max_rerouted=6, horizon=16)
     k, group, m, _ = cfg.sizes(n)
+    update = jax.jit(lambda o, p: congestion_update(cfg, p, o))  # conflict_cost is traced: one compile
     seen = {"kept": 0, "rejected": 0, "dropped": 0}
     for cost in (0.5, 2.0, 16.0):
         sp = make_params(cfg).replace(conflict_cost=jnp.float32(cost))
-        u = jax.jit(lambda o, p: congestion_update(cfg, p, o))(obs, sp)
+        u = update(obs, sp)
         pt, agent, det = (np.asarray(u[x]) for x in ("point_spatial", "point_agent", "point_detour"))
         vals = np.asarray(spatial.phi(jnp.asarray(det), sp.phi_scale, cfg.phi) + sp.tie_margin)
         priority = np.full(n, np.iinfo(np.int32).max, np.int32)
