@@ -149,57 +149,84 @@ def staged_while(step, items, alive: Array, shared=(), shrink: int = 4, stages: 
     return run(items, alive, shared)
 
 
-def live_map(fn, items, alive: Array, fill, blocks: int = 8):
-    """``fn`` on the live items only: ``out[i] = fn(items, alive)[i]`` where ``alive[i]``, ``fill``
-    elsewhere, computed on blocks of ``M / blocks`` live items at a time (gathered, live first).
+def live_map(fn, shared, tables, rows: Array, alive: Array, out, dest: Array, blocks: int = 8):
+    """``fn`` on the live items only, each result written straight into row ``dest[i]`` of ``out``;
+    the items are gathered from row tables a block of ``M / blocks`` live items at a time.
 
     Args:
-      fn: ``(items, alive) -> outputs`` on M' items (any M'), each output with a leading item axis; it
-        must treat the items independently and read nothing but its arguments. A block's padding comes
-        with ``alive`` False (its outputs are dropped).
-      items: pytree of arrays with a leading item axis M. alive: (M,) bool.
-      fill: the value of every output of a dead item.
-      blocks: static; the block holds ``ceil(M / blocks)`` items, and as many blocks run as the live
+      fn: ``(shared_rows, table_rows, live) -> results`` on M' items (any M'): ``shared_rows`` holds
+        each item's copy of ``shared``, ``table_rows`` its row ``rows[i]`` of every table, and the
+        results (a pytree shaped like ``out``'s rows) have a leading item axis. It must treat the
+        items independently and read nothing but its arguments. A block's padding comes with
+        ``live`` False (its results are dropped).
+      shared: pytree of arrays common to all items (e.g. the map).
+      tables: pytree of arrays with a leading row axis R. rows: (M,) int32 row of each item.
+      alive: (M,) bool.
+      out: pytree of arrays with a leading row axis R_out; dest: (M,) int32 row of ``out`` that a
+        live item's results replace (distinct among the live items). The other rows keep ``out``.
+      blocks: static; a block holds ``ceil(M / blocks)`` items, and as many blocks run as the live
         items need, so the work follows the live items to within a block.
     Returns:
-      the outputs, (M, ...) each.
+      ``out`` with the live items' rows replaced.
 
     Under ``vmap`` the items of all episodes are pooled (the batch axis folded into the item axis, as
-    in ``staged_while``), so the blocks hold the live items of the whole batch.
+    in ``staged_while``; each item keeps its episode's ``shared``, table rows and ``out`` rows), so the
+    blocks hold the live items of the whole batch, and nothing of the size of every item's inputs
+    or results is built.
     """
+    ep = jnp.zeros(alive.shape, jnp.int32)
+    shared = jax.tree.map(lambda x: x[None], shared)
+    return _live_map_pooled(fn, blocks, shared, ep, tables, rows, alive, out, dest)
+
+
+def _live_map_pooled(fn, blocks, shared, ep, tables, rows, alive, out, dest):
+    """``live_map`` with ``shared`` given per episode (leading axis S) and each item's episode ``ep``."""
 
     @jax.custom_batching.custom_vmap
-    def run(items, alive):
-        return _live_map(fn, items, alive, fill, blocks)
+    def run(shared, ep, tables, rows, alive, out, dest):
+        return _live_map(fn, shared, ep, tables, rows, alive, out, dest, blocks)
 
     @run.def_vmap
-    def pooled(axis_size, in_batched, items, alive):
-        items_b, alive_b = in_batched
-        fold = lambda x, b: _fold_batch(x, b, axis_size)  # noqa: E731
-        out = live_map(fn, jax.tree.map(fold, items, items_b), fold(alive, alive_b), fill, blocks)
-        out = jax.tree.map(lambda x: x.reshape((axis_size, -1) + x.shape[1:]), out)
-        return out, jax.tree.map(lambda _: True, out)
+    def pooled(b, in_batched, shared, ep, tables, rows, alive, out, dest):
+        sh_b, ep_b, tb_b, rows_b, alive_b, out_b, dest_b = in_batched
+        lift = lambda x, bat: x if bat else jnp.broadcast_to(x, (b,) + x.shape)  # noqa: E731
+        fold = lambda x, bat: _fold_batch(x, bat, b)  # noqa: E731
 
-    return run(items, alive)
+        def offset(ix, ix_b, size):  # per-episode row indices -> rows of the folded table
+            return (lift(ix, ix_b) + size * jnp.arange(b, dtype=ix.dtype)[:, None]).reshape(-1)
+
+        (s_lead,) = {x.shape[1] if bat else x.shape[0] for x, bat in zip(jax.tree.leaves(shared), jax.tree.leaves(sh_b))} or {1}
+        (r_lead,) = {x.shape[1] if bat else x.shape[0] for x, bat in zip(jax.tree.leaves(tables), jax.tree.leaves(tb_b))}
+        (o_lead,) = {x.shape[1] if bat else x.shape[0] for x, bat in zip(jax.tree.leaves(out), jax.tree.leaves(out_b))}
+        res = _live_map_pooled(
+            fn, blocks,
+            jax.tree.map(fold, shared, sh_b), offset(ep, ep_b, s_lead),
+            jax.tree.map(fold, tables, tb_b), offset(rows, rows_b, r_lead),
+            fold(alive, alive_b),
+            jax.tree.map(fold, out, out_b), offset(dest, dest_b, o_lead),
+        )
+        res = jax.tree.map(lambda x: x.reshape((b, -1) + x.shape[1:]), res)
+        return res, jax.tree.map(lambda _: True, res)
+
+    return run(shared, ep, tables, rows, alive, out, dest)
 
 
-def _live_map(fn, items, alive: Array, fill, blocks: int):
+def _live_map(fn, shared, ep, tables, rows, alive, out, dest, blocks: int):
     m = alive.shape[0]
     size = -(-m // max(1, int(blocks)))
     order = stable_argsort((~alive).astype(jnp.int32), 2)  # the live items first
     order = jnp.concatenate([order, jnp.full((-(-m // size) * size - m,), order[-1])])
     count = jnp.sum(alive, dtype=jnp.int32)
-    shapes = jax.eval_shape(fn, jax.tree.map(lambda x: x[:size], items), alive[:size])
-    out = jax.tree.map(lambda s: jnp.full((m,) + s.shape[1:], fill, s.dtype), shapes)
+    n_out = jax.tree.leaves(out)[0].shape[0]
 
     def body(c):
         j, out = c
         pos = j * size + jnp.arange(size, dtype=jnp.int32)
         sel = lax.dynamic_slice(order, (j * size,), (size,))
         live = pos < count
-        res = fn(jax.tree.map(lambda x: x[sel], items), live)
-        rows = jnp.where(live, sel, m)  # padding and dead items: dropped
-        return j + 1, jax.tree.map(lambda o, r: o.at[rows].set(r, mode="drop"), out, res)
+        res = fn(jax.tree.map(lambda x: x[ep[sel]], shared), jax.tree.map(lambda x: x[rows[sel]], tables), live)
+        to = jnp.where(live, dest[sel], n_out)  # padding and dead items: dropped
+        return j + 1, jax.tree.map(lambda o, r: o.at[to].set(r, mode="drop"), out, res)
 
     return lax.while_loop(lambda c: c[0] * size < count, body, (jnp.int32(0), out))[1]
 
@@ -256,18 +283,19 @@ def _bfs_planes_staged(free: Array, front: Array, nbits: int, max_depth: int | N
     front = jnp.where(active[:, None, None], front, jnp.uint32(0))
 
     def step(items, alive, k):
-        front, visited, planes, fr = items
-        nf = dilate4_packed(front) & fr & ~visited
+        front, visited, planes = items
+        nf = dilate4_packed(front) & ~visited
         nf = jnp.where(alive[:, None, None], nf, jnp.uint32(0))
         bit = jnp.arange(nbits, dtype=jnp.uint32).reshape((1, nbits, 1, 1))  # made here: no closed-over arrays
         ones = jnp.uint32(0) - ((jnp.uint32(k + 1) >> bit) & jnp.uint32(1))  # every live source is at depth k
-        return (nf, visited | nf, planes | (nf[:, None] & ones), fr), jnp.any(nf != 0, axis=(1, 2)) & (k + 1 < limit), k + 1
+        return (nf, visited | nf, planes | (nf[:, None] & ones)), jnp.any(nf != 0, axis=(1, 2)) & (k + 1 < limit), k + 1
 
     planes = jnp.zeros((n, nbits, h, wp), jnp.uint32)
-    fr = jnp.broadcast_to(free, front.shape)  # per item: the step reads only its arguments
+    # blocked cells and pad columns start as visited: the wavefront needs no per-source mask beside it
+    blocked = ~jnp.broadcast_to(free, front.shape)
     alive = jnp.any(front != 0, axis=(1, 2)) & (limit > 0)
-    (_, visited, planes, _), _, _ = staged_while(step, (front, front, planes, fr), alive, jnp.int32(0))
-    return visited, jnp.moveaxis(planes, 1, 0)
+    (_, visited, planes), _, _ = staged_while(step, (front, front | blocked, planes), alive, jnp.int32(0))
+    return visited & ~blocked, jnp.moveaxis(planes, 1, 0)
 
 
 def _planes_to_float(visited: Array, planes: Array, w: int) -> Array:

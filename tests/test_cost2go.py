@@ -305,30 +305,55 @@ def test_level_sets_from_distance_planes():
 
 
 def test_live_map_computes_the_live_items_only():
-    # fn sees blocks of live items (plus padding marked dead); every live item gets fn of its own
-    # values, every dead one the fill, unbatched, pooled under one or two vmaps, and with none alive
+    # fn sees blocks of live items (plus padding marked dead), each with its episode's shared array
+    # and its own table row; every live item's results replace its dest row of out, every other row
+    # keeps out: unbatched, pooled under one or two vmaps (shared batched or not), and with none alive
     rng = np.random.default_rng(4)
-    x = jnp.asarray(rng.normal(size=(2, 3, 10, 2)), jnp.float32)
+    x = jnp.asarray(rng.normal(size=(2, 3, 7, 2)), jnp.float32)  # tables: 7 rows per episode
+    scale = jnp.asarray(rng.normal(size=(2, 3)), jnp.float32)  # shared: one per episode
+    rows = jnp.asarray(rng.integers(0, 7, size=(2, 3, 10)), jnp.int32)
+    dest = jnp.asarray(np.stack([[rng.permutation(12)[:10] for _ in range(3)] for _ in range(2)]), jnp.int32)
     alive = jnp.asarray(rng.random((2, 3, 10)) < 0.4).at[0, 1].set(False)
+    out0 = {"sq": jnp.full((2, 3, 12, 2), 5.0), "n": jnp.full((2, 3, 12), 7.0)}
     seen = []
 
-    def fn(items, live):
-        (v,) = items
+    def fn(sh, tb, live):
+        (s,), (v,) = sh, tb
         seen.append(v.shape[0])
-        return {"sq": jnp.where(live[:, None], v * v, -1.0), "n": jnp.sum(v, axis=1)}
+        return {"sq": jnp.where(live[:, None], s[:, None] * v * v, -1.0), "n": jnp.sum(v, axis=1)}
 
-    expect = {"sq": jnp.where(alive[..., None], x * x, jnp.inf), "n": jnp.where(alive, jnp.sum(x, -1), jnp.inf)}
+    def want(x, scale, rows, dest, alive, out):  # one episode, by loops
+        out = jax.tree.map(np.array, out)
+        for i in np.nonzero(np.asarray(alive))[0]:
+            v = np.asarray(x)[rows[i]]
+            out["sq"][dest[i]] = np.asarray(scale) * v * v
+            out["n"][dest[i]] = v.sum()
+        return out
+
     for blocks in (1, 3, 8):
-        one = lambda v, a, blocks=blocks: cost2go.live_map(fn, (v,), a, jnp.inf, blocks)  # noqa: E731
-        for f, args, want in ((one, (x[0, 0], alive[0, 0]), jax.tree.map(lambda e: e[0, 0], expect)),
-                              (jax.vmap(one), (x[0], alive[0]), jax.tree.map(lambda e: e[0], expect)),
-                              (jax.vmap(jax.vmap(one)), (x, alive), expect)):
+        def one(x, scale, rows, alive, out, dest, blocks=blocks):
+            return cost2go.live_map(fn, (scale,), (x,), rows, alive, out, dest, blocks)
+        e0 = lambda a: jax.tree.map(lambda t: t[0, 0], a)  # noqa: E731
+        ax = (0, None, 0, 0, 0, 0)  # one map shared by every episode
+        cases = [(one, (x[0, 0], scale[0, 0], rows[0, 0], alive[0, 0], e0(out0), dest[0, 0]), [(0, 0)]),
+                 (jax.vmap(one), (x[0], scale[0], rows[0], alive[0], jax.tree.map(lambda t: t[0], out0), dest[0]),
+                  [(0, j) for j in range(3)]),
+                 (jax.vmap(jax.vmap(one)), (x, scale, rows, alive, out0, dest), [(i, j) for i in range(2) for j in range(3)]),
+                 (jax.vmap(jax.vmap(one, in_axes=ax), in_axes=ax), (x, scale[0, 0], rows, alive, out0, dest),
+                  [(i, j) for i in range(2) for j in range(3)])]
+        for k, (f, args, eps) in enumerate(cases):
             got = jax.jit(f)(*args)
-            for k in want:
-                np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]))
+            for i, j in eps:
+                s = scale[0, 0] if k == 3 else scale[i, j]
+                ref = want(x[i, j], s, np.asarray(rows[i, j]), np.asarray(dest[i, j]), alive[i, j],
+                           jax.tree.map(lambda t: t[i, j], out0))
+                g = got if k == 0 else jax.tree.map(lambda t: t[j] if k == 1 else t[i, j], got)
+                for name in ref:
+                    np.testing.assert_allclose(np.asarray(g[name]), ref[name], rtol=0, atol=0)
     assert 60 // 8 + 1 in seen  # pooled: a block of the whole batch's items
-    none = jax.jit(lambda v, a: cost2go.live_map(fn, (v,), a, 0.0, 4))(x[0, 1], alive[0, 1])
-    assert not np.asarray(none["sq"]).any() and not np.asarray(none["n"]).any()
+    none = jax.jit(lambda *a: cost2go.live_map(fn, (a[1],), (a[0],), a[2], a[3], a[4], a[5], 4))(
+        x[0, 1], scale[0, 1], rows[0, 1], alive[0, 1], jax.tree.map(lambda t: t[0, 1], out0), dest[0, 1])
+    assert np.all(np.asarray(none["sq"]) == 5.0) and np.all(np.asarray(none["n"]) == 7.0)
 
 
 def test_batched_fields_and_probes_equal_one_episode_at_a_time():

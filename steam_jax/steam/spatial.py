@@ -80,19 +80,20 @@ def avoid_set_distance(obstacles: Array, sources: Array, targets: Array, removed
         return ~found & nonempty & (k.astype(jnp.float32) + offset < bound)
 
     def step(items, run, k):
-        front, visited, found, dist, targets, bound, offset, free = items
-        nf = cost2go.dilate4_packed(front) & free & ~visited
+        front, visited, found, dist, targets, bound, offset = items
+        nf = cost2go.dilate4_packed(front) & ~visited
         nf = jnp.where(run[:, None, None], nf, jnp.uint32(0))
         hit = reached(nf, targets)
         dist = jnp.where(hit & ~found, (k + 1).astype(jnp.float32) + offset, dist)
         found = found | hit
-        items = (nf, visited | nf, found, dist, targets, bound, offset, free)
+        items = (nf, visited | nf, found, dist, targets, bound, offset)
         return items, alive(nf, found, k + 1, bound, offset), k + 1
 
-    # Probes finish at different depths; finished ones drop out of the work (bit-identical).
+    # Probes finish at different depths; finished ones drop out of the work (bit-identical). The
+    # obstacles, the pad columns and the removed cell start as visited, so the wavefront needs no
+    # per-probe map beside it (the step reads only its arguments).
     k0 = jnp.int32(0)
-    per_probe = jnp.broadcast_to(free, src.shape)  # the step reads only its arguments
-    items = (src, src | blocked, found0, dist0, targets, bound, offset, per_probe)
+    items = (src, src | blocked | ~free, found0, dist0, targets, bound, offset)
     start = alive(src, found0, k0, bound, offset) & jnp.any(targets != 0, axis=(1, 2))  # no target: +inf at once
     items, _, _ = cost2go.staged_while(step, items, start, k0)
     found, dist = items[2], items[3]
@@ -236,12 +237,11 @@ def corrected_fields(
         f = cost2go.weighted_distance_fields(obst, g[None], 1.0 + p[None], live[None])[0]
         return f + p - p[g[0], g[1]] if form == "exit" else f  # +inf stays +inf on obstacles
 
-    # only the re-routed slots are solved, a block of them at a time, pooled over a batch's episodes
-    obst = jnp.broadcast_to(obstacles, (m,) + obstacles.shape)
-    new = cost2go.live_map(lambda it, live: jax.vmap(one)(*it, live), (obst, goals[order], pen[order]), slot_ok,
-                           jnp.inf)
+    # only the re-routed slots are solved, a block of them at a time, pooled over a batch's episodes,
+    # each straight into its agent's row of the fields
     rows = jnp.where(slot_ok, order, n)
-    out = fields.at[rows].set(new, mode="drop")
+    out = cost2go.live_map(lambda sh, tb, live: jax.vmap(one)(sh[0], *tb, live), (obstacles,), (goals, pen),
+                           order, slot_ok, fields, order)
     applied = jnp.zeros((n,), bool).at[rows].set(True, mode="drop")
     dropped = jnp.sum(wanted, dtype=jnp.int32) - jnp.sum(applied, dtype=jnp.int32)
     return out, applied, dropped
