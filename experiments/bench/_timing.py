@@ -174,8 +174,8 @@ def measure(fns: dict, repeats: int, *, warmup: int = 0, prepare=None, on_round=
 
 def profile_parts(fn, args, calls: int, parts_of: dict):
     """Run ``fn(*args)`` ``calls`` times under jax.profiler -> (part -> wall ms per call, wall s per call,
-    process CPU s per call). ``parts_of``: HLO instruction name -> part (each thunk is named after its
-    instruction; a thunk whose name is not in it is not counted)."""
+    process CPU s per call, part -> thunks run per call). ``parts_of``: HLO instruction name -> part
+    (each thunk is named after its instruction; a thunk whose name is not in it is not counted)."""
     import collections
     import glob
     import tempfile
@@ -192,13 +192,14 @@ def profile_parts(fn, args, calls: int, parts_of: dict):
         wall, cpu = (time.perf_counter() - t0) / calls, (time.process_time() - c0) / calls
         jax.profiler.stop_trace()
         data = ProfileData.from_file(glob.glob(os.path.join(d, "**", "*.xplane.pb"), recursive=True)[0])
-    ms = collections.Counter()
+    ms, runs = collections.Counter(), collections.Counter()
     for plane in data.planes:
         for line in plane.lines:
             for ev in line.events:
                 if ev.name in parts_of:
                     ms[parts_of[ev.name]] += ev.duration_ns / 1e6 / calls
-    return ms, wall, cpu
+                    runs[parts_of[ev.name]] += 1 / calls
+    return ms, wall, cpu, runs
 
 
 def ratio(value: float, base: float, fmt: str = "{:.2f}x") -> str:

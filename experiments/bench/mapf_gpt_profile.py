@@ -122,7 +122,7 @@ def profile_forward(name, a, gemm):
     toks = jnp.asarray(np.random.default_rng(1).integers(0, cfg.vocab_size, (a.batch, cfg.block_size)), jnp.int32)
     fn = jax.jit(lambda p, x: gpt.apply(cfg, p, x, chunk_size=a.chunk, dtype=a.dtype))
     hlo = fn.lower(params, toks).compile().as_text()
-    ms, wall, cpu = _timing.profile_parts(fn, (params, toks), a.calls, classify(hlo))
+    ms, wall, cpu, _ = _timing.profile_parts(fn, (params, toks), a.calls, classify(hlo))
     scale = cpu / wall  # the CPU share the traced calls got
     per_seq = {k: v * scale / a.batch for k, v in ms.items()}
     per_seq["lax.map and launch (outside every thunk)"] = max(wall * 1e3 - sum(ms.values()), 0.0) * scale / a.batch

@@ -26,9 +26,10 @@ last column says whether every episode's metrics are identical between the two s
 ``--curve 16,32,64``: one update's CPU time against its number of congestion points (every buffer
 'auto', so nothing is dropped), more agents on one ``--curve-size`` map.
 
-``--trace``: one batched rollout of each cell under XLA's profiler, each thunk's own time summed by
-the named scope of STEAM's part (``steam_predict``, ``steam_points``, ``steam_probes``,
-``steam_fields``, ``steam_delays``, ``steam_temporal``, ``steam_emergent``) or outside STEAM.
+``--trace``: one batched rollout of each cell under XLA's profiler, each thunk's own time and the
+number of thunks run summed by the named scope of STEAM's part (``steam_predict``, ``steam_points``,
+``steam_probes``, ``steam_fields``, ``steam_delays``, ``steam_temporal``, ``steam_emergent``) or
+outside STEAM.
 
 ``--profile``: the parts of one congestion-aware update (prediction, points, probes, corrected fields)
 on the first observation of the cell's episodes, vmapped over them, with the iterations the weighted
@@ -249,14 +250,16 @@ def _trace(a) -> None:
             named = [x for x in scopes if x != "steam_update"]
             parts_of[ins.name] = (named[-1] if named else "steam_update (rest)" if scopes
                                   else "outside STEAM" if meta else "no op metadata (copies, scans)")
-        ms, _, _ = _timing.profile_parts(fn, (pol.params, tb, keys), 1, parts_of)
+        ms, wall, cpu, runs = _timing.profile_parts(fn, (pol.params, tb, keys), 1, parts_of)
         total = sum(ms.values())
         print(f"\n## {cell}: {agents} agents, {size}x{size}, {a.episodes} episodes, one batched rollout of greedy + STEAM; "
-              f"kernel thunk time {total:.0f} ms")
-        print("| part | ms | share |")
-        print("|---|---|---|")
+              f"kernel thunk time {total:.0f} ms of {cpu * 1e3:.0f} CPU-ms ({wall * 1e3:.0f} ms wall), "
+              f"{sum(runs.values()):,.0f} thunks run")
+        # the thunks' count shows the runtime's share: each costs a few microseconds beside its kernel
+        print("| part | ms | share | thunks run |")
+        print("|---|---|---|---|")
         for k, v in ms.most_common():
-            print(f"| {k} | {v:.1f} | {v / total:.1%} |")
+            print(f"| {k} | {v:.1f} | {v / total:.1%} | {runs[k]:,.0f} |")
 
 
 def _curve(a) -> None:
