@@ -188,22 +188,19 @@ def _live_map_pooled(fn, blocks, shared, ep, tables, rows, alive, out, dest):
 
     @run.def_vmap
     def pooled(b, in_batched, shared, ep, tables, rows, alive, out, dest):
-        sh_b, ep_b, tb_b, rows_b, alive_b, out_b, dest_b = in_batched
-        lift = lambda x, bat: x if bat else jnp.broadcast_to(x, (b,) + x.shape)  # noqa: E731
+        sh_b, _, tb_b, _, alive_b, out_b, _ = in_batched
         fold = lambda x, bat: _fold_batch(x, bat, b)  # noqa: E731
 
-        def offset(ix, ix_b, size):  # per-episode row indices -> rows of the folded table
-            return (lift(ix, ix_b) + size * jnp.arange(b, dtype=ix.dtype)[:, None]).reshape(-1)
+        def offset(ix, tree, tree_b):  # per-episode row indices -> rows of the folded tree (broadcasts ix)
+            (lead,) = {x.shape[1] if bat else x.shape[0] for x, bat in zip(jax.tree.leaves(tree), jax.tree.leaves(tree_b))} or {1}
+            return (ix + lead * jnp.arange(b, dtype=ix.dtype)[:, None]).reshape(-1)
 
-        (s_lead,) = {x.shape[1] if bat else x.shape[0] for x, bat in zip(jax.tree.leaves(shared), jax.tree.leaves(sh_b))} or {1}
-        (r_lead,) = {x.shape[1] if bat else x.shape[0] for x, bat in zip(jax.tree.leaves(tables), jax.tree.leaves(tb_b))}
-        (o_lead,) = {x.shape[1] if bat else x.shape[0] for x, bat in zip(jax.tree.leaves(out), jax.tree.leaves(out_b))}
         res = _live_map_pooled(
             fn, blocks,
-            jax.tree.map(fold, shared, sh_b), offset(ep, ep_b, s_lead),
-            jax.tree.map(fold, tables, tb_b), offset(rows, rows_b, r_lead),
+            jax.tree.map(fold, shared, sh_b), offset(ep, shared, sh_b),
+            jax.tree.map(fold, tables, tb_b), offset(rows, tables, tb_b),
             fold(alive, alive_b),
-            jax.tree.map(fold, out, out_b), offset(dest, dest_b, o_lead),
+            jax.tree.map(fold, out, out_b), offset(dest, out, out_b),
         )
         res = jax.tree.map(lambda x: x.reshape((b, -1) + x.shape[1:]), res)
         return res, jax.tree.map(lambda _: True, res)
