@@ -296,7 +296,11 @@ def _bfs_planes_staged(free: Array, front: Array, nbits: int, max_depth: int | N
 
 
 def _planes_to_float(visited: Array, planes: Array, w: int) -> Array:
-    dist = sum(unpack_cols(planes[b], w) << jnp.uint32(b) for b in range(planes.shape[0]))
+    # A reduction over the planes, not a sum of B terms: XLA fuses elementwise work into every
+    # consumer, so a consumer reading a cell k times (a bit packing, a neighbour stencil) would redo
+    # the B plane reads k times; a reduction is computed once.
+    bit = jnp.arange(planes.shape[0], dtype=jnp.uint32).reshape((-1,) + (1,) * (planes.ndim - 1))
+    dist = jnp.sum(unpack_cols(planes, w) << bit, axis=0, dtype=jnp.uint32)  # disjoint bits: the sum is their OR
     return jnp.where(unpack_cols(visited, w) != 0, dist.astype(jnp.float32), UNREACHABLE)
 
 

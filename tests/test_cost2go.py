@@ -125,6 +125,18 @@ def test_bfs_depth_uses_every_distance_bit():
     ref = py_bfs(snake, (0, 0))
     assert ref[np.isfinite(ref)].max() == 5 * 16 + 4 - 1 == 83  # one corridor of 84 cells
     np.testing.assert_array_equal(got, ref)
+    # the staged wavefront (``active``): sources along the corridor finish at many depths (at a
+    # depth cut too), in different stages, and keep every distance bit
+    corridor = np.argwhere(np.isfinite(ref))
+    src = corridor[np.argsort(ref[np.isfinite(ref)])][[0, 7, 8, 15, 16, 40, 41, 42, 60, 83]]
+    act = np.array([True] * 9 + [False])
+    for depth in (None, 23, 40):
+        plain = np.asarray(cost2go.bfs_fields(jnp.asarray(snake), jnp.asarray(src), depth))
+        staged = np.asarray(cost2go.bfs_fields(jnp.asarray(snake), jnp.asarray(src), depth, jnp.asarray(act)))
+        np.testing.assert_array_equal(staged[act], plain[act], err_msg=f"depth {depth}")
+        assert np.isinf(staged[~act]).all()
+        if depth is None:
+            np.testing.assert_array_equal(staged[0], ref)
 
 
 @pytest.mark.parametrize("kind,obst", SCENES[:4] + SCENES[6:], ids=lambda x: x if isinstance(x, str) else "")

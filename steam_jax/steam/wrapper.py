@@ -381,8 +381,14 @@ def wrap(policy: Policy, steam_config: SteamConfig | None = None) -> Policy:
             # (the runner shows it no active agent) never triggers the update, so the held fields stay
             due = (obs.step >= state.next_update) & jnp.any(obs.active)
 
-            state = ops.at_most_once(due, lambda st, o: _apply_update(cfg, sparams, st, o), state, obs,
-                                     name="steam_update")
+            # the per-episode tables go in as operands, not in the carry: a loop carries its own copy
+            # of every carried leaf, and these never change
+            def update(st, o, moves, planes):
+                st = _apply_update(cfg, sparams, st.replace(moves=moves, planes=planes), o)
+                return st.replace(moves=None, planes=None)
+
+            state = ops.at_most_once(due, update, state.replace(moves=None, planes=None), obs, state.moves,
+                                     state.planes, name="steam_update").replace(moves=state.moves, planes=state.planes)
 
         # Goals change only under 'restart' (the runner holds the env to cfg.on_target): elsewhere the
         # per-step select of whole (N, H, W) fields would copy the corrected fields for nothing.
