@@ -49,7 +49,9 @@ def at_most_once(pred: Array, fn: Callable[..., Any], carry: Any, *operands: Any
 
     A leaf that ``fn`` returns unchanged (the same traced value it was given) comes back as the
     carry's own leaf, not as a loop output, so a caller can tell it did not change (the batched
-    runner then keeps it without a per-episode select).
+    runner then keeps it without a per-episode select). Pass large leaves that ``fn`` only reads as
+    ``operands``: the loop holds its own copy of every carried leaf, so a carried one is copied on
+    every call.
     """
     passed: list[bool] = []
 
