@@ -22,6 +22,7 @@ goals (N, 2) int32 (row, col), fields (N, H, W) float32.
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -304,6 +305,9 @@ def _planes_to_float(visited: Array, planes: Array, w: int) -> Array:
     return jnp.where(unpack_cols(visited, w) != 0, dist.astype(jnp.float32), UNREACHABLE)
 
 
+# Jitted so that a call outside jit compiles one program, not one per array operation (dozens at each new
+# shape); inside a jitted caller it is inlined.
+@partial(jax.jit, static_argnames="max_depth")
 def bfs_fields(obstacles: Array, sources: Array, max_depth: int | None = None, active: Array | None = None) -> Array:
     """Unit-cost 4-connected BFS distance from each source cell (the shared engine).
 
@@ -334,6 +338,7 @@ def bfs_fields(obstacles: Array, sources: Array, max_depth: int | None = None, a
     return _planes_to_float(visited, planes, w)
 
 
+@jax.jit
 def masked_bfs_fields(free: Array, sources: Array, active: Array | None = None) -> Array:
     """Unit BFS from ``sources[i]`` within its own cell mask ``free[i]``: (N, H, W) bool -> (N, H, W) float32
     (``inf`` where not reached; a source outside its mask gives an all-``inf`` field). ``active`` (N,):

@@ -13,6 +13,12 @@ Both implementations' outputs are compared (must be equal) before timing. Prints
 and CPU seconds of ``--repeats`` interleaved rounds (``_timing.measure``) and the ratios dense / packed.
 
     python experiments/bench/bfs.py --sizes 20,64 --episodes 256 --sources 64
+
+``--eager``: instead, the first call *outside* jit of ``cost2go.bfs_fields`` (a jitted function: one
+program per new shape) against its unjitted body (``__wrapped__``: XLA compiles each array operation
+at each new shape), on one episode per size, every arm at a shape it has not seen.
+
+    python experiments/bench/bfs.py --eager --sizes 12,37,70 --sources 8
 """
 
 from __future__ import annotations
@@ -65,6 +71,21 @@ def tasks(size, episodes, sources, seed=0):
     return jnp.asarray(obst), jnp.asarray(src)
 
 
+def eager_first_calls(sizes, sources):
+    """First call outside jit, unjitted body against the jitted function, one new shape per call."""
+    print(_timing.provenance("bfs --eager", f"one episode per size, fields={sources}, first calls"))
+    print("| size | unjitted first call s | jitted first call s | ratio |")
+    print("|---|---|---|---|")
+    for size in sizes:
+        obst, src = tasks(size, 2, sources)  # episode 0 for the unjitted arm, 1 (the same shape) for the jitted
+        un, un_cpu = _timing.call_once(lambda: cost2go.bfs_fields.__wrapped__(obst[0], src[0]))
+        jt, jt_cpu = _timing.call_once(lambda: cost2go.bfs_fields(obst[1], src[1]))
+        np.testing.assert_array_equal(np.asarray(cost2go.bfs_fields.__wrapped__(obst[1], src[1])),
+                                      np.asarray(cost2go.bfs_fields(obst[1], src[1])))
+        print(f"| {size}x{size} | {un:.2f} | {jt:.2f} | {_timing.ratio(un, jt)} |", flush=True)
+    return 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", default="20,64")
@@ -73,12 +94,15 @@ def main(argv=None):
     ap.add_argument("--probe-depth", type=int, default=12, help="depth of the bounded 'probes' work")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default=None, help="JSON of the rows")
+    ap.add_argument("--eager", action="store_true", help="time first calls outside jit instead (see above)")
     a = ap.parse_args(argv)
     sizes = [int(s) for s in a.sizes.split(",")]
     if a.episodes < 1 or a.sources < 1 or a.repeats < 1 or a.probe_depth < 0 or min(sizes) < 2:
         ap.error("--episodes, --sources, --repeats >= 1, --probe-depth >= 0 and every size >= 2")
     if a.out and os.path.exists(a.out):
         ap.error(f"--out {a.out} exists; remove it or name another file")
+    if a.eager:
+        return eager_first_calls(sizes, a.sources)
     print(_timing.provenance("bfs", f"E={a.episodes}, fields/episode={a.sources}, {a.repeats} rounds"))
     print("| work | size | dense wall s | packed wall s | wall ratio | dense CPU s | packed CPU s | CPU ratio |")
     print("|---|---|---|---|---|---|---|---|")
