@@ -86,12 +86,13 @@ PAPER = {
 }
 
 
-def cell_specs(set_name: str, agents: int, episodes: int) -> list:
-    """The episodes of one cell; the same for every arm (and every agent count) of a set."""
+def cell_specs(set_name: str, agents: int, episodes: int, first_seed: int = MAZE_FIRST_SEED) -> list:
+    """The episodes of one cell; the same for every arm (and every agent count) of a set. Dense maze
+    ``e`` has map seed ``first_seed + e`` (another ``first_seed`` gives a disjoint set of mazes)."""
     if set_name == "dense_mazes":
         out = []
         for e in range(episodes):
-            s = MAZE_FIRST_SEED + e
+            s = first_seed + e
             out.append(evaluation.EpisodeSpec(f"primal2-maze-40-seed-{s}", _maze(s), agents, e))
         return out
     return evaluation.make_specs({"wfi_warehouse": maps.warehouse_map()}, [agents], range(episodes))

@@ -1,7 +1,7 @@
 """Paired closed-loop comparison of PRIMAL2 checkpoints on the protocol's dense mazes.
 
 Every checkpoint plays the same episodes with the same keys: ``primal2_protocol.cell_specs``
-(PRIMAL2 mazes, w = 40, map seeds 1000 + e), ``finish``, soft collisions, 256 steps, argmax, no
+(PRIMAL2 mazes, w = 40, map seeds 1000 + e, or ``--first-seed S``: S + e), ``finish``, soft collisions, 256 steps, argmax, no
 STEAM. The table gives CSR / ISR per checkpoint and agent count, and the paired difference of each
 checkpoint against the first one (mean +- 95% CI over episodes). Used to decide whether a training
 change helps closed-loop success (``docs/primal2.md``, "On-policy recovery data").
@@ -41,6 +41,9 @@ def main(argv=None) -> int:
     ap.add_argument("checkpoints", nargs="+", help="PRIMAL2 policy.msgpack files; the first is the reference")
     ap.add_argument("--agents", default="32:16,64:8", help="agent count:episodes pairs")
     ap.add_argument("--max-steps", type=int, default=P.MAX_STEPS)
+    ap.add_argument("--first-seed", type=int, default=P.MAZE_FIRST_SEED,
+                    help="map seed of the first maze (default: the protocol's, %(default)s); a selection "
+                         "set apart from the benchmark cells uses another range, e.g. 500000")
     ap.add_argument("--dtype", default="bfloat16", choices=["float32", "bfloat16"])
     ap.add_argument("--out", default=None, help="write the per-episode metrics here (JSON)")
     args = ap.parse_args(argv)
@@ -54,7 +57,8 @@ def main(argv=None) -> int:
         arm = Arm("primal2", "primal2", checkpoint=ck, dtype=args.dtype)
         for n, e in cells:
             t0 = time.time()
-            recs = evaluation.evaluate(EvalPlan(cfg, P.cell_specs("dense_mazes", n, e), (arm,), chunk_size=e), progress=False)
+            specs = P.cell_specs("dense_mazes", n, e, args.first_seed)
+            recs = evaluation.evaluate(EvalPlan(cfg, specs, (arm,), chunk_size=e), progress=False)
             res[(ck, n)] = recs
             s = evaluation.summarize(recs, keys=("CSR", "ISR"))[0]
             print(f"{ck} N={n}: CSR {s['CSR'][0]:.3f} ISR {s['ISR'][0]:.3f} ({time.time() - t0:.0f} s)", flush=True)
@@ -75,6 +79,7 @@ def main(argv=None) -> int:
                                  "ISR - first (paired)"], body))
     if args.out:
         evaluation.write_json_atomic(args.out, {
+            "first_seed": args.first_seed,
             "checkpoints": [{"path": c, "sha256": resumable.file_digest(c)} for c in args.checkpoints],
             "cells": [{"checkpoint": c, "num_agents": n,
                        "episodes": [{k: r["metrics"][k] for k in ("CSR", "ISR")} for r in res[(c, n)]]} for c in args.checkpoints

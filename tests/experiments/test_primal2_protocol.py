@@ -41,6 +41,10 @@ def test_cells_share_episodes_across_arms_and_agent_counts(proto):
     assert [(s.map_name, s.map_str, s.seed) for s in a] == [(s.map_name, s.map_str, s.seed) for s in b]
     assert a[0].map_str == maps.primal2_maze_map(1000, 40, (1, 21), (0.3, 0.8))
     assert len({s.map_str for s in a}) == 3 and [s.seed for s in a] == [0, 1, 2]
+    # another first seed: a disjoint maze set (a selection set apart from the benchmark cells), same keys
+    c = proto.cell_specs("dense_mazes", 32, 2, first_seed=500_000)
+    assert c[1].map_str == maps.primal2_maze_map(500_001, 40, (1, 21), (0.3, 0.8)) and [s.seed for s in c] == [0, 1]
+    assert not {s.map_str for s in c} & {s.map_str for s in a} and c[0].map_name == "primal2-maze-40-seed-500000"
     w = proto.cell_specs("warehouse", 128, 2)
     assert [s.seed for s in w] == [0, 1] and w[0].map_str == maps.benchmark_maps("warehouse")["wfi_warehouse"]
 
