@@ -22,6 +22,7 @@ def test_compiles_are_booked_to_their_test_and_summarized(pytester, tmp_path, mo
             pass
     """)
     monkeypatch.setenv("SUITE_COMPILE_OUT", str(tmp_path / "s"))
+    monkeypatch.delenv("PYTEST_XDIST_WORKER", raising=False)  # the inner run is no xdist worker: s.main.jsonl
     monkeypatch.syspath_prepend(str(REPO / "experiments" / "bench"))
     pytester.runpytest_inprocess("-p", "suite_compile", "-p", "no:cacheprovider").assert_outcomes(passed=2)
     rows = {r["test"].split("::")[1]: r for r in map(json.loads, open(tmp_path / "s.main.jsonl"))}
