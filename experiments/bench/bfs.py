@@ -78,8 +78,8 @@ def eager_first_calls(sizes, sources):
     print("|---|---|---|---|")
     for size in sizes:
         obst, src = tasks(size, 2, sources)  # episode 0 for the unjitted arm, 1 (the same shape) for the jitted
-        un, un_cpu = _timing.call_once(lambda: cost2go.bfs_fields.__wrapped__(obst[0], src[0]))
-        jt, jt_cpu = _timing.call_once(lambda: cost2go.bfs_fields(obst[1], src[1]))
+        un, _ = _timing.call_once(lambda: cost2go.bfs_fields.__wrapped__(obst[0], src[0]))
+        jt, _ = _timing.call_once(lambda: cost2go.bfs_fields(obst[1], src[1]))
         np.testing.assert_array_equal(np.asarray(cost2go.bfs_fields.__wrapped__(obst[1], src[1])),
                                       np.asarray(cost2go.bfs_fields(obst[1], src[1])))
         print(f"| {size}x{size} | {un:.2f} | {jt:.2f} | {_timing.ratio(un, jt)} |", flush=True)
@@ -89,13 +89,20 @@ def eager_first_calls(sizes, sources):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", default="20,64")
-    ap.add_argument("--episodes", type=int, default=256)
+    ap.add_argument("--episodes", type=int, default=None, help="(default 256)")
     ap.add_argument("--sources", type=int, default=64, help="fields per episode (N agents, or K probes)")
-    ap.add_argument("--probe-depth", type=int, default=12, help="depth of the bounded 'probes' work")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--probe-depth", type=int, default=None, help="depth of the bounded 'probes' work (default 12)")
+    ap.add_argument("--repeats", type=int, default=None, help="(default 3)")
     ap.add_argument("--out", default=None, help="JSON of the rows")
     ap.add_argument("--eager", action="store_true", help="time first calls outside jit instead (see above)")
     a = ap.parse_args(argv)
+    unused = [f for f, v in (("--episodes", a.episodes), ("--probe-depth", a.probe_depth), ("--repeats", a.repeats),
+                             ("--out", a.out)) if v is not None]
+    if a.eager and unused:
+        ap.error(f"--eager times one first call per size with --sizes and --sources only; it takes no {', '.join(unused)}")
+    a.episodes = 256 if a.episodes is None else a.episodes
+    a.probe_depth = 12 if a.probe_depth is None else a.probe_depth
+    a.repeats = 3 if a.repeats is None else a.repeats
     sizes = [int(s) for s in a.sizes.split(",")]
     if a.episodes < 1 or a.sources < 1 or a.repeats < 1 or a.probe_depth < 0 or min(sizes) < 2:
         ap.error("--episodes, --sources, --repeats >= 1, --probe-depth >= 0 and every size >= 2")
