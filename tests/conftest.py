@@ -14,12 +14,14 @@ REPO = Path(__file__).resolve().parents[1]
 #   its expensive passes. A STEAM + CS-PIBT rollout compiles ~2.3x faster (24.7 s -> 10.8 s here) and
 #   computes bit-identical values (test_test_settings.py, in the slow tier, checks rollouts and
 #   MAPF-GPT / PRIMAL2 logits byte for byte against default flags). O0 compiles faster still but rounds some floats differently
-#   (1 ulp in MAPF-GPT's logits), so the suite would no longer test what users run.
+#   (1 ulp in MAPF-GPT's logits), so the suite would no longer test what users run. LLVM codegen in
+#   one piece (split count 1) instead of parallel parts: ~10 % less CPU per compile, and the two
+#   workers already keep both cores busy (experiments/results/test_suite.md).
 # - a persistent compilation cache shared by the xdist workers and subprocesses: one module's programs
 #   are sometimes another's (the same rollout at the same shapes).
 # Benchmarks never run under these settings. STEAM_JAX_TEST_DEFAULT_XLA=1 runs the suite without them.
 TEST_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=1 "
-                  "--xla_llvm_disable_expensive_passes=true")
+                  "--xla_llvm_disable_expensive_passes=true --xla_cpu_parallel_codegen_split_count=1")
 SUITE_SETTINGS = os.environ.get("STEAM_JAX_TEST_DEFAULT_XLA") != "1"
 if SUITE_SETTINGS:
     if TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):

@@ -125,17 +125,19 @@ def _assert_same_outputs(a, b):
 
 def test_chunked_batch_equals_the_whole_batch():
     """Chunks (the last one padded) run the same episodes: every output of greedy + STEAM, the
-    trajectories and STEAM's state included, equals the unchunked batch bit for bit."""
+    trajectories and STEAM's state included, equals the unchunked batch bit for bit. STEAM's temporal
+    module alone: a policy state that changes along the episode, in the smallest STEAM program."""
     from steam_jax.steam import SteamConfig, wrap
 
     rng = np.random.default_rng(6)
     batch = stack_tasks([_random_task(rng, 9, 9, 10) for _ in range(5)])
     keys = jax.random.split(jax.random.PRNGKey(2), 5)
     # emergent off: its float logit sum can round differently with the lanes' layout (see the docs)
-    pol = wrap(make_greedy_policy(), SteamConfig(episode_steps=CFG.max_episode_steps, emergent=False))
+    pol = wrap(make_greedy_policy(), SteamConfig(episode_steps=CFG.max_episode_steps, spatial=False, emergent=False))
     run = jax.jit(lambda p, t, k, c: runner.batch_rollout(CFG, pol, p, t, k, record=True, chunk=c), static_argnums=3)
     whole = run(pol.params, batch, keys, None)
     assert float(jnp.sum(whole.metrics["steps"])) > 0
+    assert int(jnp.sum(whole.policy_state.diag.total_delayed)) > 0  # STEAM's state did change
     _assert_same_outputs(run(pol.params, batch, keys, 4), whole)  # 2 balanced chunks of 3, one padded
 
 
@@ -146,11 +148,14 @@ def test_chunked_sweep_equals_the_whole_sweep():
     rng = np.random.default_rng(7)
     batch = stack_tasks([_random_task(rng, 8, 8, 8) for _ in range(3)])
     keys = jax.random.split(jax.random.PRNGKey(1), 3)
-    pol = wrap(make_greedy_policy(), SteamConfig(episode_steps=CFG.max_episode_steps, emergent=False))
-    grid = sweep.make_param_grid(pol.params, {"gamma_time": [1.0, 8.0], "penalty": [2.0, 1e4]})[0]
+    # the temporal module alone, as in the batch test above: the grid's settings change its delays
+    pol = wrap(make_greedy_policy(), SteamConfig(episode_steps=CFG.max_episode_steps, spatial=False, emergent=False))
+    grid = sweep.make_param_grid(pol.params, {"gamma_time": [1.0, 8.0], "gamma_dist": [0.5, 16.0]})[0]
     run = jax.jit(lambda g, t, k, c: runner.sweep_rollout(CFG, pol, g, t, k, chunk=c), static_argnums=3)
     whole = run(grid, batch, keys, None)
     assert whole.metrics["SoC"].shape == (4, 3)
+    assert int(jnp.sum(whole.policy_state.diag.total_delayed)) > 0
+    assert len({tuple(np.asarray(whole.metrics["SoC"][p])) for p in range(4)}) > 1  # the settings differ
     _assert_same_outputs(run(grid, batch, keys, 2), whole)
 
 

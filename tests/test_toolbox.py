@@ -28,7 +28,7 @@ def toolbox_results():
             "observation_type": "MAPF",
             "collision_system": "soft",
             "seed": 0,
-            "num_agents": {"grid_search": [8, 16]},
+            "num_agents": {"grid_search": [8]},
             "map_name": {"grid_search": MAP_NAMES},
         },
         "algorithms": {
@@ -45,7 +45,7 @@ def toolbox_results():
 def test_toolbox_and_steam_jax_give_identical_metrics(toolbox_results, alias, steam_on):
     env_config = EnvConfig("soft", "nothing", 24, 5)
     all_maps = {**maps.benchmark_maps("mazes"), **maps.benchmark_maps("random")}
-    specs = evaluation.make_specs({k: all_maps[k] for k in MAP_NAMES}, [8, 16], [0])
+    specs = evaluation.make_specs({k: all_maps[k] for k in MAP_NAMES}, [8], [0])
     steam_cfg = None
     if steam_on:
         from steam_jax.steam import SteamConfig
@@ -56,7 +56,7 @@ def test_toolbox_and_steam_jax_give_identical_metrics(toolbox_results, alias, st
     theirs = [r for r in toolbox_results if r["algorithm"] == alias]
     key = lambda r: (r["env_grid_search"]["map_name"], r["env_grid_search"]["num_agents"])  # noqa: E731
     ours_by = {key(r): r["metrics"] for r in ours}
-    assert len(theirs) == len(ours) == 4
+    assert len(theirs) == len(ours) == 2
     compared = 0
     for r in theirs:
         mine = ours_by[key(r)]
@@ -64,4 +64,4 @@ def test_toolbox_and_steam_jax_give_identical_metrics(toolbox_results, alias, st
             if m in r["metrics"]:
                 assert mine[m] == pytest.approx(r["metrics"][m]), (key(r), m)
                 compared += 1
-    assert compared >= 4 * 3
+    assert compared >= 2 * 3

@@ -98,29 +98,31 @@ def test_no_retracing_and_update_schedule(tasks, greedy):
     assert int(pstate.diag.update_step) == 10 and int(pstate.next_update) == 15
 
 
-@pytest.mark.parametrize("batched", [False, True])
-def test_the_update_stays_inside_its_loop_in_the_compiled_program(tasks, greedy, batched):
-    """The update runs only on the steps where an episode is due. Its loops (BFS, relaxation) must stay
-    in the body of the at-most-once loop that guards it: XLA's loop-invariant code motion once hoisted
-    the parts that read only the observation beside the guard, so the whole update ran every step."""
-    pol = wrap(greedy, SteamConfig(max_points=32, episode_steps=ENV.max_episode_steps))
-    key = jax.random.PRNGKey(0)
-    if batched:
-        batch = jax.tree.map(lambda *x: jnp.stack(x), *tasks[:2])
-        fn = jax.jit(lambda p, t, k: runner.batch_rollout(ENV, pol, p, t, k).metrics)
-        args = (pol.params, batch, jax.random.split(key, 2))
-    else:
-        fn = jax.jit(lambda p, t, k: runner.rollout(ENV, pol, p, t, k).metrics)
-        args = (pol.params, tasks[0], key)
-    assert hoisted_loops(fn.lower(*args).compile().as_text(), "steam_update") == []
-
-
-def test_vmap_over_episodes_equals_loop(tasks, greedy):
+@pytest.fixture(scope="module")
+def compiled_rollouts(tasks, greedy):
+    """STEAM (swap probes on) over the tasks, compiled once for the tests that read the programs and
+    run them: (policy, keys, batched rollout over the tasks, one-episode rollout), each a
+    ``jax.stages.Compiled``, with ``record=True``."""
     pol = wrap(greedy, SteamConfig(detect_swaps=True, max_points=32, episode_steps=ENV.max_episode_steps))
     keys = jax.random.split(jax.random.PRNGKey(2), len(tasks))
     batch = jax.tree.map(lambda *x: jnp.stack(x), *tasks)
-    out = jax.jit(partial(runner.batch_rollout, ENV, pol, record=True))(pol.params, batch, keys)
-    single = rollout_fn(pol)
+    batched = jax.jit(partial(runner.batch_rollout, ENV, pol, record=True)).lower(pol.params, batch, keys).compile()
+    single = rollout_fn(pol).lower(pol.params, tasks[0], keys[0]).compile()
+    return pol, keys, batched, single
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_the_update_stays_inside_its_loop_in_the_compiled_program(compiled_rollouts, batched):
+    """The update runs only on the steps where an episode is due. Its loops (BFS, relaxation) must stay
+    in the body of the at-most-once loop that guards it: XLA's loop-invariant code motion once hoisted
+    the parts that read only the observation beside the guard, so the whole update ran every step."""
+    program = compiled_rollouts[2 if batched else 3]
+    assert hoisted_loops(program.as_text(), "steam_update") == []
+
+
+def test_vmap_over_episodes_equals_loop(tasks, compiled_rollouts):
+    pol, keys, batched, single = compiled_rollouts
+    out = batched(pol.params, jax.tree.map(lambda *x: jnp.stack(x), *tasks), keys)
     for b, t in enumerate(tasks):
         o = single(pol.params, t, keys[b])
         np.testing.assert_array_equal(out.positions[b], o.positions)
