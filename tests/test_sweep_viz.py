@@ -25,7 +25,10 @@ def setup():
 
 
 def test_sweep_equals_separate_runs(setup):
-    specs, pol = setup
+    # STEAM's emergent term alone (alpha is its weight): the evaluation's sweep path, in the smallest
+    # STEAM program; test_runner.py sweeps the temporal module's state
+    specs, _ = setup
+    pol = wrap(make_greedy_policy(), SteamConfig(episode_steps=CFG.max_episode_steps, spatial=False, temporal=False))
     params, labels, settings = sweep.make_param_grid(pol.params, {"alpha": [0.0, 2.0], "gamma_time": [4.0]})
     assert labels == ["[alpha=0,gamma_time=4]", "[alpha=2,gamma_time=4]"]
     res = evaluation.evaluate_policy(CFG, pol, params, specs, algorithm="s", sweep_labels=labels, progress=False)
