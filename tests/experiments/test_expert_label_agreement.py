@@ -1,4 +1,4 @@
-"""experiments/studies/ddg_label_agreement.py: the agreement measure and the expert's first moves."""
+"""experiments/studies/expert_label_agreement.py: the agreement measure and the expert's first moves."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from conftest import load_experiment
 
 @pytest.fixture(scope="module")
 def mod():
-    return load_experiment("studies/ddg_label_agreement.py", "ddg_label_agreement")
+    return load_experiment("studies/expert_label_agreement.py", "expert_label_agreement")
 
 
 def test_agreement_by_hand(mod):
