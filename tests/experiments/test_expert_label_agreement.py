@@ -34,3 +34,17 @@ def test_first_moves_follow_the_experts_plans(mod):
     assert status == "solved" and moves.shape == (3, 2, 2)
     np.testing.assert_array_equal(moves[:, 0], [[0, 1]] * 3)
     np.testing.assert_array_equal(moves[:, 1], [[0, 0]] * 3)
+
+
+def test_primal2_first_actions_and_their_row(mod):
+    # PRIMAL2's expert (LaCAM + LNS, as its data): the same open 3x3 scene; actions are POGEMA's
+    # ids (0 wait, 4 right). The row counts the agent off its goal only: agreement 1, no waits.
+    from steam_jax.train.primal2_data import Primal2DataConfig
+
+    starts, goals = np.array([[1, 0], [2, 2]]), np.array([[1, 2], [2, 2]])
+    acts, status = mod.first_actions_primal2(Primal2DataConfig(refine_iters=2), np.zeros((3, 3), bool), starts,
+                                             goals, [0, 1])
+    assert status == "solved" and acts.shape == (2, 2, 1)
+    np.testing.assert_array_equal(acts[..., 0], [[4, 0], [4, 0]])
+    row = mod._row_stats({}, acts, starts, goals)
+    assert row == {"off_goal": 1, "agree": 1.0, "wait_share": 0.0}
