@@ -89,10 +89,13 @@ def eager_first_calls(sizes, sources):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", default="20,64")
-    ap.add_argument("--episodes", type=int, default=None, help="(default 256)")
+    # defaults filled in after parsing, so --eager can tell which options were given
+    defaults = {"episodes": 256, "probe_depth": 12, "repeats": 3}
+    ap.add_argument("--episodes", type=int, default=None, help=f"(default {defaults['episodes']})")
     ap.add_argument("--sources", type=int, default=64, help="fields per episode (N agents, or K probes)")
-    ap.add_argument("--probe-depth", type=int, default=None, help="depth of the bounded 'probes' work (default 12)")
-    ap.add_argument("--repeats", type=int, default=None, help="(default 3)")
+    ap.add_argument("--probe-depth", type=int, default=None,
+                    help=f"depth of the bounded 'probes' work (default {defaults['probe_depth']})")
+    ap.add_argument("--repeats", type=int, default=None, help=f"(default {defaults['repeats']})")
     ap.add_argument("--out", default=None, help="JSON of the rows")
     ap.add_argument("--eager", action="store_true", help="time first calls outside jit instead (see above)")
     a = ap.parse_args(argv)
@@ -100,9 +103,9 @@ def main(argv=None):
                              ("--out", a.out)) if v is not None]
     if a.eager and unused:
         ap.error(f"--eager times one first call per size with --sizes and --sources only; it takes no {', '.join(unused)}")
-    a.episodes = 256 if a.episodes is None else a.episodes
-    a.probe_depth = 12 if a.probe_depth is None else a.probe_depth
-    a.repeats = 3 if a.repeats is None else a.repeats
+    for k, v in defaults.items():
+        if getattr(a, k) is None:
+            setattr(a, k, v)
     sizes = [int(s) for s in a.sizes.split(",")]
     if a.episodes < 1 or a.sources < 1 or a.repeats < 1 or a.probe_depth < 0 or min(sizes) < 2:
         ap.error("--episodes, --sources, --repeats >= 1, --probe-depth >= 0 and every size >= 2")

@@ -98,6 +98,18 @@ def cell_specs(set_name: str, agents: int, episodes: int, first_seed: int = MAZE
     return evaluation.make_specs({"wfi_warehouse": maps.warehouse_map()}, [agents], range(episodes))
 
 
+def parse_agent_cells(text: str) -> list[tuple[int, int]]:
+    """``--agents`` of the scripts that play dense-maze cells: ``N:EPISODES[,N:EPISODES...]`` ->
+    ``[(N, EPISODES), ...]``; anything else exits naming the text."""
+    try:
+        out = [tuple(int(x) for x in part.split(":")) for part in text.split(",")]
+    except ValueError:
+        raise SystemExit(f"--agents expects N:EPISODES[,N:EPISODES...], got {text!r}") from None
+    if not out or any(len(c) != 2 or c[0] < 1 or c[1] < 1 for c in out):
+        raise SystemExit(f"--agents expects positive N:EPISODES pairs, got {text!r}")
+    return out
+
+
 _MAZES: dict = {}
 
 

@@ -36,37 +36,37 @@ from steam_jax.evaluation import mean_ci
 from steam_jax.experts import InvalidPlanError, NoSolutionError
 from steam_jax.train import data as data_lib
 from steam_jax.train.ddg.rounds import DDGConfig
+from steam_jax.types import MOVES_NP
 
 HERE = Path(__file__).resolve().parent
 
 
-def first_moves(grid, state, goals, seeds, cfg: DDGConfig):
-    """(S, N, 2) first move (row, col delta) of every agent in the expert's plan from ``state``, one
-    row per seed, as DDG labels; (None, why) where the expert finds no valid plan under some seed."""
-    out = []
-    for s in seeds:
-        try:
-            paths = data_lib.solve_instance(grid, state, goals, time_limit=cfg.time_limit, seed=int(s),
-                                            pad_to=cfg.pad_to, refine_iters=cfg.label_refine_iters)
-        except (NoSolutionError, InvalidPlanError) as e:  # counted in the rows, not dropped
-            return None, type(e).__name__
-        out.append(paths[1] - paths[0] if len(paths) > 1 else np.zeros_like(paths[0]))
-    return np.stack(out), "solved"
+def first_moves(solve, seeds):
+    """(S, N, 2) first move (row, col delta) of every agent under each expert seed, ``solve(seed)``
+    -> (N, 2); (None, why) where the expert finds no valid plan under some seed."""
+    try:
+        return np.stack([solve(int(s)) for s in seeds]), "solved"
+    except (NoSolutionError, InvalidPlanError) as e:  # counted in the rows, not dropped
+        return None, type(e).__name__
 
 
-def first_actions_primal2(cfg, obstacles, starts, goals, seeds):
-    """(S, N, 1) first action of every agent in PRIMAL2's expert plan (``solve_episode`` of ``cfg``
-    under each expert seed); (None, why) where some seed finds no valid plan."""
+def ddg_first_move(grid, state, goals, cfg: DDGConfig):
+    """``solve`` for :func:`first_moves` as DDG labels: LaCAM from ``state`` (``label_refine_iters``)."""
+    def solve(seed):
+        paths = data_lib.solve_instance(grid, state, goals, time_limit=cfg.time_limit, seed=seed, pad_to=cfg.pad_to,
+                                        refine_iters=cfg.label_refine_iters)
+        return paths[1] - paths[0] if len(paths) > 1 else np.zeros_like(paths[0])
+    return solve
+
+
+def primal2_first_move(cfg, obstacles, starts, goals):
+    """``solve`` for :func:`first_moves` as PRIMAL2's data label: ``primal2_data.solve_episode``."""
     from steam_jax.train import primal2_data as pd
 
-    out = []
-    for s in seeds:
-        try:
-            actions, _ = pd.solve_episode(dataclasses.replace(cfg, expert_seed=int(s)), obstacles, starts, goals)
-        except (NoSolutionError, InvalidPlanError) as e:
-            return None, type(e).__name__
-        out.append(np.asarray(actions[0], np.int64)[:, None])
-    return np.stack(out), "solved"
+    def solve(seed):
+        actions, _ = pd.solve_episode(dataclasses.replace(cfg, expert_seed=seed), obstacles, starts, goals)
+        return MOVES_NP[actions[0]]
+    return solve
 
 
 def agreement(moves, mask):
@@ -80,8 +80,7 @@ def _row_stats(row, moves, state, goals):
     off_goal = np.any(state != goals, axis=-1)
     row["off_goal"] = int(off_goal.sum())
     row["agree"] = agreement(moves, off_goal)
-    waits = np.all(moves == 0, axis=-1) if moves.shape[-1] == 2 else moves[..., 0] == 0  # action 0: wait
-    row["wait_share"] = float(np.mean(waits[:, off_goal])) if off_goal.any() else float("nan")
+    row["wait_share"] = float(np.mean(np.all(moves == 0, axis=-1)[:, off_goal])) if off_goal.any() else float("nan")
     return row
 
 
@@ -98,7 +97,7 @@ def _table(rows, groups):
         print(f"\n{len(unsolved)} states without a plan under every seed: " + ", ".join(sorted({x["expert"] for x in unsolved})))
 
 
-def run_ddg(args, seeds) -> dict:
+def run_ddg(args) -> dict:
     from steam_jax.policies.mapf_gpt.checkpoint import load_checkpoint
     from steam_jax.train.ddg import collect
 
@@ -109,6 +108,7 @@ def run_ddg(args, seeds) -> dict:
     if args.episodes < 1 or min(rounds) < 1:
         raise SystemExit("--episodes and every round must be >= 1")
     cfg = DDGConfig(episodes_per_round=args.episodes, rollout_dtype=args.dtype)
+    seeds = cfg.expert_seed + np.arange(args.seeds)
     gpt_cfg, params = load_checkpoint(args.checkpoint)
     t0 = time.time()
     rows = []
@@ -127,7 +127,7 @@ def run_ddg(args, seeds) -> dict:
             if f["kind"] != "none":
                 states.append(("failure", int(f["t"]), np.asarray(roll["positions"][i][f["t"]])))
             for kind, t, state in states:
-                moves, status = first_moves(grid, state, goals, seeds, cfg)
+                moves, status = first_moves(ddg_first_move(grid, state, goals, cfg), seeds)
                 row = {"round": r, "episode": i, "map": name, "agents": int(len(goals)), "state": kind, "t": t,
                        "expert": status}
                 rows.append(row if moves is None else _row_stats(row, moves, state, goals))
@@ -146,37 +146,33 @@ def run_ddg(args, seeds) -> dict:
         if paired:
             m, h = mean_ci(paired)
             print(f"{label} - start of the same episode, paired ({len(paired)}): {m:+.3f} ± {h:.3f}")
-    return {"checkpoint": args.checkpoint, "rounds": rounds, "config": {"episodes": args.episodes, "dtype": args.dtype},
-            "rows": rows}
+    return {"seeds": seeds.tolist(), "checkpoint": args.checkpoint, "rounds": rounds,
+            "config": {"episodes": args.episodes, "dtype": args.dtype}, "rows": rows}
 
 
-def run_primal2(args, seeds) -> dict:
+def run_primal2(args) -> dict:
     sys.path.insert(0, str(HERE.parent / "paper"))
     import primal2_protocol as P
 
     from steam_jax import env, evaluation
     from steam_jax.train.primal2_data import Primal2DataConfig
 
-    try:
-        cells = [tuple(int(v) for v in c.split(":")) for c in args.agents.split(",")]
-    except ValueError:
-        raise SystemExit(f"--agents expects N:EPISODES[,N:EPISODES...], got {args.agents!r}") from None
-    if not cells or any(len(c) != 2 or min(c) < 1 for c in cells):
-        raise SystemExit(f"--agents expects positive N:EPISODES pairs, got {args.agents!r}")
-    cfg, env_cfg = Primal2DataConfig(), env.EnvConfig("soft", "finish", 256)
+    cells = P.parse_agent_cells(args.agents)
+    cfg, env_cfg = Primal2DataConfig(), env.EnvConfig("soft", "finish", P.MAX_STEPS)
+    seeds = cfg.expert_seed + np.arange(args.seeds)
     t0 = time.time()
     rows = []
     for n, episodes in cells:
         for spec in P.cell_specs("dense_mazes", n, episodes, first_seed=args.first_seed):
             t = evaluation.task_for_spec(spec, env_cfg)
             obst, starts, goals = np.asarray(t.obstacles), np.asarray(t.starts), np.asarray(t.goals[:, 0])
-            moves, status = first_actions_primal2(cfg, obst, starts, goals, seeds)
+            moves, status = first_moves(primal2_first_move(cfg, obst, starts, goals), seeds)
             row = {"map": spec.map_name, "agents": n, "state": "start", "expert": status}
             rows.append(row if moves is None else _row_stats(row, moves, starts, goals))
     print(f"\nPRIMAL2 dense mazes from seed {args.first_seed}, {args.agents}, {len(seeds)} expert seeds "
           f"({time.time() - t0:.0f} s)\n")
     _table(rows, {f"start, {n} agents": (lambda x, n=n: x["agents"] == n) for n, _ in cells})
-    return {"agents": args.agents, "first_seed": args.first_seed, "rows": rows}
+    return {"seeds": seeds.tolist(), "agents": args.agents, "first_seed": args.first_seed, "rows": rows}
 
 
 def main(argv=None) -> int:
@@ -196,11 +192,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.seeds < 2:
         raise SystemExit("--seeds must be >= 2")
-    seeds = np.arange(args.seeds) + (DDGConfig().expert_seed if args.mode == "ddg" else 0)
-    out = (run_ddg if args.mode == "ddg" else run_primal2)(args, seeds)
+    out = (run_ddg if args.mode == "ddg" else run_primal2)(args)
     if args.out:
         with open(args.out, "w") as fh:
-            json.dump({"mode": args.mode, "seeds": seeds.tolist(), **out}, fh, indent=1)
+            json.dump({"mode": args.mode, **out}, fh, indent=1)
     return 0
 
 

@@ -26,16 +26,6 @@ from steam_jax.env import EnvConfig  # noqa: E402
 from steam_jax.eval_plan import Arm, EvalPlan  # noqa: E402
 
 
-def _cells(text: str):
-    try:
-        out = [tuple(int(x) for x in part.split(":")) for part in text.split(",")]
-    except ValueError:
-        raise SystemExit(f"--agents expects N:EPISODES[,N:EPISODES...], got {text!r}") from None
-    if not out or any(len(c) != 2 or c[0] < 1 or c[1] < 1 for c in out):
-        raise SystemExit(f"--agents expects positive N:EPISODES pairs, got {text!r}")
-    return out
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("checkpoints", nargs="+", help="PRIMAL2 policy.msgpack files; the first is the reference")
@@ -47,7 +37,7 @@ def main(argv=None) -> int:
     ap.add_argument("--dtype", default="bfloat16", choices=["float32", "bfloat16"])
     ap.add_argument("--out", default=None, help="write the per-episode metrics here (JSON)")
     args = ap.parse_args(argv)
-    cells = _cells(args.agents)
+    cells = P.parse_agent_cells(args.agents)
     for c in args.checkpoints:
         if not Path(c).is_file():
             raise SystemExit(f"no such checkpoint: {c}")

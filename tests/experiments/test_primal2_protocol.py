@@ -16,6 +16,13 @@ def proto():
     return load_experiment("paper/primal2_protocol.py", "primal2_protocol")
 
 
+def test_agent_cells_parse_or_exit_naming_the_text(proto):
+    assert proto.parse_agent_cells("32:16,64:8") == [(32, 16), (64, 8)]
+    for bad in ("32:x", "32", "32:0", ""):
+        with pytest.raises(SystemExit, match=repr(bad)):
+            proto.parse_agent_cells(bad)
+
+
 def test_paper_table_is_complete_and_matches_the_protocol(proto):
     for s, counts in proto.AGENTS.items():
         assert tuple(sorted(proto.PAPER[s])) == counts
